@@ -1,0 +1,296 @@
+"""Exact analysis of a finite model under a policy: J, ∇J, the path-distribution metric and the natural gradient.
+
+Every quantity the paper estimates from samples is computed here exactly, by linear algebra on the model, so the
+sampled estimators have a ground truth to be tested against.
+
+The path metrics (paper §4) all take the form Σ_o w(o) F(o) with F(o) the policy's own Fisher matrix:
+
+* finite horizon, G_T = E[z zᵀ] with z = Σ_{t<T} ∇log π(a_t|o_t) (Algorithm 1). Scores at different times are
+  uncorrelated (E[∇log π(a_u|o_u) | history up to o_u] = 0), so G_T = Σ_o (Σ_{t<T} P(o_t = o)) F(o) exactly;
+* average reward, G = Σ_o d(o) F(o) with d the stationary observation distribution (Theorem 1, §4.3);
+* discounted, G_γ = Σ_o d_γ(o) F(o) with d_γ = (1 − γ) Σ_t γᵗ P(o_t = ·) (Theorem 2, §4.3).
+
+Gradients use the policy-gradient theorem for the state-level policy π_s(a|s) = Σ_o O[s,o] π(a|o) (memoryless
+POMDP policies included): ∇J = Σ_{o,a} π(a|o) [Σ_s ρ(s) O[s,o] Q(s,a)] ∇log π(a|o), where ρ is the occupancy
+appropriate to the objective and Q its action value.
+"""
+
+from __future__ import annotations
+
+import warnings
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+from numpy.typing import ArrayLike, NDArray
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
+
+from covariant.metric import DEFAULT_RTOL, Metric
+from covariant.models import FiniteModel
+from covariant.objectives import Objective
+from covariant.policies.base import Policy, check_theta
+
+__all__ = [
+    "ExactAnalysis",
+    "ObjectiveSolution",
+    "analyze",
+    "closed_classes",
+    "compatible_critic_weights",
+    "discounted_occupancy",
+    "finite_horizon_state_distributions",
+    "objective_value",
+    "policy_reward",
+    "policy_transition",
+    "solve_objective",
+    "state_policy",
+    "stationary_distribution",
+]
+
+
+def state_policy(model: FiniteModel, obs_probs: NDArray[np.float64]) -> NDArray[np.float64]:
+    """π_s(a|s) = Σ_o O[s, o] π(a|o): the memoryless observation policy acting on hidden states (§4.3)."""
+    if obs_probs.shape != (model.n_observations, model.n_actions):
+        raise ValueError(f"policy: acts on {obs_probs.shape[0]} observation(s) and {obs_probs.shape[1]} "
+                         f"action(s), but the model '{model.name}' has {model.n_observations} observation(s) "
+                         f"and {model.n_actions} action(s)")
+    if model.is_pomdp:
+        return model.observation_matrix @ obs_probs
+    return obs_probs
+
+
+def policy_transition(model: FiniteModel, pi_s: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The state chain under the policy, P_π[s, s'] = Σ_a π_s(a|s) P[s, a, s']."""
+    return np.einsum("sa,sat->st", pi_s, model.transitions)
+
+
+def policy_reward(model: FiniteModel, pi_s: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Expected one-step reward under the policy, r_π[s] = Σ_a π_s(a|s) R[s, a]."""
+    return np.einsum("sa,sa->s", pi_s, model.rewards)
+
+
+def closed_classes(P_pi: NDArray[np.float64]) -> list[NDArray[np.int64]]:
+    """The closed communicating classes (recurrent classes) of a finite chain, each as an array of states."""
+    graph = csr_matrix(P_pi > 0.0)
+    n_comp, labels = connected_components(graph, directed=True, connection="strong")
+    rows, cols = graph.nonzero()
+    has_exit = np.zeros(n_comp, dtype=bool)
+    has_exit[labels[rows][labels[rows] != labels[cols]]] = True
+    return [np.flatnonzero(labels == c) for c in range(n_comp) if not has_exit[c]]
+
+
+_UNICHAIN_RCOND = 1e-10
+
+
+def stationary_distribution(P_pi: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The unique stationary distribution d = d P_π of a unichain (Theorem 1's d).
+
+    Raises a ValueError when the chain has more than one recurrent class, since then the average reward depends
+    on the start state and Theorem 1's limit is not unique.
+    """
+    S = P_pi.shape[0]
+    # For a unichain, (I − P_π)ᵀ with its last row replaced by ones is nonsingular; with several recurrent
+    # classes it is singular. A well-conditioned factorisation therefore certifies a unichain, and only an
+    # ill-conditioned one pays for the graph search that tells the two cases apart.
+    M = np.eye(S) - P_pi.T
+    M[-1, :] = 1.0
+    with warnings.catch_warnings():  # an exactly singular M is expected for a multichain; rcond reports it
+        warnings.simplefilter("ignore", scipy.linalg.LinAlgWarning)
+        lu, piv = scipy.linalg.lu_factor(M, check_finite=False)
+    rcond = scipy.linalg.lapack.dgecon(lu, np.linalg.norm(M, 1), norm="1")[0]
+    classes = closed_classes(P_pi) if not rcond > _UNICHAIN_RCOND else [np.arange(S)]
+    if len(classes) != 1:
+        shown = "; ".join(str(c[:5].tolist())[:-1] + (", …]" if c.size > 5 else "]") for c in classes[:3])
+        raise ValueError(f"objective 'average': the chain under this policy is not unichain — it has "
+                         f"{len(classes)} recurrent classes ({shown}{'; …' if len(classes) > 3 else ''}); "
+                         "use the finite or discounted objective")
+    rhs = np.zeros(S)
+    rhs[-1] = 1.0
+    d = scipy.linalg.lu_solve((lu, piv), rhs, check_finite=False)
+    d = np.clip(d, 0.0, None)
+    return d / d.sum()
+
+
+def discounted_occupancy(mu0: NDArray[np.float64], P_pi: NDArray[np.float64],
+                         discount: float) -> NDArray[np.float64]:
+    """ρ_γ(s) = Σ_t γᵗ P(s_t = s), the unnormalised discounted state occupancy (Theorem 2 before normalising)."""
+    S = P_pi.shape[0]
+    rho = scipy.linalg.solve((np.eye(S) - discount * P_pi).T, mu0, check_finite=False)
+    return np.clip(rho, 0.0, None)
+
+
+def finite_horizon_state_distributions(mu0: NDArray[np.float64], P_pi: NDArray[np.float64],
+                                       horizon: int) -> NDArray[np.float64]:
+    """P(s_t = ·) for t = 0 … T − 1, shape (T, S)."""
+    dists = np.empty((horizon, mu0.shape[0]))
+    dists[0] = mu0
+    for t in range(1, horizon):
+        dists[t] = dists[t - 1] @ P_pi
+    return dists
+
+
+@dataclass(frozen=True)
+class ObjectiveSolution:
+    """The model-side quantities of one objective under one policy.
+
+    ``state_weights[s, a]`` is Σ_s-occupancy × Q: the policy gradient is
+    Σ_{o,a} π(a|o) (Oᵀ state_weights)[o, a] ∇log π(a|o). ``obs_weights`` are the w(o) of the metric.
+    """
+
+    value: float
+    state_weights: NDArray[np.float64]
+    state_occupancy: NDArray[np.float64]
+    obs_weights: NDArray[np.float64]
+    q_values: NDArray[np.float64] | None
+    state_values: NDArray[np.float64] | None
+
+
+def solve_objective(model: FiniteModel, obs_probs: NDArray[np.float64], objective: Objective) -> ObjectiveSolution:
+    """Solve the model under a policy for one objective (§4.1–4.3)."""
+    pi_s = state_policy(model, obs_probs)
+    P_pi = policy_transition(model, pi_s)
+    r_pi = policy_reward(model, pi_s)
+    P, R, O = model.transitions, model.rewards, model.observation_matrix
+    if objective.kind == "average":
+        d = stationary_distribution(P_pi)
+        J = float(d @ r_pi)
+        S = model.n_states
+        # Differential values: (I − P_π + 1 dᵀ) h = r_π − J 1, normalised so that d·h = 0.
+        h = scipy.linalg.solve(np.eye(S) - P_pi + np.outer(np.ones(S), d), r_pi - J, check_finite=False)
+        Q = R - J + np.einsum("sat,t->sa", P, h)
+        occupancy = d
+        metric_state_weights = d
+        weights = d[:, None] * Q
+        V = h
+    elif objective.kind == "discounted":
+        gamma = float(objective.discount)  # type: ignore[arg-type]
+        S = model.n_states
+        V = scipy.linalg.solve(np.eye(S) - gamma * P_pi, r_pi, check_finite=False)
+        Q = R + gamma * np.einsum("sat,t->sa", P, V)
+        rho = discounted_occupancy(model.start, P_pi, gamma)
+        J = float(model.start @ V)
+        occupancy = rho
+        metric_state_weights = (1.0 - gamma) * rho
+        weights = rho[:, None] * Q
+    else:
+        T = int(objective.horizon)  # type: ignore[arg-type]
+        dists = finite_horizon_state_distributions(model.start, P_pi, T)
+        J = float(dists.sum(axis=0) @ r_pi)
+        weights = np.zeros_like(R)
+        V_next = np.zeros(model.n_states)  # V_{k-1}, values with k − 1 steps to go
+        for t in range(T - 1, -1, -1):  # at time t there are T − t steps to go
+            Q_k = R + np.einsum("sat,t->sa", P, V_next)
+            weights += dists[t][:, None] * Q_k
+            V_next = np.einsum("sa,sa->s", pi_s, Q_k)
+            if t == 0:
+                Q, V = Q_k, V_next
+        occupancy = dists.sum(axis=0)
+        metric_state_weights = occupancy
+    obs_weights = metric_state_weights @ O if model.is_pomdp else metric_state_weights
+    return ObjectiveSolution(value=J, state_weights=weights, state_occupancy=occupancy,
+                             obs_weights=np.clip(obs_weights, 0.0, None), q_values=Q, state_values=V)
+
+
+@dataclass(frozen=True)
+class ExactAnalysis:
+    """Exact paper quantities at one θ.
+
+    Attributes
+    ----------
+    objective: the objective analysed.
+    J: its value.
+    gradient: ∇θ J.
+    metric: the path-distribution metric (Algorithm 1 / Theorem 1 / Theorem 2, over observations for a POMDP).
+    natural_gradient: G⁺∇J (or (G + damping·I)⁻¹∇J).
+    obs_weights: w(o) with metric = Σ_o w(o) F(o).
+    q_values, state_values: Q(s, a) and V(s) (differential for the average objective; for the finite horizon
+        those of time 0 with T steps to go).
+    damping: the damping used.
+    """
+
+    objective: Objective
+    J: float
+    gradient: NDArray[np.float64]
+    metric: Metric
+    natural_gradient: NDArray[np.float64]
+    obs_weights: NDArray[np.float64]
+    q_values: NDArray[np.float64] | None
+    state_values: NDArray[np.float64] | None
+    damping: float = 0.0
+
+    @property
+    def advantages(self) -> NDArray[np.float64] | None:
+        """A(s, a) = Q(s, a) − V(s)."""
+        if self.q_values is None or self.state_values is None:
+            return None
+        return self.q_values - self.state_values[:, None]
+
+    def to_dict(self) -> dict[str, object]:
+        """A JSON-ready summary (the ``covariant analyze --json`` object)."""
+        return {
+            "objective": self.objective.kind,
+            "horizon": self.objective.horizon,
+            "discount": self.objective.discount,
+            "damping": self.damping,
+            "J": self.J,
+            "gradient": self.gradient.tolist(),
+            "metric": self.metric.to_dense().tolist(),
+            "natural_gradient": self.natural_gradient.tolist(),
+            "observation_weights": self.obs_weights.tolist(),
+        }
+
+
+def _check_compatible(model: FiniteModel, policy: Policy) -> None:
+    if policy.n_observations != model.n_observations or policy.n_actions != model.n_actions:
+        raise ValueError(f"policy: acts on {policy.n_observations} observation(s) and {policy.n_actions} "
+                         f"action(s), but the model '{model.name}' has {model.n_observations} observation(s) "
+                         f"and {model.n_actions} action(s)")
+
+
+def objective_value(model: FiniteModel, policy: Policy, theta: ArrayLike, objective: Objective) -> float:
+    """J(θ) alone."""
+    _check_compatible(model, policy)
+    theta = check_theta(theta, policy.n_params)
+    return solve_objective(model, policy.probs(theta), objective).value
+
+
+def analyze(model: FiniteModel, policy: Policy, theta: ArrayLike, objective: Objective, damping: float = 0.0,
+            rtol: float = DEFAULT_RTOL) -> ExactAnalysis:
+    """J, ∇J, the path metric and the natural gradient at θ, exactly (§2.4, §4)."""
+    _check_compatible(model, policy)
+    theta = check_theta(theta, policy.n_params)
+    obs_probs = policy.probs(theta)
+    solution = solve_objective(model, obs_probs, objective)
+    obs_state_weights = model.observation_matrix.T @ solution.state_weights if model.is_pomdp \
+        else solution.state_weights
+    gradient = policy.weighted_score_sum(theta, obs_probs * obs_state_weights)
+    metric = policy.fisher_metric(theta, solution.obs_weights)
+    natural = metric.solve(gradient, damping=damping, rtol=rtol)
+    return ExactAnalysis(objective=objective, J=solution.value, gradient=gradient, metric=metric,
+                         natural_gradient=natural, obs_weights=solution.obs_weights, q_values=solution.q_values,
+                         state_values=solution.state_values, damping=float(damping))
+
+
+def compatible_critic_weights(model: FiniteModel, policy: Policy, theta: ArrayLike) -> NDArray[np.float64]:
+    """The weights w of the compatible linear advantage approximator f_w(o, a) = wᵀ∇θ log π(a|o) that minimise
+    the squared error Σ_s d(s) Σ_o O[s,o] Σ_a π(a|o) (f_w(o, a) − A(s, a))² under the stationary distribution
+    (paper §5, after Sutton et al. 1999 and Kakade 2002, Theorem 1), as the minimum-norm least-squares solution.
+
+    §5's result is that these weights *are* the natural gradient G⁺∇J of the average objective. This function
+    computes them by an explicit weighted regression over all (s, o, a) — a dense (S·Ω·A) × n problem meant for
+    small models and for checking that identity, not for speed.
+    """
+    _check_compatible(model, policy)
+    theta = check_theta(theta, policy.n_params)
+    solution = solve_objective(model, policy.probs(theta), Objective.average())
+    assert solution.q_values is not None and solution.state_values is not None
+    advantages = solution.q_values - solution.state_values[:, None]
+    S, Om, A = model.n_states, model.n_observations, model.n_actions
+    s_idx, o_idx, a_idx = (g.reshape(-1) for g in np.meshgrid(np.arange(S), np.arange(Om), np.arange(A),
+                                                                indexing="ij"))
+    pi = policy.probs(theta)
+    weights = solution.state_occupancy[s_idx] * model.observation_matrix[s_idx, o_idx] * pi[o_idx, a_idx]
+    features = policy.score(theta, o_idx, a_idx)
+    root = np.sqrt(weights)
+    w, *_ = np.linalg.lstsq(root[:, None] * features, root * advantages[s_idx, a_idx], rcond=None)
+    return w

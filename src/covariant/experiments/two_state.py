@@ -1,0 +1,213 @@
+"""The paper's two-state demonstration (§2.2 Figure 2, §6 Figures 4–5), with exact gradients.
+
+Kakade's two-state MDP, the tabular softmax policy π(a|s) ∝ exp(λ θ[s, a]) at scales λ ∈ {1, 0.5, 2}, started at
+π(stay|0) = 0.8, π(stay|1) = 0.1 (the same *policy* for every λ), and exact ascent on the average reward with the
+vanilla gradient ∇J and the natural gradient G⁺∇J (Theorem 1's metric), each under a constant step (one α for all
+runs) and under a fixed metric-length step.
+
+What it shows: with the constant step the natural policy path is the same for every λ (covariance, §2.1) and
+reaches J ≥ 1.9 within tens of iterations, while the vanilla path depends on λ and sits near J ≈ 1 — the policy
+learns to stay in state 0 before state 1 is ever improved (§2.2).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from matplotlib.figure import Figure
+from numpy.typing import NDArray
+
+from covariant.algorithms.exact_ascent import AscentTrace, exact_ascent
+from covariant.io import atomic_write, atomic_write_json, ensure_output_dir
+from covariant.models import two_state_mdp
+from covariant.objectives import Objective
+from covariant.policies.softmax import TabularSoftmaxPolicy
+
+__all__ = ["TwoStateConfig", "TwoStateResult", "TwoStateRun", "log_odds", "run_two_state", "write_two_state"]
+
+LEVELS = (1.9, 1.99)
+
+
+@dataclass(frozen=True)
+class TwoStateConfig:
+    """Settings of the demonstration.
+
+    Attributes:
+        scales: the λ values compared; the first is the reference for the covariance gap.
+        start_stay: π(stay | s) at the start for s = 0, 1 (paper §2.2: 0.8 and 0.1).
+        constant_step: α of the constant rule, shared by every run.
+        metric_length: ε of the fixed-metric-length rule, shared by every run.
+        iterations: steps per run.
+        methods, step_rules: which runs to make.
+    """
+
+    scales: tuple[float, ...] = (1.0, 0.5, 2.0)
+    start_stay: tuple[float, float] = (0.8, 0.1)
+    constant_step: float = 0.05
+    metric_length: float = 0.05
+    iterations: int = 3000
+    methods: tuple[str, ...] = ("vanilla", "natural")
+    step_rules: tuple[str, ...] = ("constant", "metric-length")
+
+    def __post_init__(self) -> None:
+        if not self.scales or any(not np.isfinite(s) or s == 0 for s in self.scales):
+            raise ValueError(f"scales: need finite non-zero values, got {self.scales}")
+        if any(not 0.0 < p < 1.0 for p in self.start_stay) or len(self.start_stay) != 2:
+            raise ValueError(f"start_stay: need two probabilities strictly between 0 and 1, got {self.start_stay}")
+        if self.iterations < 1:
+            raise ValueError(f"iterations: must be >= 1, got {self.iterations}")
+
+
+@dataclass(frozen=True)
+class TwoStateRun:
+    """One run: its trace, its policy path in log-odds (K+1, 2) and its summary numbers."""
+
+    method: str
+    scale: float
+    step_rule: str
+    trace: AscentTrace
+    log_odds: NDArray[np.float64]
+    covariance_gap: float
+
+    def summary(self) -> dict[str, Any]:
+        """The row of ``summary.json``."""
+        hit = {f"iterations_to_{level}": self.trace.first_iteration_reaching(level) for level in LEVELS}
+        rejected = int((~self.trace.accepted).sum())
+        return {"method": self.method, "scale": self.scale, "step_rule": self.step_rule,
+                "step_size": self.trace.step_size, **hit, "final_J": float(self.trace.values[-1]),
+                "J_at_1000": float(self.trace.values[min(1000, self.trace.values.size - 1)]),
+                "covariance_gap": self.covariance_gap, "rejected_steps": rejected}
+
+
+@dataclass(frozen=True)
+class TwoStateResult:
+    """All runs of the demonstration and the config that made them."""
+
+    config: TwoStateConfig
+    runs: tuple[TwoStateRun, ...] = field(default_factory=tuple)
+
+    def run(self, method: str, scale: float, step_rule: str) -> TwoStateRun:
+        """The run with these settings."""
+        for r in self.runs:
+            if r.method == method and r.scale == scale and r.step_rule == step_rule:
+                return r
+        raise KeyError((method, scale, step_rule))
+
+    def summary(self) -> dict[str, Any]:
+        """The content of ``summary.json``."""
+        config = asdict(self.config)
+        return {"experiment": "two-state", "objective": "average", "config": config,
+                "runs": [r.summary() for r in self.runs]}
+
+
+def log_odds(policy: TabularSoftmaxPolicy, theta: NDArray[np.float64]) -> NDArray[np.float64]:
+    """log π(stay|s)/π(move|s) for s = 0, 1: the coordinates of the paper's Figures 2 and 5."""
+    logp = policy.log_probs(theta)
+    return logp[:, 0] - logp[:, 1]
+
+
+def _start_logits(start_stay: tuple[float, float]) -> NDArray[np.float64]:
+    p = np.asarray(start_stay, dtype=np.float64)
+    return np.log(np.column_stack([p, 1.0 - p]))
+
+
+def run_two_state(config: TwoStateConfig | None = None,
+                  on_run: Callable[[int], None] | None = None) -> TwoStateResult:
+    """Make every (method, λ, step rule) run of the demonstration; ``on_run(n_done)`` is called after each."""
+    config = config or TwoStateConfig()
+    model = two_state_mdp()
+    objective = Objective.average()
+    logits0 = _start_logits(config.start_stay)
+    runs: list[TwoStateRun] = []
+    for step_rule in config.step_rules:
+        step_size = config.constant_step if step_rule == "constant" else config.metric_length
+        for method in config.methods:
+            reference: NDArray[np.float64] | None = None
+            for scale in config.scales:
+                policy = TabularSoftmaxPolicy(2, 2, scale=scale)
+                trace = exact_ascent(model, policy, policy.theta_from_logits(logits0), objective, method=method,
+                                     step_rule=step_rule, step_size=step_size, iterations=config.iterations)
+                path = np.array([log_odds(policy, th) for th in trace.thetas])
+                if reference is None:
+                    reference = path
+                gap = float(np.max(np.abs(path - reference)))
+                runs.append(TwoStateRun(method, float(scale), step_rule, trace, path, gap))
+                if on_run is not None:
+                    on_run(len(runs))
+    return TwoStateResult(config, tuple(runs))
+
+
+def _save_figure(fig: Figure, path: Path) -> None:
+    atomic_write(path, lambda handle: fig.savefig(handle, format="png", dpi=120, bbox_inches="tight"))
+
+
+_STYLES = ("-", "--", ":", "-.")
+_MARKERS = ("o", "s", "^", "D")
+
+
+def _plot_paths(result: TwoStateResult, method: str, title: str, last: int | None = None,
+                reference: TwoStateRun | None = None) -> Figure:
+    """Policy paths in log-odds for every λ (constant step), up to iteration ``last``."""
+    fig = Figure(figsize=(5.5, 4.5))
+    ax = fig.add_subplot()
+    for i, scale in enumerate(result.config.scales):
+        path = result.run(method, scale, "constant").log_odds[:None if last is None else last + 1]
+        every = max(1, path.shape[0] // 25)
+        ax.plot(path[:, 0], path[:, 1], _STYLES[i % 4], marker=_MARKERS[i % 4], markevery=every, markersize=4,
+                linewidth=1.6 - 0.3 * i, label=f"{method}, λ = {scale:g}")
+    if reference is not None:
+        ax.plot(reference.log_odds[:, 0], reference.log_odds[:, 1], color="0.5", linewidth=1.0,
+                label=f"{reference.method}, λ = {reference.scale:g} (all iterations)")
+    ax.plot(*result.runs[0].log_odds[0], "k*", markersize=10, label="start")
+    ax.set_xlabel("log π(stay|0) / π(move|0)")
+    ax.set_ylabel("log π(stay|1) / π(move|1)")
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    return fig
+
+
+def _plot_values(result: TwoStateResult) -> Figure:
+    rules = result.config.step_rules
+    fig = Figure(figsize=(5.5 * len(rules), 4.2))
+    axes = fig.subplots(1, len(rules), squeeze=False)[0]
+    for ax, rule in zip(axes, rules):
+        for method, color in zip(result.config.methods, ("tab:red", "tab:blue")):
+            for i, scale in enumerate(result.config.scales):
+                run = result.run(method, scale, rule)
+                k = np.arange(1, run.trace.values.size + 1)
+                ax.plot(k, run.trace.values, _STYLES[i % 4], color=color, label=f"{method}, λ = {scale:g}")
+        ax.set_xscale("log")
+        ax.set_xlabel("iteration + 1")
+        ax.set_ylabel("average reward J")
+        size = result.config.constant_step if rule == "constant" else result.config.metric_length
+        ax.set_title(f"{rule} step ({'α' if rule == 'constant' else 'ε'} = {size:g})")
+        ax.set_ylim(0.5, 2.05)
+        ax.grid(alpha=0.3, which="both")
+        ax.legend(fontsize=8)
+    return fig
+
+
+def write_two_state(result: TwoStateResult, out_dir: str | Path) -> dict[str, Path]:
+    """Write ``fig2.png``, ``fig4.png``, ``fig5.png`` and ``summary.json`` into ``out_dir`` (atomically)."""
+    out = ensure_output_dir(out_dir)
+    paths = {"fig2": out / "fig2.png", "fig4": out / "fig4.png", "fig5": out / "fig5.png",
+             "summary": out / "summary.json"}
+    alpha = result.config.constant_step
+    _save_figure(_plot_paths(result, "vanilla", f"Vanilla gradient, constant step α = {alpha:g}, "
+                             f"{result.config.iterations} iterations (Fig. 2)"),
+                 paths["fig2"])
+    _save_figure(_plot_values(result), paths["fig4"])
+    natural = result.run("natural", result.config.scales[0], "constant")
+    reached = natural.trace.first_iteration_reaching(LEVELS[-1])
+    last = min(result.config.iterations, 100 if reached is None else max(100, 3 * reached))
+    vanilla = result.run("vanilla", result.config.scales[0], "constant") if "vanilla" in result.config.methods \
+        else None
+    _save_figure(_plot_paths(result, "natural", f"Natural gradient, α = {alpha:g}, first {last} iterations (Fig. 5)",
+                             last=last, reference=vanilla), paths["fig5"])
+    atomic_write_json(paths["summary"], result.summary())
+    return paths

@@ -1,0 +1,186 @@
+"""Metrics on parameter space and the natural gradient (paper §2.4).
+
+A metric is a symmetric positive semi-definite matrix G. The steepest-ascent direction of J measured in G is
+G⁻¹∇J (§2.4, from the Lagrangian of max ∇Jᵀδ subject to δᵀGδ = ε²). Policy metrics are often singular (a
+tabular softmax is unchanged by adding a constant to one observation's logits), so the direction of record is the
+minimum-norm solution G⁺∇J; damping, (G + εI)⁻¹∇J, is used only when the caller asks for it.
+
+Two representations are provided here:
+
+* :class:`DenseMetric` — an explicit n×n matrix;
+* :class:`BlockDiagonalMetric` — equal-size diagonal blocks over contiguous parameter ranges, as produced by a
+  tabular policy (Theorems 1–2: Σ_o d(o)F(o) where F(o) only touches the parameters of observation o). Its
+  pseudo-inverse is the block-wise pseudo-inverse, so it is solved in O(B·k³) rather than O((B·k)³).
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+__all__ = [
+    "DEFAULT_RTOL",
+    "BlockDiagonalMetric",
+    "DenseMetric",
+    "Metric",
+    "natural_gradient",
+    "symmetric_pinv_solve",
+]
+
+DEFAULT_RTOL = 1e-12
+"""Eigenvalues at or below ``rtol`` times the largest are treated as zero by the pseudo-inverse."""
+
+
+def symmetric_pinv_solve(G: NDArray[np.float64], g: NDArray[np.float64], rtol: float = DEFAULT_RTOL,
+                         damping: float = 0.0) -> NDArray[np.float64]:
+    """Minimum-norm solution of G x = g for symmetric PSD G, or of (G + damping·I) x = g (§2.4).
+
+    ``G`` may be a stack of matrices (…, k, k) with ``g`` of shape (…, k); each is solved on its own, and the
+    zero-eigenvalue threshold ``rtol``·λ_max is relative to each matrix's largest eigenvalue.
+    """
+    if damping < 0 or not np.isfinite(damping):
+        raise ValueError(f"damping: must be a finite number >= 0, got {damping}")
+    G = 0.5 * (G + np.swapaxes(G, -1, -2))
+    evals, evecs = np.linalg.eigh(G)
+    evals = evals + damping
+    top = np.max(np.abs(evals), axis=-1, keepdims=True)
+    # Eigenvalues below the smallest normal float carry no precision: they are treated as zero too.
+    keep = (evals > rtol * top) & (evals > np.finfo(np.float64).tiny)
+    coeffs = np.einsum("...ij,...i->...j", evecs, g)
+    scaled = np.zeros_like(coeffs)
+    np.divide(coeffs, evals, out=scaled, where=keep)
+    return np.einsum("...ij,...j->...i", evecs, scaled)
+
+
+class Metric(ABC):
+    """A symmetric positive semi-definite matrix on parameter space."""
+
+    @property
+    @abstractmethod
+    def dim(self) -> int:
+        """The number of parameters n."""
+
+    @abstractmethod
+    def matvec(self, v: ArrayLike) -> NDArray[np.float64]:
+        """G v."""
+
+    @abstractmethod
+    def to_dense(self) -> NDArray[np.float64]:
+        """G as an explicit (n, n) array."""
+
+    @abstractmethod
+    def solve(self, g: ArrayLike, damping: float = 0.0, rtol: float = DEFAULT_RTOL) -> NDArray[np.float64]:
+        """The minimum-norm solution of G x = g (damping 0), or the solution of (G + damping·I) x = g."""
+
+    @abstractmethod
+    def scaled(self, factor: float) -> Metric:
+        """factor · G, keeping the representation."""
+
+    def quadratic(self, v: ArrayLike) -> float:
+        """vᵀ G v, the squared length of v in this metric."""
+        v = np.asarray(v, dtype=np.float64)
+        return float(v @ self.matvec(v))
+
+    def congruent(self, jacobian: ArrayLike) -> DenseMetric:
+        """Mᵀ G M: the metric pulled back through θ = f(η) with Jacobian M = ∂θ/∂η (covariance, §2.1)."""
+        M = np.asarray(jacobian, dtype=np.float64)
+        if M.ndim != 2 or M.shape[0] != self.dim:
+            raise ValueError(f"jacobian: expected shape ({self.dim}, m), got {M.shape}")
+        GM = np.column_stack([self.matvec(M[:, j]) for j in range(M.shape[1])]) if M.shape[1] else M
+        return DenseMetric(M.T @ GM)
+
+    def _check_vector(self, v: ArrayLike, name: str) -> NDArray[np.float64]:
+        v = np.asarray(v, dtype=np.float64)
+        if v.shape != (self.dim,):
+            raise ValueError(f"{name}: expected shape ({self.dim},), got {v.shape}")
+        return v
+
+
+class DenseMetric(Metric):
+    """A metric held as an explicit symmetric matrix."""
+
+    def __init__(self, matrix: ArrayLike) -> None:
+        G = np.array(matrix, dtype=np.float64)
+        if G.ndim != 2 or G.shape[0] != G.shape[1]:
+            raise ValueError(f"metric: expected a square matrix, got shape {G.shape}")
+        if not np.all(np.isfinite(G)):
+            raise ValueError("metric: contains non-finite entries")
+        self.matrix = 0.5 * (G + G.T)
+
+    @property
+    def dim(self) -> int:
+        return int(self.matrix.shape[0])
+
+    def matvec(self, v: ArrayLike) -> NDArray[np.float64]:
+        return self.matrix @ self._check_vector(v, "v")
+
+    def to_dense(self) -> NDArray[np.float64]:
+        return self.matrix.copy()
+
+    def solve(self, g: ArrayLike, damping: float = 0.0, rtol: float = DEFAULT_RTOL) -> NDArray[np.float64]:
+        return symmetric_pinv_solve(self.matrix, self._check_vector(g, "gradient"), rtol=rtol, damping=damping)
+
+    def scaled(self, factor: float) -> DenseMetric:
+        return DenseMetric(factor * self.matrix)
+
+    def __repr__(self) -> str:
+        return f"DenseMetric(dim={self.dim})"
+
+
+class BlockDiagonalMetric(Metric):
+    """A metric made of B equal (k, k) diagonal blocks; block b acts on parameters b·k … b·k + k − 1."""
+
+    def __init__(self, blocks: ArrayLike) -> None:
+        blocks = np.array(blocks, dtype=np.float64)
+        if blocks.ndim != 3 or blocks.shape[1] != blocks.shape[2]:
+            raise ValueError(f"metric blocks: expected shape (B, k, k), got {blocks.shape}")
+        if not np.all(np.isfinite(blocks)):
+            raise ValueError("metric blocks: contain non-finite entries")
+        self.blocks = 0.5 * (blocks + np.swapaxes(blocks, 1, 2))
+
+    @property
+    def n_blocks(self) -> int:
+        """Number of diagonal blocks B."""
+        return int(self.blocks.shape[0])
+
+    @property
+    def block_size(self) -> int:
+        """Size k of each block."""
+        return int(self.blocks.shape[1])
+
+    @property
+    def dim(self) -> int:
+        return self.n_blocks * self.block_size
+
+    def _split(self, v: NDArray[np.float64]) -> NDArray[np.float64]:
+        return v.reshape(self.n_blocks, self.block_size)
+
+    def matvec(self, v: ArrayLike) -> NDArray[np.float64]:
+        v = self._check_vector(v, "v")
+        return np.einsum("bij,bj->bi", self.blocks, self._split(v)).reshape(-1)
+
+    def to_dense(self) -> NDArray[np.float64]:
+        k = self.block_size
+        G = np.zeros((self.dim, self.dim))
+        for b in range(self.n_blocks):
+            G[b * k:(b + 1) * k, b * k:(b + 1) * k] = self.blocks[b]
+        return G
+
+    def solve(self, g: ArrayLike, damping: float = 0.0, rtol: float = DEFAULT_RTOL) -> NDArray[np.float64]:
+        """Block-wise minimum-norm solve; the zero threshold is relative to each block's largest eigenvalue."""
+        g = self._check_vector(g, "gradient")
+        return symmetric_pinv_solve(self.blocks, self._split(g), rtol=rtol, damping=damping).reshape(-1)
+
+    def scaled(self, factor: float) -> BlockDiagonalMetric:
+        return BlockDiagonalMetric(factor * self.blocks)
+
+    def __repr__(self) -> str:
+        return f"BlockDiagonalMetric(blocks={self.n_blocks}, block_size={self.block_size})"
+
+
+def natural_gradient(metric: Metric, gradient: ArrayLike, damping: float = 0.0,
+                     rtol: float = DEFAULT_RTOL) -> NDArray[np.float64]:
+    """The natural (covariant) gradient G⁺∇J of §2.4, or (G + damping·I)⁻¹∇J when damping > 0."""
+    return metric.solve(gradient, damping=damping, rtol=rtol)

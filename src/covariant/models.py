@@ -1,0 +1,284 @@
+"""Finite Markov decision processes and POMDPs (paper §1.1).
+
+A finite model is four arrays with fixed index conventions (DESIGN.md):
+
+* ``transitions[s, a, s']`` — P(s' | s, a),
+* ``rewards[s, a]`` — expected reward R(s, a),
+* ``start[s]`` — the start distribution mu0,
+* ``observations[s, o]`` — P(o | s); an MDP is the case O = I.
+
+Every model is validated when it is built, so downstream code can rely on the shapes and on every probability row
+summing to one. Models load from JSON or TOML files with keys ``transitions``, ``rewards``, ``start`` and the
+optional ``observations`` and ``name``, or by built-in name (see :data:`BUILTIN_MODELS`).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - exercised only on Python 3.10
+    import tomli as tomllib
+
+__all__ = [
+    "BUILTIN_MODELS",
+    "FiniteModel",
+    "ROW_SUM_TOLERANCE",
+    "builtin_model",
+    "load_model",
+    "model_from_mapping",
+    "random_model",
+    "two_state_mdp",
+]
+
+ROW_SUM_TOLERANCE = 1e-8
+"""How far a probability row may stray from summing to one."""
+
+_FILE_KEYS = ("transitions", "rewards", "start", "observations", "name")
+
+
+def _as_float_array(value: ArrayLike, key: str, ndim: int) -> NDArray[np.float64]:
+    """Convert ``value`` to a float array of ``ndim`` dimensions or raise a ValueError naming ``key``."""
+    try:
+        array = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{key}: not a rectangular array of numbers ({exc})") from None
+    if array.ndim != ndim:
+        raise ValueError(f"{key}: expected a {ndim}-dimensional array, got {array.ndim} dimension(s) "
+                         f"with shape {array.shape}")
+    if array.size == 0:
+        raise ValueError(f"{key}: array is empty (shape {array.shape})")
+    if not np.all(np.isfinite(array)):
+        where = tuple(int(i) for i in np.argwhere(~np.isfinite(array))[0])
+        raise ValueError(f"{key}: non-finite value {array[where]} at index {list(where)}")
+    return array
+
+
+def _check_distribution_rows(array: NDArray[np.float64], key: str) -> None:
+    """Check that every row (last axis) of ``array`` is a probability distribution."""
+    if np.any(array < 0.0):
+        where = tuple(int(i) for i in np.argwhere(array < 0.0)[0])
+        raise ValueError(f"{key}: negative probability {array[where]:g} at index {list(where)}")
+    if np.any(array > 1.0):
+        where = tuple(int(i) for i in np.argwhere(array > 1.0)[0])
+        raise ValueError(f"{key}: probability {array[where]:g} greater than 1 at index {list(where)}")
+    sums = array.sum(axis=-1)
+    bad = np.abs(sums - 1.0) > ROW_SUM_TOLERANCE
+    if np.any(bad):
+        where = tuple(int(i) for i in np.argwhere(np.atleast_1d(bad))[0])
+        total = np.atleast_1d(sums)[where]
+        label = f" row {list(where)}" if array.ndim > 1 else ""
+        raise ValueError(f"{key}:{label} sums to {total:.12g}, not 1 (tolerance {ROW_SUM_TOLERANCE:g})")
+
+
+@dataclass(frozen=True, eq=False)
+class FiniteModel:
+    """A validated finite MDP or POMDP.
+
+    Parameters
+    ----------
+    transitions:
+        ``P[s, a, s']``, shape (S, A, S); each ``P[s, a, :]`` sums to one.
+    rewards:
+        ``R[s, a]``, shape (S, A), finite.
+    start:
+        ``mu0[s]``, shape (S,), a distribution.
+    observations:
+        ``O[s, o]``, shape (S, Ω), each row a distribution; ``None`` means the MDP case O = I.
+    name:
+        A label used in output.
+    """
+
+    transitions: NDArray[np.float64]
+    rewards: NDArray[np.float64]
+    start: NDArray[np.float64]
+    observations: NDArray[np.float64] | None = None
+    name: str = "model"
+    _obs_matrix: NDArray[np.float64] = field(init=False, repr=False)
+
+    def __post_init__(self) -> None:
+        P = _as_float_array(self.transitions, "transitions", 3)
+        R = _as_float_array(self.rewards, "rewards", 2)
+        mu0 = _as_float_array(self.start, "start", 1)
+        S, A, S2 = P.shape
+        if S2 != S:
+            raise ValueError(f"transitions: shape {P.shape} is not (S, A, S): "
+                             f"{S} source states but {S2} next states")
+        if R.shape != (S, A):
+            raise ValueError(f"rewards: shape {R.shape} does not match transitions, expected ({S}, {A})")
+        if mu0.shape != (S,):
+            raise ValueError(f"start: shape {mu0.shape} does not match transitions, expected ({S},)")
+        _check_distribution_rows(P, "transitions")
+        _check_distribution_rows(mu0, "start")
+        if self.observations is not None:
+            O = _as_float_array(self.observations, "observations", 2)
+            if O.shape[0] != S:
+                raise ValueError(f"observations: shape {O.shape} has {O.shape[0]} rows, expected one per state "
+                                 f"({S})")
+            _check_distribution_rows(O, "observations")
+            O.setflags(write=False)
+            object.__setattr__(self, "observations", O)
+            obs_matrix = O
+        else:
+            obs_matrix = np.eye(S)
+            obs_matrix.setflags(write=False)
+        if not isinstance(self.name, str):
+            raise ValueError(f"name: expected a string, got {type(self.name).__name__}")
+        for array in (P, R, mu0):
+            array.setflags(write=False)
+        object.__setattr__(self, "transitions", P)
+        object.__setattr__(self, "rewards", R)
+        object.__setattr__(self, "start", mu0)
+        object.__setattr__(self, "_obs_matrix", obs_matrix)
+
+    @property
+    def n_states(self) -> int:
+        """Number of states S."""
+        return int(self.transitions.shape[0])
+
+    @property
+    def n_actions(self) -> int:
+        """Number of actions A."""
+        return int(self.transitions.shape[1])
+
+    @property
+    def n_observations(self) -> int:
+        """Number of observations Ω (equal to S for an MDP)."""
+        return int(self._obs_matrix.shape[1])
+
+    @property
+    def is_pomdp(self) -> bool:
+        """Whether an explicit observation matrix was given."""
+        return self.observations is not None
+
+    @property
+    def observation_matrix(self) -> NDArray[np.float64]:
+        """``O[s, o]``; the identity for an MDP."""
+        return self._obs_matrix
+
+    def to_mapping(self) -> dict[str, Any]:
+        """The model as plain nested lists, in the file format that :func:`model_from_mapping` reads."""
+        out: dict[str, Any] = {
+            "name": self.name,
+            "transitions": self.transitions.tolist(),
+            "rewards": self.rewards.tolist(),
+            "start": self.start.tolist(),
+        }
+        if self.observations is not None:
+            out["observations"] = self.observations.tolist()
+        return out
+
+    def __repr__(self) -> str:
+        kind = "POMDP" if self.is_pomdp else "MDP"
+        extra = f", observations={self.n_observations}" if self.is_pomdp else ""
+        return f"FiniteModel({self.name!r}, {kind}, states={self.n_states}, actions={self.n_actions}{extra})"
+
+
+def model_from_mapping(data: Mapping[str, Any], source: str = "model") -> FiniteModel:
+    """Build a model from a mapping with the file keys; errors name the key (and ``source``)."""
+    if not isinstance(data, Mapping):
+        raise ValueError(f"{source}: expected a table/object at the top level, got {type(data).__name__}")
+    unknown = sorted(set(data) - set(_FILE_KEYS))
+    if unknown:
+        raise ValueError(f"{source}: unknown key(s) {', '.join(map(repr, unknown))}; "
+                         f"allowed keys are {', '.join(_FILE_KEYS)}")
+    for key in ("transitions", "rewards", "start"):
+        if key not in data:
+            raise ValueError(f"{source}: missing required key '{key}'")
+    name = data.get("name", Path(source).stem if source != "model" else "model")
+    try:
+        return FiniteModel(transitions=data["transitions"], rewards=data["rewards"], start=data["start"],
+                           observations=data.get("observations"), name=name)
+    except ValueError as exc:
+        raise ValueError(f"{source}: {exc}") from None
+
+
+def _read_model_file(path: Path) -> FiniteModel:
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"{path}: cannot read model file ({exc.strerror or exc})") from None
+    suffix = path.suffix.lower()
+    try:
+        if suffix == ".toml":
+            data = tomllib.loads(raw.decode("utf-8"))
+        elif suffix == ".json":
+            data = json.loads(raw.decode("utf-8"))
+        else:
+            raise ValueError(f"{path}: unknown model file type '{suffix}' (use .json or .toml)")
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"{path}: not UTF-8 text ({exc.reason})") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ValueError(f"{path}: invalid TOML: {exc}") from None
+    return model_from_mapping(data, source=str(path))
+
+
+def two_state_mdp() -> FiniteModel:
+    """Kakade's two-state MDP (paper §2.2, Figure 1).
+
+    State 0: action 0 stays and earns 1; action 1 moves to state 1 and earns 0.
+    State 1: action 0 stays and earns 2; action 1 moves to state 0 and earns 0.
+    """
+    P = np.zeros((2, 2, 2))
+    P[0, 0, 0] = 1.0
+    P[0, 1, 1] = 1.0
+    P[1, 0, 1] = 1.0
+    P[1, 1, 0] = 1.0
+    R = np.array([[1.0, 0.0], [2.0, 0.0]])
+    return FiniteModel(P, R, np.array([1.0, 0.0]), name="two-state")
+
+
+BUILTIN_MODELS: dict[str, Callable[[], FiniteModel]] = {"two-state": two_state_mdp}
+"""Built-in models by name."""
+
+
+def builtin_model(name: str) -> FiniteModel:
+    """Return a built-in model by name, or raise a ValueError listing the known ones."""
+    try:
+        factory = BUILTIN_MODELS[name]
+    except KeyError:
+        raise ValueError(f"model: unknown built-in '{name}' (known: {', '.join(sorted(BUILTIN_MODELS))}; "
+                         "or give a path to a .json/.toml file)") from None
+    return factory()
+
+
+def load_model(spec: str | Path) -> FiniteModel:
+    """Load a model from a ``.json``/``.toml`` file, or by built-in name.
+
+    A string that names an existing file, or ends in ``.json``/``.toml``, is read as a file; any other string is
+    looked up among the built-ins.
+    """
+    path = Path(spec)
+    if isinstance(spec, Path) or path.exists() or path.suffix.lower() in (".json", ".toml"):
+        return _read_model_file(path)
+    return builtin_model(str(spec))
+
+
+def random_model(n_states: int, n_actions: int, rng: np.random.Generator, n_observations: int | None = None,
+                 concentration: float = 1.0, name: str = "random") -> FiniteModel:
+    """A random model: Dirichlet(``concentration``) transition, start and observation rows, normal rewards.
+
+    With Dirichlet rows every transition probability is positive, so the chain is ergodic (one recurrent class)
+    under any policy. ``n_observations`` gives a POMDP; ``None`` an MDP.
+    """
+    if n_states < 1 or n_actions < 1:
+        raise ValueError(f"random_model: need at least one state and one action, got {n_states}, {n_actions}")
+    alpha = np.full(n_states, concentration)
+    P = rng.dirichlet(alpha, size=(n_states, n_actions))
+    R = rng.standard_normal((n_states, n_actions))
+    mu0 = rng.dirichlet(alpha)
+    O = None
+    if n_observations is not None:
+        O = rng.dirichlet(np.full(n_observations, concentration), size=n_states)
+    return FiniteModel(P, R, mu0, O, name=name)

@@ -1,0 +1,14 @@
+"""Policies: the protocol, softmax classes and reparameterizations."""
+
+from covariant.policies.base import Policy
+from covariant.policies.reparam import LinearReparameterizedPolicy, ReparameterizedPolicy, ScaledPolicy
+from covariant.policies.softmax import LinearSoftmaxPolicy, TabularSoftmaxPolicy
+
+__all__ = [
+    "LinearReparameterizedPolicy",
+    "LinearSoftmaxPolicy",
+    "Policy",
+    "ReparameterizedPolicy",
+    "ScaledPolicy",
+    "TabularSoftmaxPolicy",
+]

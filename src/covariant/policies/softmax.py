@@ -1,0 +1,243 @@
+"""Softmax (Boltzmann) policies: tabular with a scale λ (paper §2.2) and linear in features φ(o, a)."""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from covariant.metric import BlockDiagonalMetric, DenseMetric
+from covariant.policies.base import check_obs_actions, check_theta, sample_from_probs
+
+__all__ = ["LinearSoftmaxPolicy", "TabularSoftmaxPolicy", "softmax_fisher_blocks"]
+
+
+def softmax_fisher_blocks(probs: NDArray[np.float64]) -> NDArray[np.float64]:
+    """diag(π(·|o)) − π(·|o)π(·|o)ᵀ for each row o of ``probs``: the Fisher matrix of a categorical
+    distribution in its logits, shape (Ω, A, A).
+
+    The diagonal π_a(1 − π_a) is formed as π_a Σ_{b≠a} π_b, with the sum for each row's most likely action taken
+    over the other entries directly, so every entry keeps full relative accuracy even for a nearly deterministic
+    policy (where 1 − π_a would cancel catastrophically).
+    """
+    rows = np.arange(probs.shape[0])
+    top = probs.argmax(axis=1)
+    others = probs.sum(axis=1, keepdims=True) - probs
+    without_top = probs.copy()
+    without_top[rows, top] = 0.0
+    others[rows, top] = without_top.sum(axis=1)
+    blocks = -probs[:, :, None] * probs[:, None, :]
+    diag = np.arange(probs.shape[1])
+    blocks[:, diag, diag] = probs * others
+    return blocks
+
+
+def _check_obs_weights(weights: ArrayLike, n_observations: int) -> NDArray[np.float64]:
+    w = np.asarray(weights, dtype=np.float64)
+    if w.shape != (n_observations,):
+        raise ValueError(f"obs_weights: expected shape ({n_observations},), got {w.shape}")
+    if not np.all(np.isfinite(w)) or np.any(w < 0):
+        raise ValueError("obs_weights: must be finite and non-negative")
+    return w
+
+
+def _check_action_weights(weights: ArrayLike, shape: tuple[int, int]) -> NDArray[np.float64]:
+    W = np.asarray(weights, dtype=np.float64)
+    if W.shape != shape:
+        raise ValueError(f"weights: expected shape {shape}, got {W.shape}")
+    return W
+
+
+class _SoftmaxPolicyBase:
+    """Shared machinery of softmax policies: log-sum-exp normalisation and a one-entry cache of π(·|·; θ).
+
+    The cache holds the read-only probabilities of the most recent θ, since exact analysis asks for π several
+    times at the same θ (gradient, metric, value).
+    """
+
+    _cache_key: bytes | None = None
+    _cache_log_probs: NDArray[np.float64] | None = None
+    _cache_probs: NDArray[np.float64] | None = None
+
+    @property
+    def n_params(self) -> int:
+        raise NotImplementedError
+
+    @property
+    def n_observations(self) -> int:
+        raise NotImplementedError
+
+    def logits(self, theta: ArrayLike) -> NDArray[np.float64]:
+        """The (Ω, A) logits at θ."""
+        raise NotImplementedError
+
+    def _log_and_probs(self, theta: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        theta = check_theta(theta, self.n_params)
+        key = theta.tobytes()
+        if key != self._cache_key or self._cache_probs is None or self._cache_log_probs is None:
+            logits = self.logits(theta)
+            shifted = logits - logits.max(axis=1, keepdims=True)
+            log_p = shifted - np.log(np.exp(shifted).sum(axis=1, keepdims=True))
+            probs = np.exp(log_p)
+            log_p.setflags(write=False)
+            probs.setflags(write=False)
+            self._cache_key, self._cache_log_probs, self._cache_probs = key, log_p, probs
+        return self._cache_log_probs, self._cache_probs
+
+    def log_probs(self, theta: ArrayLike) -> NDArray[np.float64]:
+        """log π(a|o; θ), shape (Ω, A), by log-sum-exp (finite for any finite θ)."""
+        return self._log_and_probs(theta)[0]
+
+    def probs(self, theta: ArrayLike) -> NDArray[np.float64]:
+        """π(a|o; θ), shape (Ω, A); read-only."""
+        return self._log_and_probs(theta)[1]
+
+    def _check_obs(self, obs: int) -> int:
+        if isinstance(obs, bool) or not 0 <= int(obs) < self.n_observations or int(obs) != obs:
+            raise ValueError(f"obs: expected an integer in [0, {self.n_observations}), got {obs}")
+        return int(obs)
+
+    def sample(self, theta: ArrayLike, obs: ArrayLike, rng: np.random.Generator) -> NDArray[np.int64]:
+        """Draw a ~ π(·|o; θ) for every entry of ``obs``."""
+        obs = np.asarray(obs)
+        if obs.size and (not np.issubdtype(obs.dtype, np.integer) or obs.min() < 0
+                         or obs.max() >= self.n_observations):
+            raise ValueError(f"obs: expected integers in [0, {self.n_observations})")
+        return sample_from_probs(self.probs(theta)[obs], rng)
+
+
+class TabularSoftmaxPolicy(_SoftmaxPolicyBase):
+    """π(a|o) = exp(λ θ[o·A + a]) / Σ_b exp(λ θ[o·A + b]) (paper §2.2, DESIGN.md indexing).
+
+    The score is ∇θ log π(a|o) = λ (e_{o,a} − π(·|o)) on the block of observation o and zero elsewhere, so every
+    metric Σ_o w(o) F(o) is block-diagonal with blocks λ² w(o) (diag π(·|o) − π(·|o)π(·|o)ᵀ).
+    """
+
+    def __init__(self, n_observations: int, n_actions: int, scale: float = 1.0) -> None:
+        if int(n_observations) < 1 or int(n_actions) < 1:
+            raise ValueError(f"policy: need at least one observation and action, got {n_observations}, "
+                             f"{n_actions}")
+        if not np.isfinite(scale) or scale == 0:
+            raise ValueError(f"scale: must be finite and non-zero, got {scale}")
+        self._n_obs = int(n_observations)
+        self._n_actions = int(n_actions)
+        self._scale = float(scale)
+
+    @property
+    def scale(self) -> float:
+        """The scale λ of the logits (fixed at construction)."""
+        return self._scale
+
+    @property
+    def n_params(self) -> int:
+        return self._n_obs * self._n_actions
+
+    @property
+    def n_observations(self) -> int:
+        return self._n_obs
+
+    @property
+    def n_actions(self) -> int:
+        return self._n_actions
+
+    def logits(self, theta: ArrayLike) -> NDArray[np.float64]:
+        """λ θ reshaped to (Ω, A)."""
+        return self.scale * check_theta(theta, self.n_params).reshape(self._n_obs, self._n_actions)
+
+    def theta_from_logits(self, logits: ArrayLike) -> NDArray[np.float64]:
+        """The θ whose logits are ``logits`` (Ω, A): θ = logits / λ, flattened."""
+        logits = np.asarray(logits, dtype=np.float64)
+        if logits.shape != (self._n_obs, self._n_actions):
+            raise ValueError(f"logits: expected shape ({self._n_obs}, {self._n_actions}), got {logits.shape}")
+        return (logits / self.scale).reshape(-1)
+
+    def score(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
+        obs, actions = check_obs_actions(obs, actions, self._n_obs, self._n_actions)
+        pi = self.probs(theta)
+        out = np.zeros(obs.shape + (self._n_obs, self._n_actions))
+        flat = out.reshape(-1, self._n_obs, self._n_actions)
+        o, a = obs.reshape(-1), actions.reshape(-1)
+        rows = np.arange(o.size)
+        flat[rows, o, :] = -pi[o]
+        flat[rows, o, a] += 1.0
+        return self.scale * out.reshape(obs.shape + (self.n_params,))
+
+    def weighted_score_sum(self, theta: ArrayLike, weights: ArrayLike) -> NDArray[np.float64]:
+        W = _check_action_weights(weights, (self._n_obs, self._n_actions))
+        pi = self.probs(theta)
+        return (self.scale * (W - pi * W.sum(axis=1, keepdims=True))).reshape(-1)
+
+    def fisher(self, theta: ArrayLike, obs: int) -> NDArray[np.float64]:
+        w = np.zeros(self._n_obs)
+        w[self._check_obs(obs)] = 1.0
+        return self.fisher_metric(theta, w).to_dense()
+
+    def fisher_metric(self, theta: ArrayLike, obs_weights: ArrayLike) -> BlockDiagonalMetric:
+        w = _check_obs_weights(obs_weights, self._n_obs)
+        blocks = softmax_fisher_blocks(self.probs(theta))
+        return BlockDiagonalMetric((self.scale ** 2) * w[:, None, None] * blocks)
+
+    def __repr__(self) -> str:
+        return f"TabularSoftmaxPolicy(observations={self._n_obs}, actions={self._n_actions}, scale={self.scale:g})"
+
+
+class LinearSoftmaxPolicy(_SoftmaxPolicyBase):
+    """π(a|o) ∝ exp(φ(o, a)ᵀ θ) over given features ``features[o, a, :]`` (shape (Ω, A, n)).
+
+    The score is φ(o, a) − Σ_b π(b|o) φ(o, b), and F(o) = Σ_a π(a|o) (φ(o,a) − φ̄(o))(φ(o,a) − φ̄(o))ᵀ.
+    """
+
+    def __init__(self, features: ArrayLike) -> None:
+        phi = np.array(features, dtype=np.float64)
+        if phi.ndim != 3 or 0 in phi.shape:
+            raise ValueError(f"features: expected a non-empty array of shape (Ω, A, n), got {phi.shape}")
+        if not np.all(np.isfinite(phi)):
+            raise ValueError("features: contain non-finite values")
+        phi.setflags(write=False)
+        self.features = phi
+
+    @property
+    def n_params(self) -> int:
+        return int(self.features.shape[2])
+
+    @property
+    def n_observations(self) -> int:
+        return int(self.features.shape[0])
+
+    @property
+    def n_actions(self) -> int:
+        return int(self.features.shape[1])
+
+    def logits(self, theta: ArrayLike) -> NDArray[np.float64]:
+        """φ(o, a)ᵀθ, shape (Ω, A)."""
+        return self.features @ check_theta(theta, self.n_params)
+
+    def _centred_features(self, theta: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        pi = self.probs(theta)
+        mean = np.einsum("oa,oan->on", pi, self.features)
+        return pi, self.features - mean[:, None, :]
+
+    def score(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
+        obs, actions = check_obs_actions(obs, actions, self.n_observations, self.n_actions)
+        _, centred = self._centred_features(theta)
+        return centred[obs, actions]
+
+    def weighted_score_sum(self, theta: ArrayLike, weights: ArrayLike) -> NDArray[np.float64]:
+        W = _check_action_weights(weights, (self.n_observations, self.n_actions))
+        _, centred = self._centred_features(theta)
+        return np.einsum("oa,oan->n", W, centred)
+
+    def fisher(self, theta: ArrayLike, obs: int) -> NDArray[np.float64]:
+        o = self._check_obs(obs)
+        pi, centred = self._centred_features(theta)
+        return (centred[o] * pi[o][:, None]).T @ centred[o]
+
+    def fisher_metric(self, theta: ArrayLike, obs_weights: ArrayLike) -> DenseMetric:
+        w = _check_obs_weights(obs_weights, self.n_observations)
+        pi, centred = self._centred_features(theta)
+        weighted = (w[:, None] * pi)[:, :, None] * centred
+        n = self.n_params
+        return DenseMetric(weighted.reshape(-1, n).T @ centred.reshape(-1, n))
+
+    def __repr__(self) -> str:
+        return (f"LinearSoftmaxPolicy(observations={self.n_observations}, actions={self.n_actions}, "
+                f"params={self.n_params})")

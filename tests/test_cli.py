@@ -1,0 +1,120 @@
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from covariant.cli import main
+from covariant.exact import analyze
+from covariant.models import two_state_mdp
+from covariant.objectives import Objective
+from covariant.policies import TabularSoftmaxPolicy
+
+
+def run_cli(capsys, *args):
+    code = main(list(args))
+    out, err = capsys.readouterr()
+    return code, out, err
+
+
+def test_analyze_json_matches_library(capsys):
+    code, out, err = run_cli(capsys, "analyze", "two-state", "--objective", "discounted", "--discount", "0.9",
+                             "--scale", "2", "--theta", "-0.5,1,0.25,0", "--json")
+    assert code == 0 and err == ""
+    data = json.loads(out)
+    theta = np.array([-0.5, 1, 0.25, 0])
+    expected = analyze(two_state_mdp(), TabularSoftmaxPolicy(2, 2, 2.0), theta, Objective.discounted(0.9))
+    assert data["J"] == pytest.approx(expected.J)
+    np.testing.assert_allclose(data["gradient"], expected.gradient)
+    np.testing.assert_allclose(data["metric"], expected.metric.to_dense())
+    np.testing.assert_allclose(data["natural_gradient"], expected.natural_gradient)
+
+
+@pytest.mark.parametrize("theta_args", [["--theta", "-0.5,1,0,0"], ["--theta=-0.5,1,0,0"]])
+def test_negative_theta_forms(capsys, theta_args):
+    code, out, _ = run_cli(capsys, "analyze", "two-state", *theta_args, "--json")
+    assert code == 0
+    assert json.loads(out)["theta"] == [-0.5, 1.0, 0.0, 0.0]
+
+
+def test_default_theta_is_zero_and_table_output(capsys):
+    code, out, _ = run_cli(capsys, "analyze", "two-state", "--objective", "finite", "--horizon", "5")
+    assert code == 0
+    # uniform policy from state 0: 0.5 at t = 0, then the state distribution is (1/2, 1/2) and each step earns
+    # (1/2)(1/2) + (1/2)(1) = 0.75, so J_5 = 0.5 + 4 × 0.75 = 3.5
+    assert "J = 3.5 " in out
+
+
+def test_model_file(capsys, tmp_path):
+    path = tmp_path / "m.toml"
+    path.write_text('transitions = [[[1.0, 0.0], [0.0, 1.0]], [[0.0, 1.0], [1.0, 0.0]]]\n'
+                    'rewards = [[1.0, 0.0], [2.0, 0.0]]\nstart = [1.0, 0.0]\n')
+    code, out, _ = run_cli(capsys, "analyze", str(path), "--json")
+    assert code == 0 and json.loads(out)["J"] == pytest.approx(0.75)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["analyze", "nowhere"], "unknown built-in 'nowhere'"),
+    (["analyze", "missing.json"], "missing.json: cannot read model file"),
+    (["analyze", "two-state", "--theta", "1,2,3"], "theta: expected 4 values"),
+    (["analyze", "two-state", "--theta", "1,x,3,4"], "theta: 'x' is not a number"),
+    (["analyze", "two-state", "--theta", "1,,3,4"], "theta: expected comma-separated numbers"),
+    (["analyze", "two-state", "--theta", "1,nan,3,4"], "theta: 'nan' is not a finite number"),
+    (["analyze", "two-state", "--objective", "finite"], "horizon: --objective finite needs --horizon"),
+    (["analyze", "two-state", "--objective", "finite", "--horizon", "0"], "horizon: must be an integer >= 1"),
+    (["analyze", "two-state", "--objective", "discounted", "--discount", "1"], "discount: must be in [0, 1)"),
+    (["analyze", "two-state", "--objective", "discounted", "--discount", "-0.5"], "discount: must be in [0, 1)"),
+    (["analyze", "two-state", "--objective", "discounted"], "discount: --objective discounted needs"),
+    (["analyze", "two-state", "--objective", "nope"], "invalid choice: 'nope'"),
+    (["analyze", "two-state", "--scale", "0"], "scale: must be finite and non-zero"),
+    (["analyze", "two-state", "--damping", "-1"], "damping: must be >= 0"),
+    (["analyze", "two-state", "--horizon", "ten"], "'ten' is not an integer"),
+    (["reproduce", "two-state"], "the following arguments are required: --out"),
+    (["reproduce", "two-state", "--out", "x", "--step", "-1"], "must be a finite number > 0"),
+    (["bogus"], "invalid choice: 'bogus'"),
+])
+def test_bad_input_is_one_line_exit_2(capsys, tmp_path, monkeypatch, args, message):
+    monkeypatch.chdir(tmp_path)
+    code, out, err = run_cli(capsys, *args)
+    assert code == 2
+    assert err.count("\n") == 1 and err.startswith("covariant: error: "), err
+    assert message in err, err
+    assert "Traceback" not in err
+
+
+def test_bad_model_file_keys(capsys, tmp_path):
+    path = tmp_path / "bad.json"
+    path.write_text(json.dumps({"transitions": [[[0.5, 0.4]], [[1.0, 0.0]]], "rewards": [[0.0], [0.0]],
+                                "start": [1.0, 0.0]}))
+    code, _, err = run_cli(capsys, "analyze", str(path))
+    assert code == 2 and "transitions: row [0, 0] sums to 0.9" in err
+
+
+def test_reproduce_small(capsys, tmp_path):
+    out_dir = tmp_path / "res"
+    code, out, err = run_cli(capsys, "reproduce", "two-state", "--out", str(out_dir), "--iterations", "60",
+                             "--json")
+    assert code == 0
+    summary = json.loads(out)
+    assert {r["method"] for r in summary["runs"]} == {"vanilla", "natural"}
+    assert json.loads((out_dir / "summary.json").read_text()) == summary
+    assert (out_dir / "fig4.png").stat().st_size > 1000
+
+
+def test_reproduce_refuses_a_file_as_out_dir(capsys, tmp_path):
+    target = tmp_path / "taken"
+    target.write_text("keep me")
+    code, _, err = run_cli(capsys, "reproduce", "two-state", "--out", str(target), "--iterations", "5")
+    assert code == 2 and "out: " in err and "not a directory" in err
+    assert target.read_text() == "keep me"
+
+
+def test_console_script_runs():
+    proc = subprocess.run([sys.executable, "-m", "covariant.cli", "analyze", "two-state", "--json"],
+                          capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(proc.stdout)["J"] == pytest.approx(0.75)
+    bad = subprocess.run([sys.executable, "-m", "covariant.cli", "analyze", "two-state", "--theta", "1"],
+                         capture_output=True, text=True, check=False)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1

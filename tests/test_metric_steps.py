@@ -1,0 +1,86 @@
+import math
+
+import numpy as np
+import pytest
+
+from covariant.metric import BlockDiagonalMetric, DenseMetric, natural_gradient
+from covariant.steps import constant_step, metric_length_step
+
+
+def random_blocks(n_blocks=5, k=3, seed=0, rank=None):
+    rng = np.random.default_rng(seed)
+    X = rng.standard_normal((n_blocks, k, rank or k))
+    return X @ np.swapaxes(X, 1, 2)
+
+
+def test_block_metric_matches_dense_representation():
+    blocks = random_blocks()
+    m = BlockDiagonalMetric(blocks)
+    dense = m.to_dense()
+    v = np.random.default_rng(1).standard_normal(m.dim)
+    np.testing.assert_allclose(m.matvec(v), dense @ v, atol=1e-12)
+    assert m.quadratic(v) == pytest.approx(v @ dense @ v)
+    np.testing.assert_allclose(m.scaled(2.5).to_dense(), 2.5 * dense)
+
+
+@pytest.mark.parametrize("rank", [3, 2, 1])
+def test_pinv_solves_match_numpy(rank):
+    m = BlockDiagonalMetric(random_blocks(rank=rank, seed=rank))
+    g = np.random.default_rng(2).standard_normal(m.dim)
+    expected = np.linalg.pinv(m.to_dense(), rcond=1e-10, hermitian=True) @ g
+    np.testing.assert_allclose(m.solve(g), expected, atol=1e-8)
+    np.testing.assert_allclose(DenseMetric(m.to_dense()).solve(g), expected, atol=1e-8)
+    np.testing.assert_allclose(natural_gradient(m, g), expected, atol=1e-8)
+
+
+def test_zero_block_gives_zero_direction():
+    blocks = random_blocks()
+    blocks[2] = 0.0
+    g = np.ones(15)
+    x = BlockDiagonalMetric(blocks).solve(g)
+    np.testing.assert_array_equal(x[6:9], 0.0)
+
+
+def test_congruent_pullback():
+    m = DenseMetric(random_blocks(1, 4)[0])
+    J = np.random.default_rng(3).standard_normal((4, 2))
+    np.testing.assert_allclose(m.congruent(J).to_dense(), J.T @ m.to_dense() @ J, atol=1e-12)
+    with pytest.raises(ValueError, match="jacobian"):
+        m.congruent(np.ones((3, 2)))
+
+
+def test_metric_input_errors():
+    with pytest.raises(ValueError, match="square"):
+        DenseMetric(np.ones((2, 3)))
+    with pytest.raises(ValueError, match="non-finite"):
+        DenseMetric(np.array([[np.nan]]))
+    with pytest.raises(ValueError, match="damping"):
+        DenseMetric(np.eye(2)).solve(np.ones(2), damping=-1.0)
+    with pytest.raises(ValueError, match="gradient: expected shape"):
+        DenseMetric(np.eye(2)).solve(np.ones(3))
+
+
+def test_constant_step():
+    G = DenseMetric(np.diag([4.0, 1.0]))
+    step = constant_step(np.array([1.0, 2.0]), 0.5, G)
+    assert step.accepted
+    np.testing.assert_allclose(step.delta, [0.5, 1.0])
+    assert step.metric_length == pytest.approx(math.sqrt(4 * 0.25 + 1.0))
+    bad = constant_step(np.array([1.0, np.inf]), 0.5, G)
+    assert not bad.accepted and "not finite" in bad.reason and np.all(bad.delta == 0)
+    with pytest.raises(ValueError, match="step_size"):
+        constant_step(np.ones(2), -1.0)
+
+
+def test_metric_length_step():
+    G = DenseMetric(np.diag([4.0, 1.0]))
+    d = np.array([1.0, 2.0])
+    step = metric_length_step(d, G, 0.3)
+    assert step.accepted
+    assert math.sqrt(G.quadratic(step.delta)) == pytest.approx(0.3)
+    np.testing.assert_allclose(step.delta / np.linalg.norm(step.delta), d / np.linalg.norm(d))
+    # a direction in the null space of the metric has no length: rejected, not divided by zero
+    singular = DenseMetric(np.diag([1.0, 0.0]))
+    rejected = metric_length_step(np.array([0.0, 1.0]), singular, 0.3)
+    assert not rejected.accepted and "not positive" in rejected.reason
+    assert not metric_length_step(np.array([np.nan, 1.0]), G, 0.3).accepted
