@@ -10,7 +10,9 @@ Two representations are provided here:
 * :class:`DenseMetric` — an explicit n×n matrix;
 * :class:`BlockDiagonalMetric` — equal-size diagonal blocks over contiguous parameter ranges, as produced by a
   tabular policy (Theorems 1–2: Σ_o d(o)F(o) where F(o) only touches the parameters of observation o). Its
-  pseudo-inverse is the block-wise pseudo-inverse, so it is solved in O(B·k³) rather than O((B·k)³).
+  pseudo-inverse is the block-wise pseudo-inverse, so it is solved in O(B·k³) rather than O((B·k)³);
+* :class:`ScoreMatrixMetric` — matrix-free, G = c·SᵀS/N from an (N, n) matrix of per-path score sums S
+  (Algorithm 1's mean of z zᵀ), with G v = c·Sᵀ(S v)/N; never forms the n×n matrix unless asked to.
 """
 
 from __future__ import annotations
@@ -24,7 +26,9 @@ __all__ = [
     "DEFAULT_RTOL",
     "BlockDiagonalMetric",
     "DenseMetric",
+    "MAX_DENSE_DIM",
     "Metric",
+    "ScoreMatrixMetric",
     "natural_gradient",
     "symmetric_pinv_solve",
 ]
@@ -178,6 +182,89 @@ class BlockDiagonalMetric(Metric):
 
     def __repr__(self) -> str:
         return f"BlockDiagonalMetric(blocks={self.n_blocks}, block_size={self.block_size})"
+
+
+MAX_DENSE_DIM = 20_000
+"""The largest n for which a matrix-free metric agrees to build its dense n×n form (3.2 GB at n = 20 000)."""
+
+
+class ScoreMatrixMetric(Metric):
+    """G = c · SᵀS / N for an (N, n) score matrix S (rows z_i), held matrix-free (Algorithm 1).
+
+    ``scale`` is c: 1 for Algorithm 1's E[z zᵀ], 1/T to normalise by path length (Theorem 1), and so on.
+    """
+
+    def __init__(self, scores: ArrayLike, scale: float = 1.0) -> None:
+        S = np.asarray(scores, dtype=np.float64)
+        if S.ndim != 2 or S.shape[0] < 1 or S.shape[1] < 1:
+            raise ValueError(f"scores: expected a non-empty (N, n) matrix, got shape {S.shape}")
+        if not (np.isfinite(scale) and scale > 0):
+            raise ValueError(f"scale: must be a finite number > 0, got {scale}")
+        if not np.all(np.isfinite(S)):
+            raise ValueError("scores: contain non-finite values")
+        self.scores = S
+        self.scale = float(scale)
+
+    @property
+    def n_samples(self) -> int:
+        """The number of rows N of S."""
+        return int(self.scores.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.scores.shape[1])
+
+    @property
+    def factor(self) -> float:
+        """c / N, so that G = factor · SᵀS."""
+        return self.scale / self.n_samples
+
+    def matvec(self, v: ArrayLike) -> NDArray[np.float64]:
+        v = self._check_vector(v, "v")
+        return self.factor * (self.scores.T @ (self.scores @ v))
+
+    def quadratic(self, v: ArrayLike) -> float:
+        v = self._check_vector(v, "v")
+        Sv = self.scores @ v
+        return float(self.factor * (Sv @ Sv))
+
+    def to_dense(self) -> NDArray[np.float64]:
+        if self.dim > MAX_DENSE_DIM:
+            gb = self.dim ** 2 * 8 / 1e9
+            raise ValueError(f"metric: the dense form of this {self.dim}×{self.dim} matrix-free metric would need "
+                             f"{gb:.0f} GB; use a matrix-free solver")
+        return self.factor * (self.scores.T @ self.scores)
+
+    def solve(self, g: ArrayLike, damping: float = 0.0, rtol: float = DEFAULT_RTOL) -> NDArray[np.float64]:
+        """Minimum-norm (or damped) solve through the N×N dual problem: with S = U Σ Vᵀ (thin SVD),
+        G⁺g = V diag(1/(factor·σ²)) Vᵀ g, computed from the Gram matrix K = S Sᵀ without forming G."""
+        g = self._check_vector(g, "gradient")
+        if damping < 0 or not np.isfinite(damping):
+            raise ValueError(f"damping: must be a finite number >= 0, got {damping}")
+        S = self.scores
+        K = self.factor * (S @ S.T)  # eigenvalues of K are those of G (besides zeros)
+        evals, U = np.linalg.eigh(0.5 * (K + K.T))
+        top = max(float(np.max(np.abs(evals))), 0.0) if evals.size else 0.0
+        keep = (evals > rtol * top) & (evals > np.finfo(np.float64).tiny)
+        # G = Sᵀ (factor) S; its eigenvectors on the range are v_j = Sᵀu_j / √(evals_j/factor)
+        Sg = S @ g
+        coef = np.zeros_like(evals)
+        # component of g along v_j: v_jᵀ g = u_jᵀ S g / √(λ_j / factor)
+        norms = np.sqrt(np.where(keep, evals / self.factor, 1.0))
+        proj = np.where(keep, (U.T @ Sg) / norms, 0.0)
+        np.divide(proj, evals + damping, out=coef, where=keep)
+        x = S.T @ (U @ (coef / norms))
+        if damping > 0:
+            # (G + εI)⁻¹ g = range part above + (component of g outside the range of G) / ε
+            in_range = S.T @ (U @ (proj / norms))
+            x = x + (g - in_range) / damping
+        return x
+
+    def scaled(self, factor: float) -> ScoreMatrixMetric:
+        return ScoreMatrixMetric(self.scores, self.scale * factor)
+
+    def __repr__(self) -> str:
+        return f"ScoreMatrixMetric(samples={self.n_samples}, dim={self.dim}, scale={self.scale:g})"
 
 
 def natural_gradient(metric: Metric, gradient: ArrayLike, damping: float = 0.0,
