@@ -193,3 +193,15 @@ def test_fisher_is_psd_with_constant_null_direction(theta, lam):
     F = p.fisher_metric(np.array(theta), np.array([0.3, 0.7])).to_dense()
     assert np.linalg.eigvalsh(F).min() >= -1e-15
     np.testing.assert_allclose(F @ np.array([1.0, 1.0, 0.0, 0.0]), 0.0, atol=1e-15)
+
+
+def test_path_score_sums_match_per_step_scores(policy):
+    theta = random_theta(policy, 14)
+    rng = np.random.default_rng(15)
+    obs = rng.integers(policy.n_observations, size=(5, 7))
+    acts = rng.integers(policy.n_actions, size=(5, 7))
+    w = rng.standard_normal((5, 7))
+    explicit = np.einsum("it,itn->in", w, policy.score(theta, obs, acts))
+    np.testing.assert_allclose(policy.path_score_sums(theta, obs, acts, w), explicit, atol=1e-12)
+    with pytest.raises(ValueError, match="weights: expected shape"):
+        policy.path_score_sums(theta, obs, acts, w[:, :3])

@@ -9,7 +9,11 @@ from numpy.typing import ArrayLike, NDArray
 
 from covariant.metric import Metric
 
-__all__ = ["Policy", "check_theta", "check_obs_actions", "sample_from_probs"]
+__all__ = ["Policy", "check_path_weights", "check_theta", "check_obs_actions", "dense_path_score_sums",
+           "sample_from_probs"]
+
+_CHUNK_ELEMENTS = 2**24
+"""Per-step score arrays are processed in chunks of about this many floats (128 MB)."""
 
 
 @runtime_checkable
@@ -48,6 +52,15 @@ class Policy(Protocol):
 
     def weighted_score_sum(self, theta: ArrayLike, weights: ArrayLike) -> NDArray[np.float64]:
         """Σ_{o,a} weights[o, a] ∇θ log π(a | o; θ), shape (n_params,) — a vector–Jacobian product."""
+        ...
+
+    def path_score_sums(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike,
+                        weights: ArrayLike) -> NDArray[np.float64]:
+        """Σ_t weights[i, t] ∇θ log π(a_{i,t} | o_{i,t}; θ) for each path i; inputs (N, T), output (N, n_params).
+
+        This is how sampled estimators touch scores (REINFORCE's z, GPOMDP's reward-to-go weighting, Algorithm
+        1): classes compute it without materialising the (N, T, n) per-step score array where they can.
+        """
         ...
 
     def fisher(self, theta: ArrayLike, obs: int) -> NDArray[np.float64]:
@@ -93,3 +106,27 @@ def sample_from_probs(probs: NDArray[np.float64], rng: np.random.Generator) -> N
     u = rng.random(probs.shape[:-1])[..., None] * cdf[..., -1:]
     idx = (u >= cdf).sum(axis=-1)
     return np.minimum(idx, probs.shape[-1] - 1).astype(np.int64)
+
+
+def check_path_weights(obs: NDArray[np.int64], weights: ArrayLike) -> NDArray[np.float64]:
+    """Weights of the same (N, T) shape as the observations, finite, or a ValueError naming ``weights``."""
+    w = np.asarray(weights, dtype=np.float64)
+    if w.shape != obs.shape or obs.ndim != 2:
+        raise ValueError(f"weights: expected shape {obs.shape} like obs (N, T), got {w.shape}")
+    if not np.all(np.isfinite(w)):
+        raise ValueError("weights: contain non-finite values")
+    return w
+
+
+def dense_path_score_sums(policy: Policy, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike,
+                          weights: ArrayLike) -> NDArray[np.float64]:
+    """Generic :meth:`Policy.path_score_sums` through ``policy.score``, a few paths at a time."""
+    obs, actions = check_obs_actions(obs, actions, policy.n_observations, policy.n_actions)
+    w = check_path_weights(obs, weights)
+    N, T = obs.shape
+    out = np.zeros((N, policy.n_params))
+    step = max(1, _CHUNK_ELEMENTS // max(1, T * policy.n_params))
+    for lo in range(0, N, step):
+        hi = min(N, lo + step)
+        out[lo:hi] = np.einsum("it,itn->in", w[lo:hi], policy.score(theta, obs[lo:hi], actions[lo:hi]))
+    return out

@@ -66,6 +66,10 @@ class ReparameterizedPolicy:
     def weighted_score_sum(self, theta: ArrayLike, weights: ArrayLike) -> NDArray[np.float64]:
         return self.jacobian(theta).T @ self.inner.weighted_score_sum(self.inner_theta(theta), weights)
 
+    def path_score_sums(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike,
+                        weights: ArrayLike) -> NDArray[np.float64]:
+        return self.inner.path_score_sums(self.inner_theta(theta), obs, actions, weights) @ self.jacobian(theta)
+
     def fisher(self, theta: ArrayLike, obs: int) -> NDArray[np.float64]:
         J = self.jacobian(theta)
         return J.T @ self.inner.fisher(self.inner_theta(theta), obs) @ J
@@ -117,6 +121,10 @@ class ScaledPolicy(ReparameterizedPolicy):
 
     def weighted_score_sum(self, theta: ArrayLike, weights: ArrayLike) -> NDArray[np.float64]:
         return self.scale * self.inner.weighted_score_sum(self.inner_theta(theta), weights)
+
+    def path_score_sums(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike,
+                        weights: ArrayLike) -> NDArray[np.float64]:
+        return self.scale * self.inner.path_score_sums(self.inner_theta(theta), obs, actions, weights)
 
     def fisher(self, theta: ArrayLike, obs: int) -> NDArray[np.float64]:
         return self.scale ** 2 * self.inner.fisher(self.inner_theta(theta), obs)

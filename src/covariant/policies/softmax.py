@@ -6,7 +6,13 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from covariant.metric import BlockDiagonalMetric, DenseMetric
-from covariant.policies.base import check_obs_actions, check_theta, sample_from_probs
+from covariant.policies.base import (
+    check_obs_actions,
+    check_path_weights,
+    check_theta,
+    dense_path_score_sums,
+    sample_from_probs,
+)
 
 __all__ = ["LinearSoftmaxPolicy", "TabularSoftmaxPolicy", "softmax_fisher_blocks"]
 
@@ -166,6 +172,19 @@ class TabularSoftmaxPolicy(_SoftmaxPolicyBase):
         pi = self.probs(theta)
         return (self.scale * (W - pi * W.sum(axis=1, keepdims=True))).reshape(-1)
 
+    def path_score_sums(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike,
+                        weights: ArrayLike) -> NDArray[np.float64]:
+        """Σ_t w_{i,t} λ (e_{o_t, a_t} − π(·|o_t)) per path, by scatter-adds: O(N·T + N·Ω·A), no (N, T, n)."""
+        obs, actions = check_obs_actions(obs, actions, self._n_obs, self._n_actions)
+        w = check_path_weights(obs, weights)
+        N = obs.shape[0]
+        n_obs, n_act = self._n_obs, self._n_actions
+        rows = np.broadcast_to(np.arange(N)[:, None], obs.shape)
+        chosen = np.bincount((rows * self.n_params + obs * n_act + actions).ravel(), weights=w.ravel(),
+                             minlength=N * self.n_params).reshape(N, n_obs, n_act)
+        visits = np.bincount((rows * n_obs + obs).ravel(), weights=w.ravel(), minlength=N * n_obs).reshape(N, n_obs)
+        return (self._scale * (chosen - visits[:, :, None] * self.probs(theta)[None])).reshape(N, -1)
+
     def fisher(self, theta: ArrayLike, obs: int) -> NDArray[np.float64]:
         w = np.zeros(self._n_obs)
         w[self._check_obs(obs)] = 1.0
@@ -225,6 +244,10 @@ class LinearSoftmaxPolicy(_SoftmaxPolicyBase):
         W = _check_action_weights(weights, (self.n_observations, self.n_actions))
         _, centred = self._centred_features(theta)
         return np.einsum("oa,oan->n", W, centred)
+
+    def path_score_sums(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike,
+                        weights: ArrayLike) -> NDArray[np.float64]:
+        return dense_path_score_sums(self, theta, obs, actions, weights)
 
     def fisher(self, theta: ArrayLike, obs: int) -> NDArray[np.float64]:
         o = self._check_obs(obs)
