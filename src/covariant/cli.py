@@ -11,6 +11,7 @@ import json
 import math
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import Any, NoReturn
 
 import numpy as np
@@ -19,10 +20,23 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from covariant import __version__
+from covariant.algorithms.train import TRAIN_METHODS, TrainConfig, train
+from covariant.estimators import (
+    BASELINES,
+    GRADIENT_ESTIMATORS,
+    METRIC_ESTIMATORS,
+    TERMINATIONS,
+    EstimatorSettings,
+    default_horizon,
+    estimate,
+)
 from covariant.exact import analyze
-from covariant.models import BUILTIN_MODELS, load_model
+from covariant.models import BUILTIN_MODELS, FiniteModel, load_model
 from covariant.objectives import OBJECTIVE_KINDS, Objective
 from covariant.policies.softmax import TabularSoftmaxPolicy
+from covariant.samplers import FiniteModelSampler
+from covariant.solvers import SOLVER_METHODS, solve
+from covariant.steps import STEP_RULES
 
 __all__ = ["main"]
 
@@ -125,6 +139,50 @@ def _build_parser() -> _Parser:
     p.add_argument("--damping", type=_float, default=0.0, help="solve (G + εI)x = ∇J instead of G⁺∇J")
     p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
 
+    e = sub.add_parser("estimate", help="sampled J, gradient (with standard errors), metric and natural gradient",
+                       description="Estimate J, ∇J (with standard errors), the path metric and the natural gradient "
+                       "from sampled paths of a finite model under a tabular softmax policy.")
+    _add_model_options(e)
+    e.add_argument("--episodes", type=_int, required=True, help="number of sampled paths N")
+    e.add_argument("--seed", type=_int, required=True, help="seed of the random generator")
+    _add_estimator_options(e)
+    e.add_argument("--damping", type=_float, default=0.0, help="solve (G + εI)x = g instead of G⁺g")
+    e.add_argument("--solver", choices=SOLVER_METHODS, default="auto", help="linear solver (default auto)")
+    e.add_argument("--exact", action="store_true", help="also report the exact values for comparison")
+    e.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
+
+    t = sub.add_parser("train", help="sampled vanilla or natural policy search on a finite model",
+                       description="Sampled policy search (vanilla or natural gradient) with the history, final θ, "
+                       "resolved config and a learning curve written to --out. Every option can also come from "
+                       "a TOML file given with --config (keys are the option names); flags override it.")
+    t.add_argument("model", metavar="MODEL", nargs="?", default=None,
+                   help="a .json/.toml model file or a built-in name (or `model` in the config file)")
+    t.add_argument("--config", default=None, help="TOML file of settings")
+    t.add_argument("--out", default=None, help="output folder (or `out` in the config file)")
+    t.add_argument("--method", choices=TRAIN_METHODS, default=None, help="natural (default) or vanilla")
+    t.add_argument("--objective", choices=OBJECTIVE_KINDS, default=None, help="objective (default average)")
+    t.add_argument("--horizon", type=_int, default=None, help="sampled path length (T for finite)")
+    t.add_argument("--discount", type=_float, default=None, help="γ for the discounted objective")
+    t.add_argument("--scale", type=_float, default=None, help="softmax scale λ (default 1)")
+    t.add_argument("--theta", default=None, help="start parameters v1,v2,... (default zeros)")
+    t.add_argument("--iterations", type=_int, default=None, help="number of steps (default 100)")
+    t.add_argument("--episodes", type=_int, default=None, help="paths per iteration (default 100)")
+    t.add_argument("--step", default=None, metavar="RULE[:SIZE] | SIZE",
+                   help="step rule constant, metric-length or backtracking, with its size α or ε "
+                   "(e.g. backtracking:0.05, or just 0.1)")
+    t.add_argument("--max-kl", type=_float, default=None, help="backtracking: bound on the sampled KL (default ε²)")
+    t.add_argument("--max-backtracks", type=_int, default=None, help="backtracking: trials (default 10)")
+    t.add_argument("--shrink", type=_float, default=None, help="backtracking: shrink factor (default 0.5)")
+    _add_estimator_options(t, defaults=False)
+    t.add_argument("--solver", choices=SOLVER_METHODS, default=None, help="linear solver (default auto)")
+    t.add_argument("--damping", type=_float, default=None, help="metric damping ε (default 0)")
+    t.add_argument("--tol", type=_float, default=None, help="CG relative tolerance (default 1e-10)")
+    t.add_argument("--max-iter", type=_int, default=None, help="CG iteration limit")
+    t.add_argument("--seed", type=_int, default=None, help="seed of the random generator (default 0)")
+    t.add_argument("--no-exact", action="store_true", default=None,
+                   help="do not record the exact J of each iterate")
+    t.add_argument("--json", action="store_true", help="print the last record as JSON instead of a table")
+
     r = sub.add_parser("reproduce", help="reproduce one of the paper's experiments",
                        description="Reproduce an experiment of the paper into a folder of figures and a summary.")
     r.add_argument("experiment", choices=("two-state",), help="which experiment")
@@ -136,6 +194,42 @@ def _build_parser() -> _Parser:
                    help="metric length ε of the fixed-metric-length runs (default 0.05)")
     r.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
     return parser
+
+
+def _add_model_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("model", metavar="MODEL",
+                   help=f"a .json/.toml model file or a built-in name ({', '.join(sorted(BUILTIN_MODELS))})")
+    p.add_argument("--objective", choices=OBJECTIVE_KINDS, default="average", help="objective (default: average)")
+    p.add_argument("--horizon", type=_int, default=None,
+                   help="horizon T (finite); for sampling, the path length of the other objectives")
+    p.add_argument("--discount", type=_float, default=None, help="discount γ in [0, 1) for --objective discounted")
+    p.add_argument("--scale", type=_float, default=1.0, help="softmax scale λ (default 1)")
+    p.add_argument("--theta", default=None,
+                   help="parameters v1,v2,... (one per observation×action, index o·A + a; default zeros)")
+
+
+def _add_estimator_options(p: argparse.ArgumentParser, defaults: bool = True) -> None:
+    d = EstimatorSettings()
+    p.add_argument("--estimator", choices=GRADIENT_ESTIMATORS, default=d.estimator if defaults else None,
+                   help=f"gradient estimator (default {d.estimator})")
+    p.add_argument("--baseline", choices=BASELINES, default=d.baseline if defaults else None,
+                   help=f"baseline (default {d.baseline})")
+    p.add_argument("--metric", choices=METRIC_ESTIMATORS, default=d.metric if defaults else None,
+                   help=f"metric estimator (default {d.metric})")
+    p.add_argument("--beta", type=_float, default=d.beta if defaults else None,
+                   help=f"average reward: trace factor β (default {d.beta})")
+    p.add_argument("--termination", choices=TERMINATIONS, default=d.termination if defaults else None,
+                   help="discounted: truncate at the horizon and weight by γᵗ, or end with probability 1 − γ")
+
+
+def _parse_theta(text: str | None, policy: TabularSoftmaxPolicy, model: FiniteModel) -> np.ndarray:
+    if text is None:
+        return np.zeros(policy.n_params)
+    theta = parse_vector(text, "theta")
+    if theta.size != policy.n_params:
+        raise ValueError(f"theta: expected {policy.n_params} values (observations {model.n_observations} × "
+                         f"actions {model.n_actions}), got {theta.size}")
+    return theta
 
 
 def _fmt(x: float) -> str:
@@ -154,13 +248,7 @@ def _cmd_analyze(args: argparse.Namespace, console: Console) -> int:
     model = load_model(args.model)
     objective = _objective_from_args(args)
     policy = TabularSoftmaxPolicy(model.n_observations, model.n_actions, scale=args.scale)
-    if args.theta is None:
-        theta = np.zeros(policy.n_params)
-    else:
-        theta = parse_vector(args.theta, "theta")
-        if theta.size != policy.n_params:
-            raise ValueError(f"theta: expected {policy.n_params} values (observations {model.n_observations} × "
-                             f"actions {model.n_actions}), got {theta.size}")
+    theta = _parse_theta(args.theta, policy, model)
     if args.damping < 0:
         raise ValueError(f"damping: must be >= 0, got {args.damping}")
     result = analyze(model, policy, theta, objective, damping=args.damping)
@@ -190,6 +278,166 @@ def _cmd_analyze(args: argparse.Namespace, console: Console) -> int:
         console.print(metric)
     else:
         console.print(f"metric G: {policy.n_params}×{policy.n_params} ({result.metric!r}); use --json for it")
+    return 0
+
+
+def _cmd_estimate(args: argparse.Namespace, console: Console) -> int:
+    model = load_model(args.model)
+    objective = _objective_from_args(args)
+    if objective.kind != "finite" and args.horizon is not None and args.horizon < 1:
+        raise ValueError(f"horizon: must be an integer >= 1, got {args.horizon}")
+    policy = TabularSoftmaxPolicy(model.n_observations, model.n_actions, scale=args.scale)
+    theta = _parse_theta(args.theta, policy, model)
+    settings = EstimatorSettings(args.estimator, args.baseline, args.metric, args.beta, args.termination)
+    if args.episodes < 2:
+        raise ValueError(f"episodes: must be an integer >= 2 (standard errors need two paths), got {args.episodes}")
+    if args.seed < 0:
+        raise ValueError(f"seed: must be an integer >= 0, got {args.seed}")
+    horizon = objective.horizon if objective.kind == "finite" else (
+        args.horizon if args.horizon is not None else default_horizon(objective, settings.termination))
+    geometric = objective.kind == "discounted" and settings.termination == "geometric"
+    batch = FiniteModelSampler(model).sample(policy, theta, args.episodes, horizon, np.random.default_rng(args.seed),
+                                             continue_prob=objective.discount if geometric else None)
+    est = estimate(policy, theta, batch, objective, settings)
+    solved = solve(est.metric, est.gradient.gradient, method=args.solver, damping=args.damping)
+    data: dict[str, Any] = {
+        "model": model.name, "objective": objective.kind, "horizon": horizon, "discount": objective.discount,
+        "scale": policy.scale, "theta": theta.tolist(), "episodes": batch.n_paths, "steps": batch.n_steps,
+        "seed": args.seed, "estimator": settings.estimator, "baseline": settings.baseline,
+        "metric_estimator": settings.metric, "J": est.gradient.value, "J_stderr": est.gradient.value_stderr,
+        "gradient": est.gradient.gradient.tolist(), "gradient_stderr": est.gradient.stderr.tolist(),
+        "metric": est.metric.to_dense().tolist(), "natural_gradient": solved.x.tolist(),
+        "solver": {"method": solved.method, "residual": solved.residual, "iterations": solved.iterations,
+                   "converged": solved.converged, "message": solved.message},
+    }
+    exact = analyze(model, policy, theta, objective, damping=args.damping) if args.exact else None
+    if exact is not None:
+        data["exact"] = {"J": exact.J, "gradient": exact.gradient.tolist(),
+                         "natural_gradient": exact.natural_gradient.tolist()}
+    if args.json:
+        console.file.write(json.dumps(data) + "\n")
+        return 0
+    console.print(f"[bold]{model.name}[/bold]: {objective.describe()}, {batch.n_paths} paths, {batch.n_steps} "
+                  f"steps, {settings.estimator} / {settings.baseline} baseline / {settings.metric} metric")
+    console.print(f"J = {_fmt(est.gradient.value)} ± {_fmt(est.gradient.value_stderr)}"
+                  + (f"   (exact {_fmt(exact.J)})" if exact is not None else ""))
+    table = Table(title="per parameter")
+    cols = ["θ index", "∇J", "± s.e.", "natural gradient"] + (["exact ∇J", "exact natural"] if exact else [])
+    for col in cols:
+        table.add_column(col, justify="right")
+    for i in range(policy.n_params):
+        row = [str(i), _fmt(est.gradient.gradient[i]), _fmt(est.gradient.stderr[i]), _fmt(solved.x[i])]
+        if exact is not None:
+            row += [_fmt(exact.gradient[i]), _fmt(exact.natural_gradient[i])]
+        table.add_row(*row)
+    console.print(table)
+    console.print(f"solver {solved.method}: residual {solved.residual:.2e}"
+                  + ("" if solved.converged else f" — NOT CONVERGED: {solved.message}"))
+    return 0
+
+
+def _parse_step(text: str) -> dict[str, Any]:
+    """``RULE``, ``RULE:SIZE`` or ``SIZE`` → config entries."""
+    rule, _, size = text.partition(":")
+    out: dict[str, Any] = {}
+    try:
+        out["step_size"] = float(text)
+        return out
+    except ValueError:
+        pass
+    if rule not in STEP_RULES:
+        raise ValueError(f"step: unknown rule '{rule}' (choose from {', '.join(STEP_RULES)}, optionally with "
+                         ":SIZE, or give just a size)")
+    out["step_rule"] = rule
+    if size:
+        try:
+            out["step_size"] = float(size)
+        except ValueError:
+            raise ValueError(f"step: size '{size}' is not a number") from None
+    return out
+
+
+_TRAIN_ONLY_KEYS = ("model", "out", "theta")
+
+
+def _load_config_file(path: str) -> dict[str, Any]:
+    from covariant.models import tomllib
+
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise ValueError(f"config: cannot read '{path}' ({exc.strerror or exc})") from None
+    try:
+        return tomllib.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"config: '{path}' is not valid TOML ({exc})") from None
+
+
+def _resolve_train_settings(args: argparse.Namespace) -> dict[str, Any]:
+    settings: dict[str, Any] = {}
+    if args.config is not None:
+        for key, value in _load_config_file(args.config).items():
+            settings[key.replace("-", "_")] = value
+    flags = {"model": args.model, "out": args.out, "theta": args.theta, "method": args.method,
+             "objective": args.objective, "horizon": args.horizon, "discount": args.discount, "scale": args.scale,
+             "iterations": args.iterations, "episodes": args.episodes, "max_kl": args.max_kl,
+             "max_backtracks": args.max_backtracks, "shrink": args.shrink, "estimator": args.estimator,
+             "baseline": args.baseline, "metric": args.metric, "beta": args.beta, "termination": args.termination,
+             "solver": args.solver, "damping": args.damping, "tol": args.tol, "max_iter": args.max_iter,
+             "seed": args.seed}
+    if args.step is not None:
+        flags.update(_parse_step(args.step))
+    if args.no_exact:
+        flags["track_exact"] = False
+    settings.update({k: v for k, v in flags.items() if v is not None})
+    for key in ("model", "out"):
+        if key not in settings:
+            raise ValueError(f"{key}: give {'MODEL' if key == 'model' else '--out DIR'} on the command line or "
+                             f"`{key}` in the config file")
+    return settings
+
+
+def _cmd_train(args: argparse.Namespace, console: Console) -> int:
+    settings = _resolve_train_settings(args)
+    theta_text = settings.get("theta")
+    if isinstance(theta_text, list):
+        theta_text = ",".join(str(v) for v in theta_text)
+    config = TrainConfig.from_dict({k: v for k, v in settings.items() if k not in _TRAIN_ONLY_KEYS})
+    model = load_model(str(settings["model"]))
+    policy = TabularSoftmaxPolicy(model.n_observations, model.n_actions, scale=config.scale)
+    theta0 = _parse_theta(theta_text, policy, model)
+    from covariant.io import ensure_output_dir
+    from covariant.reporting import write_training_outputs
+
+    ensure_output_dir(settings["out"])  # fail before spending the compute
+    with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  TextColumn("{task.fields[status]}"), console=Console(stderr=True), transient=True,
+                  disable=args.json) as progress:
+        task = progress.add_task(f"{config.method} {config.step_rule}", total=config.iterations, status="")
+
+        def update(record: dict[str, Any]) -> None:
+            progress.update(task, advance=1, status=f"J ≈ {record['J']:.4g}")
+
+        result = train(model, policy, theta0, config, on_iteration=update)
+    resolved = {"model": str(settings["model"]), "out": str(settings["out"]), "theta": theta0.tolist(),
+                **config.to_dict()}
+    paths = write_training_outputs(result, settings["out"], resolved)
+    last = result.history[-1] if result.history else {}
+    if args.json:
+        console.file.write(json.dumps({"final": last, "theta": result.theta.tolist(),
+                                       "final_exact_J": result.final_exact_J,
+                                       "files": {k: str(v) for k, v in paths.items()}}) + "\n")
+        return 0
+    accepted = sum(h["accepted"] for h in result.history)
+    console.print(f"[bold]{model.name}[/bold]: {config.method} gradient, {config.step_rule} step "
+                  f"{config.step_size:g}, {config.iterations} iterations × {config.episodes} episodes "
+                  f"({last.get('total_steps', 0)} steps), {accepted} steps accepted")
+    if last:
+        se = last["J_stderr"]
+        console.print(f"last estimate J = {_fmt(last['J'])} ± {'n/a' if se is None else _fmt(se)}"
+                      + (f"; exact J at the final θ = {_fmt(result.final_exact_J)}"
+                         if result.final_exact_J is not None else ""))
+    console.print("wrote " + ", ".join(str(p) for p in paths.values()))
     return 0
 
 
@@ -243,9 +491,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.command is None:
             parser.print_help()
             return EXIT_USAGE
-        if args.command == "analyze":
-            return _cmd_analyze(args, console)
-        return _cmd_reproduce(args, console)
+        commands = {"analyze": _cmd_analyze, "estimate": _cmd_estimate, "train": _cmd_train,
+                     "reproduce": _cmd_reproduce}
+        return commands[args.command](args, console)
     except (_UsageError, ValueError) as exc:
         message = " ".join(str(exc).split())
         print(f"covariant: error: {message}", file=sys.stderr)

@@ -70,7 +70,10 @@ _DENSE_SCORE_LIMIT = 2**27
 class GradientEstimate:
     """A sampled gradient: the mean of ``per_path`` (N, n) contributions, with standard errors.
 
-    ``value`` and ``value_stderr`` estimate J from the same paths.
+    ``value`` and ``value_stderr`` estimate J from the same paths. ``step_weights`` (N, T) are scalar weights
+    c_{i,t} with gradient ≈ (1/N) Σ_i Σ_t c_{i,t} ∇log π(a_{i,t}|o_{i,t}) — exactly for the ``none`` and ``mean``
+    baselines, and with the ``mean`` baseline's weights for ``optimal`` (whose baseline is per component). They
+    define the importance-sampled surrogate (1/N) Σ_i Σ_t ρ_{i,t} c_{i,t} used to check a step.
     """
 
     gradient: NDArray[np.float64]
@@ -80,6 +83,7 @@ class GradientEstimate:
     value_stderr: float
     estimator: str
     baseline: str
+    step_weights: NDArray[np.float64]
 
 
 def _stderr(samples: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -95,11 +99,11 @@ def _check_choice(value: str, choices: tuple[str, ...], field: str) -> str:
     return value
 
 
-def _finish(per_path: NDArray[np.float64], values: NDArray[np.float64], estimator: str,
-            baseline: str) -> GradientEstimate:
+def _finish(per_path: NDArray[np.float64], values: NDArray[np.float64], estimator: str, baseline: str,
+            step_weights: NDArray[np.float64]) -> GradientEstimate:
     return GradientEstimate(gradient=per_path.mean(axis=0), stderr=_stderr(per_path), per_path=per_path,
                             value=float(values.mean()), value_stderr=float(_stderr(values[:, None])[0]),
-                            estimator=estimator, baseline=baseline)
+                            estimator=estimator, baseline=baseline, step_weights=step_weights)
 
 
 def reinforce(policy: Policy, theta: ArrayLike, batch: PathBatch, discount: float | None = None,
@@ -114,16 +118,15 @@ def reinforce(policy: Policy, theta: ArrayLike, batch: PathBatch, discount: floa
     mask = batch.mask.astype(np.float64)
     z = policy.path_score_sums(theta, batch.observations, batch.actions, mask)
     R = batch.returns(discount)
-    if baseline == "none":
-        per_path = R[:, None] * z
-    elif baseline == "mean":
-        per_path = (R - R.mean())[:, None] * z
-    else:
+    centred = R if baseline == "none" else R - R.mean()
+    if baseline == "optimal":
         z2 = z * z
         denom = z2.sum(axis=0)
         b = np.divide((z2 * R[:, None]).sum(axis=0), denom, out=np.zeros_like(denom), where=denom > 0)
         per_path = (R[:, None] - b[None, :]) * z
-    return _finish(per_path, R, "reinforce", baseline)
+    else:
+        per_path = centred[:, None] * z
+    return _finish(per_path, R, "reinforce", baseline, centred[:, None] * mask)
 
 
 def gpomdp(policy: Policy, theta: ArrayLike, batch: PathBatch, discount: float | None = None,
@@ -141,6 +144,12 @@ def gpomdp(policy: Policy, theta: ArrayLike, batch: PathBatch, discount: float |
     signal = batch.rewards * weights  # γᵗ r_t on valid steps
     mask = batch.mask
     R = signal.sum(axis=1)
+    alive = mask.sum(axis=0)
+    if baseline == "none":
+        to_go = discounted_suffix_sums(signal, 1.0) * mask
+    else:
+        b_t = np.divide(signal.sum(axis=0), alive, out=np.zeros(batch.horizon), where=alive > 0)
+        to_go = discounted_suffix_sums((signal - b_t[None, :]) * mask, 1.0) * mask
     if baseline == "optimal":
         N, T = batch.observations.shape
         if N * T * policy.n_params > _DENSE_SCORE_LIMIT:
@@ -152,14 +161,9 @@ def gpomdp(policy: Policy, theta: ArrayLike, batch: PathBatch, discount: float |
         denom = Z2.sum(axis=0)
         b = np.divide((Z2 * signal[:, :, None]).sum(axis=0), denom, out=np.zeros_like(denom), where=denom > 0)
         per_path = np.einsum("itn,itn->in", Z, (signal[:, :, None] - b[None]) * mask[:, :, None])
-        return _finish(per_path, R, "gpomdp", baseline)
-    if baseline == "mean":
-        alive = mask.sum(axis=0)
-        b_t = np.divide(signal.sum(axis=0), alive, out=np.zeros(batch.horizon), where=alive > 0)
-        signal = (signal - b_t[None, :]) * mask
-    to_go = discounted_suffix_sums(signal, 1.0)
-    per_path = policy.path_score_sums(theta, batch.observations, batch.actions, to_go * mask)
-    return _finish(per_path, R, "gpomdp", baseline)
+    else:
+        per_path = policy.path_score_sums(theta, batch.observations, batch.actions, to_go)
+    return _finish(per_path, R, "gpomdp", baseline, to_go)
 
 
 def gpomdp_average(policy: Policy, theta: ArrayLike, batch: PathBatch, beta: float,
@@ -183,7 +187,7 @@ def gpomdp_average(policy: Policy, theta: ArrayLike, batch: PathBatch, beta: flo
     centred = (batch.rewards - b) * mask
     weights = discounted_suffix_sums(centred, beta) * mask / lengths[:, None]
     per_path = policy.path_score_sums(theta, batch.observations, batch.actions, weights)
-    return _finish(per_path, per_step, "gpomdp", baseline)
+    return _finish(per_path, per_step, "gpomdp", baseline, weights)
 
 
 def metric_step_weights(batch: PathBatch, objective: Objective, termination: str = "horizon") -> NDArray[np.float64]:

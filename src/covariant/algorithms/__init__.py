@@ -1,5 +1,6 @@
-"""Learning algorithms built from the shared parts (directions, metrics, step rules)."""
+"""Learning algorithms built from the shared parts (sampler, estimators, solver, step rule)."""
 
 from covariant.algorithms.exact_ascent import AscentTrace, exact_ascent
+from covariant.algorithms.train import TrainConfig, TrainResult, train
 
-__all__ = ["AscentTrace", "exact_ascent"]
+__all__ = ["AscentTrace", "TrainConfig", "TrainResult", "exact_ascent", "train"]

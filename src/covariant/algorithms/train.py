@@ -1,0 +1,302 @@
+"""Sampled covariant policy search: one training loop for every method (paper §2.4, §4, Algorithm 1).
+
+Each iteration runs the same pipeline, one part per module:
+
+    sampler (paths under θ) → estimators (J, ∇J, metric G) → solver (G⁺∇J, natural only) → step rule (Δθ)
+
+and records what a user needs to trust the step: the estimated J and its standard error, ‖g‖, gᵀG⁺g, the step's
+length in the metric, the sampled KL between the old and new policies, the importance-sampled surrogate
+improvement, the solver's residual, whether the step was accepted (and why not), samples used and wall time.
+A rejected step leaves θ exactly where it was.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, fields
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from covariant.estimators import (
+    Estimate,
+    EstimatorSettings,
+    default_horizon,
+    estimate,
+    metric_step_weights,
+)
+from covariant.exact import objective_value
+from covariant.models import FiniteModel
+from covariant.objectives import OBJECTIVE_KINDS, Objective
+from covariant.paths import PathBatch
+from covariant.policies.base import Policy, check_theta
+from covariant.samplers import FiniteModelSampler
+from covariant.solvers import SOLVER_METHODS, SolveResult, solve
+from covariant.steps import STEP_RULES, Step, TrialOutcome, backtracking_step, constant_step, metric_length_step
+
+__all__ = ["TRAIN_METHODS", "TrainConfig", "TrainResult", "sampled_kl", "surrogate_improvement", "train"]
+
+TRAIN_METHODS: tuple[str, ...] = ("vanilla", "natural")
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every setting of a training run (each is also a ``covariant train`` option and a TOML config key).
+
+    Attributes:
+        method: ``natural`` (step along G⁺g) or ``vanilla`` (along g).
+        objective: ``finite``, ``average`` or ``discounted``.
+        horizon: path length for sampling; required for ``finite`` (it is T), otherwise a default by objective.
+        discount: γ for ``discounted``.
+        iterations: number of steps.
+        episodes: paths sampled per iteration.
+        step_rule: ``constant`` (Δθ = α d), ``metric-length`` (Δθ = ε d/√(dᵀGd)) or ``backtracking``.
+        step_size: α for ``constant``, ε for the other two.
+        max_kl: backtracking's bound on the sampled KL (default ε²).
+        max_backtracks, shrink: backtracking's trial count and shrink factor.
+        estimator, baseline, metric, beta, termination: see :class:`~covariant.estimators.EstimatorSettings`.
+        solver, damping, tol, max_iter: see :func:`covariant.solvers.solve`.
+        scale: the tabular softmax scale λ (used when the CLI builds the policy).
+        seed: seeds the one ``numpy.random.Generator`` of the run.
+        track_exact: also record the exact J of each iterate (finite models only; not used for learning).
+    """
+
+    method: str = "natural"
+    objective: str = "average"
+    horizon: int | None = None
+    discount: float | None = None
+    iterations: int = 100
+    episodes: int = 100
+    step_rule: str = "metric-length"
+    step_size: float = 0.05
+    max_kl: float | None = None
+    max_backtracks: int = 10
+    shrink: float = 0.5
+    estimator: str = "gpomdp"
+    baseline: str = "mean"
+    metric: str = "per-step"
+    beta: float = 0.95
+    termination: str = "horizon"
+    solver: str = "auto"
+    damping: float = 0.0
+    tol: float = 1e-10
+    max_iter: int | None = None
+    scale: float = 1.0
+    seed: int = 0
+    track_exact: bool = True
+    _objective: Objective = field(init=False, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        def positive_int(name: str, value: Any, minimum: int = 1) -> None:
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < minimum:
+                raise ValueError(f"{name}: must be an integer >= {minimum}, got {value!r}")
+
+        def positive_float(name: str, value: Any) -> None:
+            if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) \
+                    or value <= 0:
+                raise ValueError(f"{name}: must be a finite number > 0, got {value!r}")
+
+        if self.method not in TRAIN_METHODS:
+            raise ValueError(f"method: unknown '{self.method}' (choose from {', '.join(TRAIN_METHODS)})")
+        if self.objective not in OBJECTIVE_KINDS:
+            raise ValueError(f"objective: unknown '{self.objective}' (choose from {', '.join(OBJECTIVE_KINDS)})")
+        if self.step_rule not in STEP_RULES:
+            raise ValueError(f"step_rule: unknown '{self.step_rule}' (choose from {', '.join(STEP_RULES)})")
+        if self.solver not in SOLVER_METHODS:
+            raise ValueError(f"solver: unknown '{self.solver}' (choose from {', '.join(SOLVER_METHODS)})")
+        positive_int("iterations", self.iterations, 0)
+        positive_int("episodes", self.episodes, 2)
+        positive_int("max_backtracks", self.max_backtracks, 0)
+        positive_int("seed", self.seed, 0)
+        if self.horizon is not None:
+            positive_int("horizon", self.horizon)
+        if self.max_iter is not None:
+            positive_int("max_iter", self.max_iter)
+        positive_float("step_size", self.step_size)
+        positive_float("tol", self.tol)
+        if self.max_kl is not None:
+            positive_float("max_kl", self.max_kl)
+        if not 0.0 < self.shrink < 1.0:
+            raise ValueError(f"shrink: must be in (0, 1), got {self.shrink!r}")
+        if isinstance(self.damping, bool) or not isinstance(self.damping, (int, float)) \
+                or not math.isfinite(self.damping) or self.damping < 0:
+            raise ValueError(f"damping: must be a finite number >= 0, got {self.damping!r}")
+        if not isinstance(self.scale, (int, float)) or not math.isfinite(self.scale) or self.scale == 0:
+            raise ValueError(f"scale: must be finite and non-zero, got {self.scale!r}")
+        if self.objective == "finite" and self.horizon is None:
+            raise ValueError("horizon: the finite objective needs a horizon T >= 1")
+        objective = Objective(self.objective, horizon=self.horizon, discount=self.discount)  # type: ignore[arg-type]
+        EstimatorSettings(self.estimator, self.baseline, self.metric, self.beta, self.termination)
+        if self.objective == "average" and self.estimator == "reinforce":
+            raise ValueError("estimator: the average objective uses 'gpomdp' (the β-trace estimator)")
+        if self.objective == "average" and self.baseline == "optimal":
+            raise ValueError("baseline: the average-reward estimator takes 'none' or 'mean'")
+        object.__setattr__(self, "_objective", objective)
+
+    @property
+    def objective_spec(self) -> Objective:
+        """The validated :class:`Objective`."""
+        return self._objective
+
+    @property
+    def estimator_settings(self) -> EstimatorSettings:
+        """The estimator part of the config."""
+        return EstimatorSettings(self.estimator, self.baseline, self.metric, self.beta, self.termination)
+
+    @property
+    def sampling_horizon(self) -> int:
+        """The path length actually sampled."""
+        return self.horizon if self.horizon is not None else default_horizon(self._objective, self.termination)
+
+    def to_dict(self) -> dict[str, Any]:
+        """The settings as a plain dict (``None`` values dropped, as TOML has no null)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)
+                if not f.name.startswith("_") and getattr(self, f.name) is not None}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any], source: str = "config") -> TrainConfig:
+        """Build from a mapping with the field names (``-`` accepted for ``_``); unknown keys are an error."""
+        known = {f.name for f in fields(cls) if not f.name.startswith("_")}
+        clean = {}
+        for key, value in data.items():
+            name = key.replace("-", "_")
+            if name not in known:
+                raise ValueError(f"{source}: unknown setting '{key}' (known: {', '.join(sorted(known))})")
+            clean[name] = value
+        return cls(**clean)
+
+
+@dataclass(frozen=True)
+class TrainResult:
+    """The final parameters and one record per iteration (see :func:`train`)."""
+
+    theta: NDArray[np.float64]
+    history: tuple[dict[str, Any], ...]
+    config: TrainConfig
+    final_exact_J: float | None = None
+
+
+def sampled_kl(policy: Policy, theta: NDArray[np.float64], theta_new: NDArray[np.float64],
+               obs_weights: NDArray[np.float64]) -> float:
+    """Σ_o v(o) KL(π_θ(·|o) ‖ π_θ'(·|o)) with v the metric's sampled visit weights — the sampled path KL, whose
+    second-order term is ½ΔᵀĜΔ for the per-step metric estimate Ĝ (§3)."""
+    logp, logq = policy.log_probs(theta), policy.log_probs(theta_new)
+    p = np.exp(logp)
+    per_obs = np.where(p > 0, p * (logp - logq), 0.0).sum(axis=1)
+    return float(np.maximum(per_obs, 0.0) @ obs_weights)
+
+
+def surrogate_improvement(policy: Policy, theta: NDArray[np.float64], theta_new: NDArray[np.float64],
+                          batch: PathBatch, step_weights: NDArray[np.float64]) -> float:
+    """(1/N) Σ_i Σ_t (ρ_{i,t} − 1) c_{i,t} with ρ = π_θ'(a|o)/π_θ(a|o): the importance-sampled change of the
+    surrogate whose gradient at θ is the estimated policy gradient."""
+    log_ratio = policy.log_probs(theta_new)[batch.observations, batch.actions] \
+        - policy.log_probs(theta)[batch.observations, batch.actions]
+    return float((np.expm1(np.minimum(log_ratio, 700.0)) * step_weights).sum() / batch.n_paths)
+
+
+def _direction(config: TrainConfig, est: Estimate) -> tuple[NDArray[np.float64], SolveResult]:
+    g = est.gradient.gradient
+    result = solve(est.metric, g, method=config.solver, damping=config.damping, tol=config.tol,
+                   max_iter=config.max_iter)
+    return (result.x if config.method == "natural" else g), result
+
+
+def _step(config: TrainConfig, direction: NDArray[np.float64], est: Estimate,
+          evaluate: Callable[[NDArray[np.float64]], TrialOutcome]) -> Step:
+    if config.step_rule == "constant":
+        return constant_step(direction, config.step_size, est.metric)
+    if config.step_rule == "metric-length":
+        return metric_length_step(direction, est.metric, config.step_size)
+    return backtracking_step(direction, est.metric, config.step_size, evaluate, max_kl=config.max_kl,
+                             max_backtracks=config.max_backtracks, shrink=config.shrink)
+
+
+def _finite(x: float) -> float | None:
+    return float(x) if math.isfinite(x) else None
+
+
+def train(model: FiniteModel, policy: Policy, theta0: ArrayLike, config: TrainConfig,
+          rng: np.random.Generator | None = None,
+          on_iteration: Callable[[dict[str, Any]], None] | None = None) -> TrainResult:
+    """Run ``config.iterations`` steps of sampled vanilla or natural policy search from θ₀.
+
+    ``rng`` defaults to ``numpy.random.default_rng(config.seed)``; it is the only source of randomness, so the
+    same seed gives the same history (but for wall times). ``on_iteration`` receives each record as it is made.
+
+    Each record has: ``iteration``, ``J`` and ``J_stderr`` (estimated at θ before the step), ``exact_J`` (when
+    ``track_exact``, also at θ before the step), ``grad_norm``, ``grad_stderr_norm``, ``natural_sq`` (gᵀG⁺g), ``step_metric_length``,
+    ``kl`` (sampled, after the step), ``surrogate_improvement``, ``expected_improvement`` (gᵀΔθ),
+    ``solver``, ``solver_residual``, ``solver_iterations``, ``solver_converged``, ``accepted``, ``reason``,
+    ``backtracks``, ``episodes``, ``steps``, ``total_steps`` and ``wall_time``.
+    """
+    rng = np.random.default_rng(config.seed) if rng is None else rng
+    theta = check_theta(theta0, policy.n_params).copy()
+    objective = config.objective_spec
+    settings = config.estimator_settings
+    sampler = FiniteModelSampler(model)
+    horizon = config.sampling_horizon
+    cont = objective.discount if (objective.kind == "discounted" and settings.termination == "geometric") else None
+    history: list[dict[str, Any]] = []
+    total_steps = 0
+    for k in range(config.iterations):
+        started = time.perf_counter()
+        batch = sampler.sample(policy, theta, config.episodes, horizon, rng, continue_prob=cont)
+        total_steps += batch.n_steps
+        est = estimate(policy, theta, batch, objective, settings)
+        g = est.gradient.gradient
+        direction, solved = _direction(config, est)
+        obs_weights = np.bincount(batch.observations.ravel(),
+                                  weights=metric_step_weights(batch, objective, settings.termination).ravel(),
+                                  minlength=policy.n_observations) / batch.n_paths
+
+        def evaluate(delta: NDArray[np.float64]) -> TrialOutcome:
+            new = theta + delta
+            return TrialOutcome(sampled_kl(policy, theta, new, obs_weights),
+                                surrogate_improvement(policy, theta, new, batch, est.gradient.step_weights))
+
+        if config.method == "natural" and not solved.converged:
+            step = Step(delta=np.zeros_like(theta), accepted=False,
+                        reason=f"solver {solved.method}: {solved.message or 'did not converge'}")
+        else:
+            step = _step(config, direction, est, evaluate)
+        kl, surrogate = step.kl, step.surrogate_improvement
+        if step.accepted and not math.isfinite(kl):
+            outcome = evaluate(step.delta)
+            kl, surrogate = outcome.kl, outcome.surrogate_improvement
+        exact_J = objective_value(model, policy, theta, objective) if config.track_exact else None
+        if step.accepted:
+            theta = theta + step.delta
+        record: dict[str, Any] = {
+            "iteration": k,
+            "J": est.gradient.value,
+            "J_stderr": _finite(est.gradient.value_stderr),
+            "grad_norm": float(np.linalg.norm(g)),
+            "grad_stderr_norm": _finite(float(np.linalg.norm(est.gradient.stderr))),
+            "natural_sq": _finite(float(g @ solved.x)),
+            "step_metric_length": _finite(step.metric_length) if step.accepted else 0.0,
+            "kl": _finite(kl) if step.accepted else 0.0,
+            "surrogate_improvement": _finite(surrogate) if step.accepted else 0.0,
+            "expected_improvement": float(g @ step.delta),
+            "solver": solved.method,
+            "solver_residual": _finite(solved.residual),
+            "solver_iterations": solved.iterations,
+            "solver_converged": bool(solved.converged),
+            "accepted": bool(step.accepted),
+            "reason": step.reason,
+            "backtracks": step.backtracks,
+            "episodes": batch.n_paths,
+            "steps": batch.n_steps,
+            "total_steps": total_steps,
+            "wall_time": time.perf_counter() - started,
+        }
+        if exact_J is not None:
+            record["exact_J"] = exact_J
+        history.append(record)
+        if on_iteration is not None:
+            on_iteration(record)
+    final_exact = objective_value(model, policy, theta, objective) if config.track_exact else None
+    return TrainResult(theta=theta, history=tuple(history), config=config, final_exact_J=final_exact)
