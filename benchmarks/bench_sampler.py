@@ -1,0 +1,122 @@
+"""Benchmark: sampling with scores accumulated, side by side with MushroomRL's GPOMDP (issue 3).
+
+A random 50-state, 4-action MDP (Dirichlet(1) transition rows), tabular softmax policy, horizon 100. For each N
+(episodes per batch) it times, best of ``--repeats`` after one warm-up:
+
+* covariant, sampling only: ``FiniteModelSampler.sample`` (N paths stepped together);
+* covariant, sampling + GPOMDP: the same plus ``estimators.gpomdp`` with the mean baseline (score sums weighted by
+  reward-to-go, standard errors) — the work of one GPOMDP iteration;
+* MushroomRL 1.10, the peer: ``core.learn(n_episodes=N, n_episodes_per_fit=N)`` with its GPOMDP on its own
+  ``FiniteMDP`` (sampling through its Core plus one fit), and ``core.evaluate`` alone — run by
+  ``benchmarks/peers/mushroom_gpomdp.py`` in the peer's own environment (``benchmarks/peers/setup_mushroom.sh``).
+
+Usage:
+    bash benchmarks/peers/setup_mushroom.sh        # once: builds benchmarks/.venv-mushroom
+    python benchmarks/bench_sampler.py [--episodes 100,1000] [--repeats 3] [--no-peer]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+import numpy as np
+
+from covariant import TabularSoftmaxPolicy, random_model
+from covariant.estimators import gpomdp
+from covariant.samplers import FiniteModelSampler
+
+HERE = Path(__file__).resolve().parent
+PEER_PYTHON = HERE / ".venv-mushroom" / "bin" / "python"
+PEER_SCRIPT = HERE / "peers" / "mushroom_gpomdp.py"
+
+
+def best_rate(fn, steps: int, repeats: int) -> float:
+    """Steps per second of the fastest of ``repeats`` timed calls, after one warm-up call."""
+    fn()
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - t0)
+    return steps / best
+
+
+def run_peer(states: int, actions: int, horizon: int, episodes: int, repeats: int) -> dict | None:
+    if not PEER_PYTHON.exists():
+        return None
+    cmd = [str(PEER_PYTHON), str(PEER_SCRIPT), "--states", str(states), "--actions", str(actions),
+           "--horizon", str(horizon), "--episodes", str(episodes), "--seed", "0", "--repeats", str(repeats), "--json"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        print(f"peer failed: {proc.stderr.strip().splitlines()[-1] if proc.stderr else proc.returncode}",
+              file=sys.stderr)
+        return None
+    return json.loads(proc.stdout.strip().splitlines()[-1])
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--states", type=int, default=50)
+    parser.add_argument("--actions", type=int, default=4)
+    parser.add_argument("--horizon", type=int, default=100)
+    parser.add_argument("--episodes", default="100,1000")
+    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--no-peer", action="store_true")
+    parser.add_argument("--out", default=str(HERE / "out" / "sampler.json"))
+    args = parser.parse_args()
+
+    model = random_model(args.states, args.actions, np.random.default_rng(0))
+    policy = TabularSoftmaxPolicy(args.states, args.actions)
+    theta = np.random.default_rng(1).standard_normal(policy.n_params)
+    sampler = FiniteModelSampler(model)
+    rows = []
+    header = (f"{'N':>6} {'covariant sample':>17} {'covariant +GPOMDP':>18} {'mushroom learn':>15} "
+              f"{'mushroom eval':>14} {'ratio (GPOMDP)':>15} {'ratio (sample)':>15}")
+    print(f"env-steps per second, {args.states} states, {args.actions} actions, horizon {args.horizon}")
+    print(header)
+    for N in (int(x) for x in args.episodes.split(",")):
+        rng = np.random.default_rng(2)
+        steps = N * args.horizon
+
+        def sample_only():
+            return sampler.sample(policy, theta, N, args.horizon, rng)
+
+        def sample_and_gpomdp():
+            batch = sampler.sample(policy, theta, N, args.horizon, rng)
+            return gpomdp(policy, theta, batch, baseline="mean")
+
+        ours_sample = best_rate(sample_only, steps, args.repeats)
+        ours_full = best_rate(sample_and_gpomdp, steps, args.repeats)
+        peer = None if args.no_peer else run_peer(args.states, args.actions, args.horizon, N, args.repeats)
+        row = {"episodes": N, "steps": steps, "covariant_sample_sps": ours_sample, "covariant_gpomdp_sps": ours_full}
+        if peer is not None:
+            row.update(peer_learn_sps=peer["steps_per_second"], peer_eval_sps=peer.get("sampling_steps_per_second"),
+                       ratio_gpomdp=ours_full / peer["steps_per_second"],
+                       ratio_sample=(ours_sample / peer["sampling_steps_per_second"]
+                                     if peer.get("sampling_steps_per_second") else None),
+                       peer_version=peer.get("version"))
+        rows.append(row)
+
+        def fmt(v, spec=",.0f"):
+            return "-" if v is None else format(v, spec)
+        print(f"{N:>6} {fmt(ours_sample):>17} {fmt(ours_full):>18} {fmt(row.get('peer_learn_sps')):>15} "
+              f"{fmt(row.get('peer_eval_sps')):>14} {fmt(row.get('ratio_gpomdp'), '.0f') + 'x':>15} "
+              f"{fmt(row.get('ratio_sample'), '.0f') + 'x':>15}")
+    meta = {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d"), "machine": platform.machine(),
+            "cpus_visible": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__}
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
+    print(json.dumps(meta))
+
+
+if __name__ == "__main__":
+    main()
