@@ -96,12 +96,13 @@ CASES = [
 ]
 
 
+@pytest.mark.parametrize("model_seed", [6, 7])
 @pytest.mark.parametrize("pomdp", [False, True], ids=["mdp", "pomdp"])
 @pytest.mark.parametrize("objective, termination", CASES, ids=["finite", "discounted", "discounted-geometric"])
 @pytest.mark.parametrize("estimator", ["reinforce", "gpomdp"])
 @pytest.mark.parametrize("baseline", ["none", "mean", "optimal"])
-def test_gradient_estimators_are_unbiased(pomdp, objective, termination, estimator, baseline):
-    model, policy, theta = setup(6 if pomdp else 7, pomdp)
+def test_gradient_estimators_are_unbiased(model_seed, pomdp, objective, termination, estimator, baseline):
+    model, policy, theta = setup(model_seed + (10 if pomdp else 0), pomdp)
     exact = analyze(model, policy, theta, objective)
     T = default_horizon(objective) if termination == "horizon" else 150
     batch = FiniteModelSampler(model).sample(policy, theta, 8000, T, np.random.default_rng(8),
@@ -181,9 +182,10 @@ def beta_trace_mean(model, policy, theta, beta, L):
     return total, d
 
 
+@pytest.mark.parametrize("model_seed", [18, 28])
 @pytest.mark.parametrize("pomdp", [False, True], ids=["mdp", "pomdp"])
-def test_average_reward_trace_estimator_matches_its_exact_mean(pomdp):
-    model, policy, theta = setup(18, pomdp)
+def test_average_reward_trace_estimator_matches_its_exact_mean(model_seed, pomdp):
+    model, policy, theta = setup(model_seed, pomdp)
     beta, L = 0.6, 200
     target, d = beta_trace_mean(model, policy, theta, beta, L)
     stationary = FiniteModel(model.transitions, model.rewards, d, model.observations)
