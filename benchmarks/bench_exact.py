@@ -18,13 +18,10 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "BLIS
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
-import json  # noqa: E402
-import platform  # noqa: E402
 import time  # noqa: E402
-from datetime import datetime, timezone  # noqa: E402
-from pathlib import Path  # noqa: E402
 
 import numpy as np  # noqa: E402
+from _common import machine_meta, write_results  # noqa: E402
 
 from covariant import Objective, TabularSoftmaxPolicy, analyze, random_model  # noqa: E402
 
@@ -72,13 +69,7 @@ def main() -> None:
         ratio_txt = f"{row['ratio']:.0f}x" if d is not None else "-"
         diff_txt = f"{row['max_abs_diff']:.1e}" if d is not None else "-"
         print(f"{S:>6} {policy.n_params:>9} {fast:>14.3f} {dense_txt:>15} {ratio_txt:>8} {diff_txt:>11}")
-    meta = {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d"), "machine": platform.machine(),
-            "cpus_visible": os.cpu_count(), "threads": 1, "python": platform.python_version(),
-            "numpy": np.__version__}
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
-    print(json.dumps(meta))
+    write_results(args.out, machine_meta(threads=1), rows)
 
 
 if __name__ == "__main__":

@@ -19,15 +19,13 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import subprocess
 import sys
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+from _common import machine_meta, write_results
 
 from covariant import TabularSoftmaxPolicy, random_model
 from covariant.estimators import gpomdp
@@ -69,6 +67,8 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=100)
     parser.add_argument("--episodes", default="100,1000")
     parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--peer-repeats", type=int, default=None,
+                        help="repeats for the peer (default --repeats; its GPOMDP fit is O(N²), so 1 helps at N=1000)")
     parser.add_argument("--no-peer", action="store_true")
     parser.add_argument("--out", default=str(HERE / "out" / "sampler.json"))
     args = parser.parse_args()
@@ -95,7 +95,8 @@ def main() -> None:
 
         ours_sample = best_rate(sample_only, steps, args.repeats)
         ours_full = best_rate(sample_and_gpomdp, steps, args.repeats)
-        peer = None if args.no_peer else run_peer(args.states, args.actions, args.horizon, N, args.repeats)
+        peer = None if args.no_peer else run_peer(args.states, args.actions, args.horizon, N,
+                                                 args.peer_repeats or args.repeats)
         row = {"episodes": N, "steps": steps, "covariant_sample_sps": ours_sample, "covariant_gpomdp_sps": ours_full}
         if peer is not None:
             row.update(peer_learn_sps=peer["steps_per_second"], peer_eval_sps=peer.get("sampling_steps_per_second"),
@@ -110,12 +111,7 @@ def main() -> None:
         print(f"{N:>6} {fmt(ours_sample):>17} {fmt(ours_full):>18} {fmt(row.get('peer_learn_sps')):>15} "
               f"{fmt(row.get('peer_eval_sps')):>14} {fmt(row.get('ratio_gpomdp'), '.0f') + 'x':>15} "
               f"{fmt(row.get('ratio_sample'), '.0f') + 'x':>15}")
-    meta = {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d"), "machine": platform.machine(),
-            "cpus_visible": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__}
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
-    print(json.dumps(meta))
+    write_results(args.out, machine_meta(), rows)
 
 
 if __name__ == "__main__":

@@ -9,7 +9,6 @@ from covariant.exact import analyze
 from covariant.metric import DenseMetric
 from covariant.models import random_model, two_state_mdp
 from covariant.objectives import Objective
-from covariant.paths import PathBatch
 from covariant.policies import TabularSoftmaxPolicy
 from covariant.samplers import FiniteModelSampler
 from covariant.steps import TrialOutcome, backtracking_step

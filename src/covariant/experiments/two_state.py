@@ -175,8 +175,8 @@ def _plot_values(result: TwoStateResult) -> Figure:
     rules = result.config.step_rules
     fig = Figure(figsize=(5.5 * len(rules), 4.2))
     axes = fig.subplots(1, len(rules), squeeze=False)[0]
-    for ax, rule in zip(axes, rules):
-        for method, color in zip(result.config.methods, ("tab:red", "tab:blue")):
+    for ax, rule in zip(axes, rules, strict=True):
+        for method, color in zip(result.config.methods, ("tab:red", "tab:blue"), strict=False):
             for i, scale in enumerate(result.config.scales):
                 run = result.run(method, scale, rule)
                 k = np.arange(1, run.trace.values.size + 1)
