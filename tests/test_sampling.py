@@ -251,3 +251,25 @@ def test_estimate_settings_validation():
     batch = FiniteModelSampler(model).sample(policy, theta, 10, 10, np.random.default_rng(0))
     with pytest.raises(ValueError, match="estimator: the average objective"):
         estimate(policy, theta, batch, Objective.average(), EstimatorSettings(estimator="reinforce"))
+
+
+@pytest.mark.parametrize("pomdp", [False, True], ids=["mdp", "pomdp"])
+@pytest.mark.parametrize("n_paths, horizon, cont", [(300, 40, None), (3, 2000, None), (200, 300, 0.9), (5, 3, 0.2)])
+def test_numba_backend_gives_identical_paths(pomdp, n_paths, horizon, cont):
+    pytest.importorskip("numba")
+    model, policy, theta = setup(30, pomdp)
+    a = FiniteModelSampler(model, backend="numpy").sample(policy, theta, n_paths, horizon,
+                                                           np.random.default_rng(31), continue_prob=cont)
+    rng = np.random.default_rng(31)
+    b = FiniteModelSampler(model, backend="numba").sample(policy, theta, n_paths, horizon, rng, continue_prob=cont)
+    for name in ("states", "observations", "actions", "rewards", "lengths", "terminated"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    reference = np.random.default_rng(31)
+    reference.random(uniforms_needed(n_paths, horizon))
+    assert rng.random() == reference.random()
+
+
+def test_unknown_backend():
+    model, _, _ = setup(32, False)
+    with pytest.raises(ValueError, match="backend: unknown 'cuda'"):
+        FiniteModelSampler(model, backend="cuda")

@@ -204,3 +204,11 @@ def test_cli_train_bad_config_value(capsys, tmp_path):
     bad.write_text("iterations = [")
     assert main(["train", "two-state", "--config", str(bad), "--out", str(tmp_path / "o")]) == 2
     assert "config: " in capsys.readouterr().err
+
+
+def test_backends_give_the_same_history():
+    pytest.importorskip("numba")
+    a = two_state_run("natural", iterations=10, step_rule="backtracking", step_size=0.1, backend="numpy")
+    b = two_state_run("natural", iterations=10, step_rule="backtracking", step_size=0.1, backend="numba")
+    assert [h["J"] for h in a.history] == [h["J"] for h in b.history]
+    np.testing.assert_array_equal(a.theta, b.theta)

@@ -34,7 +34,7 @@ from covariant.exact import analyze
 from covariant.models import BUILTIN_MODELS, FiniteModel, load_model
 from covariant.objectives import OBJECTIVE_KINDS, Objective
 from covariant.policies.softmax import TabularSoftmaxPolicy
-from covariant.samplers import FiniteModelSampler
+from covariant.samplers import SAMPLER_BACKENDS, FiniteModelSampler
 from covariant.solvers import SOLVER_METHODS, solve
 from covariant.steps import STEP_RULES
 
@@ -148,6 +148,7 @@ def _build_parser() -> _Parser:
     _add_estimator_options(e)
     e.add_argument("--damping", type=_float, default=0.0, help="solve (G + εI)x = g instead of G⁺g")
     e.add_argument("--solver", choices=SOLVER_METHODS, default="auto", help="linear solver (default auto)")
+    e.add_argument("--backend", choices=SAMPLER_BACKENDS, default="numpy", help="sampler backend (default numpy)")
     e.add_argument("--exact", action="store_true", help="also report the exact values for comparison")
     e.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
 
@@ -179,6 +180,7 @@ def _build_parser() -> _Parser:
     t.add_argument("--tol", type=_float, default=None, help="CG relative tolerance (default 1e-10)")
     t.add_argument("--max-iter", type=_int, default=None, help="CG iteration limit")
     t.add_argument("--seed", type=_int, default=None, help="seed of the random generator (default 0)")
+    t.add_argument("--backend", choices=SAMPLER_BACKENDS, default=None, help="sampler backend (default numpy)")
     t.add_argument("--no-exact", action="store_true", default=None,
                    help="do not record the exact J of each iterate")
     t.add_argument("--json", action="store_true", help="print the last record as JSON instead of a table")
@@ -296,8 +298,9 @@ def _cmd_estimate(args: argparse.Namespace, console: Console) -> int:
     horizon = objective.horizon if objective.kind == "finite" else (
         args.horizon if args.horizon is not None else default_horizon(objective, settings.termination))
     geometric = objective.kind == "discounted" and settings.termination == "geometric"
-    batch = FiniteModelSampler(model).sample(policy, theta, args.episodes, horizon, np.random.default_rng(args.seed),
-                                             continue_prob=objective.discount if geometric else None)
+    sampler = FiniteModelSampler(model, backend=args.backend)
+    batch = sampler.sample(policy, theta, args.episodes, horizon, np.random.default_rng(args.seed),
+                           continue_prob=objective.discount if geometric else None)
     est = estimate(policy, theta, batch, objective, settings)
     solved = solve(est.metric, est.gradient.gradient, method=args.solver, damping=args.damping)
     data: dict[str, Any] = {
@@ -384,7 +387,7 @@ def _resolve_train_settings(args: argparse.Namespace) -> dict[str, Any]:
              "max_backtracks": args.max_backtracks, "shrink": args.shrink, "estimator": args.estimator,
              "baseline": args.baseline, "metric": args.metric, "beta": args.beta, "termination": args.termination,
              "solver": args.solver, "damping": args.damping, "tol": args.tol, "max_iter": args.max_iter,
-             "seed": args.seed}
+             "seed": args.seed, "backend": args.backend}
     if args.step is not None:
         flags.update(_parse_step(args.step))
     if args.no_exact:

@@ -33,7 +33,7 @@ from covariant.models import FiniteModel
 from covariant.objectives import OBJECTIVE_KINDS, Objective
 from covariant.paths import PathBatch
 from covariant.policies.base import Policy, check_theta
-from covariant.samplers import FiniteModelSampler
+from covariant.samplers import SAMPLER_BACKENDS, FiniteModelSampler
 from covariant.solvers import SOLVER_METHODS, SolveResult, solve
 from covariant.steps import STEP_RULES, Step, TrialOutcome, backtracking_step, constant_step, metric_length_step
 
@@ -61,6 +61,7 @@ class TrainConfig:
         solver, damping, tol, max_iter: see :func:`covariant.solvers.solve`.
         scale: the tabular softmax scale λ (used when the CLI builds the policy).
         seed: seeds the one ``numpy.random.Generator`` of the run.
+        backend: the sampler backend, ``numpy`` or ``numba`` (identical paths for the same seed).
         track_exact: also record the exact J of each iterate (finite models only; not used for learning).
     """
 
@@ -86,6 +87,7 @@ class TrainConfig:
     max_iter: int | None = None
     scale: float = 1.0
     seed: int = 0
+    backend: str = "numpy"
     track_exact: bool = True
     _objective: Objective = field(init=False, repr=False, compare=False)
 
@@ -105,6 +107,8 @@ class TrainConfig:
             raise ValueError(f"objective: unknown '{self.objective}' (choose from {', '.join(OBJECTIVE_KINDS)})")
         if self.step_rule not in STEP_RULES:
             raise ValueError(f"step_rule: unknown '{self.step_rule}' (choose from {', '.join(STEP_RULES)})")
+        if self.backend not in SAMPLER_BACKENDS:
+            raise ValueError(f"backend: unknown '{self.backend}' (choose from {', '.join(SAMPLER_BACKENDS)})")
         if self.solver not in SOLVER_METHODS:
             raise ValueError(f"solver: unknown '{self.solver}' (choose from {', '.join(SOLVER_METHODS)})")
         positive_int("iterations", self.iterations, 0)
@@ -237,7 +241,7 @@ def train(model: FiniteModel, policy: Policy, theta0: ArrayLike, config: TrainCo
     theta = check_theta(theta0, policy.n_params).copy()
     objective = config.objective_spec
     settings = config.estimator_settings
-    sampler = FiniteModelSampler(model)
+    sampler = FiniteModelSampler(model, backend=config.backend)
     horizon = config.sampling_horizon
     cont = objective.discount if (objective.kind == "discounted" and settings.termination == "geometric") else None
     history: list[dict[str, Any]] = []

@@ -16,7 +16,7 @@ from covariant.models import FiniteModel
 from covariant.paths import PathBatch
 from covariant.policies.base import Policy, check_theta
 
-__all__ = ["CumulativeTable", "FiniteModelSampler", "uniforms_needed"]
+__all__ = ["CumulativeTable", "FiniteModelSampler", "SAMPLER_BACKENDS", "uniforms_needed"]
 
 _TIME_CHUNK_ELEMENTS = 2**22
 """Uniforms are drawn a block of time steps at a time, about this many at once (32 MB)."""
@@ -40,11 +40,11 @@ class CumulativeTable:
         self.n_rows, self.n_outcomes = probs.shape
         cdf = np.cumsum(probs, axis=1)
         cdf[:, -1] = np.maximum(cdf[:, -1], 1.0)  # rows sum to 1 within 1e-8: never fall off the end
-        self._table = (cdf + np.arange(self.n_rows)[:, None]).ravel()
+        self.table = (cdf + np.arange(self.n_rows)[:, None]).ravel()
 
     def draw(self, rows: NDArray[np.int64], u: NDArray[np.float64]) -> NDArray[np.int64]:
         """One outcome per (row, uniform) pair."""
-        idx = np.searchsorted(self._table, rows + u, side="right") - rows * self.n_outcomes
+        idx = np.searchsorted(self.table, rows + u, side="right") - rows * self.n_outcomes
         return np.clip(idx, 0, self.n_outcomes - 1)
 
 
@@ -54,10 +54,28 @@ def _check_count(value: int, field: str, minimum: int = 1) -> int:
     return int(value)
 
 
-class FiniteModelSampler:
-    """Samples paths of a :class:`FiniteModel` under any :class:`Policy` over its observations."""
+SAMPLER_BACKENDS: tuple[str, ...] = ("numpy", "numba")
 
-    def __init__(self, model: FiniteModel) -> None:
+
+class FiniteModelSampler:
+    """Samples paths of a :class:`FiniteModel` under any :class:`Policy` over its observations.
+
+    ``backend`` is ``numpy`` (all paths advance together, one vectorized numpy step per time step) or ``numba``
+    (a compiled loop per path — much faster for few, long paths such as the average objective's; needs the
+    ``numba`` extra). Both follow the same randomness layout and return identical paths for the same generator.
+    """
+
+    def __init__(self, model: FiniteModel, backend: str = "numpy") -> None:
+        if backend not in SAMPLER_BACKENDS:
+            raise ValueError(f"backend: unknown '{backend}' (choose from {', '.join(SAMPLER_BACKENDS)})")
+        if backend == "numba":
+            try:
+                from covariant.samplers import _numba_kernel
+            except ImportError as exc:
+                raise ValueError(f"backend: 'numba' needs the numba package (pip install 'covariant[numba]'): "
+                                 f"{exc}") from None
+            self._kernel = _numba_kernel.advance_block
+        self.backend = backend
         self.model = model
         S, A = model.n_states, model.n_actions
         self._start = CumulativeTable(model.start[None, :])
@@ -97,9 +115,17 @@ class FiniteModelSampler:
         s = self._start.draw(np.zeros(N, dtype=np.int64), rng.random(N))
         chunk = max(1, _TIME_CHUNK_ELEMENTS // (4 * N))
         running = True
+        obs_table = self._observations.table if self._observations is not None else np.zeros(1)
         for t0 in range(0, T, chunk):
             block = rng.random((min(chunk, T - t0), 4, N))  # always consumed: the layout is fixed
             if not running:
+                continue
+            if self.backend == "numba":
+                self._kernel(block, t0, s, alive, lengths, states, observations, actions, rewards,
+                             self._transitions.table, model.n_states, obs_table, self._observations is not None,
+                             model.n_observations, actions_table.table, A, R,
+                             0.0 if continue_prob is None else float(continue_prob), continue_prob is not None)
+                running = bool(alive.any())
                 continue
             for dt in range(block.shape[0]):
                 t = t0 + dt
