@@ -3,7 +3,8 @@
 A random 50-state, 4-action MDP (Dirichlet(1) transition rows), tabular softmax policy, horizon 100. For each N
 (episodes per batch) it times, best of ``--repeats`` after one warm-up:
 
-* covariant, sampling only: ``FiniteModelSampler.sample`` (N paths stepped together);
+* covariant, sampling only: ``FiniteModelSampler.sample`` with the numpy backend (N paths stepped together) and
+  with the numba backend (compiled per-path loop; identical paths);
 * covariant, sampling + GPOMDP: the same plus ``estimators.gpomdp`` with the mean baseline (score sums weighted by
   reward-to-go, standard errors) — the work of one GPOMDP iteration;
 * MushroomRL 1.10, the peer: ``core.learn(n_episodes=N, n_episodes_per_fit=N)`` with its GPOMDP on its own
@@ -77,9 +78,10 @@ def main() -> None:
     policy = TabularSoftmaxPolicy(args.states, args.actions)
     theta = np.random.default_rng(1).standard_normal(policy.n_params)
     sampler = FiniteModelSampler(model)
+    fast = FiniteModelSampler(model, backend="numba")
     rows = []
-    header = (f"{'N':>6} {'covariant sample':>17} {'covariant +GPOMDP':>18} {'mushroom learn':>15} "
-              f"{'mushroom eval':>14} {'ratio (GPOMDP)':>15} {'ratio (sample)':>15}")
+    header = (f"{'N':>6} {'numpy sample':>13} {'numba sample':>13} {'numpy+GPOMDP':>13} {'numba+GPOMDP':>13} "
+              f"{'mushroom learn':>15} {'mushroom eval':>14} {'GPOMDP ratio':>13} {'sample ratio':>13}")
     print(f"env-steps per second, {args.states} states, {args.actions} actions, horizon {args.horizon}")
     print(header)
     for N in (int(x) for x in args.episodes.split(",")):
@@ -89,28 +91,31 @@ def main() -> None:
         def sample_only():
             return sampler.sample(policy, theta, N, args.horizon, rng)
 
-        def sample_and_gpomdp():
-            batch = sampler.sample(policy, theta, N, args.horizon, rng)
+        def sample_and_gpomdp(backend=sampler):
+            batch = backend.sample(policy, theta, N, args.horizon, rng)
             return gpomdp(policy, theta, batch, baseline="mean")
 
         ours_sample = best_rate(sample_only, steps, args.repeats)
+        numba_sample = best_rate(lambda: fast.sample(policy, theta, N, args.horizon, rng), steps, args.repeats)
         ours_full = best_rate(sample_and_gpomdp, steps, args.repeats)
+        numba_full = best_rate(lambda: sample_and_gpomdp(fast), steps, args.repeats)
         peer = None if args.no_peer else run_peer(args.states, args.actions, args.horizon, N,
                                                  args.peer_repeats or args.repeats)
-        row = {"episodes": N, "steps": steps, "covariant_sample_sps": ours_sample, "covariant_gpomdp_sps": ours_full}
+        row = {"episodes": N, "steps": steps, "numpy_sample_sps": ours_sample, "numba_sample_sps": numba_sample,
+               "numpy_gpomdp_sps": ours_full, "numba_gpomdp_sps": numba_full}
         if peer is not None:
             row.update(peer_learn_sps=peer["steps_per_second"], peer_eval_sps=peer.get("sampling_steps_per_second"),
-                       ratio_gpomdp=ours_full / peer["steps_per_second"],
-                       ratio_sample=(ours_sample / peer["sampling_steps_per_second"]
+                       ratio_gpomdp=max(ours_full, numba_full) / peer["steps_per_second"],
+                       ratio_sample=(max(ours_sample, numba_sample) / peer["sampling_steps_per_second"]
                                      if peer.get("sampling_steps_per_second") else None),
                        peer_version=peer.get("version"))
         rows.append(row)
 
         def fmt(v, spec=",.0f"):
             return "-" if v is None else format(v, spec)
-        print(f"{N:>6} {fmt(ours_sample):>17} {fmt(ours_full):>18} {fmt(row.get('peer_learn_sps')):>15} "
-              f"{fmt(row.get('peer_eval_sps')):>14} {fmt(row.get('ratio_gpomdp'), '.0f') + 'x':>15} "
-              f"{fmt(row.get('ratio_sample'), '.0f') + 'x':>15}")
+        print(f"{N:>6} {fmt(ours_sample):>13} {fmt(numba_sample):>13} {fmt(ours_full):>13} {fmt(numba_full):>13} "
+              f"{fmt(row.get('peer_learn_sps')):>15} {fmt(row.get('peer_eval_sps')):>14} "
+              f"{fmt(row.get('ratio_gpomdp'), '.0f') + 'x':>13} {fmt(row.get('ratio_sample'), '.0f') + 'x':>13}")
     write_results(args.out, machine_meta(), rows)
 
 
