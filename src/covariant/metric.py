@@ -236,29 +236,26 @@ class ScoreMatrixMetric(Metric):
         return self.factor * (self.scores.T @ self.scores)
 
     def solve(self, g: ArrayLike, damping: float = 0.0, rtol: float = DEFAULT_RTOL) -> NDArray[np.float64]:
-        """Minimum-norm (or damped) solve through the N×N dual problem: with S = U Σ Vᵀ (thin SVD),
-        G⁺g = V diag(1/(factor·σ²)) Vᵀ g, computed from the Gram matrix K = S Sᵀ without forming G."""
+        """Minimum-norm (or damped) solve through the N×N dual problem, without forming G.
+
+        With the Gram matrix K = factor·S Sᵀ = U diag(λ) Uᵀ, the unit eigenvectors of G on its range are
+        v_j = Sᵀu_j / √(λ_j/factor) with the same eigenvalues λ_j, so G⁺g = Σ_j v_j (v_jᵀg)/λ_j; with damping ε,
+        (G + εI)⁻¹g = Σ_j v_j (v_jᵀg)/(λ_j + ε) + (g − Σ_j v_j v_jᵀg)/ε.
+        """
         g = self._check_vector(g, "gradient")
         if damping < 0 or not np.isfinite(damping):
             raise ValueError(f"damping: must be a finite number >= 0, got {damping}")
         S = self.scores
-        K = self.factor * (S @ S.T)  # eigenvalues of K are those of G (besides zeros)
+        K = self.factor * (S @ S.T)
         evals, U = np.linalg.eigh(0.5 * (K + K.T))
-        top = max(float(np.max(np.abs(evals))), 0.0) if evals.size else 0.0
-        keep = (evals > rtol * top) & (evals > np.finfo(np.float64).tiny)
-        # G = Sᵀ (factor) S; its eigenvectors on the range are v_j = Sᵀu_j / √(evals_j/factor)
-        Sg = S @ g
-        coef = np.zeros_like(evals)
-        # component of g along v_j: v_jᵀ g = u_jᵀ S g / √(λ_j / factor)
+        keep = (evals > rtol * np.max(np.abs(evals))) & (evals > np.finfo(np.float64).tiny)
         norms = np.sqrt(np.where(keep, evals / self.factor, 1.0))
-        proj = np.where(keep, (U.T @ Sg) / norms, 0.0)
-        np.divide(proj, evals + damping, out=coef, where=keep)
-        x = S.T @ (U @ (coef / norms))
-        if damping > 0:
-            # (G + εI)⁻¹ g = range part above + (component of g outside the range of G) / ε
-            in_range = S.T @ (U @ (proj / norms))
-            x = x + (g - in_range) / damping
-        return x
+        along = np.where(keep, (U.T @ (S @ g)) / norms, 0.0)  # v_jᵀ g
+        coef = np.zeros_like(evals)
+        np.divide(along, evals + damping, out=coef, where=keep)
+        if damping == 0:
+            return S.T @ (U @ (coef / norms))
+        return S.T @ (U @ ((coef - along / damping) / norms)) + g / damping
 
     def scaled(self, factor: float) -> ScoreMatrixMetric:
         return ScoreMatrixMetric(self.scores, self.scale * factor)
