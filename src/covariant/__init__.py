@@ -12,6 +12,7 @@ The main entry points:
   (:func:`train` with a :class:`TrainConfig`).
 """
 
+from covariant.envs import register_envs
 from covariant.algorithms import TrainConfig, TrainResult, exact_ascent, train
 from covariant.estimators import EstimatorSettings, estimate
 from covariant.exact import ExactAnalysis, analyze, objective_value
@@ -31,6 +32,8 @@ from covariant.policies import (
 )
 
 __version__ = "0.1.0"
+
+register_envs()
 
 __all__ = [
     "BlockDiagonalMetric",
