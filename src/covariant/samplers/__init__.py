@@ -1,5 +1,16 @@
-"""Samplers: draw batches of paths (:class:`covariant.paths.PathBatch`) from a model under a policy."""
+"""Samplers: draw batches of paths (:class:`covariant.paths.PathBatch`) from a model under a policy.
 
-from covariant.samplers.finite import SAMPLER_BACKENDS, FiniteModelSampler, uniforms_needed
+:class:`FiniteModelSampler` runs in this process (numpy or numba kernel); :class:`~covariant.samplers.distributed.
+RaySampler` (``covariant.samplers.distributed``, needs the ``ray`` extra) spreads a batch over a Ray cluster with
+the same per-path streams, so both return the same paths for the same :class:`StreamKey`.
+"""
 
-__all__ = ["SAMPLER_BACKENDS", "FiniteModelSampler", "uniforms_needed"]
+from covariant.samplers.finite import (
+    SAMPLER_BACKENDS,
+    FiniteModelSampler,
+    StreamKey,
+    uniforms_needed,
+    uniforms_per_path,
+)
+
+__all__ = ["SAMPLER_BACKENDS", "FiniteModelSampler", "StreamKey", "uniforms_needed", "uniforms_per_path"]
