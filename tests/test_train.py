@@ -42,7 +42,9 @@ def test_sampled_natural_beats_vanilla_on_two_state():
 @pytest.mark.parametrize("rule, size", [("metric-length", 0.05), ("backtracking", 0.1)])
 def test_natural_with_trust_region_rules_learns(rule, size):
     result = two_state_run("natural", step_rule=rule, step_size=size, iterations=80)
-    assert result.final_exact_J > 1.9
+    assert first_reaching(result, 1.9) is not None and first_reaching(result, 1.9) < 60
+    if rule == "backtracking":  # the unchecked metric-length rule can jump away again (see TrainConfig)
+        assert result.final_exact_J > 1.9
     for h in result.history:
         if h["accepted"] and rule == "backtracking":
             assert h["kl"] <= size ** 2 + 1e-15 and h["surrogate_improvement"] > 0

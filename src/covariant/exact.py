@@ -37,6 +37,7 @@ __all__ = [
     "analyze",
     "closed_classes",
     "compatible_critic_weights",
+    "compatible_regression_problem",
     "discounted_occupancy",
     "finite_horizon_state_distributions",
     "objective_value",
@@ -156,7 +157,9 @@ def solve_objective(model: FiniteModel, obs_probs: NDArray[np.float64], objectiv
         J = float(d @ r_pi)
         S = model.n_states
         # Differential values: (I − P_π + 1 dᵀ) h = r_π − J 1, normalised so that d·h = 0.
-        h = scipy.linalg.solve(np.eye(S) - P_pi + np.outer(np.ones(S), d), r_pi - J, check_finite=False)
+        # The chain passed the unichain check, so this system is non-singular; near-deterministic policies make
+        # it ill-conditioned (rcond ≪ eps) without affecting J = d·r_π, so no condition warning is raised here.
+        h = np.linalg.solve(np.eye(S) - P_pi + np.outer(np.ones(S), d), r_pi - J)
         Q = R - J + np.einsum("sat,t->sa", P, h)
         occupancy = d
         metric_state_weights = d
@@ -271,26 +274,59 @@ def analyze(model: FiniteModel, policy: Policy, theta: ArrayLike, objective: Obj
                          state_values=solution.state_values, damping=float(damping))
 
 
-def compatible_critic_weights(model: FiniteModel, policy: Policy, theta: ArrayLike) -> NDArray[np.float64]:
-    """The weights w of the compatible linear advantage approximator f_w(o, a) = wᵀ∇θ log π(a|o) that minimise
-    the squared error Σ_s d(s) Σ_o O[s,o] Σ_a π(a|o) (f_w(o, a) − A(s, a))² under the stationary distribution
-    (paper §5, after Sutton et al. 1999 and Kakade 2002, Theorem 1), as the minimum-norm least-squares solution.
+def compatible_regression_problem(model: FiniteModel, policy: Policy, theta: ArrayLike,
+                                  objective: Objective) -> tuple[NDArray[np.float64], NDArray[np.float64],
+                                                                 NDArray[np.float64]]:
+    """The weighted least-squares problem of §5: rows (features ψ(o, a), targets A(s, a), weights) over every
+    (s, o, a) — and, for the finite horizon, every time t, whose advantage A_t depends on t.
 
-    §5's result is that these weights *are* the natural gradient G⁺∇J of the average objective. This function
-    computes them by an explicit weighted regression over all (s, o, a) — a dense (S·Ω·A) × n problem meant for
-    small models and for checking that identity, not for speed.
+    The weights are the state-action distribution the objective's gradient is an expectation over:
+    d(s) O[s, o] π(a|o) with d the stationary distribution (average), the unnormalised discounted occupancy
+    ρ_γ(s) = Σ_t γᵗ P(s_t = s) (discounted), or P(s_t = s) at each t < T (finite horizon).
     """
     _check_compatible(model, policy)
     theta = check_theta(theta, policy.n_params)
-    solution = solve_objective(model, policy.probs(theta), Objective.average())
-    assert solution.q_values is not None and solution.state_values is not None
-    advantages = solution.q_values - solution.state_values[:, None]
+    pi = policy.probs(theta)
+    pi_s = state_policy(model, pi)
+    P_pi = policy_transition(model, pi_s)
     S, Om, A = model.n_states, model.n_observations, model.n_actions
     s_idx, o_idx, a_idx = (g.reshape(-1) for g in np.meshgrid(np.arange(S), np.arange(Om), np.arange(A),
                                                                 indexing="ij"))
-    pi = policy.probs(theta)
-    weights = solution.state_occupancy[s_idx] * model.observation_matrix[s_idx, o_idx] * pi[o_idx, a_idx]
     features = policy.score(theta, o_idx, a_idx)
+    sa_weight = model.observation_matrix[s_idx, o_idx] * pi[o_idx, a_idx]
+    if objective.kind in ("average", "discounted"):
+        solution = solve_objective(model, pi, objective)
+        assert solution.q_values is not None and solution.state_values is not None
+        advantages = solution.q_values - solution.state_values[:, None]
+        occupancy = solution.state_occupancy  # d for the average objective, ρ_γ for the discounted one
+        return features, advantages[s_idx, a_idx], occupancy[s_idx] * sa_weight
+    T = int(objective.horizon)  # type: ignore[arg-type]
+    dists = finite_horizon_state_distributions(model.start, P_pi, T)
+    targets, weights = [], []
+    V_next = np.zeros(S)
+    for t in range(T - 1, -1, -1):  # A_t(s, a) = Q_t(s, a) − V_t(s) with T − t steps to go
+        Q_t = model.rewards + np.einsum("sat,t->sa", model.transitions, V_next)
+        V_t = np.einsum("sa,sa->s", pi_s, Q_t)
+        targets.append((Q_t - V_t[:, None])[s_idx, a_idx])
+        weights.append(dists[t][s_idx] * sa_weight)
+        V_next = V_t
+    return np.tile(features, (T, 1)), np.concatenate(targets), np.concatenate(weights)
+
+
+def compatible_critic_weights(model: FiniteModel, policy: Policy, theta: ArrayLike,
+                              objective: Objective | None = None) -> NDArray[np.float64]:
+    """The weights w of the compatible linear advantage approximator f_w(o, a) = wᵀ∇θ log π(a|o) that minimise
+    the squared advantage error under the objective's state-action distribution (paper §5, after Sutton et al.
+    1999 and Kakade 2002, Theorem 1), as the minimum-norm weighted least-squares solution.
+
+    §5's result is that these weights are the natural gradient: w = G⁺∇J for the average (the default) and
+    finite-horizon objectives. For the discounted objective w = (1 − γ) G⁺∇J: J_γ sums γᵗ-discounted rewards
+    (scale 1/(1 − γ)) while Theorem 2's metric averages over the *normalised* d_γ = (1 − γ) ρ_γ. The
+    regression is dense, (S·Ω·A) × n rows (times T for the finite horizon); it is meant for small models and for
+    checking the identity, not for speed.
+    """
+    objective = Objective.average() if objective is None else objective
+    features, targets, weights = compatible_regression_problem(model, policy, theta, objective)
     root = np.sqrt(weights)
-    w, *_ = np.linalg.lstsq(root[:, None] * features, root * advantages[s_idx, a_idx], rcond=None)
+    w, *_ = np.linalg.lstsq(root[:, None] * features, root * targets, rcond=None)
     return w

@@ -33,7 +33,7 @@ def plot_learning_curve(result: TrainResult, title: str = "") -> Figure:
         ax.plot(x, J, color="tab:blue", label="estimated J")
         ax.fill_between(x, J - 2 * se, J + 2 * se, color="tab:blue", alpha=0.2, label="±2 s.e.")
         if history and "exact_J" in history[0]:
-            ax.plot(x, [h["exact_J"] for h in history], color="k", linestyle="--", label="exact J")
+            ax.plot(x, [np.nan if h["exact_J"] is None else h["exact_J"] for h in history], color="k", linestyle="--", label="exact J")
         ax.set_xlabel(label)
         ax.set_ylabel("J")
         ax.grid(alpha=0.3)
