@@ -1,0 +1,217 @@
+"""Checkpoints of a training run: everything needed to continue it and end bit-identical to an unbroken run.
+
+A checkpoint folder holds
+
+* ``checkpoint.json`` — the manifest, and the commit point: format tag and version, the iterations done, the
+  random-stream state, the step rule's state, the run's resolved settings, a fingerprint of the model, the history
+  so far, and the name and SHA-256 of the array file;
+* ``state-<iteration>-<hash>.npz`` — θ (and any other arrays), written with ``numpy.savez``, read with
+  ``allow_pickle=False``. Nothing is ever pickled.
+
+Both files are written atomically (write to a temporary file, fsync, rename; :mod:`covariant.io`), the array file
+first under a new name, then the manifest that points at it, then older array files are removed. A run killed at
+any moment therefore leaves either the previous checkpoint or the new one, never a mixture; the hash check refuses
+an array file that does not belong to its manifest.
+
+Random-stream state: the sampler draws the paths of iteration k from the per-path streams of
+``StreamKey.for_iteration(stream_seed, k)`` (:mod:`covariant.samplers.finite`), so the stream seed and the number
+of iterations done *are* the whole RNG state. The step rules of :mod:`covariant.steps` keep no state between
+iterations; ``step_state`` is stored (empty for them) so that a rule that does can be resumed the same way.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from covariant.io import atomic_write, atomic_write_text, ensure_output_dir
+from covariant.models import FiniteModel
+
+__all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "Checkpoint", "TrainState", "checkpoint_dir",
+           "find_checkpoint", "load_checkpoint", "model_fingerprint", "save_checkpoint"]
+
+CHECKPOINT_FORMAT = "covariant-checkpoint"
+CHECKPOINT_VERSION = 1
+MANIFEST = "checkpoint.json"
+_SUBDIR = "checkpoint"
+
+
+@dataclass(frozen=True)
+class TrainState:
+    """Where a training run stands after ``iteration`` iterations.
+
+    Attributes:
+        iteration: iterations completed (the next one to run).
+        theta: the current parameters.
+        history: one record per completed iteration.
+        total_steps: environment steps sampled so far.
+        stream_seed: the seed of the per-iteration random streams.
+        step_state: the step rule's state (JSON values; empty for the stateless rules).
+    """
+
+    iteration: int
+    theta: NDArray[np.float64]
+    history: tuple[dict[str, Any], ...]
+    total_steps: int
+    stream_seed: int
+    step_state: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class Checkpoint:
+    """A loaded checkpoint: the state, the run's settings and the fingerprint of the model it was made on."""
+
+    state: TrainState
+    settings: dict[str, Any]
+    model_sha256: str
+    path: Path
+
+
+def model_fingerprint(model: FiniteModel) -> str:
+    """SHA-256 over the model's arrays (shapes, dtypes and bytes): a checkpoint belongs to one model."""
+    h = hashlib.sha256()
+    for arr in (model.transitions, model.rewards, model.start, model.observation_matrix):
+        a = np.ascontiguousarray(arr, dtype=np.float64)
+        h.update(str(a.shape).encode())
+        h.update(a.tobytes())
+    return h.hexdigest()
+
+
+def _npz_bytes(arrays: dict[str, NDArray[Any]]) -> bytes:
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def save_checkpoint(directory: str | Path, state: TrainState, settings: dict[str, Any], model_sha256: str) -> Path:
+    """Write ``state`` into ``directory`` (created if needed) atomically; return the manifest's path.
+
+    ``settings`` (the run's resolved settings) and every history record must be JSON with finite numbers.
+    """
+    folder = ensure_output_dir(directory, "checkpoint")
+    theta = np.ascontiguousarray(state.theta, dtype=np.float64)
+    blob = _npz_bytes({"theta": theta})
+    digest = hashlib.sha256(blob).hexdigest()
+    name = f"state-{state.iteration:08d}-{digest[:16]}.npz"  # by content: a referenced file is never rewritten
+    manifest = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "iteration": int(state.iteration),
+        "total_steps": int(state.total_steps),
+        "rng": {"kind": "per-path streams", "stream_seed": int(state.stream_seed),
+                "next_iteration_key": [int(state.stream_seed), int(state.iteration)]},
+        "step_state": state.step_state,
+        "settings": settings,
+        "model_sha256": model_sha256,
+        "arrays": {"file": name, "sha256": digest, "theta_size": int(theta.size)},
+        "history": list(state.history),
+    }
+    try:
+        text = json.dumps(manifest, indent=1, allow_nan=False) + "\n"
+    except (TypeError, ValueError) as exc:  # a non-finite number or a non-JSON value: refuse before writing
+        raise ValueError(f"checkpoint: cannot write a checkpoint in '{folder}' ({exc})") from None
+    atomic_write(folder / name, lambda handle: handle.write(blob))
+    path = atomic_write_text(folder / MANIFEST, text)
+    for old in folder.glob("state-*.npz"):
+        if old.name != name:
+            old.unlink(missing_ok=True)
+    return path
+
+
+def find_checkpoint(directory: str | Path) -> Path:
+    """The manifest in ``directory`` or in its ``checkpoint/`` subfolder (a run's output folder)."""
+    folder = Path(directory)
+    for candidate in (folder / MANIFEST, folder / _SUBDIR / MANIFEST):
+        if candidate.is_file():
+            return candidate
+    if not folder.exists():
+        raise ValueError(f"resume: '{folder}' does not exist")
+    raise ValueError(f"resume: no {MANIFEST} in '{folder}' or '{folder / _SUBDIR}'")
+
+
+def checkpoint_dir(out_dir: str | Path) -> Path:
+    """Where a run with output folder ``out_dir`` keeps its checkpoint."""
+    return Path(out_dir) / _SUBDIR
+
+
+def _require(data: dict[str, Any], key: str, kinds: tuple[type, ...], where: str) -> Any:
+    if key not in data:
+        raise ValueError(f"{where}: missing '{key}' (not a covariant checkpoint, or a damaged one)")
+    value = data[key]
+    if not isinstance(value, kinds) or (isinstance(value, bool) and bool not in kinds):
+        raise ValueError(f"{where}: '{key}' has the wrong type ({type(value).__name__})")
+    return value
+
+
+def _refuse_constant(name: str) -> Any:
+    raise ValueError(f"non-finite number {name}")
+
+
+def load_checkpoint(directory: str | Path) -> Checkpoint:
+    """Read and verify a checkpoint; a ValueError naming the file and the problem if it is corrupted, foreign
+    (another format or version), or inconsistent (hash, θ size or history length)."""
+    path = find_checkpoint(directory)
+    where = f"checkpoint '{path}'"
+    try:
+        raw = path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"{where}: cannot read ({exc.strerror or exc})") from None
+    try:
+        data = json.loads(raw.decode("utf-8"), parse_constant=_refuse_constant)
+    except (UnicodeDecodeError, ValueError, RecursionError) as exc:
+        raise ValueError(f"{where}: not valid JSON ({' '.join(str(exc).split())[:200]})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"{where}: not a covariant checkpoint (expected a JSON object)")
+    if data.get("format") != CHECKPOINT_FORMAT:
+        raise ValueError(f"{where}: not a covariant checkpoint (format {data.get('format')!r}, expected "
+                         f"'{CHECKPOINT_FORMAT}')")
+    if data.get("version") != CHECKPOINT_VERSION:
+        raise ValueError(f"{where}: version {data.get('version')!r} is not supported (this is version "
+                         f"{CHECKPOINT_VERSION})")
+    iteration = _require(data, "iteration", (int,), where)
+    total_steps = _require(data, "total_steps", (int,), where)
+    rng = _require(data, "rng", (dict,), where)
+    stream_seed = _require(rng, "stream_seed", (int,), where)
+    step_state = _require(data, "step_state", (dict,), where)
+    settings = _require(data, "settings", (dict,), where)
+    model_sha = _require(data, "model_sha256", (str,), where)
+    arrays = _require(data, "arrays", (dict,), where)
+    history = _require(data, "history", (list,), where)
+    if iteration < 0 or total_steps < 0 or stream_seed < 0:
+        raise ValueError(f"{where}: iteration, total_steps and stream_seed must be >= 0")
+    if len(history) != iteration or not all(isinstance(h, dict) and h.get("iteration") == k
+                                            for k, h in enumerate(history)):
+        raise ValueError(f"{where}: the history does not have one record per iteration 0..{iteration - 1}")
+    name = _require(arrays, "file", (str,), where)
+    digest = _require(arrays, "sha256", (str,), where)
+    size = _require(arrays, "theta_size", (int,), where)
+    if Path(name).name != name or not name.endswith(".npz"):
+        raise ValueError(f"{where}: array file name {name!r} is not a plain .npz name")
+    npz_path = path.parent / name
+    try:
+        blob = npz_path.read_bytes()
+    except OSError as exc:
+        raise ValueError(f"checkpoint '{npz_path}': cannot read ({exc.strerror or exc})") from None
+    if hashlib.sha256(blob).hexdigest() != digest:
+        raise ValueError(f"checkpoint '{npz_path}': SHA-256 does not match the manifest (corrupted, or from "
+                         "another checkpoint)")
+    try:
+        with np.load(io.BytesIO(blob), allow_pickle=False) as npz:
+            if "theta" not in npz.files:
+                raise ValueError(f"checkpoint '{npz_path}': no 'theta' array")
+            theta = np.array(npz["theta"])
+    except (OSError, ValueError, EOFError) as exc:
+        raise ValueError(f"checkpoint '{npz_path}': unreadable ({' '.join(str(exc).split())[:200]})") from None
+    if theta.dtype != np.float64 or theta.ndim != 1 or theta.size != size or not np.all(np.isfinite(theta)):
+        raise ValueError(f"checkpoint '{npz_path}': theta must be {size} finite float64 values, got "
+                         f"{theta.dtype} shape {theta.shape}")
+    state = TrainState(iteration=iteration, theta=theta, history=tuple(history), total_steps=total_steps,
+                       stream_seed=stream_seed, step_state=step_state)
+    return Checkpoint(state=state, settings=settings, model_sha256=model_sha, path=path)
