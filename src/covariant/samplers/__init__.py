@@ -13,4 +13,7 @@ from covariant.samplers.finite import (
     uniforms_per_path,
 )
 
-__all__ = ["SAMPLER_BACKENDS", "FiniteModelSampler", "StreamKey", "uniforms_needed", "uniforms_per_path"]
+BACKENDS: tuple[str, ...] = ("local", "ray")
+"""Where a batch is sampled: in this process, or spread over a Ray cluster."""
+
+__all__ = ["BACKENDS", "SAMPLER_BACKENDS", "FiniteModelSampler", "StreamKey", "uniforms_needed", "uniforms_per_path"]

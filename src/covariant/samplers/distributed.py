@@ -125,7 +125,7 @@ class RaySampler:
         self.kernel = kernel
         self.backend = "ray"
         cpus = self._ray.cluster_resources().get("CPU", 1.0)
-        self.workers = int(workers) if workers is not None else max(1, int(math.floor(cpus)))
+        self.workers = int(workers) if workers is not None else max(1, math.floor(cpus))
         self._model_ref = self._ray.put(model)
         self._task = self._ray.remote(num_cpus=1, max_retries=max_retries)(_sample_range)
 

@@ -32,7 +32,7 @@ from covariant.models import FiniteModel
 from covariant.paths import PathBatch
 from covariant.policies.base import Policy, check_theta
 
-__all__ = ["CumulativeTable", "FiniteModelSampler", "SAMPLER_BACKENDS", "StreamKey", "uniforms_needed",
+__all__ = ["SAMPLER_BACKENDS", "CumulativeTable", "FiniteModelSampler", "StreamKey", "uniforms_needed",
            "uniforms_per_path"]
 
 _TIME_CHUNK_ELEMENTS = 2**22
