@@ -37,6 +37,7 @@ from covariant.policies.softmax import TabularSoftmaxPolicy
 from covariant.samplers import SAMPLER_BACKENDS, FiniteModelSampler
 from covariant.solvers import SOLVER_METHODS, solve
 from covariant.steps import STEP_RULES
+from covariant.tetris.cli import add_tetris_parser, run_tetris
 
 __all__ = ["main"]
 
@@ -195,6 +196,7 @@ def _build_parser() -> _Parser:
     r.add_argument("--metric-length", type=_positive_float("metric-length"), default=None,
                    help="metric length ε of the fixed-metric-length runs (default 0.05)")
     r.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
+    add_tetris_parser(sub)
     return parser
 
 
@@ -495,7 +497,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             parser.print_help()
             return EXIT_USAGE
         commands = {"analyze": _cmd_analyze, "estimate": _cmd_estimate, "train": _cmd_train,
-                     "reproduce": _cmd_reproduce}
+                     "reproduce": _cmd_reproduce, "tetris": run_tetris}
         return commands[args.command](args, console)
     except (_UsageError, ValueError) as exc:
         message = " ".join(str(exc).split())

@@ -1,0 +1,327 @@
+"""The ``covariant tetris {train,play,afterstates,bench}`` commands.
+
+:func:`add_tetris_parser` adds the sub-command group to the main parser; :func:`run_tetris` runs a parsed
+command. Bad input raises ValueError (the main command turns it into one line on stderr and exit status 2).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from covariant.solvers import SOLVER_METHODS
+from covariant.tetris.features import FEATURE_SETS, n_features
+from covariant.tetris.pieces import PIECE_NAMES
+from covariant.tetris.train import TETRIS_METHODS, TETRIS_STEP_RULES
+
+__all__ = ["add_tetris_parser", "load_weights", "run_tetris"]
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+
+
+def _int(text: str) -> int:
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not an integer") from None
+
+
+def _float(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text}")
+    return value
+
+
+def add_tetris_parser(sub: Any) -> None:
+    """Add ``tetris`` and its sub-commands to the main parser's sub-parsers ``sub``."""
+    tp = sub.add_parser("tetris", help="Tetris: train, play, inspect afterstates, benchmark the simulator",
+                        description="Tetris on a compiled bitboard simulator (10×20 by default, pieces i.i.d. "
+                        "uniform, placement actions, reward = rows cleared) with the BT-22, Dellacherie and "
+                        "BCTS feature sets and a Gibbs policy over afterstates.")
+    tsub = tp.add_subparsers(dest="tetris_command", metavar="TETRIS_COMMAND", parser_class=type(tp))
+
+    t = tsub.add_parser("train", help="vanilla or natural policy gradient from θ = 0",
+                        description="Learn the weights of the Gibbs policy π(a|s) ∝ exp(θᵀφ(s,a)) by vanilla or "
+                        "natural policy gradient; writes history.jsonl, weights.json and learning.png to --out.")
+    t.add_argument("--features", choices=FEATURE_SETS, default="bcts", help="feature set (default bcts)")
+    t.add_argument("--method", choices=TETRIS_METHODS, default="natural", help="natural (default) or vanilla")
+    t.add_argument("--iterations", type=_int, required=True, help="number of steps K")
+    t.add_argument("--games", type=_int, required=True, help="games sampled per iteration N")
+    t.add_argument("--board", default="10x20", help="training board WIDTHxHEIGHT (default 10x20)")
+    t.add_argument("--seed", type=_int, default=0, help="seed of the random generator (default 0)")
+    t.add_argument("--out", required=True, help="output folder")
+    t.add_argument("--step-rule", choices=TETRIS_STEP_RULES, default="metric-length",
+                   help="metric-length (default: Δθ = ε d/√(dᵀGd)) or constant (Δθ = α d)")
+    t.add_argument("--step-size", type=_float, default=0.2, help="ε or α (default 0.2)")
+    t.add_argument("--beta", type=_float, default=1.0, help="discount of later rows in the gradient (default 1)")
+    t.add_argument("--baseline", choices=("mean", "none"), default="mean", help="reward baseline (default mean)")
+    t.add_argument("--solver", choices=SOLVER_METHODS, default="auto", help="linear solver for G⁺g")
+    t.add_argument("--damping", type=_float, default=0.0, help="solve (G + εI)x = g instead of G⁺g")
+    t.add_argument("--max-pieces", type=_int, default=0, help="cut training games after this many pieces")
+    t.add_argument("--eval-every", type=_int, default=0, help="greedy evaluation every K iterations (0: never)")
+    t.add_argument("--eval-games", type=_int, default=10, help="games per greedy evaluation (default 10)")
+    t.add_argument("--eval-board", default=None, help="board of the greedy evaluation (default: --board)")
+    t.add_argument("--eval-max-pieces", type=_int, default=0, help="cut evaluation games after this many pieces")
+    t.add_argument("--init", default=None, metavar="WEIGHTS", help="start from these weights instead of θ = 0")
+    t.add_argument("--json", action="store_true", help="print the last record as JSON")
+
+    p = tsub.add_parser("play", help="play games with learned weights",
+                        description="Play games with the weights of a weights file (greedy argmax with --greedy, "
+                        "otherwise the Gibbs policy) and report mean, median, max rows cleared and the standard "
+                        "error.")
+    p.add_argument("--weights", required=True, help="a weights JSON file, or the name of a committed one "
+                   f"({', '.join(sorted(x.stem for x in WEIGHTS_DIR.glob('*.json'))) or 'none yet'})")
+    p.add_argument("--games", type=_int, required=True, help="number of games")
+    p.add_argument("--greedy", action="store_true", help="argmax policy instead of the Gibbs policy")
+    p.add_argument("--board", default="10x20", help="board WIDTHxHEIGHT (default 10x20)")
+    p.add_argument("--seed", type=_int, default=0, help="seed (default 0)")
+    p.add_argument("--max-pieces", type=_int, default=0, help="cut games after this many pieces (0: no limit)")
+    p.add_argument("--threads", type=_int, default=None, help="numba threads (default: all cores)")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+
+    a = tsub.add_parser("afterstates", help="every placement of a piece on a board, with its features",
+                        description="List every placement of PIECE on the board in FILE (one text line per row, "
+                        "top first, '#' filled, '.' empty) with its rows cleared and feature vector.")
+    a.add_argument("--board", required=True, metavar="FILE", help="board file")
+    a.add_argument("--piece", required=True, choices=PIECE_NAMES, help="the current piece")
+    a.add_argument("--features", choices=FEATURE_SETS, default="bcts", help="feature set (default bcts)")
+    a.add_argument("--json", action="store_true", help="print one JSON object")
+
+    b = tsub.add_parser("bench", help="placements and afterstates per second, one core and all cores",
+                        description="Greedy play on 10×20 with BT-22 features (all features computed for every "
+                        "afterstate); placements/s and afterstates/s on one thread and on all.")
+    b.add_argument("--features", choices=FEATURE_SETS, default="bt22", help="feature set (default bt22)")
+    b.add_argument("--pieces", type=_int, default=2_000_000, help="pieces placed per measurement")
+    b.add_argument("--repeats", type=_int, default=3, help="best of this many runs (default 3)")
+    b.add_argument("--json", action="store_true", help="print one JSON object")
+
+
+def load_weights(path_or_name: str) -> dict[str, Any]:
+    """A weights document: ``{"features", "weights", ...}`` from a file or a committed name."""
+    path = Path(path_or_name)
+    if not path.exists() and (WEIGHTS_DIR / f"{path_or_name}.json").exists():
+        path = WEIGHTS_DIR / f"{path_or_name}.json"
+    try:
+        doc = json.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ValueError(f"weights: cannot read '{path_or_name}' ({exc.strerror or exc})") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"weights: '{path}' is not valid JSON ({exc})") from None
+    if not isinstance(doc, dict) or "features" not in doc or "weights" not in doc:
+        raise ValueError(f"weights: '{path}' needs the keys 'features' and 'weights'")
+    if doc["features"] not in FEATURE_SETS:
+        raise ValueError(f"weights: '{path}' has unknown features '{doc['features']}'")
+    w = doc["weights"]
+    if not isinstance(w, list) or not all(isinstance(v, (int, float)) and math.isfinite(v) for v in w):
+        raise ValueError(f"weights: '{path}' 'weights' must be a list of finite numbers")
+    return doc
+
+
+def _progress(json_mode: bool) -> Progress:
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    TextColumn("{task.fields[status]}"), console=Console(stderr=True), transient=True,
+                    disable=json_mode)
+
+
+def _plot(history: list[dict[str, Any]], title: str):  # type: ignore[no-untyped-def]
+    from matplotlib.figure import Figure
+
+    it = np.array([h["iteration"] for h in history])
+    mean = np.array([h["mean_lines"] for h in history])
+    se = np.array([h["stderr_lines"] or 0.0 for h in history])
+    fig = Figure(figsize=(7, 4))
+    ax = fig.subplots()
+    ax.plot(it, np.maximum(mean, 1e-2), label="mean lines per game (Gibbs policy)")
+    ax.fill_between(it, np.maximum(mean - 2 * se, 1e-2), np.maximum(mean + 2 * se, 1e-2), alpha=0.2)
+    ev = [(h["iteration"], h["greedy_mean_lines"]) for h in history if "greedy_mean_lines" in h]
+    if ev:
+        ax.plot(*zip(*ev), "o-", label="greedy evaluation")
+    ax.set_yscale("log")
+    ax.set_xlabel("iteration")
+    ax.set_ylabel("rows cleared per game")
+    ax.grid(alpha=0.3, which="both")
+    ax.legend(fontsize=8)
+    ax.set_title(title)
+    return fig
+
+
+def _cmd_train(args: argparse.Namespace, console: Console) -> int:
+    from covariant.io import atomic_write, atomic_write_json, atomic_write_text, ensure_output_dir
+    from covariant.tetris.train import TetrisTrainConfig, train_tetris, weights_document
+
+    config = TetrisTrainConfig(features=args.features, method=args.method, iterations=args.iterations,
+                               games=args.games, board=args.board, step_rule=args.step_rule,
+                               step_size=args.step_size, beta=args.beta, baseline=args.baseline, solver=args.solver,
+                               damping=args.damping, max_pieces=args.max_pieces, eval_every=args.eval_every,
+                               eval_games=args.eval_games, eval_board=args.eval_board,
+                               eval_max_pieces=args.eval_max_pieces, seed=args.seed)
+    theta0 = None
+    if args.init is not None:
+        doc = load_weights(args.init)
+        if doc["features"] != config.features or len(doc["weights"]) != config.n_params:
+            raise ValueError(f"init: '{args.init}' holds {len(doc['weights'])} {doc['features']} weights, the run "
+                             f"needs {config.n_params} {config.features} weights")
+        theta0 = np.array(doc["weights"], dtype=np.float64)
+    out = ensure_output_dir(args.out)
+    with _progress(args.json) as progress:
+        task = progress.add_task(f"{config.method} {config.features}", total=config.iterations, status="")
+
+        def update(record: dict[str, Any]) -> None:
+            progress.update(task, advance=1, status=f"lines ≈ {record['mean_lines']:.4g}")
+
+        result = train_tetris(config, theta0=theta0, rng=np.random.default_rng(config.seed), on_iteration=update)
+    history = list(result.history)
+    atomic_write_text(out / "history.jsonl", "".join(json.dumps(h, allow_nan=False) + "\n" for h in history))
+    atomic_write_json(out / "weights.json", weights_document(result, init=args.init))
+    fig = _plot(history, f"{config.method} gradient, {config.features}, board {config.board[0]}x{config.board[1]}")
+    atomic_write(out / "learning.png", lambda h: fig.savefig(h, format="png", dpi=110, bbox_inches="tight"))
+    files = {"history": str(out / "history.jsonl"), "weights": str(out / "weights.json"),
+             "plot": str(out / "learning.png")}
+    last = history[-1] if history else {}
+    if args.json:
+        console.file.write(json.dumps({"final": last, "weights": result.theta.tolist(), "files": files}) + "\n")
+        return 0
+    console.print(f"[bold]tetris[/bold] {config.features}, {config.method} gradient, {config.iterations} "
+                  f"iterations × {config.games} games on {config.board[0]}x{config.board[1]} "
+                  f"({last.get('total_pieces', 0)} pieces, {result.wall_time:.1f} s)")
+    if last:
+        console.print(f"last iteration: {last['mean_lines']:.1f} ± {last['stderr_lines'] or 0:.1f} lines per game"
+                      + (f"; greedy {last['greedy_mean_lines']:.1f}" if "greedy_mean_lines" in last else ""))
+    console.print("wrote " + ", ".join(files.values()))
+    return 0
+
+
+def _cmd_play(args: argparse.Namespace, console: Console) -> int:
+    from covariant.tetris.board import parse_board_size
+    from covariant.tetris.simulator import play_games, set_threads
+
+    doc = load_weights(args.weights)
+    width, height = parse_board_size(args.board)
+    need = n_features(doc["features"], width)
+    if len(doc["weights"]) != need:
+        raise ValueError(f"weights: {doc['features']} on a {width}-wide board needs {need} weights, the file has "
+                         f"{len(doc['weights'])}")
+    if args.games < 1:
+        raise ValueError(f"games: must be an integer >= 1, got {args.games}")
+    if args.threads is not None and args.threads < 1:
+        raise ValueError(f"threads: must be an integer >= 1, got {args.threads}")
+    threads = set_threads(args.threads)
+    started = time.perf_counter()
+    res = play_games(np.array(doc["weights"]), doc["features"], args.games, np.random.default_rng(args.seed),
+                     board=(width, height), greedy=args.greedy, max_pieces=args.max_pieces)
+    wall = time.perf_counter() - started
+    summary = {**res.summary(), "policy": "greedy" if args.greedy else "gibbs", "features": doc["features"],
+               "board": f"{width}x{height}", "seed": args.seed, "threads": threads, "wall_time_s": wall,
+               "lines": res.lines.tolist()}
+    if args.json:
+        console.file.write(json.dumps(summary) + "\n")
+        return 0
+    table = Table(title=f"{args.games} games, {summary['policy']} policy, {doc['features']}, {width}x{height}")
+    for col in ("mean lines", "± s.e.", "median", "max", "pieces", "time [s]"):
+        table.add_column(col, justify="right")
+    table.add_row(f"{summary['mean_lines']:.1f}", f"{summary['stderr_lines']:.1f}",
+                  f"{summary['median_lines']:.0f}", str(summary["max_lines"]), str(summary["pieces"]), f"{wall:.2f}")
+    console.print(table)
+    if summary["truncated_games"]:
+        console.print(f"{summary['truncated_games']} games were cut at {args.max_pieces} pieces (the mean is a lower "
+                      "bound)")
+    return 0
+
+
+def _cmd_afterstates(args: argparse.Namespace, console: Console) -> int:
+    from covariant.tetris.board import Board
+
+    board = Board.from_file(args.board)
+    after = board.afterstates(args.piece, args.features)
+    if args.json:
+        console.file.write(json.dumps(after.to_dict()) + "\n")
+        return 0
+    table = Table(title=f"{len(after)} placements of {args.piece} ({args.features} features)")
+    for col in ("orientation", "column", "rows cleared", "game over", *after.feature_names):
+        table.add_column(col, justify="right")
+    for j in range(len(after)):
+        table.add_row(str(after.orientation[j]), str(after.column[j]), str(after.rows_cleared[j]),
+                      "yes" if after.game_over[j] else "", *(f"{v:g}" for v in after.features[j]))
+    console.print(table)
+    return 0
+
+
+def bench_weights(features: str, width: int = 10) -> np.ndarray:
+    """The weights the benchmark plays with: the committed learned ones for the set, else Dellacherie-style."""
+    path = WEIGHTS_DIR / f"{features}.json"
+    if path.exists():
+        doc = load_weights(str(path))
+        if len(doc["weights"]) == n_features(features, width):
+            return np.array(doc["weights"], dtype=np.float64)
+    if features == "bt22":
+        w = np.zeros(2 * width + 2)
+        w[:width], w[width:2 * width - 1], w[2 * width - 1], w[2 * width] = -1.0, -1.0, -1.0, -10.0
+        return w
+    w = np.array([-1.0, 1, -1, -1, -4, -1] + ([0.0, 0.0] if features == "bcts" else []))
+    return w
+
+
+def run_bench(features: str = "bt22", pieces: int = 2_000_000, repeats: int = 3,
+              threads: tuple[int | None, ...] = (1, None)) -> dict[str, Any]:
+    """Placements/s and afterstates/s of greedy play on 10×20 (best of ``repeats``), one thread and all."""
+    from covariant.tetris.simulator import play_games, set_threads
+
+    if pieces < 1000 or repeats < 1:
+        raise ValueError("pieces: must be >= 1000 and repeats >= 1")
+    w = bench_weights(features)
+    play_games(w, features, 2, np.random.default_rng(0), max_pieces=1000)  # compile / load the cache
+    out: dict[str, Any] = {"features": features, "board": "10x20", "policy": "greedy"}
+    before = set_threads(None)
+    for n in threads:
+        used = set_threads(n)
+        games = max(2 * used, 8)
+        best = None
+        for r in range(repeats):
+            started = time.perf_counter()
+            res = play_games(w, features, games, np.random.default_rng(r), max_pieces=max(pieces // games, 1))
+            wall = time.perf_counter() - started
+            rec = (res.pieces.sum() / wall, res.afterstates.sum() / wall, res.lines.sum() / wall)
+            best = rec if best is None or rec[1] > best[1] else best
+        suffix = "" if n == 1 else "_all_cores"
+        out[f"placements_per_second{suffix}"] = float(best[0])
+        out[f"afterstates_per_second{suffix}"] = float(best[1])
+        out[f"lines_per_second{suffix}"] = float(best[2])
+        out[f"threads{suffix}"] = used
+    set_threads(before)
+    return out
+
+
+def _cmd_bench(args: argparse.Namespace, console: Console) -> int:
+    data = run_bench(args.features, args.pieces, args.repeats)
+    if args.json:
+        console.file.write(json.dumps(data) + "\n")
+        return 0
+    table = Table(title=f"greedy play on 10×20, {args.features} features (best of {args.repeats})")
+    for col in ("threads", "placements/s", "afterstates/s", "lines/s"):
+        table.add_column(col, justify="right")
+    for suffix in ("", "_all_cores"):
+        table.add_row(str(data[f"threads{suffix}"]), f"{data[f'placements_per_second{suffix}']:,.0f}",
+                      f"{data[f'afterstates_per_second{suffix}']:,.0f}", f"{data[f'lines_per_second{suffix}']:,.0f}")
+    console.print(table)
+    return 0
+
+
+def run_tetris(args: argparse.Namespace, console: Console) -> int:
+    """Run the parsed ``covariant tetris …`` command; returns the exit status."""
+    commands = {"train": _cmd_train, "play": _cmd_play, "afterstates": _cmd_afterstates, "bench": _cmd_bench}
+    if args.tetris_command is None:
+        raise ValueError("tetris: give a sub-command (train, play, afterstates or bench)")
+    return commands[args.tetris_command](args, console)

@@ -1,0 +1,105 @@
+"""The `covariant tetris` commands: outputs that agree with the library, files written, bad input exits 2."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from covariant.cli import main
+from covariant.tetris.board import Board
+from covariant.tetris.cli import WEIGHTS_DIR, load_weights
+
+BOARD = "..........\n..........\n#.........\n##..#.....\n###.##.###\n"
+
+
+def run(capsys, *argv):
+    code = main(list(argv))
+    out = capsys.readouterr()
+    return code, out.out, out.err
+
+
+def test_afterstates_json(tmp_path, capsys):
+    path = tmp_path / "board.txt"
+    path.write_text(BOARD)
+    code, out, _ = run(capsys, "tetris", "afterstates", "--board", str(path), "--piece", "I", "--features",
+                       "bcts", "--json")
+    assert code == 0
+    data = json.loads(out)
+    assert len(data["placements"]) == 17
+    first = data["placements"][0]
+    assert {k: first[k] for k in ("orientation", "column", "rows_cleared")} == \
+        {"orientation": 0, "column": 0, "rows_cleared": 0}
+    assert first["features"] == [4, 0, 14, 16, 6, 1, 6, 3]  # the hand-computed worked example
+    verticals = [p for p in data["placements"] if p["orientation"] == 1]
+    assert [p["column"] for p in verticals] == list(range(10))
+
+
+def test_train_play_round_trip(tmp_path, capsys):
+    out = tmp_path / "run"
+    code, stdout, _ = run(capsys, "tetris", "train", "--features", "dellacherie", "--method", "natural",
+                          "--iterations", "3", "--games", "20", "--board", "6x8", "--seed", "1", "--out", str(out),
+                          "--json")
+    assert code == 0
+    final = json.loads(stdout)["final"]
+    assert final["iteration"] == 2 and final["total_games"] == 60
+    history = [json.loads(line) for line in (out / "history.jsonl").read_text().splitlines()]
+    assert len(history) == 3 and all(h["accepted"] for h in history)
+    doc = load_weights(str(out / "weights.json"))
+    assert doc["features"] == "dellacherie" and len(doc["weights"]) == 6 and doc["iterations"] == 3
+    assert (out / "learning.png").stat().st_size > 1000
+    # same seed, same run
+    code, stdout2, _ = run(capsys, "tetris", "train", "--features", "dellacherie", "--iterations", "3", "--games",
+                           "20", "--board", "6x8", "--seed", "1", "--out", str(tmp_path / "again"), "--json")
+    assert json.loads(stdout2)["weights"] == doc["weights"]
+    code, stdout, _ = run(capsys, "tetris", "play", "--weights", str(out / "weights.json"), "--games", "5",
+                          "--board", "6x8", "--greedy", "--json")
+    assert code == 0
+    res = json.loads(stdout)
+    lines = np.array(res["lines"], dtype=float)
+    assert res["mean_lines"] == pytest.approx(lines.mean()) and res["max_lines"] == lines.max()
+    assert res["stderr_lines"] == pytest.approx(lines.std(ddof=1) / np.sqrt(5))
+
+
+@pytest.mark.parametrize("name", sorted(p.stem for p in WEIGHTS_DIR.glob("*.json")))
+def test_committed_weights_load_and_play(name, capsys):
+    doc = load_weights(name)
+    code, stdout, _ = run(capsys, "tetris", "play", "--weights", name, "--games", "2", "--max-pieces", "300",
+                          "--greedy", "--json")
+    assert code == 0 and json.loads(stdout)["games"] == 2
+    assert doc["iterations"] >= 1 and doc["total_games"] >= 1 and doc["wall_time_s"] > 0
+
+
+def test_bench_json(capsys):
+    code, stdout, _ = run(capsys, "tetris", "bench", "--pieces", "4000", "--repeats", "1", "--json")
+    assert code == 0
+    data = json.loads(stdout)
+    for key in ("placements_per_second", "afterstates_per_second", "placements_per_second_all_cores",
+                "afterstates_per_second_all_cores"):
+        assert data[key] > 0
+    assert data["afterstates_per_second"] > 5 * data["placements_per_second"]  # ≥ 9 placements per piece
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["tetris", "train", "--iterations", "1", "--games", "1", "--out", "{tmp}"], "games: must be an integer >= 2"),
+    (["tetris", "train", "--iterations", "1", "--games", "4", "--board", "3x20", "--out", "{tmp}"], "board: width"),
+    (["tetris", "play", "--weights", "{tmp}/missing.json", "--games", "2"], "weights: cannot read"),
+    (["tetris", "play", "--weights", "{tmp}/bad.json", "--games", "2"], "needs the keys"),
+    (["tetris", "afterstates", "--board", "{tmp}/board.txt", "--piece", "Q"], "invalid choice"),
+    (["tetris", "afterstates", "--board", "{tmp}/ragged.txt", "--piece", "I"], "line 2 has 3 cells"),
+    (["tetris"], "give a sub-command"),
+])
+def test_bad_input_exits_2(tmp_path, capsys, argv, needle):
+    (tmp_path / "bad.json").write_text('{"weights": [1]}')
+    (tmp_path / "board.txt").write_text(BOARD)
+    (tmp_path / "ragged.txt").write_text("....\n...\n....\n....\n")
+    code, _, err = run(capsys, *[a.replace("{tmp}", str(tmp_path)) for a in argv])
+    assert code == 2 and needle in err and "Traceback" not in err
+    assert err.count("\n") == 1
+
+
+def test_board_file_round_trip(tmp_path):
+    path = tmp_path / "b.txt"
+    path.write_text(BOARD)
+    assert Board.from_file(path).to_text() == BOARD
