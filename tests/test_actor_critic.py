@@ -30,25 +30,16 @@ def _rel(a, b):
 
 
 @pytest.mark.parametrize("objective", EXACT_OBJECTIVES, ids=lambda o: o.describe())
-def test_exact_compatible_weights_are_the_natural_gradient_mdp(random_mdp, objective):
-    """Random MDPs, tabular and linear softmax policies: the weighted regression gives G⁺∇J to 1e-8."""
-    features = np.random.default_rng(30).standard_normal((random_mdp.n_observations, random_mdp.n_actions, 5))
-    for policy in (TabularSoftmaxPolicy(random_mdp.n_observations, random_mdp.n_actions, scale=1.3),
+@pytest.mark.parametrize("model_fixture", ["random_mdp", "random_pomdp"])
+def test_exact_compatible_weights_are_the_natural_gradient(request, model_fixture, objective):
+    """Random MDPs and POMDPs, tabular and linear softmax policies: the weighted regression gives G⁺∇J to 1e-8."""
+    model = request.getfixturevalue(model_fixture)
+    features = np.random.default_rng(30).standard_normal((model.n_observations, model.n_actions, 4))
+    for policy in (TabularSoftmaxPolicy(model.n_observations, model.n_actions, scale=1.3),
                    LinearSoftmaxPolicy(features)):
         theta = _theta(policy, 31)
-        w = compatible_critic_weights(random_mdp, policy, theta, objective)
-        expected = _natural_convention(objective) * analyze(random_mdp, policy, theta, objective).natural_gradient
-        np.testing.assert_allclose(w, expected, atol=1e-8 * max(1.0, np.abs(expected).max()))
-
-
-@pytest.mark.parametrize("objective", EXACT_OBJECTIVES, ids=lambda o: o.describe())
-def test_exact_compatible_weights_are_the_natural_gradient_pomdp(random_pomdp, objective):
-    features = np.random.default_rng(32).standard_normal((random_pomdp.n_observations, random_pomdp.n_actions, 3))
-    for policy in (TabularSoftmaxPolicy(random_pomdp.n_observations, random_pomdp.n_actions, scale=0.8),
-                   LinearSoftmaxPolicy(features)):
-        theta = _theta(policy, 33)
-        w = compatible_critic_weights(random_pomdp, policy, theta, objective)
-        expected = _natural_convention(objective) * analyze(random_pomdp, policy, theta, objective).natural_gradient
+        w = compatible_critic_weights(model, policy, theta, objective)
+        expected = _natural_convention(objective) * analyze(model, policy, theta, objective).natural_gradient
         np.testing.assert_allclose(w, expected, atol=1e-8 * max(1.0, np.abs(expected).max()))
 
 
