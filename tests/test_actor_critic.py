@@ -30,10 +30,11 @@ def _rel(a, b):
 
 
 @pytest.mark.parametrize("objective", EXACT_OBJECTIVES, ids=lambda o: o.describe())
-@pytest.mark.parametrize("model_fixture", ["random_mdp", "random_pomdp"])
-def test_exact_compatible_weights_are_the_natural_gradient(request, model_fixture, objective):
+@pytest.mark.parametrize("n_observations", [None, 3], ids=["mdp", "pomdp"])
+@pytest.mark.parametrize("seed", [0, 1])
+def test_exact_compatible_weights_are_the_natural_gradient(seed, n_observations, objective):
     """Random MDPs and POMDPs, tabular and linear softmax policies: the weighted regression gives G⁺∇J to 1e-8."""
-    model = request.getfixturevalue(model_fixture)
+    model = random_model(4, 3, np.random.default_rng(300 + seed), n_observations=n_observations)
     features = np.random.default_rng(30).standard_normal((model.n_observations, model.n_actions, 4))
     for policy in (TabularSoftmaxPolicy(model.n_observations, model.n_actions, scale=1.3),
                    LinearSoftmaxPolicy(features)):
