@@ -454,11 +454,3 @@ def play_games(theta, fset, width, height, seeds, greedy, max_pieces, learn, bet
         play_game(theta, fset, width, height, seeds[i], greedy, max_pieces, learn, beta, z_sum[i], y_sum[i],
                   f_sum[i], stats[i])
 
-
-@njit(cache=True)
-def play_games_serial(theta, fset, width, height, seeds, greedy, max_pieces, learn, beta, z_sum, y_sum, f_sum,
-                      stats):
-    """:func:`play_games` on the calling thread only."""
-    for i in range(seeds.shape[0]):
-        play_game(theta, fset, width, height, seeds[i], greedy, max_pieces, learn, beta, z_sum[i], y_sum[i],
-                  f_sum[i], stats[i])

@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numba
 import numpy as np
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
@@ -284,7 +285,7 @@ def run_bench(features: str = "bt22", pieces: int = 2_000_000, repeats: int = 3,
     w = bench_weights(features)
     play_games(w, features, 2, np.random.default_rng(0), max_pieces=1000)  # compile / load the cache
     out: dict[str, Any] = {"features": features, "board": "10x20", "policy": "greedy"}
-    before = set_threads(None)
+    before = numba.get_num_threads()
     for n in threads:
         used = set_threads(n)
         games = max(2 * used, 8)

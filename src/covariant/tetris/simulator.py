@@ -18,7 +18,7 @@ from covariant.tetris import _kernels as K
 from covariant.tetris.board import parse_board_size, _check_size
 from covariant.tetris.features import feature_code, n_features
 
-__all__ = ["GameBatch", "LearningBatch", "play_games", "sample_learning_batch", "game_seeds"]
+__all__ = ["GameBatch", "LearningBatch", "game_seeds", "play_games", "sample_learning_batch", "set_threads"]
 
 
 @dataclass(frozen=True, eq=False)
@@ -90,8 +90,13 @@ def _run(theta, code, width, height, seeds, greedy, max_pieces, learn, beta, par
     y = np.zeros((n, dz))
     f = np.zeros((n, dz, dz))
     stats = np.zeros((n, K.N_STATS))
-    kernel = K.play_games if parallel else K.play_games_serial
-    kernel(theta, code, width, height, seeds, greedy, max_pieces, learn, beta, z, y, f, stats)
+    threads = numba.get_num_threads()
+    if not parallel:
+        numba.set_num_threads(1)
+    try:
+        K.play_games(theta, code, width, height, seeds, greedy, max_pieces, learn, beta, z, y, f, stats)
+    finally:
+        numba.set_num_threads(threads)
     return z, y, f, stats
 
 
@@ -127,7 +132,7 @@ def sample_learning_batch(theta: ArrayLike, features: str, n_games: int, rng: np
 
 
 def set_threads(n: int | None) -> int:
-    """Use ``n`` numba threads (None: all); returns the number in use."""
-    if n is not None:
-        numba.set_num_threads(max(1, min(int(n), numba.config.NUMBA_NUM_THREADS)))
+    """Use ``n`` numba threads (None: all available); returns the number in use."""
+    top = numba.config.NUMBA_NUM_THREADS
+    numba.set_num_threads(top if n is None else max(1, min(int(n), top)))
     return numba.get_num_threads()
