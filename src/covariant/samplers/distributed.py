@@ -22,6 +22,7 @@ baselines taken over the whole batch and the step checks re-weight every step, s
 from __future__ import annotations
 
 import math
+import socket
 from typing import Any
 
 import numpy as np
@@ -82,6 +83,25 @@ def _assemble(model: FiniteModel, parts: list[dict[str, Any]]) -> PathBatch:
                      terminated=terminated)
 
 
+_PROBE_TIMEOUT_S = 5.0
+
+
+def _probe(address: str) -> None:
+    """Fail fast on a ``host:port`` (or ``ray://host:port``) nobody listens on — ``ray.init`` would retry for
+    minutes. ``auto`` and other forms are left to Ray."""
+    target = address.removeprefix("ray://")
+    host, sep, port = target.rpartition(":")
+    if not sep or not port.isdigit() or not host:
+        if address != "auto":
+            raise ValueError(f"ray-address: expected 'auto', HOST:PORT or ray://HOST:PORT, got '{address}'")
+        return
+    try:
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=_PROBE_TIMEOUT_S):
+            pass
+    except (OSError, ValueError) as exc:
+        raise ValueError(f"ray-address: nothing answers at {host}:{port} ({exc})") from None
+
+
 def connect_ray(address: str | None = None, num_cpus: int | None = None) -> Any:
     """Import ray and connect: to ``address`` (an existing cluster, e.g. ``ray://head:10001`` or ``auto``) or, if
     ray is not yet initialized, to a new local one. A ValueError with the reason when that is impossible."""
@@ -90,6 +110,8 @@ def connect_ray(address: str | None = None, num_cpus: int | None = None) -> Any:
     except ImportError as exc:
         raise ValueError(f"backend: 'ray' needs the ray package (pip install 'covariant[ray]'): {exc}") from None
     if not ray.is_initialized():
+        if address is not None:
+            _probe(address)
         kwargs: dict[str, Any] = {"include_dashboard": False, "logging_level": "WARNING", "log_to_driver": True}
         if address is not None:
             kwargs["address"] = address
