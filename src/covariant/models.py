@@ -50,7 +50,7 @@ def _as_float_array(value: ArrayLike, key: str, ndim: int) -> NDArray[np.float64
     """Convert ``value`` to a float array of ``ndim`` dimensions or raise a ValueError naming ``key``."""
     try:
         array = np.array(value, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
+    except (TypeError, ValueError, OverflowError, RecursionError) as exc:
         raise ValueError(f"{key}: not a rectangular array of numbers ({exc})") from None
     if array.ndim != ndim:
         raise ValueError(f"{key}: expected a {ndim}-dimensional array, got {array.ndim} dimension(s) "
@@ -221,6 +221,8 @@ def _read_model_file(path: Path) -> FiniteModel:
         raise ValueError(f"{path}: invalid JSON at line {exc.lineno} column {exc.colno}: {exc.msg}") from None
     except tomllib.TOMLDecodeError as exc:
         raise ValueError(f"{path}: invalid TOML: {exc}") from None
+    except RecursionError:
+        raise ValueError(f"{path}: arrays nested too deeply to be a model") from None
     return model_from_mapping(data, source=str(path))
 
 

@@ -11,6 +11,8 @@ import math
 from dataclasses import dataclass
 from typing import Literal
 
+import numpy as np
+
 __all__ = ["OBJECTIVE_KINDS", "Objective", "ObjectiveKind"]
 
 ObjectiveKind = Literal["finite", "average", "discounted"]
@@ -31,12 +33,15 @@ class Objective:
         if self.kind == "finite":
             if self.horizon is None:
                 raise ValueError("horizon: the finite objective needs a horizon T >= 1")
-            if isinstance(self.horizon, bool) or int(self.horizon) != self.horizon or self.horizon < 1:
+            if isinstance(self.horizon, bool) or not isinstance(self.horizon, (int, float, np.integer)) \
+                    or not math.isfinite(self.horizon) or int(self.horizon) != self.horizon or self.horizon < 1:
                 raise ValueError(f"horizon: must be an integer >= 1, got {self.horizon}")
             object.__setattr__(self, "horizon", int(self.horizon))
         if self.kind == "discounted":
             if self.discount is None:
                 raise ValueError("discount: the discounted objective needs a discount factor in [0, 1)")
+            if isinstance(self.discount, bool) or not isinstance(self.discount, (int, float, np.floating)):
+                raise ValueError(f"discount: must be a number in [0, 1), got {self.discount!r}")
             g = float(self.discount)
             if not math.isfinite(g) or not 0.0 <= g < 1.0:
                 raise ValueError(f"discount: must be in [0, 1), got {self.discount}")
