@@ -34,7 +34,7 @@ from covariant.exact import analyze
 from covariant.models import BUILTIN_MODELS, FiniteModel, load_model
 from covariant.objectives import OBJECTIVE_KINDS, Objective
 from covariant.policies.softmax import TabularSoftmaxPolicy
-from covariant.samplers import SAMPLER_BACKENDS, FiniteModelSampler
+from covariant.samplers import BACKENDS, SAMPLER_BACKENDS, FiniteModelSampler
 from covariant.solvers import SOLVER_METHODS, solve
 from covariant.steps import STEP_RULES
 from covariant.tetris.cli import add_tetris_parser, run_tetris
@@ -181,7 +181,16 @@ def _build_parser() -> _Parser:
     t.add_argument("--tol", type=_float, default=None, help="CG relative tolerance (default 1e-10)")
     t.add_argument("--max-iter", type=_int, default=None, help="CG iteration limit")
     t.add_argument("--seed", type=_int, default=None, help="seed of the random generator (default 0)")
-    t.add_argument("--backend", choices=SAMPLER_BACKENDS, default=None, help="sampler backend (default numpy)")
+    t.add_argument("--backend", choices=BACKENDS + SAMPLER_BACKENDS, default=None,
+                   help="where paths are sampled: local (default) or ray; numpy/numba mean local with that kernel")
+    t.add_argument("--kernel", choices=SAMPLER_BACKENDS, default=None, help="path kernel (default numpy)")
+    t.add_argument("--workers", type=_int, default=None, help="ray: tasks per batch (default: the cluster's CPUs)")
+    t.add_argument("--ray-address", default=None,
+                   help="ray: join this cluster (e.g. auto, or ray://HEAD:10001) instead of starting a local one")
+    t.add_argument("--checkpoint-every", type=_int, default=None, metavar="K",
+                   help="write a checkpoint into OUT/checkpoint every K iterations (and after the last)")
+    t.add_argument("--resume", default=None, metavar="DIR",
+                   help="continue the run whose output (or checkpoint) folder is DIR; its settings are reused")
     t.add_argument("--no-exact", action="store_true", default=None,
                    help="do not record the exact J of each iterate")
     t.add_argument("--json", action="store_true", help="print the last record as JSON instead of a table")
@@ -362,7 +371,7 @@ def _parse_step(text: str) -> dict[str, Any]:
     return out
 
 
-_TRAIN_ONLY_KEYS = ("model", "out", "theta")
+_TRAIN_ONLY_KEYS = ("model", "out", "theta", "checkpoint_every")
 
 
 def _load_config_file(path: str) -> dict[str, Any]:
@@ -390,6 +399,8 @@ def _resolve_train_settings(args: argparse.Namespace) -> dict[str, Any]:
              "baseline": args.baseline, "metric": args.metric, "beta": args.beta, "termination": args.termination,
              "solver": args.solver, "damping": args.damping, "tol": args.tol, "max_iter": args.max_iter,
              "seed": args.seed, "backend": args.backend}
+    flags.update({"kernel": args.kernel, "workers": args.workers, "ray_address": args.ray_address,
+                  "checkpoint_every": args.checkpoint_every})
     if args.step is not None:
         flags.update(_parse_step(args.step))
     if args.no_exact:
@@ -402,8 +413,29 @@ def _resolve_train_settings(args: argparse.Namespace) -> dict[str, Any]:
     return settings
 
 
+def _resume_settings(args: argparse.Namespace) -> tuple[dict[str, Any], Any]:
+    """The settings and state of the run to continue (``--resume DIR`` takes no other settings)."""
+    from covariant.checkpoint import load_checkpoint
+
+    given = sorted(k for k, v in vars(args).items() if k not in ("command", "resume", "json") and v not in (None,))
+    if given:
+        raise ValueError(f"resume: the settings come from the checkpoint; drop --{given[0].replace('_', '-')}")
+    checkpoint = load_checkpoint(args.resume)
+    settings = dict(checkpoint.settings)
+    for key in ("model", "out"):
+        if not isinstance(settings.get(key), str):
+            raise ValueError(f"checkpoint '{checkpoint.path}': settings have no '{key}'")
+    if checkpoint.path.parent.name == "checkpoint":  # outputs beside the checkpoint, wherever the folder now is
+        settings["out"] = str(checkpoint.path.parent.parent)
+    return settings, checkpoint
+
+
 def _cmd_train(args: argparse.Namespace, console: Console) -> int:
-    settings = _resolve_train_settings(args)
+    checkpoint = None
+    if args.resume is not None:
+        settings, checkpoint = _resume_settings(args)
+    else:
+        settings = _resolve_train_settings(args)
     theta_text = settings.get("theta")
     if isinstance(theta_text, list):
         theta_text = ",".join(str(v) for v in theta_text)
@@ -411,21 +443,40 @@ def _cmd_train(args: argparse.Namespace, console: Console) -> int:
     model = load_model(str(settings["model"]))
     policy = TabularSoftmaxPolicy(model.n_observations, model.n_actions, scale=config.scale)
     theta0 = _parse_theta(theta_text, policy, model)
+    from covariant.checkpoint import checkpoint_dir, model_fingerprint, save_checkpoint
     from covariant.io import ensure_output_dir
     from covariant.reporting import write_training_outputs
 
+    every = settings.get("checkpoint_every", 0)
+    if isinstance(every, bool) or not isinstance(every, int) or every < 0 or ("checkpoint_every" in settings
+                                                                               and every < 1):
+        raise ValueError(f"checkpoint_every: must be an integer >= 1, got {every!r}")
+    fingerprint = model_fingerprint(model)
+    if checkpoint is not None:
+        if checkpoint.model_sha256 != fingerprint:
+            raise ValueError(f"resume: the model '{settings['model']}' is not the one checkpoint "
+                             f"'{checkpoint.path}' was written for")
+        if checkpoint.state.theta.size != policy.n_params or checkpoint.state.iteration > config.iterations:
+            raise ValueError(f"checkpoint '{checkpoint.path}': does not fit its settings ({policy.n_params} "
+                             f"parameters, {config.iterations} iterations)")
     ensure_output_dir(settings["out"])  # fail before spending the compute
+    resolved = {"model": str(settings["model"]), "out": str(settings["out"]), "theta": theta0.tolist(),
+                **config.to_dict(), **({"checkpoint_every": every} if every else {})}
+
+    def save(state: Any) -> None:
+        save_checkpoint(checkpoint_dir(settings["out"]), state, resolved, fingerprint)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TextColumn("{task.fields[status]}"), console=Console(stderr=True), transient=True,
                   disable=args.json) as progress:
-        task = progress.add_task(f"{config.method} {config.step_rule}", total=config.iterations, status="")
+        task = progress.add_task(f"{config.method} {config.step_rule}", total=config.iterations, status="",
+                                 completed=checkpoint.state.iteration if checkpoint is not None else 0)
 
         def update(record: dict[str, Any]) -> None:
             progress.update(task, advance=1, status=f"J ≈ {record['J']:.4g}")
 
-        result = train(model, policy, theta0, config, on_iteration=update)
-    resolved = {"model": str(settings["model"]), "out": str(settings["out"]), "theta": theta0.tolist(),
-                **config.to_dict()}
+        result = train(model, policy, theta0, config, on_iteration=update,
+                       start=checkpoint.state if checkpoint is not None else None,
+                       on_checkpoint=save if every else None, checkpoint_every=every)
     paths = write_training_outputs(result, settings["out"], resolved)
     last = result.history[-1] if result.history else {}
     if args.json:

@@ -33,7 +33,8 @@ from covariant.models import FiniteModel
 from covariant.objectives import OBJECTIVE_KINDS, Objective
 from covariant.paths import PathBatch
 from covariant.policies.base import Policy, check_theta
-from covariant.samplers import SAMPLER_BACKENDS, FiniteModelSampler
+from covariant.checkpoint import TrainState
+from covariant.samplers import BACKENDS, SAMPLER_BACKENDS, FiniteModelSampler, StreamKey
 from covariant.solvers import SOLVER_METHODS, SolveResult, solve
 from covariant.steps import STEP_RULES, Step, TrialOutcome, backtracking_step, constant_step, metric_length_step
 
@@ -60,8 +61,14 @@ class TrainConfig:
         estimator, baseline, metric, beta, termination: see :class:`~covariant.estimators.EstimatorSettings`.
         solver, damping, tol, max_iter: see :func:`covariant.solvers.solve`.
         scale: the tabular softmax scale λ (used when the CLI builds the policy).
-        seed: seeds the one ``numpy.random.Generator`` of the run.
-        backend: the sampler backend, ``numpy`` or ``numba`` (identical paths for the same seed).
+        seed: seeds the run's random streams: iteration k samples path i from its own block of
+            ``StreamKey.for_iteration(seed, k)`` (:mod:`covariant.samplers.finite`).
+        backend: where paths are sampled, ``local`` (this process) or ``ray`` (Ray tasks; the same paths). The
+            older values ``numpy`` and ``numba`` mean ``local`` with that kernel.
+        kernel: the path-stepping kernel, ``numpy`` or ``numba`` (identical paths), locally or on the workers.
+        workers: ``ray``: the number of tasks a batch is split into (default: the cluster's CPUs).
+        ray_address: ``ray``: the cluster to join (e.g. ``auto`` or ``ray://host:10001``; default: a new
+            local one).
         track_exact: also record the exact J of each iterate (finite models only; not used for learning).
     """
 
@@ -87,7 +94,10 @@ class TrainConfig:
     max_iter: int | None = None
     scale: float = 1.0
     seed: int = 0
-    backend: str = "numpy"
+    backend: str = "local"
+    kernel: str = "numpy"
+    workers: int | None = None
+    ray_address: str | None = None
     track_exact: bool = True
     _objective: Objective = field(init=False, repr=False, compare=False)
 
@@ -107,8 +117,17 @@ class TrainConfig:
             raise ValueError(f"objective: unknown '{self.objective}' (choose from {', '.join(OBJECTIVE_KINDS)})")
         if self.step_rule not in STEP_RULES:
             raise ValueError(f"step_rule: unknown '{self.step_rule}' (choose from {', '.join(STEP_RULES)})")
-        if self.backend not in SAMPLER_BACKENDS:
-            raise ValueError(f"backend: unknown '{self.backend}' (choose from {', '.join(SAMPLER_BACKENDS)})")
+        if self.backend not in BACKENDS + SAMPLER_BACKENDS:
+            raise ValueError(f"backend: unknown '{self.backend}' (choose from {', '.join(BACKENDS)})")
+        if self.backend in SAMPLER_BACKENDS:  # the older spelling: local with that kernel
+            object.__setattr__(self, "kernel", self.backend)
+            object.__setattr__(self, "backend", "local")
+        if self.kernel not in SAMPLER_BACKENDS:
+            raise ValueError(f"kernel: unknown '{self.kernel}' (choose from {', '.join(SAMPLER_BACKENDS)})")
+        if self.workers is not None:
+            positive_int("workers", self.workers)
+        if self.ray_address is not None and (not isinstance(self.ray_address, str) or not self.ray_address.strip()):
+            raise ValueError(f"ray_address: expected a non-empty address string, got {self.ray_address!r}")
         if self.solver not in SOLVER_METHODS:
             raise ValueError(f"solver: unknown '{self.solver}' (choose from {', '.join(SOLVER_METHODS)})")
         positive_int("iterations", self.iterations, 0)
@@ -123,7 +142,7 @@ class TrainConfig:
         positive_float("tol", self.tol)
         if self.max_kl is not None:
             positive_float("max_kl", self.max_kl)
-        if not 0.0 < self.shrink < 1.0:
+        if isinstance(self.shrink, bool) or not isinstance(self.shrink, (int, float)) or not 0.0 < self.shrink < 1.0:
             raise ValueError(f"shrink: must be in (0, 1), got {self.shrink!r}")
         if isinstance(self.damping, bool) or not isinstance(self.damping, (int, float)) \
                 or not math.isfinite(self.damping) or self.damping < 0:
@@ -219,17 +238,29 @@ def _step(config: TrainConfig, direction: NDArray[np.float64], est: Estimate,
                              max_backtracks=config.max_backtracks, shrink=config.shrink)
 
 
+def _make_sampler(model: FiniteModel, config: TrainConfig) -> Any:
+    if config.backend == "ray":
+        from covariant.samplers.distributed import RaySampler
+
+        return RaySampler(model, kernel=config.kernel, workers=config.workers, address=config.ray_address)
+    return FiniteModelSampler(model, backend=config.kernel)
+
+
 def _finite(x: float) -> float | None:
     return float(x) if math.isfinite(x) else None
 
 
 def train(model: FiniteModel, policy: Policy, theta0: ArrayLike, config: TrainConfig,
           rng: np.random.Generator | None = None,
-          on_iteration: Callable[[dict[str, Any]], None] | None = None) -> TrainResult:
+          on_iteration: Callable[[dict[str, Any]], None] | None = None, start: TrainState | None = None,
+          on_checkpoint: Callable[[TrainState], None] | None = None, checkpoint_every: int = 0) -> TrainResult:
     """Run ``config.iterations`` steps of sampled vanilla or natural policy search from θ₀.
 
-    ``rng`` defaults to ``numpy.random.default_rng(config.seed)``; it is the only source of randomness, so the
-    same seed gives the same history (but for wall times). ``on_iteration`` receives each record as it is made.
+    The only randomness is the per-path streams of ``StreamKey.for_iteration(stream seed, k)``, the stream seed
+    being ``config.seed`` (or, if ``rng`` is given, one integer drawn from it), so the same seed gives the same
+    history (but for wall times) on every backend. ``on_iteration`` receives each record as it is made.
+    ``start`` continues a run from a :class:`~covariant.checkpoint.TrainState` (θ₀ is then ignored), and
+    ``on_checkpoint`` receives the state after every ``checkpoint_every``-th iteration and after the last.
 
     Each record has: ``iteration``, ``J`` and ``J_stderr`` (estimated at θ before the step), ``exact_J`` (when
     ``track_exact``, also at θ before the step), ``grad_norm``, ``grad_stderr_norm``, ``natural_sq`` (gᵀG⁺g), ``step_metric_length``,
@@ -237,18 +268,23 @@ def train(model: FiniteModel, policy: Policy, theta0: ArrayLike, config: TrainCo
     ``solver``, ``solver_residual``, ``solver_iterations``, ``solver_converged``, ``accepted``, ``reason``,
     ``backtracks``, ``episodes``, ``steps``, ``total_steps`` and ``wall_time``.
     """
-    rng = np.random.default_rng(config.seed) if rng is None else rng
+    stream_seed = config.seed if rng is None else int(rng.integers(2**63))
     theta = check_theta(theta0, policy.n_params).copy()
+    history: list[dict[str, Any]] = []
+    total_steps, first = 0, 0
+    if start is not None:
+        theta = check_theta(start.theta, policy.n_params).copy()
+        history, total_steps, first, stream_seed = list(start.history), start.total_steps, start.iteration, \
+            start.stream_seed
     objective = config.objective_spec
     settings = config.estimator_settings
-    sampler = FiniteModelSampler(model, backend=config.backend)
+    sampler = _make_sampler(model, config)
     horizon = config.sampling_horizon
     cont = objective.discount if (objective.kind == "discounted" and settings.termination == "geometric") else None
-    history: list[dict[str, Any]] = []
-    total_steps = 0
-    for k in range(config.iterations):
+    for k in range(first, config.iterations):
         started = time.perf_counter()
-        batch = sampler.sample(policy, theta, config.episodes, horizon, rng, continue_prob=cont)
+        batch = sampler.sample(policy, theta, config.episodes, horizon, StreamKey.for_iteration(stream_seed, k),
+                               continue_prob=cont)
         total_steps += batch.n_steps
         est = estimate(policy, theta, batch, objective, settings)
         g = est.gradient.gradient
@@ -302,5 +338,8 @@ def train(model: FiniteModel, policy: Policy, theta0: ArrayLike, config: TrainCo
         history.append(record)
         if on_iteration is not None:
             on_iteration(record)
+        if on_checkpoint is not None and ((checkpoint_every > 0 and (k + 1) % checkpoint_every == 0)
+                                          or k + 1 == config.iterations):
+            on_checkpoint(TrainState(k + 1, theta.copy(), tuple(history), total_steps, stream_seed))
     final_exact = objective_value(model, policy, theta, objective) if config.track_exact else None
     return TrainResult(theta=theta, history=tuple(history), config=config, final_exact_J=final_exact)
