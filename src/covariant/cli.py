@@ -38,6 +38,8 @@ from covariant.samplers import BACKENDS, SAMPLER_BACKENDS, FiniteModelSampler
 from covariant.solvers import SOLVER_METHODS, solve
 from covariant.steps import STEP_RULES
 from covariant.tetris.cli import add_tetris_parser, run_tetris
+from covariant.gym.cli import add_env_train_options, resolve_env_settings, run_env_train, wants_env
+from covariant.lqr.cli import add_lqr_reproduce_options, run_reproduce_lqr
 
 __all__ = ["main"]
 
@@ -194,10 +196,11 @@ def _build_parser() -> _Parser:
     t.add_argument("--no-exact", action="store_true", default=None,
                    help="do not record the exact J of each iterate")
     t.add_argument("--json", action="store_true", help="print the last record as JSON instead of a table")
+    add_env_train_options(t)
 
     r = sub.add_parser("reproduce", help="reproduce one of the paper's experiments",
                        description="Reproduce an experiment of the paper into a folder of figures and a summary.")
-    r.add_argument("experiment", choices=("two-state",), help="which experiment")
+    r.add_argument("experiment", choices=("two-state", "lqr"), help="which experiment")
     r.add_argument("--out", required=True, help="output folder (created if missing)")
     r.add_argument("--iterations", type=_int, default=None, help="steps per run (default 3000)")
     r.add_argument("--step", type=_positive_float("step"), default=None,
@@ -205,6 +208,7 @@ def _build_parser() -> _Parser:
     r.add_argument("--metric-length", type=_positive_float("metric-length"), default=None,
                    help="metric length ε of the fixed-metric-length runs (default 0.05)")
     r.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
+    add_lqr_reproduce_options(r)
     add_tetris_parser(sub)
     return parser
 
@@ -431,6 +435,11 @@ def _resume_settings(args: argparse.Namespace) -> tuple[dict[str, Any], Any]:
 
 
 def _cmd_train(args: argparse.Namespace, console: Console) -> int:
+    if getattr(args, "resume", None) is None:  # a Gymnasium environment goes to covariant.gym's loop
+        file_settings = _load_config_file(args.config) if args.config is not None else None
+        if wants_env(args, file_settings):
+            step = _parse_step(args.step) if args.step is not None else None
+            return run_env_train(resolve_env_settings(args, file_settings, step), console, args.json)
     checkpoint = None
     if args.resume is not None:
         settings, checkpoint = _resume_settings(args)
@@ -498,6 +507,8 @@ def _cmd_train(args: argparse.Namespace, console: Console) -> int:
 
 
 def _cmd_reproduce(args: argparse.Namespace, console: Console) -> int:
+    if args.experiment == "lqr":
+        return run_reproduce_lqr(args, console)
     from covariant.experiments.two_state import TwoStateConfig, run_two_state, write_two_state
 
     overrides: dict[str, Any] = {}
