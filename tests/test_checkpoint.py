@@ -28,7 +28,7 @@ def comparable(history):
 
 def run_cli(*args):
     return subprocess.run([sys.executable, "-m", "covariant.cli", *args], capture_output=True, text=True,
-                          timeout=120)
+                          timeout=120, check=False)
 
 
 def read_outputs(out):

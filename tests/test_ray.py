@@ -12,12 +12,12 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from covariant.algorithms.train import TrainConfig, train  # noqa: E402
-from covariant.cli import main  # noqa: E402
-from covariant.models import random_model, two_state_mdp  # noqa: E402
-from covariant.policies import TabularSoftmaxPolicy  # noqa: E402
-from covariant.samplers import FiniteModelSampler, StreamKey  # noqa: E402
-from covariant.samplers.distributed import RaySampler, split_paths  # noqa: E402
+from covariant.algorithms.train import TrainConfig, train
+from covariant.cli import main
+from covariant.models import random_model, two_state_mdp
+from covariant.policies import TabularSoftmaxPolicy
+from covariant.samplers import FiniteModelSampler, StreamKey
+from covariant.samplers.distributed import RaySampler, split_paths
 
 FIELDS = ("states", "observations", "actions", "rewards", "lengths", "terminated")
 

@@ -68,6 +68,8 @@ def _assemble(model: FiniteModel, parts: list[dict[str, Any]]) -> PathBatch:
     T_used = int(lengths.max())
 
     def stack(name: str) -> NDArray[np.int64]:
+        if all(p[name].shape[1] == T_used for p in parts):  # the common case: one pass, widened once
+            return np.concatenate([p[name] for p in parts]).astype(np.int64)
         out = np.zeros((lengths.size, T_used), dtype=np.int64)
         row = 0
         for p in parts:
@@ -78,7 +80,7 @@ def _assemble(model: FiniteModel, parts: list[dict[str, Any]]) -> PathBatch:
 
     states, observations, actions = stack("states"), stack("observations"), stack("actions")
     mask = np.arange(T_used)[None, :] < lengths[:, None]
-    rewards = np.where(mask, model.rewards[states, actions], 0.0)
+    rewards = np.where(mask, np.take(model.rewards.ravel(), states * model.n_actions + actions), 0.0)
     return PathBatch(states=states, observations=observations, actions=actions, rewards=rewards, lengths=lengths,
                      terminated=terminated)
 

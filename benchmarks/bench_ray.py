@@ -1,0 +1,109 @@
+"""Benchmark: paths per second of the Ray sampler backend with 1 and 2 workers against the local backend (issue 7).
+
+A random 50-state, 4-action MDP (Dirichlet(1) rows), tabular softmax policy, long paths (horizon 2000, as for the
+average objective), one batch of ``--episodes`` paths per timed call, all from the same ``StreamKey`` so every
+backend returns the identical batch (checked). Repeats are interleaved (local, ray-1, ray-2, local, …) so that
+the load of a shared machine hits every column alike. Reported per column: the fastest of ``--repeats`` calls
+(the least disturbed by other processes; the speed-ups use it) and the median.
+
+Also measured, for the projection in docs/distributed.md:
+
+* the fixed cost of one distributed iteration — broadcast of π(a|o), one task per worker, gather — as the time
+  of a one-step, two-path batch;
+* the bytes a worker returns per sampled step, and the driver's cost to assemble a batch (per step).
+
+Usage:
+    python benchmarks/bench_ray.py [--episodes 1000] [--horizon 2000] [--repeats 7] [--kernel numba]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import ray
+from _common import machine_meta, write_results
+
+from covariant import TabularSoftmaxPolicy, random_model
+from covariant.samplers import FiniteModelSampler, StreamKey
+from covariant.samplers.distributed import RaySampler, _assemble, _sample_range
+
+HERE = Path(__file__).resolve().parent
+
+
+def timed(fn) -> float:
+    t0 = time.perf_counter()
+    fn()
+    return time.perf_counter() - t0
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--states", type=int, default=50)
+    parser.add_argument("--actions", type=int, default=4)
+    parser.add_argument("--episodes", type=int, default=1000)
+    parser.add_argument("--horizon", type=int, default=2000)
+    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--kernel", choices=("numpy", "numba"), default="numba")
+    parser.add_argument("--out", default=str(HERE / "out" / "ray.json"))
+    args = parser.parse_args()
+
+    model = random_model(args.states, args.actions, np.random.default_rng(0))
+    policy = TabularSoftmaxPolicy(args.states, args.actions)
+    theta = np.random.default_rng(1).standard_normal(policy.n_params)
+    N, T = args.episodes, args.horizon
+    key = StreamKey.for_iteration(0, 0)
+
+    t0 = time.perf_counter()
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
+    init_s = time.perf_counter() - t0
+    local = FiniteModelSampler(model, backend=args.kernel)
+    remote = {w: RaySampler(model, kernel=args.kernel, workers=w) for w in (1, 2)}
+    reference = local.sample(policy, theta, N, T, key)
+    for w, sampler in remote.items():  # warm-up (workers start, numba loads its cache) and the identity check
+        batch = sampler.sample(policy, theta, N, T, key)
+        assert all(np.array_equal(getattr(batch, f), getattr(reference, f))
+                   for f in ("states", "observations", "actions", "rewards", "lengths")), f"ray-{w} differs"
+
+    times: dict[str, list[float]] = {"local": [], "ray-1": [], "ray-2": []}
+    for _ in range(args.repeats):
+        times["local"].append(timed(lambda: local.sample(policy, theta, N, T, key)))
+        for w, sampler in remote.items():
+            times[f"ray-{w}"].append(timed(lambda s=sampler: s.sample(policy, theta, N, T, key)))
+    median = {k: statistics.median(v) for k, v in times.items()}
+    best = {k: min(v) for k, v in times.items()}
+
+    overhead = {w: statistics.median(timed(lambda s=s: s.sample(policy, theta, 2, 1, key)) for _ in range(20))
+                for w, s in remote.items()}
+    part = _sample_range(model, args.kernel, policy.probs(theta), key, 0, N, T, None)
+    sent = sum(part[k].nbytes for k in ("states", "observations", "actions", "lengths", "terminated"))
+    assemble_s = statistics.median(timed(lambda: _assemble(model, [part])) for _ in range(5))
+    local_bytes = sum(getattr(reference, f).nbytes for f in ("states", "observations", "actions", "rewards"))
+
+    rows = []
+    for name, t in best.items():
+        rows.append({"backend": name, "best_s": t, "median_s": median[name], "paths_per_s": N / t,
+                     "steps_per_s": N * T / t, "speedup_vs_local": best["local"] / t,
+                     "median_speedup_vs_local": median["local"] / median[name], "all_s": times[name]})
+        print(f"{name:>6}: {N / t:8.1f} paths/s  {N * T / t / 1e6:6.2f} Msteps/s  ×{best['local'] / t:.2f} vs local "
+              f"(best of {args.repeats}: {t:.3f} s; median {median[name]:.3f} s, "
+              f"×{median['local'] / median[name]:.2f})")
+    extra = {"ray_init_s": init_s, "fixed_cost_per_iteration_s": {f"ray-{w}": v for w, v in overhead.items()},
+             "bytes_returned_per_step": sent / (N * T), "local_batch_bytes_per_step": local_bytes / (N * T),
+             "driver_assembly_s_per_step": assemble_s / (N * T)}
+    print(f"ray.init {init_s:.2f} s; fixed cost per iteration: "
+          + ", ".join(f"{w} worker(s) {v * 1e3:.1f} ms" for w, v in overhead.items())
+          + f"; returned {sent / (N * T):.2f} B/step (local batch {local_bytes / (N * T):.0f} B/step); "
+          f"driver assembly {assemble_s / (N * T) * 1e9:.1f} ns/step")
+    write_results(args.out, machine_meta(ray=ray.__version__, states=args.states, actions=args.actions,
+                                         episodes=N, horizon=T, repeats=args.repeats, kernel=args.kernel,
+                                         load_average_1_5_15=os.getloadavg(), **extra), rows)
+    ray.shutdown()
+
+
+if __name__ == "__main__":
+    main()
