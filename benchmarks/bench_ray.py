@@ -10,7 +10,10 @@ Also measured, for the projection in docs/distributed.md:
 
 * the fixed cost of one distributed iteration — broadcast of π(a|o), one task per worker, gather — as the time
   of a one-step, two-path batch;
-* the bytes a worker returns per sampled step, and the driver's cost to assemble a batch (per step).
+* the bytes a worker returns per sampled step, and the driver's cost to assemble a batch (per step);
+* a control, ``2 processes``: the batch's two halves sampled by two plain worker processes that return nothing
+  (``concurrent.futures``, no Ray, no gather) — the parallel speed-up the machine actually offers at that moment,
+  which on a shared machine can be far below 2.
 
 Usage:
     python benchmarks/bench_ray.py [--episodes 1000] [--horizon 2000] [--repeats 7] [--kernel numba]
@@ -22,6 +25,7 @@ import argparse
 import os
 import statistics
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +43,22 @@ def timed(fn) -> float:
     t0 = time.perf_counter()
     fn()
     return time.perf_counter() - t0
+
+
+_LOCAL = {}
+
+
+def _half(args):
+    """Control worker: sample one range of the batch in a plain process and return only its step count."""
+    states, actions, kernel, first, count, horizon = args
+    if "sampler" not in _LOCAL:
+        model = random_model(states, actions, np.random.default_rng(0))
+        _LOCAL["sampler"] = FiniteModelSampler(model, backend=kernel)
+        _LOCAL["policy"] = TabularSoftmaxPolicy(states, actions)
+        _LOCAL["theta"] = np.random.default_rng(1).standard_normal(states * actions)
+    batch = _LOCAL["sampler"].sample(_LOCAL["policy"], _LOCAL["theta"], count, horizon, StreamKey.for_iteration(0, 0),
+                                     first_path=first)
+    return batch.n_steps
 
 
 def main() -> None:
@@ -69,11 +89,17 @@ def main() -> None:
         assert all(np.array_equal(getattr(batch, f), getattr(reference, f))
                    for f in ("states", "observations", "actions", "rewards", "lengths")), f"ray-{w} differs"
 
-    times: dict[str, list[float]] = {"local": [], "ray-1": [], "ray-2": []}
+    pool = ProcessPoolExecutor(2)
+    halves = [(args.states, args.actions, args.kernel, a, b - a, T) for a, b in ((0, N // 2), (N // 2, N))]
+    list(pool.map(_half, halves))  # warm-up
+
+    times: dict[str, list[float]] = {"local": [], "ray-1": [], "ray-2": [], "2 processes": []}
     for _ in range(args.repeats):
         times["local"].append(timed(lambda: local.sample(policy, theta, N, T, key)))
         for w, sampler in remote.items():
             times[f"ray-{w}"].append(timed(lambda s=sampler: s.sample(policy, theta, N, T, key)))
+        times["2 processes"].append(timed(lambda: list(pool.map(_half, halves))))
+    pool.shutdown()
     median = {k: statistics.median(v) for k, v in times.items()}
     best = {k: min(v) for k, v in times.items()}
 
@@ -89,7 +115,7 @@ def main() -> None:
         rows.append({"backend": name, "best_s": t, "median_s": median[name], "paths_per_s": N / t,
                      "steps_per_s": N * T / t, "speedup_vs_local": best["local"] / t,
                      "median_speedup_vs_local": median["local"] / median[name], "all_s": times[name]})
-        print(f"{name:>6}: {N / t:8.1f} paths/s  {N * T / t / 1e6:6.2f} Msteps/s  ×{best['local'] / t:.2f} vs local "
+        print(f"{name:>11}: {N / t:8.1f} paths/s  {N * T / t / 1e6:6.2f} Msteps/s  ×{best['local'] / t:.2f} vs local "
               f"(best of {args.repeats}: {t:.3f} s; median {median[name]:.3f} s, "
               f"×{median['local'] / median[name]:.2f})")
     extra = {"ray_init_s": init_s, "fixed_cost_per_iteration_s": {f"ray-{w}": v for w, v in overhead.items()},
