@@ -21,6 +21,7 @@ from rich.table import Table
 
 from covariant import __version__
 from covariant.algorithms.train import TRAIN_METHODS, TrainConfig, train
+from covariant.critics import ENAC_START_FEATURES
 from covariant.estimators import (
     BASELINES,
     GRADIENT_ESTIMATORS,
@@ -155,15 +156,22 @@ def _build_parser() -> _Parser:
     e.add_argument("--exact", action="store_true", help="also report the exact values for comparison")
     e.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
 
-    t = sub.add_parser("train", help="sampled vanilla or natural policy search on a finite model",
-                       description="Sampled policy search (vanilla or natural gradient) with the history, final θ, "
+    t = sub.add_parser("train", help="sampled vanilla, natural or natural actor-critic policy search",
+                       description="Sampled policy search (vanilla or natural gradient, eNAC or NAC) with the "
+                       "history, final θ, "
                        "resolved config and a learning curve written to --out. Every option can also come from "
                        "a TOML file given with --config (keys are the option names); flags override it.")
     t.add_argument("model", metavar="MODEL", nargs="?", default=None,
                    help="a .json/.toml model file or a built-in name (or `model` in the config file)")
     t.add_argument("--config", default=None, help="TOML file of settings")
     t.add_argument("--out", default=None, help="output folder (or `out` in the config file)")
-    t.add_argument("--method", choices=TRAIN_METHODS, default=None, help="natural (default) or vanilla")
+    t.add_argument("--method", choices=TRAIN_METHODS, default=None,
+                   help="natural (default), vanilla, enac (episodic natural actor-critic) or nac (LSTD-Q(λ) "
+                   "natural actor-critic)")
+    t.add_argument("--critic-lambda", type=_float, default=None, help="nac: the critic's trace λ in [0, 1] "
+                   "(default 0)")
+    t.add_argument("--enac-start-features", choices=ENAC_START_FEATURES, default=None,
+                   help="enac: critic of the start, constant (default) or start-state")
     t.add_argument("--objective", choices=OBJECTIVE_KINDS, default=None, help="objective (default average)")
     t.add_argument("--horizon", type=_int, default=None, help="sampled path length (T for finite)")
     t.add_argument("--discount", type=_float, default=None, help="γ for the discounted objective")
@@ -172,7 +180,7 @@ def _build_parser() -> _Parser:
     t.add_argument("--iterations", type=_int, default=None, help="number of steps (default 100)")
     t.add_argument("--episodes", type=_int, default=None, help="paths per iteration (default 100)")
     t.add_argument("--step", default=None, metavar="RULE[:SIZE] | SIZE",
-                   help="step rule constant, metric-length or backtracking, with its size α or ε "
+                   help="step rule backtracking (default), constant or metric-length, with its size α or ε "
                    "(e.g. backtracking:0.05, or just 0.1)")
     t.add_argument("--max-kl", type=_float, default=None, help="backtracking: bound on the sampled KL (default ε²)")
     t.add_argument("--max-backtracks", type=_int, default=None, help="backtracking: trials (default 10)")
@@ -402,7 +410,8 @@ def _resolve_train_settings(args: argparse.Namespace) -> dict[str, Any]:
              "max_backtracks": args.max_backtracks, "shrink": args.shrink, "estimator": args.estimator,
              "baseline": args.baseline, "metric": args.metric, "beta": args.beta, "termination": args.termination,
              "solver": args.solver, "damping": args.damping, "tol": args.tol, "max_iter": args.max_iter,
-             "seed": args.seed, "backend": args.backend}
+             "seed": args.seed, "backend": args.backend, "critic_lambda": args.critic_lambda,
+             "enac_start_features": args.enac_start_features}
     flags.update({"kernel": args.kernel, "workers": args.workers, "ray_address": args.ray_address,
                   "checkpoint_every": args.checkpoint_every})
     if args.step is not None:

@@ -21,6 +21,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from covariant.critics import ENAC_START_FEATURES, enac_fit, lstdq_fit
 from covariant.estimators import (
     Estimate,
     EstimatorSettings,
@@ -40,7 +41,7 @@ from covariant.steps import STEP_RULES, Step, TrialOutcome, backtracking_step, c
 
 __all__ = ["TRAIN_METHODS", "TrainConfig", "TrainResult", "sampled_kl", "surrogate_improvement", "train"]
 
-TRAIN_METHODS: tuple[str, ...] = ("vanilla", "natural")
+TRAIN_METHODS: tuple[str, ...] = ("vanilla", "natural", "enac", "nac")
 
 
 @dataclass(frozen=True)
@@ -48,18 +49,26 @@ class TrainConfig:
     """Every setting of a training run (each is also a ``covariant train`` option and a TOML config key).
 
     Attributes:
-        method: ``natural`` (step along G⁺g) or ``vanilla`` (along g).
+        method: ``natural`` (step along G⁺g), ``vanilla`` (along g), ``enac`` (along the episodic natural
+            actor-critic's compatible weights) or ``nac`` (along the LSTD-Q(λ) critic's compatible weights); see
+            :mod:`covariant.critics`. Every method's step is sized by the same step rule in the estimated metric.
         objective: ``finite``, ``average`` or ``discounted``.
         horizon: path length for sampling; required for ``finite`` (it is T), otherwise a default by objective.
         discount: γ for ``discounted``.
         iterations: number of steps.
         episodes: paths sampled per iteration.
-        step_rule: ``constant`` (Δθ = α d), ``metric-length`` (Δθ = ε d/√(dᵀGd)) or ``backtracking``.
+        step_rule: ``backtracking`` (the default: the metric-length step, shrunk until the sampled KL and the
+            surrogate agree), ``constant`` (Δθ = α d) or ``metric-length`` (Δθ = ε d/√(dᵀGd), unchecked: where
+            the sampled metric is nearly blind, e.g. states visited only at the start of long average-reward
+            paths, its step can be enormous in θ and undo the learning).
         step_size: α for ``constant``, ε for the other two.
         max_kl: backtracking's bound on the sampled KL (default ε²).
         max_backtracks, shrink: backtracking's trial count and shrink factor.
         estimator, baseline, metric, beta, termination: see :class:`~covariant.estimators.EstimatorSettings`.
         solver, damping, tol, max_iter: see :func:`covariant.solvers.solve`.
+        critic_lambda: the eligibility-trace λ of ``nac``'s LSTD-Q(λ) critic, in [0, 1].
+        enac_start_features: ``enac``'s critic — ``constant`` (a scalar baseline) or ``start-state`` (one value per
+            start observation).
         scale: the tabular softmax scale λ (used when the CLI builds the policy).
         seed: seeds the run's random streams: iteration k samples path i from its own block of
             ``StreamKey.for_iteration(seed, k)`` (:mod:`covariant.samplers.finite`).
@@ -78,7 +87,7 @@ class TrainConfig:
     discount: float | None = None
     iterations: int = 100
     episodes: int = 100
-    step_rule: str = "metric-length"
+    step_rule: str = "backtracking"
     step_size: float = 0.05
     max_kl: float | None = None
     max_backtracks: int = 10
@@ -92,6 +101,8 @@ class TrainConfig:
     damping: float = 0.0
     tol: float = 1e-10
     max_iter: int | None = None
+    critic_lambda: float = 0.0
+    enac_start_features: str = "constant"
     scale: float = 1.0
     seed: int = 0
     backend: str = "local"
@@ -130,6 +141,14 @@ class TrainConfig:
             raise ValueError(f"ray_address: expected a non-empty address string, got {self.ray_address!r}")
         if self.solver not in SOLVER_METHODS:
             raise ValueError(f"solver: unknown '{self.solver}' (choose from {', '.join(SOLVER_METHODS)})")
+        if self.enac_start_features not in ENAC_START_FEATURES:
+            raise ValueError(f"enac_start_features: unknown '{self.enac_start_features}' (choose from "
+                             f"{', '.join(ENAC_START_FEATURES)})")
+        if isinstance(self.critic_lambda, bool) or not isinstance(self.critic_lambda, (int, float)) \
+                or not 0.0 <= self.critic_lambda <= 1.0:
+            raise ValueError(f"critic_lambda: must be in [0, 1], got {self.critic_lambda!r}")
+        if self.method == "nac" and self.objective == "finite":
+            raise ValueError("method: 'nac' needs a stationary value function; for the finite objective use 'enac'")
         positive_int("iterations", self.iterations, 0)
         positive_int("episodes", self.episodes, 2)
         positive_int("max_backtracks", self.max_backtracks, 0)
@@ -221,8 +240,19 @@ def surrogate_improvement(policy: Policy, theta: NDArray[np.float64], theta_new:
     return float((np.expm1(np.minimum(log_ratio, 700.0)) * step_weights).sum() / batch.n_paths)
 
 
-def _direction(config: TrainConfig, est: Estimate) -> tuple[NDArray[np.float64], SolveResult]:
+def _direction(config: TrainConfig, est: Estimate, policy: Policy, theta: NDArray[np.float64],
+               batch: PathBatch) -> tuple[NDArray[np.float64], SolveResult]:
     g = est.gradient.gradient
+    if config.method in ("enac", "nac"):
+        if config.method == "enac":
+            fit = enac_fit(policy, theta, batch, config.objective_spec, config.termination,
+                           config.enac_start_features)
+        else:
+            fit = lstdq_fit(policy, theta, batch, config.objective_spec, config.critic_lambda, config.termination)
+        finite = bool(np.all(np.isfinite(fit.natural)))
+        x = fit.natural if finite else np.zeros_like(g)
+        return x, SolveResult(x=x, method=f"{config.method}-lstsq", residual=fit.residual, iterations=None,
+                              converged=finite, message="" if finite else "the critic's weights are not finite")
     result = solve(est.metric, g, method=config.solver, damping=config.damping, tol=config.tol,
                    max_iter=config.max_iter)
     return (result.x if config.method == "natural" else g), result
@@ -236,6 +266,15 @@ def _step(config: TrainConfig, direction: NDArray[np.float64], est: Estimate,
         return metric_length_step(direction, est.metric, config.step_size)
     return backtracking_step(direction, est.metric, config.step_size, evaluate, max_kl=config.max_kl,
                              max_backtracks=config.max_backtracks, shrink=config.shrink)
+
+
+def _exact_value(model: FiniteModel, policy: Policy, theta: NDArray[np.float64], objective: Objective) -> float | None:
+    """The exact J for the record, or None where it is undefined — e.g. the average reward once the policy has
+    become so deterministic that the chain splits into several recurrent classes. Tracking never stops a run."""
+    try:
+        return objective_value(model, policy, theta, objective)
+    except ValueError:
+        return None
 
 
 def _make_sampler(model: FiniteModel, config: TrainConfig) -> Any:
@@ -288,7 +327,7 @@ def train(model: FiniteModel, policy: Policy, theta0: ArrayLike, config: TrainCo
         total_steps += batch.n_steps
         est = estimate(policy, theta, batch, objective, settings)
         g = est.gradient.gradient
-        direction, solved = _direction(config, est)
+        direction, solved = _direction(config, est, policy, theta, batch)
         obs_weights = np.bincount(batch.observations.ravel(),
                                   weights=metric_step_weights(batch, objective, settings.termination).ravel(),
                                   minlength=policy.n_observations) / batch.n_paths
@@ -298,7 +337,7 @@ def train(model: FiniteModel, policy: Policy, theta0: ArrayLike, config: TrainCo
             return TrialOutcome(sampled_kl(policy, theta, new, obs_weights),
                                 surrogate_improvement(policy, theta, new, batch, est.gradient.step_weights))
 
-        if config.method == "natural" and not solved.converged:
+        if config.method != "vanilla" and not solved.converged:
             step = Step(delta=np.zeros_like(theta), accepted=False,
                         reason=f"solver {solved.method}: {solved.message or 'did not converge'}")
         else:
@@ -307,7 +346,7 @@ def train(model: FiniteModel, policy: Policy, theta0: ArrayLike, config: TrainCo
         if step.accepted and not math.isfinite(kl):
             outcome = evaluate(step.delta)
             kl, surrogate = outcome.kl, outcome.surrogate_improvement
-        exact_J = objective_value(model, policy, theta, objective) if config.track_exact else None
+        exact_J = _exact_value(model, policy, theta, objective) if config.track_exact else None
         if step.accepted:
             theta = theta + step.delta
         record: dict[str, Any] = {
@@ -333,13 +372,13 @@ def train(model: FiniteModel, policy: Policy, theta0: ArrayLike, config: TrainCo
             "total_steps": total_steps,
             "wall_time": time.perf_counter() - started,
         }
-        if exact_J is not None:
-            record["exact_J"] = exact_J
+        if config.track_exact:
+            record["exact_J"] = exact_J  # None where J is undefined (see _exact_value)
         history.append(record)
         if on_iteration is not None:
             on_iteration(record)
         if on_checkpoint is not None and ((checkpoint_every > 0 and (k + 1) % checkpoint_every == 0)
                                           or k + 1 == config.iterations):
             on_checkpoint(TrainState(k + 1, theta.copy(), tuple(history), total_steps, stream_seed))
-    final_exact = objective_value(model, policy, theta, objective) if config.track_exact else None
+    final_exact = _exact_value(model, policy, theta, objective) if config.track_exact else None
     return TrainResult(theta=theta, history=tuple(history), config=config, final_exact_J=final_exact)
