@@ -7,13 +7,17 @@ import os
 import signal
 import subprocess
 import sys
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from covariant.algorithms.train import TrainConfig, train
-from covariant.checkpoint import TrainState, load_checkpoint, model_fingerprint, save_checkpoint
+from covariant.checkpoint import TrainState, _manifest_digest, load_checkpoint, model_fingerprint, save_checkpoint
 from covariant.cli import main
 from covariant.models import random_model
 from covariant.policies import TabularSoftmaxPolicy
@@ -131,7 +135,8 @@ def make_checkpoint(tmp_path):
 
 
 def rewrite(tmp_path, manifest):
-    (tmp_path / "checkpoint.json").write_text(json.dumps(manifest))
+    """Write a changed manifest, re-sealed with its digest (so the later checks are the ones tested)."""
+    (tmp_path / "checkpoint.json").write_text(json.dumps({**manifest, "manifest_sha256": _manifest_digest(manifest)}))
 
 
 def npz_with(path, **arrays):
@@ -160,6 +165,10 @@ CORRUPTIONS = {
         f, theta=np.zeros(3))}}), "theta must be 2 finite float64"),
     "non-finite theta": (lambda d, m, f: rewrite(d, {**m, "arrays": {**m["arrays"], "sha256": npz_with(
         f, theta=np.array([np.inf, 0.0]))}}), "theta must be 2 finite"),
+    "edited value": (lambda d, m, f: (d / "checkpoint.json").write_text(
+        json.dumps({**m, "total_steps": 21})), "manifest's SHA-256 does not match"),
+    "edited history": (lambda d, m, f: (d / "checkpoint.json").write_text(
+        json.dumps(m).replace('"iteration": 1}', '"iteration": 1, "J": 2.0}')), "manifest's SHA-256 does not match"),
     "NaN in manifest": (lambda d, m, f: (d / "checkpoint.json").write_text(
         json.dumps(m).replace('"total_steps": 20', '"total_steps": NaN')), "not valid JSON"),
 }
@@ -192,3 +201,35 @@ def test_cli_refuses_bad_resumes_with_one_line(tmp_path, capsys):
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and message in err and "Traceback" not in err, err
+
+
+@settings(max_examples=300, deadline=None, derandomize=True)
+@given(st.sampled_from(["manifest", "arrays"]), st.sampled_from(["flip", "truncate", "insert", "delete"]),
+       st.floats(0.0, 1.0, exclude_max=True), st.integers(0, 255))
+def test_any_byte_corruption_is_refused_or_harmless(target, op, where, byte):
+    """Random damage to either file: the load fails with a checkpoint error, or (whitespace) reads the same."""
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        history = tuple({"iteration": k, "J": 0.1 * k, "reason": "ok"} for k in range(3))
+        state = TrainState(3, np.array([0.25, -1.0, 3.5]), history, 30, 9)
+        save_checkpoint(folder, state, {"model": "m.json", "out": "x", "theta": [0.0, 0.0, 0.0]}, "abc")
+        path = folder / "checkpoint.json" if target == "manifest" else next(folder.glob("state-*.npz"))
+        blob = bytearray(path.read_bytes())
+        i = int(where * len(blob))
+        if op == "flip":
+            blob[i] ^= byte or 1
+        elif op == "truncate":
+            del blob[i:]
+        elif op == "insert":
+            blob.insert(i, byte)
+        else:
+            del blob[i]
+        path.write_bytes(bytes(blob))
+        try:
+            loaded = load_checkpoint(folder)
+        except ValueError as exc:
+            assert str(exc).startswith("checkpoint '") and "\n" not in str(exc)
+            return
+        assert target == "manifest" and bytes(blob).decode("utf-8", "replace").strip()
+        assert loaded.state.theta.tobytes() == state.theta.tobytes() and loaded.state.history == history
+        assert (loaded.state.iteration, loaded.state.total_steps, loaded.state.stream_seed) == (3, 30, 9)

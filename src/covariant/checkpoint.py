@@ -4,7 +4,7 @@ A checkpoint folder holds
 
 * ``checkpoint.json`` — the manifest, and the commit point: format tag and version, the iterations done, the
   random-stream state, the step rule's state, the run's resolved settings, a fingerprint of the model, the history
-  so far, and the name and SHA-256 of the array file;
+  so far, the name and SHA-256 of the array file, and a SHA-256 of the manifest's own canonical JSON;
 * ``state-<iteration>-<hash>.npz`` — θ (and any other arrays), written with ``numpy.savez``, read with
   ``allow_pickle=False``. Nothing is ever pickled.
 
@@ -84,6 +84,13 @@ def model_fingerprint(model: FiniteModel) -> str:
     return h.hexdigest()
 
 
+def _manifest_digest(manifest: dict[str, Any]) -> str:
+    """SHA-256 of the manifest's canonical JSON (sorted keys, no spaces), its own digest left out: any change of a
+    value in the file is detected, while changes of layout (indentation) are not changes."""
+    body = {k: v for k, v in manifest.items() if k != "manifest_sha256"}
+    return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()).hexdigest()
+
+
 def _npz_bytes(arrays: dict[str, NDArray[Any]]) -> bytes:
     buffer = io.BytesIO()
     np.savez(buffer, **arrays)
@@ -114,9 +121,11 @@ def save_checkpoint(directory: str | Path, state: TrainState, settings: dict[str
         "history": list(state.history),
     }
     try:
-        text = json.dumps(manifest, indent=1, allow_nan=False) + "\n"
+        manifest = json.loads(json.dumps(manifest, allow_nan=False))  # JSON's own types (tuples become lists)
     except (TypeError, ValueError) as exc:  # a non-finite number or a non-JSON value: refuse before writing
         raise ValueError(f"checkpoint: cannot write a checkpoint in '{folder}' ({exc})") from None
+    manifest["manifest_sha256"] = _manifest_digest(manifest)
+    text = json.dumps(manifest, indent=1, allow_nan=False) + "\n"
     atomic_write(folder / name, lambda handle: handle.write(blob))
     path = atomic_write_text(folder / MANIFEST, text)
     for old in folder.glob("state-*.npz"):
@@ -175,6 +184,8 @@ def load_checkpoint(directory: str | Path) -> Checkpoint:
     if data.get("version") != CHECKPOINT_VERSION:
         raise ValueError(f"{where}: version {data.get('version')!r} is not supported (this is version "
                          f"{CHECKPOINT_VERSION})")
+    if data.get("manifest_sha256") != _manifest_digest(data):
+        raise ValueError(f"{where}: the manifest's SHA-256 does not match its content (corrupted or edited)")
     iteration = _require(data, "iteration", (int,), where)
     total_steps = _require(data, "total_steps", (int,), where)
     rng = _require(data, "rng", (dict,), where)
