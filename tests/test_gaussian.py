@@ -4,9 +4,9 @@ computation (scipy's density, finite differences, Monte-Carlo averages with fixe
 import numpy as np
 import pytest
 import scipy.stats
+from helpers import central_difference
 
 from covariant.policies import LinearGaussianPolicy
-from helpers import central_difference
 
 RNG = np.random.default_rng(11)
 X = RNG.standard_normal((5, 3))

@@ -7,6 +7,7 @@ import gymnasium
 import numpy as np
 import pytest
 from gymnasium import spaces
+from helpers import central_difference
 
 import covariant  # noqa: F401
 from covariant.algorithms.train import TrainConfig
@@ -24,7 +25,6 @@ from covariant.gym import (
 from covariant.lqr import kakade_lqr, lqr_gradient, lqr_value
 from covariant.objectives import Objective
 from covariant.policies import LinearGaussianPolicy
-from helpers import central_difference
 
 # ----------------------------------------------------------------------------------------------- features
 
@@ -130,7 +130,7 @@ def test_sampled_paths_replay_in_a_plain_environment():
         obs, _ = env.reset(seed=int(seeds[i]))
         for t in range(paths.lengths[i]):
             np.testing.assert_allclose(paths.observations[i, t], obs, rtol=1e-6)
-            obs, r, term, trunc, _ = env.step(int(paths.actions[i, t]))
+            obs, _, term, _, _ = env.step(int(paths.actions[i, t]))
         assert term
         env.close()
 
@@ -218,7 +218,7 @@ def test_short_cartpole_run_improves_and_is_deterministic():
     last = np.mean([h["J"] for h in a.history[-2:]])
     assert last > first + 30, (first, last)
     assert all(h["accepted"] for h in a.history)
-    strip = lambda h: {k: v for k, v in h.items() if k != "wall_time"}  # noqa: E731
+    strip = lambda h: {k: v for k, v in h.items() if k != "wall_time"}
     assert [strip(h) for h in a.history] == [strip(h) for h in b.history]
     np.testing.assert_array_equal(a.theta, b.theta)
 

@@ -20,7 +20,7 @@ def test_train_env_writes_outputs_and_config_reproduces(tmp_path, capsys):
     assert main(["train", "--config", str(out / "config.toml"), "--out", str(again), "--json"]) == 0
     second = json.loads(capsys.readouterr().out)
     assert second["theta"] == first["theta"]
-    strip = lambda line: {k: v for k, v in json.loads(line).items() if k != "wall_time"}  # noqa: E731
+    strip = lambda line: {k: v for k, v in json.loads(line).items() if k not in ("wall_time", "eval_seconds")}
     assert [strip(x) for x in (out / "history.jsonl").read_text().splitlines()] == \
         [strip(x) for x in (again / "history.jsonl").read_text().splitlines()]
 

@@ -6,6 +6,7 @@ import math
 import gymnasium
 import numpy as np
 import pytest
+from helpers import central_difference
 
 import covariant  # noqa: F401  (registers covariant/LQR-v0)
 from covariant.lqr import (
@@ -21,7 +22,6 @@ from covariant.lqr import (
 )
 from covariant.lqr.env import LQREnv, LQRVectorEnv
 from covariant.policies import LinearGaussianPolicy
-from helpers import central_difference
 
 
 def random_problem(seed, horizon, discount):

@@ -181,7 +181,7 @@ def _sampled_run(problem: LQRProblem, scaling: tuple[float, float], method: str,
     learning = TrainConfig(method=method, objective="finite", horizon=config.horizon,
                            iterations=config.sampled_iterations, episodes=config.episodes,
                            step_rule="metric-length", step_size=config.metric_length, estimator="gpomdp",
-                           baseline="mean", metric="per-step", track_exact=False)
+                           baseline="mean", metric="per-step", track_exact=True)
     env_config = EnvTrainConfig(env="covariant/LQR-v0", learning=learning, env_kwargs={"problem": problem},
                                 num_envs=config.episodes, mean_scale=scaling[0], log_std_scale=scaling[1],
                                 init_log_std=config.start[1])

@@ -20,6 +20,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorEnv
 from numpy.typing import ArrayLike, NDArray
+from typing_extensions import Self
 
 from covariant.gym.features import FeatureMap
 from covariant.gym.policies import FeaturePolicy, StepIndexedPolicy
@@ -193,7 +194,7 @@ class VectorEnvSampler:
         """Close the vector environment."""
         self.envs.close()
 
-    def __enter__(self) -> VectorEnvSampler:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *exc: object) -> None:

@@ -40,7 +40,7 @@ ENV_METHODS: tuple[str, ...] = ("vanilla", "natural")
 #: The :class:`~covariant.algorithms.train.TrainConfig` settings that apply to environments.
 LEARNING_KEYS = ("method", "objective", "horizon", "discount", "iterations", "episodes", "step_rule", "step_size",
                  "max_kl", "max_backtracks", "shrink", "estimator", "baseline", "metric", "beta", "termination",
-                 "solver", "damping", "tol", "max_iter", "scale", "seed")
+                 "solver", "damping", "tol", "max_iter", "scale", "seed", "track_exact")
 
 _ENV_KEYS = ("env", "env_kwargs", "features", "bias", "num_envs", "init_log_std", "learn_std", "mean_scale",
              "log_std_scale", "eval_episodes", "eval_every", "eval_greedy", "target_return")
@@ -54,7 +54,8 @@ class EnvTrainConfig:
         env: a registered Gymnasium id (``CartPole-v1``, ``covariant/LQR-v0``, …).
         learning: the shared settings (:class:`~covariant.algorithms.train.TrainConfig`); its ``horizon`` caps
             episodes (default: the environment's time limit), ``scale`` is the softmax scale λ, and ``backend`` /
-            ``track_exact`` do not apply (the exact J is recorded when the environment is an LQR).
+            ``track_exact`` records the exact J of each iterate when the environment is an LQR (otherwise it has no
+            effect); ``backend`` does not apply.
         env_kwargs: keyword arguments of the environment (for ``covariant/LQR-v0``: ``problem=LQRProblem``).
         features: ``identity``, ``polynomial:DEGREE`` or ``fourier:COUNT[:BANDWIDTH]``; ``bias`` appends a 1.
         num_envs: copies run side by side by the vector environment.
@@ -139,14 +140,13 @@ class EnvTrainConfig:
         if "env" not in env_part:
             raise ValueError(f"{source}: missing 'env' (a Gymnasium environment id)")
         clean.pop("backend", None)
-        clean.pop("track_exact", None)
         clean.setdefault("objective", "finite")
         if clean["objective"] == "finite" and clean.get("horizon") is None:
             limit = _env_horizon(str(env_part["env"]), env_part.get("env_kwargs") or {})
             if limit is None:
                 raise ValueError(f"horizon: '{env_part['env']}' has no time limit; give a horizon")
             clean["horizon"] = limit
-        learning = TrainConfig.from_dict({**clean, "track_exact": False}, source=source)
+        learning = TrainConfig.from_dict(clean, source=source)
         return cls(learning=learning, **env_part)
 
 
@@ -210,7 +210,8 @@ def evaluate_policy(sampler: VectorEnvSampler, policy: FeaturePolicy, theta: NDA
 def _exact_lqr_value(config: EnvTrainConfig, policy: FeaturePolicy, features: FeatureMap
                      ) -> Callable[[NDArray[np.float64]], float] | None:
     """θ ↦ exact J when the environment is an LQR with a linear Gaussian over φ(x) = x, else None."""
-    if config.env != "covariant/LQR-v0" or not isinstance(policy, LinearGaussianPolicy):
+    if not config.learning.track_exact or config.env != "covariant/LQR-v0" \
+            or not isinstance(policy, LinearGaussianPolicy):
         return None
     from covariant.gym.features import IdentityFeatures
     from covariant.lqr.analysis import kakade_lqr, lqr_value
@@ -219,7 +220,8 @@ def _exact_lqr_value(config: EnvTrainConfig, policy: FeaturePolicy, features: Fe
         return None
     problem = config.env_kwargs.get("problem") or kakade_lqr()
     horizon = config.learning.sampling_horizon
-    if problem.horizon != horizon or problem.objective() != config.learning.objective_spec:
+    objective, wanted = config.learning.objective_spec, problem.objective()
+    if problem.horizon != horizon or (objective.kind, objective.discount) != (wanted.kind, wanted.discount):
         return None
 
     def value(theta: NDArray[np.float64]) -> float:
@@ -260,7 +262,8 @@ def train_env(config: EnvTrainConfig, rng: np.random.Generator | None = None,
     Each record has the keys of the finite-model loop (``iteration``, ``J``, ``J_stderr``, ``grad_norm``,
     ``natural_sq``, ``step_metric_length``, ``kl``, ``surrogate_improvement``, ``expected_improvement``,
     ``solver``…, ``accepted``, ``reason``, ``backtracks``, ``episodes``, ``steps``, ``total_steps``, ``wall_time``),
-    plus ``exact_J`` for an LQR, ``mean_length``, and ``eval_return`` / ``eval_stderr`` on evaluation iterations.
+    plus ``exact_J`` for an LQR, ``mean_length``, and ``eval_return`` / ``eval_stderr`` / ``eval_seconds`` on
+    evaluation iterations (``wall_time`` includes the evaluation).
     If the sampled paths are not finite (a diverging controller), the iteration is recorded with ``diverged`` and
     ``accepted`` false and the run stops there. ``keep_iterates`` keeps θ_k of every iteration in the result.
     """
@@ -285,7 +288,9 @@ def train_env(config: EnvTrainConfig, rng: np.random.Generator | None = None,
         exact = _exact_lqr_value(config, policy, features)
 
         def run_evaluation(k: int) -> dict[str, Any]:
+            t0 = time.perf_counter()
             ev = evaluate_policy(sampler, policy, theta, config.eval_episodes, eval_rng, greedy=config.eval_greedy)
+            ev["seconds"] = time.perf_counter() - t0
             ev["iteration"] = k
             ev["train_steps"] = total_steps
             evaluations.append(ev)
@@ -317,8 +322,10 @@ def train_env(config: EnvTrainConfig, rng: np.random.Generator | None = None,
             direction = solved.x if learning.method == "natural" else g
             visit = metric_step_weights(batch, objective, settings.termination)
 
-            def evaluate(delta: NDArray[np.float64]) -> TrialOutcome:
-                return _trial(policy, theta, paths, visit, est.gradient.step_weights, delta)
+            def evaluate(delta: NDArray[np.float64], theta: NDArray[np.float64] = theta, paths: EnvPaths = paths,
+                         visit: NDArray[np.float64] = visit, weights: NDArray[np.float64] = est.gradient.step_weights
+                         ) -> TrialOutcome:
+                return _trial(policy, theta, paths, visit, weights, delta)
 
             if learning.method == "natural" and not solved.converged:
                 step = Step(delta=np.zeros_like(theta), accepted=False,
@@ -367,6 +374,7 @@ def train_env(config: EnvTrainConfig, rng: np.random.Generator | None = None,
                 ev = run_evaluation(k)
                 record["eval_return"] = ev["mean_return"]
                 record["eval_stderr"] = ev["stderr"]
+                record["eval_seconds"] = ev["seconds"]
                 if config.target_return is not None and ev["mean_return"] >= config.target_return:
                     solved_at = k
             record["wall_time"] = time.perf_counter() - started

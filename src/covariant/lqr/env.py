@@ -9,7 +9,7 @@ and action of the step, truncation after ``horizon`` steps (never termination). 
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium
 import numpy as np
@@ -39,7 +39,7 @@ class LQREnv(gymnasium.Env):
     """One linear-quadratic system. ``problem`` defaults to Kakade's 1-D LQR; a problem with an infinite horizon
     runs until ``max_steps`` (default 1000) and is then truncated."""
 
-    metadata: dict[str, Any] = {"render_modes": []}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": []}
 
     def __init__(self, problem: LQRProblem | None = None, max_steps: int = 1000) -> None:
         self.problem = kakade_lqr() if problem is None else problem
@@ -77,7 +77,7 @@ class LQRVectorEnv(VectorEnv):
     Gymnasium's own vector environments do by default.
     """
 
-    metadata: dict[str, Any] = {"autoreset_mode": AutoresetMode.NEXT_STEP}
+    metadata: ClassVar[dict[str, Any]] = {"autoreset_mode": AutoresetMode.NEXT_STEP}
 
     def __init__(self, num_envs: int, problem: LQRProblem | None = None, max_steps: int = 1000) -> None:
         if isinstance(num_envs, bool) or int(num_envs) != num_envs or num_envs < 1:

@@ -1,0 +1,82 @@
+"""Peer benchmark: sb3-contrib 2.9 TRPO (default MlpPolicy and hyperparameters) on CartPole-v1 until solved.
+
+Run with the benchmark's own venv (see setup_sb3.sh), never the project's:
+
+    benchmarks/.venv-sb3/bin/python benchmarks/peers/sb3_trpo_cartpole.py --seed 0 --max-steps 300000
+
+After every rollout (TRPO's default n_steps = 2048 env-steps) the current policy is evaluated on
+``--eval-episodes`` fresh episodes, sampling its actions (deterministic=False, as covariant evaluates its
+stochastic policy); training stops once the mean return reaches ``--target``. Prints one JSON object: training
+env-steps and completed training episodes when solved, total wall time and the part spent evaluating.
+"""
+import argparse
+import json
+import sys
+import time
+
+import gymnasium as gym
+import numpy as np
+import sb3_contrib
+import stable_baselines3
+import torch
+from sb3_contrib import TRPO
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+
+
+class SolveCallback(BaseCallback):
+    def __init__(self, eval_env, episodes, target):
+        super().__init__()
+        self.eval_env, self.episodes, self.target = eval_env, episodes, target
+        self.train_episodes = 0
+        self.eval_seconds = 0.0
+        self.evaluations = []
+        self.solved = None
+
+    def _on_step(self):
+        self.train_episodes += int(np.sum(self.locals["dones"]))
+        return True
+
+    def _on_rollout_end(self):
+        t0 = time.perf_counter()
+        mean, _ = evaluate_policy(self.model, self.eval_env, n_eval_episodes=self.episodes, deterministic=False)
+        self.eval_seconds += time.perf_counter() - t0
+        self.evaluations.append({"steps": self.num_timesteps, "episodes": self.train_episodes, "mean_return": mean})
+        if mean >= self.target and self.solved is None:
+            self.solved = {"steps": self.num_timesteps, "episodes": self.train_episodes, "mean_return": mean}
+            self.model._covariant_stop = True
+
+    def _on_rollout_start(self):
+        pass
+
+
+class StopOnSolve(SolveCallback):
+    def _on_step(self):
+        super()._on_step()
+        return not getattr(self.model, "_covariant_stop", False)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--max-steps", type=int, default=300_000)
+    ap.add_argument("--eval-episodes", type=int, default=100)
+    ap.add_argument("--target", type=float, default=475.0)
+    args = ap.parse_args(argv)
+    eval_env = gym.make("CartPole-v1")
+    eval_env.reset(seed=10_000 + args.seed)
+    model = TRPO("MlpPolicy", "CartPole-v1", seed=args.seed, device="cpu", verbose=0)
+    cb = StopOnSolve(eval_env, args.eval_episodes, args.target)
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=args.max_steps, callback=cb)
+    seconds = time.perf_counter() - t0
+    print(json.dumps({"peer": "sb3-contrib", "version": sb3_contrib.__version__,
+                      "stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__,
+                      "algorithm": "TRPO", "policy": "MlpPolicy (defaults)", "seed": args.seed,
+                      "solved": cb.solved, "train_steps": model.num_timesteps, "train_episodes": cb.train_episodes,
+                      "seconds": seconds, "eval_seconds": cb.eval_seconds, "evaluations": cb.evaluations,
+                      "torch_threads": torch.get_num_threads(), "python": sys.version.split()[0]}))
+
+
+if __name__ == "__main__":
+    main()
