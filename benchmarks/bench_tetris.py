@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import subprocess
 import time
 from pathlib import Path
@@ -94,6 +95,7 @@ def main() -> None:
     parser.add_argument("--out", default=str(HERE / "out" / "tetris.json"))
     args = parser.parse_args()
 
+    load_before = os.getloadavg()[0]  # the machine is shared: record how busy it was
     ours = run_bench("bt22", args.pieces, args.repeats)
     dell = dellacherie_rate(args.pieces, args.repeats)
     env = env_rate(args.env_seconds)
@@ -101,7 +103,8 @@ def main() -> None:
     rows = [{"what": "covariant simulator, BT-22, greedy", **ours},
             {"what": "covariant simulator, Dellacherie greedy, 1 thread", **dell},
             {"what": "covariant/Tetris-v0 from Python, 1 thread", **env}]
-    meta = machine_meta(benchmark="tetris", pieces=args.pieces, repeats=args.repeats)
+    meta = machine_meta(benchmark="tetris", pieces=args.pieces, repeats=args.repeats,
+                        load_average_1min_before=load_before, load_average_1min_after=os.getloadavg()[0])
     if peer is not None:
         rows.append({"what": "tetris-gymnasium grouped + FeatureVectorObservation", **peer})
         p = peer["placements_per_second"]

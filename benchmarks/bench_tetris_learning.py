@@ -5,7 +5,9 @@ learned weight vector is then evaluated by greedy play (argmax_a θᵀφ) on the
 vectors have the same length on both boards (the width is 10), so the weights carry over unchanged.
 
 1. BT-22, natural vs vanilla at equal samples: the same iterations × games, the same fixed-metric-length step rule
-   (Δθ = ε d/√(dᵀGd)), the same seed; only the direction differs (G⁺g or g).
+   (Δθ = ε d/√(dᵀGd)), the same seed; only the direction differs (G⁺g or g). Natural games grow longer sooner, so
+   at equal games it has placed more pieces; a third run gives vanilla ``--vanilla-long`` iterations (default
+   180, 3×) so that it places more pieces than natural did (its weights are not saved).
 2. BCTS, natural: a first stage as above, then a second stage from its weights with 4× the games per iteration and
    half the step length.
 
@@ -69,8 +71,10 @@ def main() -> None:
     parser.add_argument("--eval-games", type=int, default=20)
     parser.add_argument("--eval-max-pieces", type=int, default=2_500_000)
     parser.add_argument("--only", choices=("bt22", "bcts"), default=None)
-    parser.add_argument("--out", default=str(HERE / "out" / "tetris_learning.json"))
+    parser.add_argument("--vanilla-long", type=int, default=180)
+    parser.add_argument("--out", default=None, help="default benchmarks/out/tetris_learning[_ONLY].json")
     args = parser.parse_args()
+    out = args.out or str(HERE / "out" / f"tetris_learning{'_' + args.only if args.only else ''}.json")
     rows = []
     if args.only in (None, "bt22"):
         for method in ("natural", "vanilla"):
@@ -84,6 +88,18 @@ def main() -> None:
                          "iterations": doc["iterations"], "games": doc["total_games"], "pieces": doc["total_pieces"],
                          "train_wall_time_s": doc["wall_time_s"],
                          "final_train_mean_lines": res.history[-1]["mean_lines"], "eval": ev})
+            print(json.dumps({k: v for k, v in rows[-1].items() if k != "eval"}),
+                  json.dumps({k: v for k, v in ev.items() if k != "lines"}))
+        if args.vanilla_long > 0:
+            cfg = TetrisTrainConfig(features="bt22", method="vanilla", board=(10, 10), iterations=args.vanilla_long,
+                                    games=100, step_size=0.1, seed=1)
+            res = run_stage("bt22 vanilla long", cfg)
+            ev = evaluate(res.theta, "bt22", args.eval_games, args.eval_max_pieces, seed=1000)
+            last = res.history[-1]
+            rows.append({"name": "bt22_vanilla_long", "features": "bt22", "method": "vanilla", "train_board": "10x10",
+                         "iterations": args.vanilla_long, "games": last["total_games"], "pieces": last["total_pieces"],
+                         "train_wall_time_s": res.wall_time, "final_train_mean_lines": last["mean_lines"],
+                         "eval": ev})
             print(json.dumps({k: v for k, v in rows[-1].items() if k != "eval"}),
                   json.dumps({k: v for k, v in ev.items() if k != "lines"}))
     if args.only in (None, "bcts"):
@@ -103,7 +119,7 @@ def main() -> None:
                      "final_train_mean_lines": res2.history[-1]["mean_lines"], "eval": ev})
         print(json.dumps({k: v for k, v in rows[-1].items() if k != "eval"}),
               json.dumps({k: v for k, v in ev.items() if k != "lines"}))
-    write_results(args.out, machine_meta(benchmark="tetris_learning", eval_games=args.eval_games,
+    write_results(out, machine_meta(benchmark="tetris_learning", eval_games=args.eval_games,
                                          eval_max_pieces=args.eval_max_pieces), rows)
 
 

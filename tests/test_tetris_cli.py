@@ -103,3 +103,15 @@ def test_board_file_round_trip(tmp_path):
     path = tmp_path / "b.txt"
     path.write_text(BOARD)
     assert Board.from_file(path).to_text() == BOARD
+
+
+def test_committed_learned_weights_survive_on_10x20():
+    # The committed natural-gradient weights were evaluated at ~30 000 (BT-22) and over a million (BCTS) rows per
+    # game; a much weaker vector would lose some of these 2 × 5 000-piece games.
+    for name, pieces in (("bt22", 2000), ("bcts", 5000)):
+        doc = load_weights(name)
+        from covariant.tetris.simulator import play_games
+
+        res = play_games(np.array(doc["weights"]), doc["features"], 2, np.random.default_rng(0), greedy=True,
+                         max_pieces=pieces)
+        assert res.truncated.all(), name

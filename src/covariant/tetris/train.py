@@ -243,7 +243,7 @@ def weights_document(result: TetrisTrainResult, **extra: Any) -> dict[str, Any]:
     """The JSON form of learned weights: features, board, names, θ and how they were obtained."""
     cfg = result.config
     last = result.history[-1] if result.history else {}
-    return {"features": cfg.features, "board": f"{cfg.board[0]}x{cfg.board[1]}",
+    return {"features": cfg.features, "train_board": f"{cfg.board[0]}x{cfg.board[1]}",
             "feature_names": list(feature_names(cfg.features, cfg.board[0])), "weights": result.theta.tolist(),
             "method": cfg.method, "iterations": len(result.history), "games_per_iteration": cfg.games,
             "total_games": last.get("total_games", 0), "total_pieces": last.get("total_pieces", 0),
