@@ -62,17 +62,17 @@ def env_rate(seconds: float) -> dict[str, float]:
     """covariant/Tetris-v0 stepped from Python by a greedy agent on the BCTS afterstate features in ``info``."""
     env = TetrisEnv(features="bcts")
     w = np.array([-12.63, 6.60, -9.22, -19.77, -13.08, -10.49, -1.61, -24.04])  # BCTS (Thiéry & Scherrer 2009)
-    obs, info = env.reset(seed=0)
+    _, info = env.reset(seed=0)
     steps = 0
     started = time.perf_counter()
     while time.perf_counter() - started < seconds:
         mask = info["action_mask"].astype(bool)
         score = info["afterstate_features"] @ w
         score[~mask | info["game_over"]] = -np.inf
-        obs, _, terminated, truncated, info = env.step(int(np.argmax(score)))
+        _, _, terminated, truncated, info = env.step(int(np.argmax(score)))
         steps += 1
         if terminated or truncated:
-            obs, info = env.reset()
+            _, info = env.reset()
     return {"placements_per_second": steps / (time.perf_counter() - started)}
 
 

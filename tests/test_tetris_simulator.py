@@ -16,7 +16,6 @@ from covariant.tetris.pieces import N_ORIENT, PIECE_NAMES, orientation_cells
 from covariant.tetris.policy import gibbs_probs
 from covariant.tetris.simulator import play_games, sample_learning_batch
 
-
 # ---------------------------------------------------------------------------------------------------------------
 # Reference implementation (cells; row 0 at the bottom)
 # ---------------------------------------------------------------------------------------------------------------
@@ -43,7 +42,7 @@ def ref_drop(grid, cells, x, W, H):
 def ref_features(grid, W, H, landing, eroded):
     h = ref_heights(grid, W)
     top = max(h + [H])
-    cell = lambda r, c: r < len(grid) and grid[r][c]  # noqa: E731
+    cell = lambda r, c: r < len(grid) and grid[r][c]
     holes = hole_depth = 0
     hole_rows = set()
     for c in range(W):

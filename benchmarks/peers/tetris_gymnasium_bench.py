@@ -37,7 +37,7 @@ def main() -> None:
         score = -(4.0 * feats[:, width + 1] + feats[:, width + 2] + 0.5 * feats[:, :width].sum(axis=1))
         score[~mask] = -np.inf
         action = int(np.argmax(score))
-        obs, reward, terminated, truncated, info = env.step(action)
+        obs, _, terminated, truncated, info = env.step(action)
         placements += 1
         legal += int(mask.sum())
         lines += int(info.get("lines_cleared", 0))

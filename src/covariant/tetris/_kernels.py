@@ -81,8 +81,7 @@ def max_placements(width):
         m = 0
         for o in range(N_ORIENT[p]):
             m += width - OR_WIDTH[ORIENT_OFFSET[p] + o] + 1
-        if m > n:
-            n = m
+        n = max(n, m)
     return n
 
 
@@ -111,8 +110,7 @@ def write_features(fset, rows, heights, nfilled, width, height, landing, eroded,
     for c in range(width):
         h = heights[c]
         hsum += h
-        if h > maxh:
-            maxh = h
+        maxh = max(maxh, h)
     holes = hsum - nfilled  # every cell below a column's top is filled or a hole
     if fset == FS_BT22:
         for c in range(width):
@@ -143,9 +141,8 @@ def write_features(fset, rows, heights, nfilled, width, height, landing, eroded,
     for c in range(width):
         lh = heights[c - 1] if c > 0 else big
         rh = heights[c + 1] if c < width - 1 else big
-        start = (lh if lh < rh else rh) - 1
-        if start > maxh - 1:
-            start = maxh - 1
+        start = (min(rh, lh)) - 1
+        start = min(start, maxh - 1)
         depth = 0
         r = start
         while r >= heights[c]:
@@ -189,8 +186,7 @@ def landing_row(heights, k, x):
     y = 0
     for c in range(OR_WIDTH[k]):
         v = heights[x + c] - OR_BOTTOM[k, c]
-        if v > y:
-            y = v
+        y = max(y, v)
     return y
 
 
@@ -225,14 +221,14 @@ def placement_afterstate(fset, rows, heights, nfilled, width, height, k, x, boar
         if fset == FS_BT22:
             write_features(fset, rows, sheights, nfilled + 4, width, height, landing, eroded, scols, out, j)
             return 0, over
-        ntop = top if top > board_top else board_top
+        ntop = max(board_top, top)
         for r in range(ntop):
             srows[r] = rows[r]
         for r in range(h):
             srows[y + r] |= OR_MASK[k, r] << x
         write_features(fset, srows, sheights, nfilled + 4, width, height, landing, eroded, scols, out, j)
         return 0, over
-    ntop = top if top > board_top else board_top
+    ntop = max(board_top, top)
     dst = 0
     for r in range(ntop):
         v = rows[r]
@@ -253,8 +249,7 @@ def afterstates(fset, rows, heights, nfilled, width, height, piece, srows, sheig
     info[j]; returns the number of placements."""
     board_top = 0
     for c in range(width):
-        if heights[c] > board_top:
-            board_top = heights[c]
+        board_top = max(board_top, heights[c])
     n = 0
     for o in range(N_ORIENT[piece]):
         k = ORIENT_OFFSET[piece] + o
@@ -292,8 +287,7 @@ def place(rows, heights, nfilled, width, height, piece, orientation, x):
         return 0, False, nfilled
     board_top = 0
     for c in range(width):
-        if heights[c] > board_top:
-            board_top = heights[c]
+        board_top = max(board_top, heights[c])
     dst = y
     for r in range(y, board_top):
         if rows[r] != full:
@@ -429,7 +423,7 @@ def play_game(theta, fset, width, height, seed, greedy, max_pieces, learn, beta,
                 trace[i] = beta * trace[i] + psi
             ret_trace = beta * ret_trace + 1.0
             learn_steps += 1
-        r, over, nfilled = place(rows, heights, nfilled, width, height, piece, info[chosen, 0], info[chosen, 1])
+        r, _, nfilled = place(rows, heights, nfilled, width, height, piece, info[chosen, 0], info[chosen, 1])
         lines += r
         if learn and r > 0:
             for i in range(d):

@@ -115,7 +115,7 @@ class Board:
             line = raw.strip()
             bad = set(line) - {"#", "."}
             if bad:
-                raise ValueError(f"{source}: line {i} has {sorted(bad)[0]!r}; use '#' (filled) and '.' (empty)")
+                raise ValueError(f"{source}: line {i} has {min(bad)!r}; use '#' (filled) and '.' (empty)")
             if len(line) != width:
                 raise ValueError(f"{source}: line {i} has {len(line)} cells, line 1 has {width}")
             grid.append([ch == "#" for ch in line])

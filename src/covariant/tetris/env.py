@@ -12,7 +12,7 @@ a learner can score afterstates without its own simulator. Pieces come from the 
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import gymnasium as gym
 import numpy as np
@@ -29,7 +29,7 @@ __all__ = ["TetrisEnv"]
 class TetrisEnv(gym.Env):
     """Tetris with placement actions, an action mask and afterstate features (see the module docstring)."""
 
-    metadata = {"render_modes": ["ansi"]}
+    metadata: ClassVar[dict[str, Any]] = {"render_modes": ["ansi"]}
 
     def __init__(self, width: int = 10, height: int = 20, features: str = "bcts", render_mode: str | None = None,
                  max_pieces: int | None = None) -> None:

@@ -10,8 +10,20 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["PIECE_NAMES", "N_PIECES", "N_ORIENT", "ORIENT_OFFSET", "OR_WIDTH", "OR_HEIGHT", "OR_MASK",
-           "OR_BOTTOM", "OR_TOP", "OR_ROWCELLS", "orientation_cells", "piece_index"]
+__all__ = [
+    "N_ORIENT",
+    "N_PIECES",
+    "ORIENT_OFFSET",
+    "OR_BOTTOM",
+    "OR_HEIGHT",
+    "OR_MASK",
+    "OR_ROWCELLS",
+    "OR_TOP",
+    "OR_WIDTH",
+    "PIECE_NAMES",
+    "orientation_cells",
+    "piece_index",
+]
 
 PIECE_NAMES: tuple[str, ...] = ("I", "O", "T", "S", "Z", "L", "J")
 N_PIECES = len(PIECE_NAMES)

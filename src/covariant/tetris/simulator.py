@@ -15,7 +15,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from covariant.tetris import _kernels as K
-from covariant.tetris.board import parse_board_size, _check_size
+from covariant.tetris.board import _check_size, parse_board_size
 from covariant.tetris.features import feature_code, n_features
 
 __all__ = ["GameBatch", "LearningBatch", "game_seeds", "play_games", "sample_learning_batch", "set_threads"]
