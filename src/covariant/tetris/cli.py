@@ -137,7 +137,7 @@ def _progress(json_mode: bool) -> Progress:
                     disable=json_mode)
 
 
-def _plot(history: list[dict[str, Any]], title: str):  # type: ignore[no-untyped-def]
+def _plot(history: list[dict[str, Any]], title: str, eval_board: str = ""):  # type: ignore[no-untyped-def]
     from matplotlib.figure import Figure
 
     it = np.array([h["iteration"] for h in history])
@@ -149,7 +149,7 @@ def _plot(history: list[dict[str, Any]], title: str):  # type: ignore[no-untyped
     ax.fill_between(it, np.maximum(mean - 2 * se, 1e-2), np.maximum(mean + 2 * se, 1e-2), alpha=0.2)
     ev = [(h["iteration"], h["greedy_mean_lines"]) for h in history if "greedy_mean_lines" in h]
     if ev:
-        ax.plot(*zip(*ev), "o-", label="greedy evaluation")
+        ax.plot(*zip(*ev), "o-", label=f"greedy evaluation {eval_board}".strip())
     ax.set_yscale("log")
     ax.set_xlabel("iteration")
     ax.set_ylabel("rows cleared per game")
@@ -187,7 +187,9 @@ def _cmd_train(args: argparse.Namespace, console: Console) -> int:
     history = list(result.history)
     atomic_write_text(out / "history.jsonl", "".join(json.dumps(h, allow_nan=False) + "\n" for h in history))
     atomic_write_json(out / "weights.json", weights_document(result, init=args.init))
-    fig = _plot(history, f"{config.method} gradient, {config.features}, board {config.board[0]}x{config.board[1]}")
+    eb = config.eval_board or config.board
+    fig = _plot(history, f"{config.method} gradient, {config.features}, board {config.board[0]}x{config.board[1]}",
+                f"({eb[0]}x{eb[1]})")
     atomic_write(out / "learning.png", lambda h: fig.savefig(h, format="png", dpi=110, bbox_inches="tight"))
     files = {"history": str(out / "history.jsonl"), "weights": str(out / "weights.json"),
              "plot": str(out / "learning.png")}
