@@ -166,3 +166,52 @@ def test_ray_sampler_refuses_what_it_cannot_split(cluster):
         RaySampler(model, kernel="cuda")
     with pytest.raises(ValueError, match="policy: acts on"):
         sampler.sample(TabularSoftmaxPolicy(2, 3), np.zeros(6), 4, 4, StreamKey(0))
+
+
+def test_joins_an_existing_cluster_with_ray_address(tmp_path):
+    """A separate head node (`ray start --head`, its own process group) joined by the CLI with --ray-address; the
+    run equals the local one."""
+    import contextlib
+    import shutil
+    import socket
+    import subprocess
+    import sys
+    import tempfile
+
+    env = {**os.environ, "RAY_AUTH_MODE": "disabled"}  # a throw-away head: no token to hand around
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ray_cli = os.path.join(os.path.dirname(sys.executable), "ray")
+    # its own temp dir: the `ray_current_cluster` file a head leaves must never make other processes' plain
+    # ray.init() join this (soon dead) head; a short path, as Ray's socket paths must fit in 107 bytes
+    temp_dir = tempfile.mkdtemp(prefix="cvray", dir="/tmp")
+    head = subprocess.Popen([ray_cli, "start", "--head", "--block", "--port", str(port), "--num-cpus", "2",
+                             "--include-dashboard", "false", "--disable-usage-stats", "--temp-dir", temp_dir],
+                            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, env=env, start_new_session=True)
+    try:
+        deadline = time.time() + 60
+        while time.time() < deadline:
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=1).close()
+                break
+            except OSError:
+                time.sleep(0.2)
+        common = ["train", "two-state", "--iterations", "3", "--episodes", "8", "--horizon", "40", "--json"]
+        done = subprocess.run([sys.executable, "-m", "covariant.cli", *common, "--out", str(tmp_path / "ray"),
+                               "--backend", "ray", "--workers", "2", "--ray-address", f"127.0.0.1:{port}"],
+                              env=env, capture_output=True, text=True, timeout=120, check=False)
+        assert done.returncode == 0, done.stderr[-2000:]
+    finally:
+        with contextlib.suppress(ProcessLookupError):  # the head's own group: it and what it started, nothing else
+            os.killpg(head.pid, signal.SIGKILL)
+        head.wait()
+        shutil.rmtree(temp_dir, ignore_errors=True)
+    local = subprocess.run([sys.executable, "-m", "covariant.cli", *common, "--out", str(tmp_path / "local")],
+                           capture_output=True, text=True, timeout=120, check=False)
+    assert local.returncode == 0, local.stderr
+    for name in ("theta.json",):
+        assert (tmp_path / "ray" / name).read_text() == (tmp_path / "local" / name).read_text()
+    history = [[{k: v for k, v in json.loads(line).items() if k != "wall_time"}
+                for line in (tmp_path / run / "history.jsonl").read_text().splitlines()] for run in ("local", "ray")]
+    assert history[0] == history[1] and len(history[0]) == 3
