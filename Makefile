@@ -26,6 +26,8 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/bench_actor_critic.py
 	$(BIN)/python benchmarks/bench_ray.py
 	$(BIN)/python benchmarks/bench_tetris.py
+	$(BIN)/python benchmarks/bench_lqr.py
+	$(BIN)/python benchmarks/bench_cartpole.py
 
 clean:
 	rm -rf $(VENV) results build src/*.egg-info .pytest_cache

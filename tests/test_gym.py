@@ -264,3 +264,11 @@ def test_fourier_features_on_a_box_action_env():
     res = train_env(cfg)
     assert res.policy.n_params == 16 + 1 and len(res.history) == 2
     assert all(math.isfinite(h["J"]) for h in res.history)
+
+
+@pytest.mark.parametrize("estimator, baseline, metric", [("reinforce", "optimal", "algorithm1"),
+                                                         ("gpomdp", "optimal", "per-step"),
+                                                         ("gpomdp", "none", "algorithm1")])
+def test_every_estimator_and_metric_runs_on_environment_paths(estimator, baseline, metric):
+    res = train_env(cartpole_config(iterations=2, estimator=estimator, baseline=baseline, metric=metric))
+    assert all(h["accepted"] and math.isfinite(h["natural_sq"]) for h in res.history)

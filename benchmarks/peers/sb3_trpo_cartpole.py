@@ -4,9 +4,11 @@ Run with the benchmark's own venv (see setup_sb3.sh), never the project's:
 
     benchmarks/.venv-sb3/bin/python benchmarks/peers/sb3_trpo_cartpole.py --seed 0 --max-steps 300000
 
-After every rollout (TRPO's default n_steps = 2048 env-steps) the current policy is evaluated on
-``--eval-episodes`` fresh episodes, sampling its actions (deterministic=False, as covariant evaluates its
-stochastic policy); training stops once the mean return reaches ``--target``. Prints one JSON object: training
+After every rollout (TRPO's default n_steps = 2048 env-steps) whose last 100 training episodes average at least
+``--prefilter`` (400; evaluating 100 long episodes through per-step ``predict`` calls costs more than training),
+the current policy is evaluated on ``--eval-episodes`` fresh episodes (10 vectorized copies), sampling its actions
+(deterministic=False, as covariant evaluates its stochastic policy); training stops once the mean return reaches
+``--target``. Prints one JSON object: training
 env-steps and completed training episodes when solved, total wall time and the part spent evaluating.
 """
 import argparse
@@ -14,20 +16,23 @@ import json
 import sys
 import time
 
-import gymnasium as gym
 import numpy as np
 import sb3_contrib
 import stable_baselines3
 import torch
 from sb3_contrib import TRPO
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.evaluation import evaluate_policy
 
 
 class SolveCallback(BaseCallback):
-    def __init__(self, eval_env, episodes, target):
+    """Counts finished training episodes; after each rollout evaluates the policy and, once the target is met,
+    records where and stops training at the next step."""
+
+    def __init__(self, eval_env, episodes, target, prefilter):
         super().__init__()
-        self.eval_env, self.episodes, self.target = eval_env, episodes, target
+        self.eval_env, self.episodes, self.target, self.prefilter = eval_env, episodes, target, prefilter
         self.train_episodes = 0
         self.eval_seconds = 0.0
         self.evaluations = []
@@ -35,25 +40,18 @@ class SolveCallback(BaseCallback):
 
     def _on_step(self):
         self.train_episodes += int(np.sum(self.locals["dones"]))
-        return True
+        return self.solved is None
 
     def _on_rollout_end(self):
+        recent = [info["r"] for info in self.model.ep_info_buffer]
+        if len(recent) < 10 or np.mean(recent) < self.prefilter:
+            return  # the training episodes are far from the target: skip the costly evaluation
         t0 = time.perf_counter()
         mean, _ = evaluate_policy(self.model, self.eval_env, n_eval_episodes=self.episodes, deterministic=False)
         self.eval_seconds += time.perf_counter() - t0
         self.evaluations.append({"steps": self.num_timesteps, "episodes": self.train_episodes, "mean_return": mean})
         if mean >= self.target and self.solved is None:
             self.solved = {"steps": self.num_timesteps, "episodes": self.train_episodes, "mean_return": mean}
-            self.model._covariant_stop = True
-
-    def _on_rollout_start(self):
-        pass
-
-
-class StopOnSolve(SolveCallback):
-    def _on_step(self):
-        super()._on_step()
-        return not getattr(self.model, "_covariant_stop", False)
 
 
 def main(argv=None):
@@ -62,11 +60,12 @@ def main(argv=None):
     ap.add_argument("--max-steps", type=int, default=300_000)
     ap.add_argument("--eval-episodes", type=int, default=100)
     ap.add_argument("--target", type=float, default=475.0)
+    ap.add_argument("--prefilter", type=float, default=400.0,
+                    help="evaluate only when the last 100 training episodes average at least this")
     args = ap.parse_args(argv)
-    eval_env = gym.make("CartPole-v1")
-    eval_env.reset(seed=10_000 + args.seed)
+    eval_env = make_vec_env("CartPole-v1", n_envs=10, seed=10_000 + args.seed)
     model = TRPO("MlpPolicy", "CartPole-v1", seed=args.seed, device="cpu", verbose=0)
-    cb = StopOnSolve(eval_env, args.eval_episodes, args.target)
+    cb = SolveCallback(eval_env, args.eval_episodes, args.target, args.prefilter)
     t0 = time.perf_counter()
     model.learn(total_timesteps=args.max_steps, callback=cb)
     seconds = time.perf_counter() - t0

@@ -15,7 +15,7 @@ over (path, time) indices, or a metric Σ_o v(o) F(o) over visited indices, is e
 from __future__ import annotations
 
 import math
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -212,7 +212,8 @@ class StepIndexedPolicy:
     """
 
     def __init__(self, policy: FeaturePolicy, features: ArrayLike, actions: ArrayLike,
-                 valid: ArrayLike | None = None) -> None:
+                 valid: ArrayLike | None = None, paths: tuple[NDArray[np.int64], NDArray[np.float64], NDArray[Any],
+                                                              NDArray[np.bool_]] | None = None) -> None:
         phi = np.asarray(features, dtype=np.float64)
         if phi.ndim != 2 or phi.shape[1] != policy.n_features:
             raise ValueError(f"features: expected shape (steps, {policy.n_features}), got {phi.shape}")
@@ -226,6 +227,9 @@ class StepIndexedPolicy:
         self.features = phi
         self.actions = u
         self.valid = mask
+        # (index, features (N, T, k), actions (N, T, …), mask (N, T)): when the estimators pass exactly this index
+        # array, the per-path arrays are used as they are instead of gathered again.
+        self._paths = paths
 
     @property
     def n_params(self) -> int:
@@ -250,6 +254,9 @@ class StepIndexedPolicy:
 
     def path_score_sums(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike,
                         weights: ArrayLike) -> NDArray[np.float64]:
+        if self._paths is not None and obs is self._paths[0] and actions is self._paths[0]:
+            index, x, u, mask = self._paths
+            return self.policy.path_score_sums(theta, x, u, check_path_weights(index, weights) * mask)
         x, u = self._lookup(obs, actions)
         o = np.asarray(obs)
         w = check_path_weights(o, weights) * self.valid[o]

@@ -20,7 +20,6 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, SyncVectorEnv, VectorEnv
 from numpy.typing import ArrayLike, NDArray
-from typing_extensions import Self
 
 from covariant.gym.features import FeatureMap
 from covariant.gym.policies import FeaturePolicy, StepIndexedPolicy
@@ -83,15 +82,27 @@ class EnvPaths:
         :class:`StepIndexedPolicy`), so the estimators' per-time baselines stay unbiased. Its ``n_steps`` is N·T;
         the environment steps spent are :attr:`n_steps` here."""
         N, T = self.rewards.shape
-        index = np.arange(N * T, dtype=np.int64).reshape(N, T)
+        index = self._index
         return PathBatch(states=index, observations=index, actions=index, rewards=self.rewards,
                          lengths=np.full(N, T, dtype=np.int64), terminated=self.terminated)
+
+    @property
+    def _index(self) -> NDArray[np.int64]:
+        """The (N, T) step indices path·T + t, one array per batch (the bound policy recognises it)."""
+        cached = self.__dict__.get("_index_cache")
+        if cached is None:
+            N, T = self.rewards.shape
+            cached = np.arange(N * T, dtype=np.int64).reshape(N, T)
+            cached.setflags(write=False)
+            object.__setattr__(self, "_index_cache", cached)
+        return cached
 
     def bind(self, policy: FeaturePolicy) -> StepIndexedPolicy:
         """``policy`` over this batch's step indices (see :class:`StepIndexedPolicy`)."""
         N, T = self.rewards.shape
         actions = self.actions.reshape((N * T,) + self.actions.shape[2:])
-        return StepIndexedPolicy(policy, self.features.reshape(N * T, -1), actions, valid=self.mask.reshape(-1))
+        return StepIndexedPolicy(policy, self.features.reshape(N * T, -1), actions, valid=self.mask.reshape(-1),
+                                 paths=(self._index, self.features, self.actions, self.mask))
 
 
 def _check_spaces(env_id: str, obs_space: spaces.Space, act_space: spaces.Space) -> None:
@@ -194,7 +205,7 @@ class VectorEnvSampler:
         """Close the vector environment."""
         self.envs.close()
 
-    def __enter__(self) -> Self:
+    def __enter__(self) -> VectorEnvSampler:  # noqa: PYI034
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -245,17 +256,23 @@ class VectorEnvSampler:
             phi = self.features(obs)
             actions = policy.mode(theta, phi) if greedy else policy.sample(theta, phi, rng)
             active = (episode >= 0) & ~resetting
-            ep, t = episode[active], step[active]
-            obs_buf[ep, t] = obs[active]
-            feat_buf[ep, t] = phi[active]
-            act_buf[ep, t] = actions[active]
+            lockstep = bool(active.all()) and step[0] == step[-1] and episode[-1] - episode[0] == E - 1 \
+                and bool((step == step[0]).all())
+            if lockstep:  # every copy runs episode e0 + e at the same step: plain slices, no gathers
+                ep, t = slice(int(episode[0]), int(episode[0]) + E), int(step[0])
+                obs_buf[ep, t], feat_buf[ep, t], act_buf[ep, t] = obs, phi, actions
+            else:
+                ep, t = episode[active], step[active]
+                obs_buf[ep, t] = obs[active]
+                feat_buf[ep, t] = phi[active]
+                act_buf[ep, t] = actions[active]
             env_actions = actions
             if not self.discrete and self._clip is not None:
                 env_actions = np.clip(actions, *self._clip)
             obs, reward, term, trunc, _ = self.envs.step(env_actions)
             reward = np.asarray(reward, dtype=np.float64)
             term, trunc = np.asarray(term, dtype=bool), np.asarray(trunc, dtype=bool)
-            rew_buf[ep, t] = reward[active]
+            rew_buf[ep, t] = reward if lockstep else reward[active]
             step[active] += 1
             done = active & (term | trunc | (step >= T))
             for e in rows[done]:

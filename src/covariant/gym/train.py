@@ -239,10 +239,10 @@ def _trial(policy: FeaturePolicy, theta: NDArray[np.float64], paths: EnvPaths, v
     importance-sampled surrogate change (1/N) Σ_{i,t} (π_θ'/π_θ − 1) c_{i,t} with the gradient's step weights c."""
     new = theta + delta
     mask = paths.mask
-    x, u = paths.features[mask], paths.actions[mask]
-    kl = float(policy.kl(theta, new, x) @ visit_weights[mask]) / paths.n_paths
-    log_ratio = policy.log_prob(new, x, u) - policy.log_prob(theta, x, u)
-    surrogate = float(np.expm1(np.minimum(log_ratio, 700.0)) @ step_weights[mask]) / paths.n_paths
+    x, u = paths.features, paths.actions
+    kl = float((policy.kl(theta, new, x) * visit_weights * mask).sum()) / paths.n_paths
+    log_ratio = np.minimum(policy.log_prob(new, x, u) - policy.log_prob(theta, x, u), 700.0)
+    surrogate = float((np.expm1(log_ratio) * step_weights * mask).sum()) / paths.n_paths
     return TrialOutcome(kl, surrogate)
 
 

@@ -90,6 +90,8 @@ class LQRVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._noise_root_T = _psd_root(self.problem.noise_cov).T
         self._start_root_T = _psd_root(self.problem.start_cov).T
+        self._noisy = bool(np.any(self.problem.noise_cov != 0))  # deterministic dynamics draw no noise
+        self._AT, self._BT = self.problem.A.T.copy(), self.problem.B.T.copy()
         self._rng = np.random.default_rng()
         self._x = np.zeros((self.num_envs, self.problem.state_dim))
         self._t = np.zeros(self.num_envs, dtype=np.int64)
@@ -114,9 +116,10 @@ class LQRVectorEnv(VectorEnv):
         p = self.problem
         u = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, p.action_dim)
         x = self._x
-        reward = -(np.einsum("ei,ij,ej->e", x, p.Q, x) + np.einsum("ei,ij,ej->e", u, p.R, u))
-        noise = self._rng.standard_normal(x.shape) @ self._noise_root_T
-        new = x @ p.A.T + u @ p.B.T + noise
+        reward = -(((x @ p.Q) * x).sum(axis=1) + ((u @ p.R) * u).sum(axis=1))
+        new = x @ self._AT + u @ self._BT
+        if self._noisy:
+            new += self._rng.standard_normal(x.shape) @ self._noise_root_T
         self._t += 1
         resetting = self._pending_reset
         if resetting.any():
