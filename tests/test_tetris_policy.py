@@ -154,3 +154,28 @@ def test_sampled_gradient_and_metric_match_the_exact_ones():
     G = per_step_metric(batch).to_dense()
     np.testing.assert_allclose(G, fisher_total / steps, rtol=0.05, atol=0.02 * np.abs(fisher_total / steps).max())
     assert grad @ g > 0
+
+
+def test_natural_direction_is_covariant_under_feature_rescaling():
+    # Rescaling the features φ → Cφ with θ → C⁻¹θ leaves the policy and hence the games unchanged; the per-game
+    # sums then transform as z → Cz, y → Cy, F → CFC. The natural step must transform as Δθ → C⁻¹Δθ (the same
+    # policy change), the vanilla one does not.
+    from dataclasses import replace
+
+    from covariant.solvers import solve
+    from covariant.steps import metric_length_step
+
+    batch = sample_learning_batch(THETA, FS, 400, np.random.default_rng(3), board=(6, 8))
+    C = np.diag([2.0, 0.1, 5.0, 1.0, 0.3, 7.0])
+    scaled = replace(batch, score_sums=batch.score_sums @ C, trace_sums=batch.trace_sums @ C,
+                     fisher_sums=np.einsum("ij,njk,kl->nil", C, batch.fisher_sums, C))
+    steps = []
+    for b in (batch, scaled):
+        g, _, _ = gradient_estimate(b)
+        G = per_step_metric(b)
+        nat = metric_length_step(solve(G, g).x, G, 0.1).delta
+        van = metric_length_step(g, G, 0.1).delta
+        steps.append((nat, van))
+    (nat, van), (nat_s, van_s) = steps
+    np.testing.assert_allclose(C @ nat_s, nat, rtol=1e-6, atol=1e-10)
+    assert np.linalg.norm(C @ van_s - van) > 0.1 * np.linalg.norm(van)
