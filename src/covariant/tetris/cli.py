@@ -290,7 +290,7 @@ def run_bench(features: str = "bt22", pieces: int = 2_000_000, repeats: int = 3,
     before = numba.get_num_threads()
     for n in threads:
         used = set_threads(n)
-        games = max(2 * used, 8)
+        games = 32 * used  # many games, each cut at pieces/games: equal work for every thread
         best = None
         for r in range(repeats):
             started = time.perf_counter()

@@ -94,7 +94,9 @@ def _run(theta, code, width, height, seeds, greedy, max_pieces, learn, beta, par
     if not parallel:
         numba.set_num_threads(1)
     try:
-        K.play_games(theta, code, width, height, seeds, greedy, max_pieces, learn, beta, z, y, f, stats)
+        # Game lengths vary by orders of magnitude: hand out games one at a time instead of in equal blocks.
+        with numba.parallel_chunksize(1):
+            K.play_games(theta, code, width, height, seeds, greedy, max_pieces, learn, beta, z, y, f, stats)
     finally:
         numba.set_num_threads(threads)
     return z, y, f, stats
