@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import gymnasium
 import numpy as np
+import pytest
 from gymnasium.utils.env_checker import check_env
 
 import covariant  # noqa: F401  (registers the environments)
@@ -39,6 +40,8 @@ def test_episode_agrees_with_the_board_and_ends_at_game_over():
         done = terminated
         steps += 1
     assert steps > 1 and info["pieces"] == steps and info["lines"] == total
+    with pytest.raises(RuntimeError, match="game is over"):
+        env.step(0)
     assert isinstance(env.render(), str)
     env.reset(seed=1)
     n_valid = int(env._info()["action_mask"].sum())

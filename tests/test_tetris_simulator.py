@@ -176,6 +176,11 @@ def test_game_over_placement_is_flagged():
     a = board.afterstates("I", "bt22")
     vertical_on_col0 = (a.orientation == 1) & (a.column == 0)
     assert a.game_over[vertical_on_col0].all() and not a.game_over[~vertical_on_col0].any()
+    assert board.place("I", 1, 0) == (0, True) and board.game_over
+    with pytest.raises(ValueError, match="game is over"):
+        board.afterstates("O")
+    with pytest.raises(ValueError, match="game is over"):
+        board.place("O", 0, 2)
 
 
 @pytest.mark.parametrize("size", [(10, 20), (6, 8)])

@@ -145,8 +145,18 @@ class Board:
         other.filled = self.filled
         return other
 
+    @property
+    def game_over(self) -> bool:
+        """Whether a placed piece sticks out above the top row (no further placement is possible)."""
+        return bool(self.heights.max() > self.height)
+
+    def _check_live(self) -> None:
+        if self.game_over:
+            raise ValueError("board: the game is over (a piece sticks out above the top row); start a new board")
+
     def afterstates(self, piece: str | int, features: str = "bt22") -> Afterstates:
         """Every placement of ``piece`` (a letter or 0–6) with its rows cleared and features."""
+        self._check_live()
         p = piece if isinstance(piece, (int, np.integer)) else piece_index(piece)
         if not 0 <= int(p) < len(PIECE_NAMES):
             raise ValueError(f"piece: index must be 0–6, got {p}")
@@ -162,6 +172,7 @@ class Board:
 
     def place(self, piece: str | int, orientation: int, column: int) -> tuple[int, bool]:
         """Drop a piece (in place); returns (rows cleared, game over). The placement must exist."""
+        self._check_live()
         p = piece if isinstance(piece, (int, np.integer)) else piece_index(piece)
         if not 0 <= orientation < int(N_ORIENT[p]):
             raise ValueError(f"orientation: piece {PIECE_NAMES[p]} has orientations 0–{int(N_ORIENT[p]) - 1}, "

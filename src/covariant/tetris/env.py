@@ -90,6 +90,8 @@ class TetrisEnv(gym.Env):
         a = self._after
         if a is None:
             raise RuntimeError("step: call reset() first")
+        if self.board.game_over:
+            raise RuntimeError("step: the game is over; call reset()")
         action = int(action)
         if not 0 <= action < len(a):
             info = self._info()
@@ -99,8 +101,10 @@ class TetrisEnv(gym.Env):
         self.pieces += 1
         self.lines += lines
         truncated = self.max_pieces is not None and self.pieces >= self.max_pieces and not over
+        if over:  # nothing can be placed any more: keep the last afterstates for the final info
+            return self._obs(), float(lines), True, False, self._info()
         self._draw()
-        return self._obs(), float(lines), bool(over), bool(truncated), self._info()
+        return self._obs(), float(lines), False, bool(truncated), self._info()
 
     def render(self) -> str | None:
         if self.render_mode == "ansi":
