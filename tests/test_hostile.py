@@ -414,3 +414,15 @@ def test_near_singular_metrics_give_finite_natural_gradients(tmp_path):
     out = tmp_path / "run"
     finite_or_clear_error(["train", model, "--out", str(out), "--theta", theta, "--iterations", "3",
                            "--episodes", "10", "--horizon", "30", "--json"])
+
+
+@pytest.mark.parametrize("argv", [
+    ["estimate", "two-state", "--episodes", "4", "--seed", "0", "--horizon", str(10**13)],
+    ["estimate", "two-state", "--episodes", str(10**13), "--seed", "0", "--horizon", "10"],
+    ["train", "two-state", "--iterations", "1", "--episodes", "2", "--horizon", str(10**13)],
+])
+def test_sizes_far_beyond_memory_are_one_line_errors(argv, tmp_path):
+    if argv[0] == "train":
+        argv = [*argv, "--out", str(tmp_path / "out")]
+    err = assert_one_line_error(argv)
+    assert "out of memory" in err

@@ -166,6 +166,8 @@ def test_ray_sampler_refuses_what_it_cannot_split(cluster):
         RaySampler(model, kernel="cuda")
     with pytest.raises(ValueError, match="policy: acts on"):
         sampler.sample(TabularSoftmaxPolicy(2, 3), np.zeros(6), 4, 4, StreamKey(0))
+    with pytest.raises(ValueError, match="the Ray sampling tasks failed .*MemoryError"):  # a task that cannot run
+        RaySampler(model, workers=1, max_retries=0).sample(policy, theta, 4, 10**13, StreamKey(0))
 
 
 def test_joins_an_existing_cluster_with_ray_address(tmp_path):

@@ -485,7 +485,7 @@ def _cmd_train(args: argparse.Namespace, console: Console) -> int:
         save_checkpoint(checkpoint_dir(settings["out"]), state, resolved, fingerprint)
     with Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   TextColumn("{task.fields[status]}"), console=Console(stderr=True), transient=True,
-                  disable=args.json) as progress:
+                  disable=args.json or not sys.stderr.isatty()) as progress:  # no stray blank line in pipes
         task = progress.add_task(f"{config.method} {config.step_rule}", total=config.iterations, status="",
                                  completed=checkpoint.state.iteration if checkpoint is not None else 0)
 
@@ -573,6 +573,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except (_UsageError, ValueError) as exc:
         message = " ".join(str(exc).split())
         print(f"covariant: error: {message}", file=sys.stderr)
+        return EXIT_USAGE
+    except MemoryError as exc:  # e.g. --episodes × --horizon far beyond this machine
+        print(f"covariant: error: out of memory ({' '.join(str(exc).split())}); use fewer episodes or a shorter "
+              "horizon", file=sys.stderr)
         return EXIT_USAGE
 
 

@@ -22,6 +22,7 @@ baselines taken over the whole batch and the step checks re-weight every step, s
 from __future__ import annotations
 
 import math
+import re
 import socket
 from typing import Any
 
@@ -105,8 +106,9 @@ def _probe(address: str) -> None:
 
 
 def connect_ray(address: str | None = None, num_cpus: int | None = None) -> Any:
-    """Import ray and connect: to ``address`` (an existing cluster, e.g. ``ray://head:10001`` or ``auto``) or, if
-    ray is not yet initialized, to a new local one. A ValueError with the reason when that is impossible."""
+    """Import ray and connect: to ``address`` (an existing cluster, e.g. ``ray://head:10001`` or ``auto``) or to a
+    new local instance. If Ray is already initialized in this process, that connection is used as it is. A
+    ValueError with the reason when connecting is impossible."""
     try:
         import ray
     except ImportError as exc:
@@ -179,4 +181,10 @@ class RaySampler:
         probs_ref = self._ray.put(p)
         futures = [self._task.remote(self._model_ref, self.kernel, probs_ref, rng, a, b - a, int(horizon),
                                      continue_prob) for a, b in split_paths(int(n_paths), self.workers)]
-        return _assemble(self.model, self._ray.get(futures))
+        try:
+            parts = self._ray.get(futures)
+        except self._ray.exceptions.RayError as exc:  # retries exhausted, cluster lost, covariant missing on a node
+            cause = getattr(exc, "cause", None) or exc
+            detail = re.sub(r"\x1b\[[0-9;]*m", "", " ".join(str(cause).split()))[:300]
+            raise ValueError(f"backend: the Ray sampling tasks failed ({type(cause).__name__}: {detail})") from None
+        return _assemble(self.model, parts)
