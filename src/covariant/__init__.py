@@ -20,7 +20,7 @@ from covariant.metric import BlockDiagonalMetric, DenseMetric, Metric, natural_g
 from covariant.models import FiniteModel, load_model, random_model, two_state_mdp
 from covariant.objectives import Objective
 from covariant.paths import PathBatch
-from covariant.samplers import FiniteModelSampler
+from covariant.samplers import FiniteModelSampler, StreamKey
 from covariant.solvers import SolveResult, solve
 from covariant.policies import (
     LinearReparameterizedPolicy,
@@ -51,6 +51,7 @@ __all__ = [
     "ReparameterizedPolicy",
     "ScaledPolicy",
     "SolveResult",
+    "StreamKey",
     "TabularSoftmaxPolicy",
     "TrainConfig",
     "TrainResult",
