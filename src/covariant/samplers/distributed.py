@@ -53,13 +53,17 @@ def _smallest_int(values: NDArray[np.int64], bound: int) -> NDArray[np.integer]:
 
 def _sample_range(model: FiniteModel, kernel: str, probs: NDArray[np.float64], key: StreamKey, first: int,
                   count: int, horizon: int, continue_prob: float | None) -> dict[str, Any]:
-    """Worker side: paths [first, first + count) of the keyed batch, in compact form."""
-    batch = FiniteModelSampler(model, backend=kernel).sample_with_probs(probs, count, horizon, key, continue_prob,
-                                                                        first_path=first)
-    return {"states": _smallest_int(batch.states, model.n_states),
-            "observations": _smallest_int(batch.observations, model.n_observations),
-            "actions": _smallest_int(batch.actions, model.n_actions),
-            "lengths": batch.lengths, "terminated": batch.terminated}
+    """Worker side: paths [first, first + count) of the keyed batch, in compact form (narrowed, then masked)."""
+    states, observations, actions, _, lengths, alive = FiniteModelSampler(model, backend=kernel).sample_arrays(
+        probs, count, horizon, key, continue_prob, first_path=first)
+    mask = np.arange(states.shape[1])[None, :] < lengths[:, None]
+    out = {}
+    for name, x, bound in (("states", states, model.n_states), ("observations", observations, model.n_observations),
+                           ("actions", actions, model.n_actions)):
+        narrow = _smallest_int(x, bound)
+        out[name] = np.where(mask, narrow, narrow.dtype.type(0))
+    terminated = ~alive if continue_prob is not None else np.zeros(lengths.size, bool)
+    return {**out, "lengths": lengths, "terminated": terminated}
 
 
 def _assemble(model: FiniteModel, parts: list[dict[str, Any]]) -> PathBatch:
@@ -70,7 +74,7 @@ def _assemble(model: FiniteModel, parts: list[dict[str, Any]]) -> PathBatch:
 
     def stack(name: str) -> NDArray[np.int64]:
         if all(p[name].shape[1] == T_used for p in parts):  # the common case: one pass, widened once
-            return np.concatenate([p[name] for p in parts]).astype(np.int64)
+            return np.concatenate([p[name] for p in parts], dtype=np.int64)
         out = np.zeros((lengths.size, T_used), dtype=np.int64)
         row = 0
         for p in parts:

@@ -24,6 +24,7 @@ needed once per contiguous range of paths.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -208,6 +209,21 @@ class FiniteModelSampler:
                           rng: np.random.Generator | StreamKey, continue_prob: float | None = None,
                           first_path: int = 0) -> PathBatch:
         """:meth:`sample` given the action probabilities π(a|o) as an (Ω, A) table (what workers receive)."""
+        states, observations, actions, rewards, lengths, alive = self.sample_arrays(
+            probs, n_paths, horizon, rng, continue_prob, first_path)
+        mask = np.arange(states.shape[1])[None, :] < lengths[:, None]
+        arrays = [np.where(mask, x, 0) for x in (states, observations, actions, rewards)]
+        return PathBatch(states=arrays[0], observations=arrays[1], actions=arrays[2], rewards=arrays[3],
+                         lengths=lengths, terminated=~alive if continue_prob is not None else np.zeros(lengths.size,
+                                                                                                      bool))
+
+    def sample_arrays(self, probs: ArrayLike, n_paths: int, horizon: int, rng: np.random.Generator | StreamKey,
+                      continue_prob: float | None = None, first_path: int = 0) -> tuple[NDArray[Any], ...]:
+        """The kernel's raw (N, T_used) states, observations, actions and rewards, the lengths and the alive flags.
+
+        Entries at or after a path's length are unspecified (callers mask them); :meth:`sample_with_probs` turns
+        these into a :class:`PathBatch`, and the Ray workers narrow them before masking, which is cheaper.
+        """
         model = self.model
         N = _check_count(n_paths, "episodes")
         T = _check_count(horizon, "horizon")
@@ -259,10 +275,8 @@ class FiniteModelSampler:
                 break
         uniforms.finish(N * L)
         T_used = int(lengths.max())
-        mask = np.arange(T_used)[None, :] < lengths[:, None]
-        arrays = [np.where(mask, x[:, :T_used], 0) for x in (states, observations, actions, rewards)]
-        return PathBatch(states=arrays[0], observations=arrays[1], actions=arrays[2], rewards=arrays[3],
-                         lengths=lengths, terminated=~alive if continue_prob is not None else np.zeros(N, bool))
+        return (states[:, :T_used], observations[:, :T_used], actions[:, :T_used], rewards[:, :T_used], lengths,
+                alive)
 
     def _numpy_block(self, block: NDArray[np.float64], t0: int, s: NDArray[np.int64], alive: NDArray[np.bool_],
                      lengths: NDArray[np.int64], states: NDArray[np.int64], observations: NDArray[np.int64],
