@@ -122,7 +122,8 @@ def comparable(history):
 def test_training_on_ray_equals_local_training(cluster):
     model = two_state_mdp()
     policy = TabularSoftmaxPolicy(2, 2)
-    base = dict(objective="average", horizon=200, iterations=6, episodes=20, seed=3, step_rule="metric-length")
+    base = {"objective": "average", "horizon": 200, "iterations": 6, "episodes": 20, "seed": 3,
+            "step_rule": "metric-length"}
     local = train(model, policy, np.zeros(4), TrainConfig(**base))
     for workers in (1, 2):
         remote = train(model, policy, np.zeros(4), TrainConfig(**base, backend="ray", workers=workers,
