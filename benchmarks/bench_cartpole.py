@@ -2,11 +2,12 @@
 
 Solved means a mean return ≥ 475 over 100 fresh evaluation episodes of the stochastic policy. Ours: a linear
 softmax over the raw observation (4 features, no bias) from zero weights (the uniform policy), GPOMDP with its
-per-time baseline, the per-step path metric, and a fixed metric-length step Δθ = ε d/√(dᵀĜd) with d = Ĝ⁺g
-(natural) or g (vanilla); ``--episodes`` episodes per update, an evaluation every ``--eval-every`` updates. The
-peer: sb3-contrib 2.9 TRPO with its default MlpPolicy and hyperparameters (2048 env-steps per update), evaluated
-the same way after every update (benchmarks/peers/sb3_trpo_cartpole.py, its own venv). Wall times include the
-evaluations, which are also reported apart.
+per-time baseline, the per-step path metric, and a fixed metric-length step Δθ = ε d/√(dᵀĜd) with
+d = (Ĝ + δI)⁻¹g (natural; δ = ``--damping``, default 1) or g (vanilla); ``--episodes`` episodes per update, an
+evaluation every ``--eval-every`` updates. The peer: sb3-contrib 2.9 TRPO with its default MlpPolicy and
+hyperparameters (2048 env-steps per update), evaluated the same way after an update whose own episodes average
+≥ 380 (benchmarks/peers/sb3_trpo_cartpole.py, its own venv). Wall times include the evaluations, which are also
+reported apart.
 
     python benchmarks/bench_cartpole.py [--seeds 5] [--natural 4] [--vanilla 2] [--episodes 10] [--no-peer]
 """
@@ -30,11 +31,12 @@ PEER_PYTHON = HERE / ".venv-sb3" / "bin" / "python"
 PEER_SCRIPT = HERE / "peers" / "sb3_trpo_cartpole.py"
 
 
-def ours(method: str, size: float, episodes: int, budget: int, eval_every: int, seed: int) -> dict:
-    config = EnvTrainConfig.from_dict(dict(env="CartPole-v1", method=method, iterations=budget, episodes=episodes,
-                                           step_rule="metric-length", step_size=size, seed=seed,
-                                           num_envs=episodes, eval_episodes=100, eval_every=eval_every,
-                                           target_return=475.0))
+def ours(method: str, size: float, episodes: int, budget: int, eval_every: int, seed: int,
+         damping: float = 0.0) -> dict:
+    config = EnvTrainConfig.from_dict({"env": "CartPole-v1", "method": method, "iterations": budget,
+                                       "episodes": episodes, "step_rule": "metric-length", "step_size": size,
+                                       "damping": damping, "seed": seed, "num_envs": episodes,
+                                       "eval_episodes": 100, "eval_every": eval_every, "target_return": 475.0})
     t0 = time.perf_counter()
     result = train_env(config)
     seconds = time.perf_counter() - t0
@@ -74,7 +76,10 @@ def main() -> None:
     parser.add_argument("--seeds", type=int, default=5)
     parser.add_argument("--natural", default="4", help="metric lengths ε of the natural runs")
     parser.add_argument("--vanilla", default="2", help="metric lengths ε of the vanilla runs")
+    parser.add_argument("--damping", type=float, default=1.0,
+                        help="natural runs: solve (Ĝ + δI)d = g (0: the minimum-norm Ĝ⁺g)")
     parser.add_argument("--episodes", type=int, default=10, help="episodes per update")
+    parser.add_argument("--only", choices=("natural", "vanilla", "peer"), default=None, help="run one learner only")
     parser.add_argument("--budget", type=int, default=300, help="updates per run")
     parser.add_argument("--eval-every", type=int, default=5)
     parser.add_argument("--peer-max-steps", type=int, default=300_000)
@@ -88,17 +93,21 @@ def main() -> None:
         args.no_peer = True
     if not args.no_peer:
         learners.append(("sb3-contrib", "TRPO", math.nan))
+    if args.only is not None:
+        learners = [entry for entry in learners if (entry[1] if entry[0] == "covariant" else "peer") == args.only]
     rows = []
     print(f"CartPole-v1 until the mean of 100 evaluation episodes >= 475, {args.seeds} seeds")
     for lib, method, size in learners:
         runs = []
         for seed in range(args.seeds):
-            run = ours(method, size, args.episodes, args.budget, args.eval_every, seed) if lib == "covariant" \
+            run = ours(method, size, args.episodes, args.budget, args.eval_every, seed,
+                       args.damping if method == "natural" else 0.0) if lib == "covariant" \
                 else peer(seed, args.peer_max_steps)
             runs.append(run)
             print(f"  {lib} {method} {size:g} seed {seed}: solved={run['solved']} episodes={run['train_episodes']} "
                   f"steps={run['train_steps']} {run['seconds']:.1f}s (eval {run['eval_seconds']:.1f}s)", flush=True)
         row = {"library": lib, "method": method, "step_size": None if math.isnan(size) else size,
+               "damping": args.damping if method == "natural" else None,
                "episodes_per_update": args.episodes if lib == "covariant" else None, "runs": runs,
                **summarize(runs)}
         rows.append(row)

@@ -94,6 +94,8 @@ def main() -> None:
     parser.add_argument("--peer-eps", default="0.001,0.01,0.1", help="MushroomRL AdaptiveOptimizer eps")
     parser.add_argument("--big-batch", type=int, default=1000, help="episodes per update of the speed run")
     parser.add_argument("--no-peer", action="store_true")
+    parser.add_argument("--speed-only", action="store_true", help="skip the learning comparison")
+    parser.add_argument("--speed-repeats", type=int, default=3)
     parser.add_argument("--out", default="benchmarks/out/lqr.json")
     args = parser.parse_args()
 
@@ -104,15 +106,16 @@ def main() -> None:
     print(f"best stationary linear policy: J = {J_best:.4f} (gain {np.round(gain, 4).tolist()}); "
           f"target J >= {target:.4f}; start J = {lqr_value(problem, policy, np.zeros(4)):.4f}")
     rows = []
-    print(f"episodes to within 1 % ({args.episodes} episodes/update, budget {args.budget} updates, "
-          f"{args.seeds} seeds; None = not within the budget)")
+    if not args.speed_only:
+        print(f"episodes to within 1 % ({args.episodes} episodes/update, budget {args.budget} updates, "
+              f"{args.seeds} seeds; None = not within the budget)")
     learners = [("covariant", m, float(s)) for m in ("natural", "vanilla") for s in args.sizes.split(",")]
     if not args.no_peer and not PEER_PYTHON.exists():
         print(f"note: {PEER_PYTHON} is missing, so MushroomRL is skipped (bash benchmarks/peers/setup_mushroom.sh)")
         args.no_peer = True
     if not args.no_peer:
         learners += [("mushroom", a, float(e)) for a in ("enac", "gpomdp") for e in args.peer_eps.split(",")]
-    for lib, method, size in learners:
+    for lib, method, size in ([] if args.speed_only else learners):
         hits, speeds = [], []
         for seed in range(args.seeds):
             run = ours(method, size, args.episodes, args.budget, args.sigma, seed) if lib == "covariant" else \
@@ -125,13 +128,30 @@ def main() -> None:
         print(f"{lib:>10} {method:>8} {size:>6g}  episodes {hits}  median {row['median_episodes']}  "
               f"({row['learning_steps_per_second']:,.0f} env-steps/s while learning)", flush=True)
 
-    # throughput of our natural loop without exact scoring, at the comparison batch and at a big batch
-    for n in (args.episodes, args.big_batch):
-        run = ours("natural", 0.2, n, 20 if n <= 100 else 10, args.sigma, 0, track_exact=False)
-        rows.append({"library": "covariant", "method": "natural", "speed_run": True, "episodes_per_update": n,
-                     "steps": run["steps"], "seconds": run["seconds"],
-                     "learning_steps_per_second": run["steps_per_second"]})
-        print(f"covariant natural, {n} episodes/update, no exact scoring: {run['steps_per_second']:,.0f} env-steps/s")
+    # Throughput, interleaved so that both sides see the same machine load: per repeat, MushroomRL eNAC and GPOMDP
+    # (20 fits of --episodes episodes, eps = 0.01), then our natural loop without exact scoring at --episodes and at
+    # --big-batch episodes per update. Ratios are taken within a repeat, then the median over repeats.
+    speed: dict[str, list[float]] = {}
+    for _ in range(args.speed_repeats):
+        now: dict[str, float] = {}
+        if not args.no_peer:
+            for algorithm in ("enac", "gpomdp"):
+                now[f"mushroom {algorithm}"] = peer(algorithm, 0.01, args.episodes, 20, args.sigma, 0)[
+                    "steps_per_second"]
+        for n in (args.episodes, args.big_batch):
+            now[f"covariant natural N={n}"] = ours("natural", 0.2, n, 20 if n <= 100 else 10, args.sigma, 0,
+                                                   track_exact=False)["steps_per_second"]
+        if not args.no_peer:
+            for n in (args.episodes, args.big_batch):
+                for algorithm in ("enac", "gpomdp"):
+                    now[f"covariant N={n} / mushroom {algorithm}"] = \
+                        now[f"covariant natural N={n}"] / now[f"mushroom {algorithm}"]
+        for key, value in now.items():
+            speed.setdefault(key, []).append(value)
+    for key, values in speed.items():
+        rows.append({"speed": key, "values": values, "median": float(np.median(values))})
+        unit = "×" if "/" in key else " env-steps/s"
+        print(f"{key:>40}: median {np.median(values):,.1f}{unit}  ({', '.join(f'{v:,.1f}' for v in values)})")
     meta = machine_meta(**vars(args), J_best=J_best, target=target, time=time.strftime("%H:%M:%S"))
     write_results(args.out, meta, rows)
 

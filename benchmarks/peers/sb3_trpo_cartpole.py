@@ -4,8 +4,8 @@ Run with the benchmark's own venv (see setup_sb3.sh), never the project's:
 
     benchmarks/.venv-sb3/bin/python benchmarks/peers/sb3_trpo_cartpole.py --seed 0 --max-steps 300000
 
-After every rollout (TRPO's default n_steps = 2048 env-steps) whose last 100 training episodes average at least
-``--prefilter`` (400; evaluating 100 long episodes through per-step ``predict`` calls costs more than training),
+After every rollout (TRPO's default n_steps = 2048 env-steps) whose own finished episodes average at least
+``--prefilter`` (380 = 0.8 × 475; evaluating 100 long episodes through ``predict`` costs more than training),
 the current policy is evaluated on ``--eval-episodes`` fresh episodes (10 vectorized copies), sampling its actions
 (deterministic=False, as covariant evaluates its stochastic policy); training stops once the mean return reaches
 ``--target``. Prints one JSON object: training
@@ -34,6 +34,7 @@ class SolveCallback(BaseCallback):
         super().__init__()
         self.eval_env, self.episodes, self.target, self.prefilter = eval_env, episodes, target, prefilter
         self.train_episodes = 0
+        self._episodes_before = 0
         self.eval_seconds = 0.0
         self.evaluations = []
         self.solved = None
@@ -43,9 +44,11 @@ class SolveCallback(BaseCallback):
         return self.solved is None
 
     def _on_rollout_end(self):
-        recent = [info["r"] for info in self.model.ep_info_buffer]
-        if len(recent) < 10 or np.mean(recent) < self.prefilter:
-            return  # the training episodes are far from the target: skip the costly evaluation
+        finished = self.train_episodes - self._episodes_before
+        self._episodes_before = self.train_episodes
+        recent = [info["r"] for info in list(self.model.ep_info_buffer)[-max(finished, 1):]]
+        if not recent or np.mean(recent) < self.prefilter:
+            return  # this rollout's episodes are far from the target: skip the costly evaluation
         t0 = time.perf_counter()
         mean, _ = evaluate_policy(self.model, self.eval_env, n_eval_episodes=self.episodes, deterministic=False)
         self.eval_seconds += time.perf_counter() - t0
@@ -60,8 +63,8 @@ def main(argv=None):
     ap.add_argument("--max-steps", type=int, default=300_000)
     ap.add_argument("--eval-episodes", type=int, default=100)
     ap.add_argument("--target", type=float, default=475.0)
-    ap.add_argument("--prefilter", type=float, default=400.0,
-                    help="evaluate only when the last 100 training episodes average at least this")
+    ap.add_argument("--prefilter", type=float, default=380.0,
+                    help="evaluate only when the episodes finished in this rollout average at least this")
     args = ap.parse_args(argv)
     eval_env = make_vec_env("CartPole-v1", n_envs=10, seed=10_000 + args.seed)
     model = TRPO("MlpPolicy", "CartPole-v1", seed=args.seed, device="cpu", verbose=0)
