@@ -245,11 +245,18 @@ def _plot(result: LQRExperimentResult) -> Figure:
         diverged = [f"{r.method}, s = ({r.scaling[0]:g}, {r.scaling[1]:g}): diverged at iteration {r.diverged_at}"
                     for r in result.runs if r.mode == mode and r.step_rule == rule and r.diverged_at is not None]
         if diverged:
-            ax.text(0.02, 0.02, "\n".join(diverged), transform=ax.transAxes, fontsize=7, color="tab:red")
+            ax.text(0.98, 0.98, "\n".join(diverged), transform=ax.transAxes, fontsize=7, color="tab:red",
+                    ha="right", va="top")
         ax.axhline(result.config.level * result.optimal_cost, color="0.4", linewidth=0.8, linestyle="--",
                    label=f"{100 * result.config.level:g} % of the optimum")
         ax.set_xscale("log")
         ax.set_yscale("log")
+        gaps = np.concatenate([result.run(m, mode, rule, sc).costs - result.optimal_cost
+                               for m in ("vanilla", "natural") for sc in result.config.scalings])
+        gaps = gaps[np.isfinite(gaps) & (gaps > 0)]
+        if gaps.size:  # below 1e-6 the runs sit at the optimum to rounding
+            level = result.config.level * result.optimal_cost
+            ax.set_ylim(bottom=max(1e-6, 0.5 * min(float(gaps.min()), level)))
         ax.set_xlabel("iteration + 1")
         ax.set_ylabel("cost − optimal cost (20)")
         ax.set_title(title, fontsize=10)
