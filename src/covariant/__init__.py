@@ -23,6 +23,7 @@ from covariant.paths import PathBatch
 from covariant.samplers import FiniteModelSampler, StreamKey
 from covariant.solvers import SolveResult, solve
 from covariant.policies import (
+    LinearGaussianPolicy,
     LinearReparameterizedPolicy,
     LinearSoftmaxPolicy,
     Policy,
@@ -42,6 +43,7 @@ __all__ = [
     "ExactAnalysis",
     "FiniteModel",
     "FiniteModelSampler",
+    "LinearGaussianPolicy",
     "LinearReparameterizedPolicy",
     "LinearSoftmaxPolicy",
     "Metric",
