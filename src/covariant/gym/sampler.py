@@ -190,10 +190,14 @@ class VectorEnvSampler:
         self.envs = make_vector_env(env_id, num_envs, self.horizon, env_kwargs)
         self.num_envs = self.envs.num_envs
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
-        _check_spaces(env_id, obs_space, act_space)
-        if obs_space.shape[0] != features.obs_dim:
-            raise ValueError(f"features: built for {features.obs_dim}-dimensional observations, but '{env_id}' "
-                             f"has {obs_space.shape[0]}")
+        try:
+            _check_spaces(env_id, obs_space, act_space)
+            if obs_space.shape[0] != features.obs_dim:
+                raise ValueError(f"features: built for {features.obs_dim}-dimensional observations, but "
+                                 f"'{env_id}' has {obs_space.shape[0]}")
+        except ValueError:
+            self.envs.close()
+            raise
         self.obs_dim = int(obs_space.shape[0])
         self.discrete = isinstance(act_space, spaces.Discrete)
         self.n_actions = int(act_space.n) if self.discrete else int(act_space.shape[0])
