@@ -15,6 +15,7 @@ from covariant.estimators import (
 from covariant.exact import analyze, finite_horizon_state_distributions, stationary_distribution
 from covariant.models import FiniteModel, random_model
 from covariant.objectives import Objective
+from covariant.paths import PathBatch
 from covariant.policies import LinearSoftmaxPolicy, TabularSoftmaxPolicy
 from covariant.samplers import FiniteModelSampler, uniforms_needed
 
@@ -273,3 +274,33 @@ def test_unknown_backend():
     model, _, _ = setup(32, False)
     with pytest.raises(ValueError, match="backend: unknown 'cuda'"):
         FiniteModelSampler(model, backend="cuda")
+
+
+def test_gpomdp_mean_baseline_unbiased_when_paths_end_by_their_own_actions():
+    """CartPole-like: reward 1 per step until an action ends the path (it enters an absorbing, reward-free state).
+    Cutting each path where it ends leaves J unchanged, but the number of paths still alive at t now depends on
+    the actions. The mean baseline on rewards-to-go stays unbiased (a per-reward baseline over the alive paths
+    would cancel every reward and give exactly 0). Tolerance: 4 standard errors, seed fixed."""
+    S, A, T = 3, 2, 6  # states 0, 1 alive; state 2 absorbing ("ended")
+    P = np.zeros((S, A, S))
+    P[0, 0] = [0.0, 0.9, 0.1]  # action 0 is risky in state 0
+    P[0, 1] = [0.7, 0.3, 0.0]
+    P[1, 0] = [0.5, 0.5, 0.0]
+    P[1, 1] = [0.2, 0.3, 0.5]  # action 1 is risky in state 1
+    P[2, :, 2] = 1.0
+    R = np.array([[1.0, 1.0], [1.0, 1.0], [0.0, 0.0]])
+    model = FiniteModel(P, R, np.array([1.0, 0.0, 0.0]), name="ends")
+    policy = TabularSoftmaxPolicy(S, A)
+    theta = np.array([0.3, -0.2, -0.4, 0.5, 0.0, 0.0])
+    exact = analyze(model, policy, theta, Objective.finite(T)).gradient
+    full = FiniteModelSampler(model).sample(policy, theta, 40_000, T, np.random.default_rng(9))
+    ended = full.states == 2
+    lengths = np.where(ended.any(axis=1), ended.argmax(axis=1), T)
+    keep = np.arange(T)[None, :] < lengths[:, None]
+    cut = PathBatch(states=np.where(keep, full.states, 0), observations=np.where(keep, full.observations, 0),
+                    actions=np.where(keep, full.actions, 0), rewards=np.where(keep, full.rewards, 0.0),
+                    lengths=lengths, terminated=lengths < T)
+    assert len(np.unique(lengths)) > 3
+    est = gpomdp(policy, theta, cut, baseline="mean")
+    assert np.linalg.norm(est.gradient) > 0.05
+    assert np.all(np.abs(est.gradient - exact) <= 4 * est.stderr + 1e-12)

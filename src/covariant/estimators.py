@@ -134,8 +134,13 @@ def gpomdp(policy: Policy, theta: ArrayLike, batch: PathBatch, discount: float |
     g_i = Σ_t (Σ_{u≤t} ∇log π(a_u|o_u)) (γᵗ r_t − b_t) = Σ_u ∇log π(a_u|o_u) Σ_{t≥u} (γᵗ r_t − b_t).
 
     Rewards never multiply the scores of later actions, which lowers the variance of :func:`reinforce` without
-    changing its mean. ``mean`` uses b_t = the batch mean of γᵗ r_t over paths alive at t; ``optimal`` the
-    per-time, per-component b_{t,k} = E[Z_{t,k}² γᵗ r_t] / E[Z_{t,k}²] with Z_t the cumulative score.
+    changing its mean. ``mean`` subtracts from each reward-to-go G_u = Σ_{t≥u} γᵗ r_t the batch mean of G_u over
+    the paths alive at u. Whether a path is alive at u depends only on actions before u, so this stays unbiased
+    (up to the O(1/N) of a batch baseline) even when paths end by their own actions; a per-reward baseline
+    b_t = mean of γᵗ r_t over paths alive at t would not be — it would cancel a constant reward entirely. With
+    paths of equal length the two coincide. ``optimal`` uses the per-time, per-component
+    b_{t,k} = E[Z_{t,k}² γᵗ r_t] / E[Z_{t,k}²] with Z_t the cumulative score, which assumes the end of a path
+    does not depend on its actions (true of every finite model here: the horizon and the 1 − γ termination).
     """
     _check_choice(baseline, BASELINES, "baseline")
     theta = check_theta(theta, policy.n_params)
@@ -144,11 +149,10 @@ def gpomdp(policy: Policy, theta: ArrayLike, batch: PathBatch, discount: float |
     mask = batch.mask
     R = signal.sum(axis=1)
     alive = mask.sum(axis=0)
-    if baseline == "none":
-        to_go = discounted_suffix_sums(signal, 1.0) * mask
-    else:
-        b_t = np.divide(signal.sum(axis=0), alive, out=np.zeros(batch.horizon), where=alive > 0)
-        to_go = discounted_suffix_sums((signal - b_t[None, :]) * mask, 1.0) * mask
+    to_go = discounted_suffix_sums(signal, 1.0) * mask  # G_{i,u} on valid steps
+    if baseline != "none":
+        b_u = np.divide(to_go.sum(axis=0), alive, out=np.zeros(batch.horizon), where=alive > 0)
+        to_go = (to_go - b_u[None, :]) * mask
     if baseline == "optimal":
         N, T = batch.observations.shape
         if N * T * policy.n_params > _DENSE_SCORE_LIMIT:
