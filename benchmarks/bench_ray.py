@@ -11,6 +11,9 @@ Also measured, for the projection in docs/distributed.md:
 * the fixed cost of one distributed iteration — broadcast of π(a|o), one task per worker, gather — as the time
   of a one-step, two-path batch;
 * the bytes a worker returns per sampled step, and the driver's cost to assemble a batch (per step);
+* the statistics mode (``RaySampler.sample_statistics``): workers return only each path's Σ_t ψ_t, return, o_0,
+  length and termination flag — what eNAC's regression needs — against the same computation in this process
+  (``local statistics``, the baseline of those rows);
 * a control, ``2 processes``: the batch's two halves sampled by two plain worker processes that return nothing
   (``concurrent.futures``, no Ray, no gather) — the parallel speed-up the machine actually offers at that moment,
   which on a shared machine can be far below 2.
@@ -34,7 +37,7 @@ from _common import machine_meta, write_results
 
 from covariant import TabularSoftmaxPolicy, random_model
 from covariant.samplers import FiniteModelSampler, StreamKey
-from covariant.samplers.distributed import RaySampler, _assemble, _sample_range
+from covariant.samplers.distributed import RaySampler, _assemble, _sample_range, sample_statistics
 
 HERE = Path(__file__).resolve().parent
 
@@ -93,12 +96,25 @@ def main() -> None:
     halves = [(args.states, args.actions, args.kernel, a, b - a, T) for a, b in ((0, N // 2), (N // 2, N))]
     list(pool.map(_half, halves))  # warm-up
 
-    times: dict[str, list[float]] = {"local": [], "ray-1": [], "ray-2": [], "2 processes": []}
+    def local_stats():
+        return sample_statistics(model, policy, theta, N, T, key, kernel=args.kernel)
+
+    reference_stats = local_stats()
+    for w, sampler in remote.items():  # warm-up of the statistics tasks and their identity check
+        stats = sampler.sample_statistics(policy, theta, N, T, key)
+        assert stats.score_sums.tobytes() == reference_stats.score_sums.tobytes(), f"ray-{w} statistics differ"
+
+    times: dict[str, list[float]] = {"local": [], "ray-1": [], "ray-2": [], "2 processes": [],
+                                     "local statistics": [], "ray-1 statistics": [], "ray-2 statistics": []}
     for _ in range(args.repeats):
         times["local"].append(timed(lambda: local.sample(policy, theta, N, T, key)))
         for w, sampler in remote.items():
             times[f"ray-{w}"].append(timed(lambda s=sampler: s.sample(policy, theta, N, T, key)))
         times["2 processes"].append(timed(lambda: list(pool.map(_half, halves))))
+        times["local statistics"].append(timed(local_stats))
+        for w, sampler in remote.items():
+            times[f"ray-{w} statistics"].append(timed(lambda s=sampler: s.sample_statistics(policy, theta, N, T,
+                                                                                             key)))
     pool.shutdown()
     median = {k: statistics.median(v) for k, v in times.items()}
     best = {k: min(v) for k, v in times.items()}
@@ -112,12 +128,13 @@ def main() -> None:
 
     rows = []
     for name, t in best.items():
+        base = "local statistics" if name.endswith("statistics") else "local"
         rows.append({"backend": name, "best_s": t, "median_s": median[name], "paths_per_s": N / t,
-                     "steps_per_s": N * T / t, "speedup_vs_local": best["local"] / t,
-                     "median_speedup_vs_local": median["local"] / median[name], "all_s": times[name]})
-        print(f"{name:>11}: {N / t:8.1f} paths/s  {N * T / t / 1e6:6.2f} Msteps/s  ×{best['local'] / t:.2f} vs local "
+                     "steps_per_s": N * T / t, "speedup_vs_local": best[base] / t, "baseline": base,
+                     "median_speedup_vs_local": median[base] / median[name], "all_s": times[name]})
+        print(f"{name:>16}: {N / t:8.1f} paths/s  {N * T / t / 1e6:6.2f} Msteps/s  ×{best[base] / t:.2f} vs {base} "
               f"(best of {args.repeats}: {t:.3f} s; median {median[name]:.3f} s, "
-              f"×{median['local'] / median[name]:.2f})")
+              f"×{median[base] / median[name]:.2f})")
     extra = {"ray_init_s": init_s, "fixed_cost_per_iteration_s": {f"ray-{w}": v for w, v in overhead.items()},
              "bytes_returned_per_step": sent / (N * T), "local_batch_bytes_per_step": local_bytes / (N * T),
              "driver_assembly_s_per_step": assemble_s / (N * T)}

@@ -63,6 +63,35 @@ def test_bit_identical_for_1_2_and_n_workers_and_local(cluster, kernel, pomdp):
             assert_same_batch(local, remote)
 
 
+@pytest.mark.parametrize("discount", [None, 0.9])
+def test_path_statistics_identical_for_any_split_and_equal_to_the_batch(cluster, discount):
+    """Workers reduce their paths to per-path sums: the same bytes for 1, 2 and 5 workers and in this process,
+    the same numbers as the sums over the whole batch, and the same eNAC fit."""
+    from covariant.critics import enac_fit, enac_from_statistics, path_statistics
+    from covariant.objectives import Objective
+    from covariant.samplers.distributed import sample_statistics
+
+    model, policy, theta = setup(3, False)
+    key = StreamKey.for_iteration(5, 2)
+    cont = 0.95 if discount is None else None
+    local = sample_statistics(model, policy, theta, 41, 30, key, continue_prob=cont, discount=discount)
+    for workers in (1, 2, 5):
+        remote = RaySampler(model, kernel="numba", workers=workers).sample_statistics(
+            policy, theta, 41, 30, key, continue_prob=cont, discount=discount)
+        for name in ("score_sums", "returns", "first_observations", "lengths", "terminated"):
+            x, y = getattr(local, name), getattr(remote, name)
+            assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
+    batch = FiniteModelSampler(model).sample(policy, theta, 41, 30, key, continue_prob=cont)
+    np.testing.assert_allclose(local.score_sums, path_statistics(policy, theta, batch, discount).score_sums,
+                               rtol=0, atol=0)
+    np.testing.assert_allclose(local.returns, batch.returns(discount), rtol=1e-12, atol=1e-12)
+    # γ = 0.9 truncated at the horizon (sums weighted by γᵗ), or γ = 0.95 carried by the 1 − γ termination
+    objective, termination = (Objective.discounted(0.9), "horizon") if discount else (Objective.discounted(0.95),
+                                                                                      "geometric")
+    np.testing.assert_array_equal(enac_from_statistics(local, model.n_observations, objective).natural,
+                                  enac_fit(policy, theta, batch, objective, termination).natural)
+
+
 def _our_busy_workers():
     """PIDs of this test's Ray worker processes that are running a sampling task (descendants of this process)."""
     found = []

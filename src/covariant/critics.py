@@ -33,7 +33,8 @@ from covariant.objectives import Objective
 from covariant.paths import PathBatch
 from covariant.policies.base import Policy, check_theta
 
-__all__ = ["ENAC_START_FEATURES", "CriticFit", "enac_fit", "lstdq_fit"]
+__all__ = ["ENAC_START_FEATURES", "CriticFit", "PathStatistics", "enac_fit", "enac_from_statistics", "lstdq_fit",
+           "path_statistics"]
 
 ENAC_START_FEATURES: tuple[str, ...] = ("constant", "start-state")
 
@@ -88,6 +89,87 @@ def _check_termination(objective: Objective, termination: str) -> bool:
     return objective.kind == "discounted" and termination == "geometric"
 
 
+@dataclass(frozen=True)
+class PathStatistics:
+    """Per-path sufficient statistics of a batch for the episodic regression: what a Ray worker sends back in
+    place of its paths (:meth:`covariant.samplers.distributed.RaySampler.sample_statistics`).
+
+    Attributes:
+        score_sums: (N, n) Σ_t cᵗ ∇θ log π(a_t|o_t) per path.
+        returns: (N,) Σ_t cᵗ r_t per path (summed left to right, so a path's value does not depend on which other
+            paths share its batch).
+        first_observations: (N,) o_0 of each path.
+        lengths, terminated: as in :class:`~covariant.paths.PathBatch`.
+        discount: c, or None for 1.
+    """
+
+    score_sums: NDArray[np.float64]
+    returns: NDArray[np.float64]
+    first_observations: NDArray[np.int64]
+    lengths: NDArray[np.int64]
+    terminated: NDArray[np.bool_]
+    discount: float | None
+
+    @property
+    def n_paths(self) -> int:
+        """N."""
+        return int(self.returns.shape[0])
+
+    @property
+    def n_steps(self) -> int:
+        """Σ_i lengths[i]."""
+        return int(self.lengths.sum())
+
+    @staticmethod
+    def concatenate(parts: list[PathStatistics]) -> PathStatistics:
+        """The statistics of consecutive ranges of one batch, as one (rows in order)."""
+        if not parts:
+            raise ValueError("parts: need at least one range")
+        return PathStatistics(score_sums=np.concatenate([p.score_sums for p in parts]),
+                              returns=np.concatenate([p.returns for p in parts]),
+                              first_observations=np.concatenate([p.first_observations for p in parts]),
+                              lengths=np.concatenate([p.lengths for p in parts]),
+                              terminated=np.concatenate([p.terminated for p in parts]), discount=parts[0].discount)
+
+
+def path_statistics(policy: Policy, theta: ArrayLike, batch: PathBatch, discount: float | None) -> PathStatistics:
+    """Σ_t cᵗ ψ_t and Σ_t cᵗ r_t for each path of ``batch`` (c = ``discount``, or 1 when None)."""
+    theta = check_theta(theta, policy.n_params)
+    weights = batch.step_discounts(discount)
+    return PathStatistics(score_sums=policy.path_score_sums(theta, batch.observations, batch.actions, weights),
+                          returns=np.cumsum(batch.rewards * weights, axis=1)[:, -1],
+                          first_observations=batch.observations[:, 0].astype(np.int64),
+                          lengths=batch.lengths.astype(np.int64), terminated=batch.terminated.astype(bool),
+                          discount=discount)
+
+
+def enac_discount(objective: Objective, termination: str = "horizon") -> float | None:
+    """The c of eNAC's sums: γ for the discounted objective truncated at a horizon, None (1) otherwise."""
+    geometric = _check_termination(objective, termination)
+    return objective.discount if (objective.kind == "discounted" and not geometric) else None
+
+
+def enac_from_statistics(stats: PathStatistics, n_observations: int, objective: Objective,
+                         start_features: str = "constant") -> CriticFit:
+    """eNAC's regression (see :func:`enac_fit`) from per-path statistics alone."""
+    if start_features not in ENAC_START_FEATURES:
+        raise ValueError(f"start_features: unknown '{start_features}' (choose from "
+                         f"{', '.join(ENAC_START_FEATURES)})")
+    N, n = stats.score_sums.shape
+    if start_features == "constant":
+        critic_columns = np.ones((N, 1))
+    else:
+        critic_columns = np.zeros((N, n_observations))
+        critic_columns[np.arange(N), stats.first_observations] = 1.0
+    design = np.hstack([stats.score_sums, critic_columns])
+    coef, rank = _lstsq(design, stats.returns)
+    residual = _relative(float(np.linalg.norm(design.T @ (design @ coef - stats.returns))),
+                         float(np.linalg.norm(design.T @ stats.returns)))
+    w = coef[:n]
+    return CriticFit(natural=w * _natural_scale(objective), advantage_weights=w, critic=coef[n:],
+                     residual=residual, rank=rank, n_rows=N)
+
+
 def enac_fit(policy: Policy, theta: ArrayLike, batch: PathBatch, objective: Objective,
              termination: str = "horizon", start_features: str = "constant") -> CriticFit:
     """Episodic natural actor-critic: regress each path's return on [Σ_t γᵗ ψ_t, c(o_0)] (Peters & Schaal 2008).
@@ -101,28 +183,8 @@ def enac_fit(policy: Policy, theta: ArrayLike, batch: PathBatch, objective: Obje
     The minimum-norm least-squares solution is used, so a singular design (a tabular softmax policy's score has
     a constant null direction per observation; fewer paths than parameters) gives the minimum-norm w.
     """
-    theta = check_theta(theta, policy.n_params)
-    if start_features not in ENAC_START_FEATURES:
-        raise ValueError(f"start_features: unknown '{start_features}' (choose from "
-                         f"{', '.join(ENAC_START_FEATURES)})")
-    geometric = _check_termination(objective, termination)
-    discount = objective.discount if (objective.kind == "discounted" and not geometric) else None
-    step_weights = batch.step_discounts(discount)
-    path_scores = policy.path_score_sums(theta, batch.observations, batch.actions, step_weights)
-    returns = batch.returns(discount)
-    if start_features == "constant":
-        critic_columns = np.ones((batch.n_paths, 1))
-    else:
-        critic_columns = np.zeros((batch.n_paths, policy.n_observations))
-        critic_columns[np.arange(batch.n_paths), batch.observations[:, 0]] = 1.0
-    design = np.hstack([path_scores, critic_columns])
-    coef, rank = _lstsq(design, returns)
-    normal_rhs = design.T @ returns
-    residual = _relative(float(np.linalg.norm(design.T @ (design @ coef - returns))),
-                         float(np.linalg.norm(normal_rhs)))
-    w = coef[:policy.n_params]
-    return CriticFit(natural=w * _natural_scale(objective), advantage_weights=w, critic=coef[policy.n_params:],
-                     residual=residual, rank=rank, n_rows=batch.n_paths)
+    stats = path_statistics(policy, theta, batch, enac_discount(objective, termination))
+    return enac_from_statistics(stats, policy.n_observations, objective, start_features)
 
 
 def _trace(features: NDArray[np.float64], decay: float) -> NDArray[np.float64]:

@@ -14,9 +14,13 @@ policy's action table. Per iteration the driver
 A task whose worker process dies is re-run by Ray (``max_retries``) on a fresh worker: it re-samples the same
 range from the same streams, so the iteration completes with exactly the same numbers.
 
-What goes back is the paths rather than per-path statistics: the default estimators subtract per-time-step
-baselines taken over the whole batch and the step checks re-weight every step, so they need every step's
-(observation, action). At 3 bytes a step (small models) this is an eighth of the local batch's memory.
+What :meth:`RaySampler.sample` sends back is the paths rather than per-path statistics: the default estimators
+subtract per-time-step baselines taken over the whole batch and the step checks re-weight every step, so they need
+every step's (observation, action). At 3 bytes a step (small models) this is an eighth of the local batch's
+memory. Where the estimator needs only per-path sums — eNAC's regression (:func:`covariant.critics.
+enac_from_statistics`) — :meth:`RaySampler.sample_statistics` has each worker reduce its paths to
+:class:`~covariant.critics.PathStatistics` (n + 4 numbers a path, whatever its length) and the driver only
+concatenates them; :func:`sample_statistics` is the same computation in this process, with identical numbers.
 """
 
 from __future__ import annotations
@@ -29,12 +33,13 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from covariant.critics import PathStatistics, path_statistics
 from covariant.models import FiniteModel
 from covariant.paths import PathBatch
 from covariant.policies.base import Policy, check_theta
 from covariant.samplers.finite import SAMPLER_BACKENDS, FiniteModelSampler, StreamKey, check_action_probs
 
-__all__ = ["RaySampler", "connect_ray", "split_paths"]
+__all__ = ["RaySampler", "connect_ray", "sample_statistics", "split_paths"]
 
 
 def split_paths(n_paths: int, n_parts: int) -> list[tuple[int, int]]:
@@ -64,6 +69,27 @@ def _sample_range(model: FiniteModel, kernel: str, probs: NDArray[np.float64], k
         out[name] = np.where(mask, narrow, narrow.dtype.type(0))
     terminated = ~alive if continue_prob is not None else np.zeros(lengths.size, bool)
     return {**out, "lengths": lengths, "terminated": terminated}
+
+
+def _statistics_range(model: FiniteModel, kernel: str, policy: Policy, theta: NDArray[np.float64], key: StreamKey,
+                      first: int, count: int, horizon: int, continue_prob: float | None,
+                      discount: float | None) -> PathStatistics:
+    """Paths [first, first + count) of the keyed batch reduced to their per-path statistics (worker side)."""
+    batch = FiniteModelSampler(model, backend=kernel).sample(policy, theta, count, horizon, key, continue_prob,
+                                                             first_path=first)
+    return path_statistics(policy, theta, batch, discount)
+
+
+def sample_statistics(model: FiniteModel, policy: Policy, theta: ArrayLike, n_paths: int, horizon: int,
+                      key: StreamKey, continue_prob: float | None = None, discount: float | None = None,
+                      kernel: str = "numpy") -> PathStatistics:
+    """The per-path statistics of a keyed batch computed in this process — the same numbers as
+    :meth:`RaySampler.sample_statistics` for any number of workers (each path's sums are its own)."""
+    if not isinstance(key, StreamKey):
+        raise ValueError("rng: per-path statistics are defined for a StreamKey batch, not a Generator")
+    theta = check_theta(theta, policy.n_params)
+    return _statistics_range(model, kernel, policy, theta, key, 0, int(n_paths), int(horizon), continue_prob,
+                             discount)
 
 
 def _assemble(model: FiniteModel, parts: list[dict[str, Any]]) -> PathBatch:
@@ -158,6 +184,7 @@ class RaySampler:
         self.workers = int(workers) if workers is not None else max(1, math.floor(cpus))
         self._model_ref = self._ray.put(model)
         self._task = self._ray.remote(num_cpus=1, max_retries=max_retries)(_sample_range)
+        self._statistics_task = self._ray.remote(num_cpus=1, max_retries=max_retries)(_statistics_range)
 
     def sample(self, policy: Policy, theta: ArrayLike, n_paths: int, horizon: int, rng: StreamKey,
                continue_prob: float | None = None) -> PathBatch:
@@ -185,10 +212,34 @@ class RaySampler:
         probs_ref = self._ray.put(p)
         futures = [self._task.remote(self._model_ref, self.kernel, probs_ref, rng, a, b - a, int(horizon),
                                      continue_prob) for a, b in split_paths(int(n_paths), self.workers)]
+        return _assemble(self.model, self._gather(futures))
+
+    def sample_statistics(self, policy: Policy, theta: ArrayLike, n_paths: int, horizon: int, rng: StreamKey,
+                          continue_prob: float | None = None, discount: float | None = None) -> PathStatistics:
+        """Each worker samples its range of the keyed batch and returns only Σ_t cᵗψ_t, Σ_t cᵗr_t, o_0, the
+        length and the termination flag of each path (c = ``discount``, or 1); the policy and θ are broadcast
+        once. Identical to :func:`sample_statistics` in this process."""
+        if not isinstance(rng, StreamKey):
+            raise ValueError("rng: the ray backend needs a StreamKey (per-path streams), not a Generator")
+        model = self.model
+        if policy.n_observations != model.n_observations or policy.n_actions != model.n_actions:
+            raise ValueError(f"policy: acts on {policy.n_observations} observation(s) and {policy.n_actions} "
+                             f"action(s), but the model '{model.name}' has {model.n_observations} and "
+                             f"{model.n_actions}")
+        theta = check_theta(theta, policy.n_params)
+        for name, value in (("episodes", n_paths), ("horizon", horizon)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:
+                raise ValueError(f"{name}: must be an integer >= 1, got {value}")
+        policy_ref, theta_ref = self._ray.put(policy), self._ray.put(theta)
+        futures = [self._statistics_task.remote(self._model_ref, self.kernel, policy_ref, theta_ref, rng, a, b - a,
+                                                int(horizon), continue_prob, discount)
+                   for a, b in split_paths(int(n_paths), self.workers)]
+        return PathStatistics.concatenate(self._gather(futures))
+
+    def _gather(self, futures: list[Any]) -> list[Any]:
         try:
-            parts = self._ray.get(futures)
+            return self._ray.get(futures)
         except self._ray.exceptions.RayError as exc:  # retries exhausted, cluster lost, covariant missing on a node
             cause = getattr(exc, "cause", None) or exc
             detail = re.sub(r"\x1b\[[0-9;]*m", "", " ".join(str(cause).split()))[:300]
             raise ValueError(f"backend: the Ray sampling tasks failed ({type(cause).__name__}: {detail})") from None
-        return _assemble(self.model, parts)
