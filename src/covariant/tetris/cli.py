@@ -288,21 +288,26 @@ def run_bench(features: str = "bt22", pieces: int = 2_000_000, repeats: int = 3,
     play_games(w, features, 2, np.random.default_rng(0), max_pieces=1000)  # compile / load the cache
     out: dict[str, Any] = {"features": features, "board": "10x20", "policy": "greedy"}
     before = numba.get_num_threads()
-    for n in threads:
-        used = set_threads(n)
-        games = 32 * used  # many games, each cut at pieces/games: equal work for every thread
-        best = None
-        for r in range(repeats):
+    # The same games for every thread count (32 per thread at the most threads, each cut at pieces/games), so
+    # the rates compare equal work: how fast a game runs depends on how far into it the pieces are.
+    games = 32 * max(set_threads(n) for n in threads)
+    best: dict[int | None, tuple[float, float, float]] = {}
+    used: dict[int | None, int] = {}
+    for r in range(repeats):  # interleaved, so that a change in the machine's speed hits every thread count
+        for n in threads:
+            used[n] = set_threads(n)
             started = time.perf_counter()
             res = play_games(w, features, games, np.random.default_rng(r), max_pieces=max(pieces // games, 1))
             wall = time.perf_counter() - started
             rec = (res.pieces.sum() / wall, res.afterstates.sum() / wall, res.lines.sum() / wall)
-            best = rec if best is None or rec[1] > best[1] else best
+            if n not in best or rec[1] > best[n][1]:
+                best[n] = rec
+    for n in threads:
         suffix = "" if n == 1 else "_all_cores"
-        out[f"placements_per_second{suffix}"] = float(best[0])
-        out[f"afterstates_per_second{suffix}"] = float(best[1])
-        out[f"lines_per_second{suffix}"] = float(best[2])
-        out[f"threads{suffix}"] = used
+        out[f"placements_per_second{suffix}"] = float(best[n][0])
+        out[f"afterstates_per_second{suffix}"] = float(best[n][1])
+        out[f"lines_per_second{suffix}"] = float(best[n][2])
+        out[f"threads{suffix}"] = used[n]
     set_threads(before)
     return out
 
