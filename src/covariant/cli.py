@@ -19,6 +19,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from covariant.argtypes import finite_float as _float
+from covariant.argtypes import integer as _int
 from covariant import __version__
 from covariant.algorithms.train import TRAIN_METHODS, TrainConfig, train
 from covariant.critics import ENAC_START_FEATURES
@@ -103,23 +105,6 @@ def _positive_float(field: str):  # type: ignore[no-untyped-def]
         return value
     convert.__name__ = field
     return convert
-
-
-def _float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text}")
-    return value
-
-
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"'{text}' is not an integer") from None
 
 
 def _build_parser() -> _Parser:

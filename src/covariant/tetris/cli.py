@@ -19,6 +19,8 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
+from covariant.argtypes import finite_float as _float
+from covariant.argtypes import integer as _int
 from covariant.solvers import SOLVER_METHODS
 from covariant.tetris.features import FEATURE_SETS, n_features
 from covariant.tetris.pieces import PIECE_NAMES
@@ -27,23 +29,6 @@ from covariant.tetris.train import TETRIS_METHODS, TETRIS_STEP_RULES
 __all__ = ["add_tetris_parser", "load_weights", "run_tetris"]
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-
-
-def _int(text: str) -> int:
-    try:
-        return int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"'{text}' is not an integer") from None
-
-
-def _float(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
-    if not math.isfinite(value):
-        raise argparse.ArgumentTypeError(f"must be finite, got {text}")
-    return value
 
 
 def add_tetris_parser(sub: Any) -> None:
