@@ -30,6 +30,7 @@ from covariant.estimators import (
     metric_step_weights,
 )
 from covariant.exact import objective_value
+from covariant.metric import Metric
 from covariant.models import FiniteModel
 from covariant.objectives import OBJECTIVE_KINDS, Objective
 from covariant.paths import PathBatch
@@ -39,7 +40,8 @@ from covariant.samplers import BACKENDS, SAMPLER_BACKENDS, FiniteModelSampler, S
 from covariant.solvers import SOLVER_METHODS, SolveResult, solve
 from covariant.steps import STEP_RULES, Step, TrialOutcome, backtracking_step, constant_step, metric_length_step
 
-__all__ = ["TRAIN_METHODS", "TrainConfig", "TrainResult", "sampled_kl", "surrogate_improvement", "train"]
+__all__ = ["TRAIN_METHODS", "TrainConfig", "TrainResult", "decide_step", "iteration_record", "sampled_kl",
+           "surrogate_improvement", "train"]
 
 TRAIN_METHODS: tuple[str, ...] = ("vanilla", "natural", "enac", "nac")
 
@@ -258,14 +260,56 @@ def _direction(config: TrainConfig, est: Estimate, policy: Policy, theta: NDArra
     return (result.x if config.method == "natural" else g), result
 
 
-def _step(config: TrainConfig, direction: NDArray[np.float64], est: Estimate,
-          evaluate: Callable[[NDArray[np.float64]], TrialOutcome]) -> Step:
-    if config.step_rule == "constant":
-        return constant_step(direction, config.step_size, est.metric)
-    if config.step_rule == "metric-length":
-        return metric_length_step(direction, est.metric, config.step_size)
-    return backtracking_step(direction, est.metric, config.step_size, evaluate, max_kl=config.max_kl,
-                             max_backtracks=config.max_backtracks, shrink=config.shrink)
+def decide_step(config: TrainConfig, direction: NDArray[np.float64], solved: SolveResult, metric: Metric,
+                evaluate: Callable[[NDArray[np.float64]], TrialOutcome]) -> tuple[Step, float, float]:
+    """The step of one iteration under ``config``'s step rule, with its sampled KL and surrogate improvement.
+
+    A natural or actor-critic direction whose solve failed is refused (θ stays put, the reason recorded); the KL
+    and surrogate are evaluated for an accepted step whose rule did not already trial it. Shared by every loop.
+    """
+    if config.method != "vanilla" and not solved.converged:
+        step = Step(delta=np.zeros_like(direction), accepted=False,
+                    reason=f"solver {solved.method}: {solved.message or 'did not converge'}")
+    elif config.step_rule == "constant":
+        step = constant_step(direction, config.step_size, metric)
+    elif config.step_rule == "metric-length":
+        step = metric_length_step(direction, metric, config.step_size)
+    else:
+        step = backtracking_step(direction, metric, config.step_size, evaluate, max_kl=config.max_kl,
+                                 max_backtracks=config.max_backtracks, shrink=config.shrink)
+    kl, surrogate = step.kl, step.surrogate_improvement
+    if step.accepted and not math.isfinite(kl):
+        outcome = evaluate(step.delta)
+        kl, surrogate = outcome.kl, outcome.surrogate_improvement
+    return step, kl, surrogate
+
+
+def iteration_record(iteration: int, est: Estimate, solved: SolveResult, step: Step, kl: float, surrogate: float,
+                     n_paths: int, n_steps: int, total_steps: int) -> dict[str, Any]:
+    """The per-iteration record every training loop writes (see :func:`train` for the keys)."""
+    g = est.gradient.gradient
+    return {
+        "iteration": iteration,
+        "J": est.gradient.value,
+        "J_stderr": _finite(est.gradient.value_stderr),
+        "grad_norm": float(np.linalg.norm(g)),
+        "grad_stderr_norm": _finite(float(np.linalg.norm(est.gradient.stderr))),
+        "natural_sq": _finite(float(g @ solved.x)),
+        "step_metric_length": _finite(step.metric_length) if step.accepted else 0.0,
+        "kl": _finite(kl) if step.accepted else 0.0,
+        "surrogate_improvement": _finite(surrogate) if step.accepted else 0.0,
+        "expected_improvement": float(g @ step.delta),
+        "solver": solved.method,
+        "solver_residual": _finite(solved.residual),
+        "solver_iterations": solved.iterations,
+        "solver_converged": bool(solved.converged),
+        "accepted": bool(step.accepted),
+        "reason": step.reason,
+        "backtracks": step.backtracks,
+        "episodes": n_paths,
+        "steps": n_steps,
+        "total_steps": total_steps,
+    }
 
 
 def _exact_value(model: FiniteModel, policy: Policy, theta: NDArray[np.float64], objective: Objective) -> float | None:
@@ -326,7 +370,6 @@ def train(model: FiniteModel, policy: Policy, theta0: ArrayLike, config: TrainCo
                                continue_prob=cont)
         total_steps += batch.n_steps
         est = estimate(policy, theta, batch, objective, settings)
-        g = est.gradient.gradient
         direction, solved = _direction(config, est, policy, theta, batch)
         obs_weights = np.bincount(batch.observations.ravel(),
                                   weights=metric_step_weights(batch, objective, settings.termination).ravel(),
@@ -337,41 +380,12 @@ def train(model: FiniteModel, policy: Policy, theta0: ArrayLike, config: TrainCo
             return TrialOutcome(sampled_kl(policy, theta, new, obs_weights),
                                 surrogate_improvement(policy, theta, new, batch, est.gradient.step_weights))
 
-        if config.method != "vanilla" and not solved.converged:
-            step = Step(delta=np.zeros_like(theta), accepted=False,
-                        reason=f"solver {solved.method}: {solved.message or 'did not converge'}")
-        else:
-            step = _step(config, direction, est, evaluate)
-        kl, surrogate = step.kl, step.surrogate_improvement
-        if step.accepted and not math.isfinite(kl):
-            outcome = evaluate(step.delta)
-            kl, surrogate = outcome.kl, outcome.surrogate_improvement
+        step, kl, surrogate = decide_step(config, direction, solved, est.metric, evaluate)
         exact_J = _exact_value(model, policy, theta, objective) if config.track_exact else None
         if step.accepted:
             theta = theta + step.delta
-        record: dict[str, Any] = {
-            "iteration": k,
-            "J": est.gradient.value,
-            "J_stderr": _finite(est.gradient.value_stderr),
-            "grad_norm": float(np.linalg.norm(g)),
-            "grad_stderr_norm": _finite(float(np.linalg.norm(est.gradient.stderr))),
-            "natural_sq": _finite(float(g @ solved.x)),
-            "step_metric_length": _finite(step.metric_length) if step.accepted else 0.0,
-            "kl": _finite(kl) if step.accepted else 0.0,
-            "surrogate_improvement": _finite(surrogate) if step.accepted else 0.0,
-            "expected_improvement": float(g @ step.delta),
-            "solver": solved.method,
-            "solver_residual": _finite(solved.residual),
-            "solver_iterations": solved.iterations,
-            "solver_converged": bool(solved.converged),
-            "accepted": bool(step.accepted),
-            "reason": step.reason,
-            "backtracks": step.backtracks,
-            "episodes": batch.n_paths,
-            "steps": batch.n_steps,
-            "total_steps": total_steps,
-            "wall_time": time.perf_counter() - started,
-        }
+        record = iteration_record(k, est, solved, step, kl, surrogate, batch.n_paths, batch.n_steps, total_steps)
+        record["wall_time"] = time.perf_counter() - started
         if config.track_exact:
             record["exact_J"] = exact_J  # None where J is undefined (see _exact_value)
         history.append(record)

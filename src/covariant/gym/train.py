@@ -23,7 +23,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from covariant.algorithms.train import TrainConfig, TrainResult
+from covariant.algorithms.train import TrainConfig, TrainResult, decide_step, iteration_record
 from covariant.estimators import estimate, metric_step_weights
 from covariant.gym.features import FeatureMap, make_features
 from covariant.gym.policies import FeaturePolicy, LinearSoftmaxFeaturePolicy
@@ -31,7 +31,7 @@ from covariant.gym.sampler import EnvPaths, VectorEnvSampler, _episode_limit, ch
 from covariant.policies.base import check_theta
 from covariant.policies.gaussian import LinearGaussianPolicy
 from covariant.solvers import solve
-from covariant.steps import Step, TrialOutcome, backtracking_step, constant_step, metric_length_step
+from covariant.steps import TrialOutcome
 
 __all__ = ["ENV_METHODS", "LEARNING_KEYS", "EnvTrainConfig", "EnvTrainResult", "build_policy", "evaluate_policy", "train_env"]
 
@@ -327,44 +327,10 @@ def train_env(config: EnvTrainConfig, rng: np.random.Generator | None = None,
                          ) -> TrialOutcome:
                 return _trial(policy, theta, paths, visit, weights, delta)
 
-            if learning.method == "natural" and not solved.converged:
-                step = Step(delta=np.zeros_like(theta), accepted=False,
-                            reason=f"solver {solved.method}: {solved.message or 'did not converge'}")
-            elif learning.step_rule == "constant":
-                step = constant_step(direction, learning.step_size, est.metric)
-            elif learning.step_rule == "metric-length":
-                step = metric_length_step(direction, est.metric, learning.step_size)
-            else:
-                step = backtracking_step(direction, est.metric, learning.step_size, evaluate,
-                                         max_kl=learning.max_kl, max_backtracks=learning.max_backtracks,
-                                         shrink=learning.shrink)
-            kl, surrogate = step.kl, step.surrogate_improvement
-            if step.accepted and not math.isfinite(kl):
-                outcome = evaluate(step.delta)
-                kl, surrogate = outcome.kl, outcome.surrogate_improvement
-            record: dict[str, Any] = {
-                "iteration": k,
-                "J": est.gradient.value,
-                "J_stderr": _finite(est.gradient.value_stderr),
-                "mean_length": float(paths.lengths.mean()),
-                "grad_norm": float(np.linalg.norm(g)),
-                "grad_stderr_norm": _finite(float(np.linalg.norm(est.gradient.stderr))),
-                "natural_sq": _finite(float(g @ solved.x)),
-                "step_metric_length": _finite(step.metric_length) if step.accepted else 0.0,
-                "kl": _finite(kl) if step.accepted else 0.0,
-                "surrogate_improvement": _finite(surrogate) if step.accepted else 0.0,
-                "expected_improvement": float(g @ step.delta),
-                "solver": solved.method,
-                "solver_residual": _finite(solved.residual),
-                "solver_iterations": solved.iterations,
-                "solver_converged": bool(solved.converged),
-                "accepted": bool(step.accepted),
-                "reason": step.reason,
-                "backtracks": step.backtracks,
-                "episodes": paths.n_paths,
-                "steps": paths.n_steps,
-                "total_steps": total_steps,
-            }
+            step, kl, surrogate = decide_step(learning, direction, solved, est.metric, evaluate)
+            record = iteration_record(k, est, solved, step, kl, surrogate, paths.n_paths, paths.n_steps,
+                                      total_steps)
+            record["mean_length"] = float(paths.lengths.mean())
             if exact is not None:
                 record["exact_J"] = _finite(exact(theta))
             if step.accepted:
