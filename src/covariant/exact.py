@@ -51,10 +51,7 @@ __all__ = [
 
 def state_policy(model: FiniteModel, obs_probs: NDArray[np.float64]) -> NDArray[np.float64]:
     """π_s(a|s) = Σ_o O[s, o] π(a|o): the memoryless observation policy acting on hidden states (§4.3)."""
-    if obs_probs.shape != (model.n_observations, model.n_actions):
-        raise ValueError(f"policy: acts on {obs_probs.shape[0]} observation(s) and {obs_probs.shape[1]} "
-                         f"action(s), but the model '{model.name}' has {model.n_observations} observation(s) "
-                         f"and {model.n_actions} action(s)")
+    model.check_policy_shape(*obs_probs.shape)
     if model.is_pomdp:
         return model.observation_matrix @ obs_probs
     return obs_probs
@@ -244,10 +241,7 @@ class ExactAnalysis:
 
 
 def _check_compatible(model: FiniteModel, policy: Policy) -> None:
-    if policy.n_observations != model.n_observations or policy.n_actions != model.n_actions:
-        raise ValueError(f"policy: acts on {policy.n_observations} observation(s) and {policy.n_actions} "
-                         f"action(s), but the model '{model.name}' has {model.n_observations} observation(s) "
-                         f"and {model.n_actions} action(s)")
+    model.check_policy_shape(policy.n_observations, policy.n_actions)
 
 
 def objective_value(model: FiniteModel, policy: Policy, theta: ArrayLike, objective: Objective) -> float:

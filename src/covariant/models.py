@@ -165,6 +165,14 @@ class FiniteModel:
         """``O[s, o]``; the identity for an MDP."""
         return self._obs_matrix
 
+    def check_policy_shape(self, n_observations: int, n_actions: int) -> None:
+        """A ValueError naming ``policy`` unless a policy over ``n_observations`` observations and ``n_actions``
+        actions can act on this model."""
+        if n_observations != self.n_observations or n_actions != self.n_actions:
+            raise ValueError(f"policy: acts on {n_observations} observation(s) and {n_actions} action(s), but the "
+                             f"model '{self.name}' has {self.n_observations} observation(s) and {self.n_actions} "
+                             "action(s)")
+
     def to_mapping(self) -> dict[str, Any]:
         """The model as plain nested lists, in the file format that :func:`model_from_mapping` reads."""
         out: dict[str, Any] = {

@@ -190,10 +190,7 @@ class RaySampler:
                continue_prob: float | None = None) -> PathBatch:
         """As :meth:`FiniteModelSampler.sample`; ``rng`` must be a :class:`StreamKey` (a generator cannot be split)."""
         model = self.model
-        if policy.n_observations != model.n_observations or policy.n_actions != model.n_actions:
-            raise ValueError(f"policy: acts on {policy.n_observations} observation(s) and {policy.n_actions} "
-                             f"action(s), but the model '{model.name}' has {model.n_observations} and "
-                             f"{model.n_actions}")
+        model.check_policy_shape(policy.n_observations, policy.n_actions)
         theta = check_theta(theta, policy.n_params)
         return self.sample_with_probs(policy.probs(theta), n_paths, horizon, rng, continue_prob)
 
@@ -222,10 +219,7 @@ class RaySampler:
         if not isinstance(rng, StreamKey):
             raise ValueError("rng: the ray backend needs a StreamKey (per-path streams), not a Generator")
         model = self.model
-        if policy.n_observations != model.n_observations or policy.n_actions != model.n_actions:
-            raise ValueError(f"policy: acts on {policy.n_observations} observation(s) and {policy.n_actions} "
-                             f"action(s), but the model '{model.name}' has {model.n_observations} and "
-                             f"{model.n_actions}")
+        model.check_policy_shape(policy.n_observations, policy.n_actions)
         theta = check_theta(theta, policy.n_params)
         for name, value in (("episodes", n_paths), ("horizon", horizon)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1:

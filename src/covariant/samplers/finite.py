@@ -198,10 +198,7 @@ class FiniteModelSampler:
         paths first_path, …, first_path + n_paths − 1 of the keyed batch — exactly those rows of the whole batch.
         """
         model = self.model
-        if policy.n_observations != model.n_observations or policy.n_actions != model.n_actions:
-            raise ValueError(f"policy: acts on {policy.n_observations} observation(s) and {policy.n_actions} "
-                             f"action(s), but the model '{model.name}' has {model.n_observations} and "
-                             f"{model.n_actions}")
+        model.check_policy_shape(policy.n_observations, policy.n_actions)
         theta = check_theta(theta, policy.n_params)
         return self.sample_with_probs(policy.probs(theta), n_paths, horizon, rng, continue_prob, first_path)
 
