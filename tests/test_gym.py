@@ -201,6 +201,24 @@ def test_lqr_paths_give_the_exact_gradient_on_average():
     assert np.all(np.abs(est.gradient.gradient - exact) < 4 * est.gradient.stderr)
 
 
+def test_enac_on_lqr_episodes_converges_to_the_exact_natural_gradient():
+    """eNAC's regression over covariant/LQR-v0 episodes (finite horizon T = 20): its population solution is
+    G_T⁺∇J_T exactly, here from the Lyapunov recursions; the relative error falls with N (seed fixed)."""
+    from covariant.critics import enac_fit
+    from covariant.lqr import analyze_lqr
+
+    policy = LinearGaussianPolicy(1, 1)
+    theta = np.array([-0.5, -0.4])
+    exact = analyze_lqr(kakade_lqr(), policy, theta).natural_gradient
+    errors = []
+    with VectorEnvSampler("covariant/LQR-v0", IdentityFeatures(1), num_envs=500) as sampler:
+        for n_paths in (500, 20_000):
+            paths = sampler.sample(policy, theta, n_paths, np.random.default_rng(9))
+            fit = enac_fit(paths.bind(policy), theta, paths.path_batch(), Objective.finite(20))
+            errors.append(np.linalg.norm(fit.natural - exact) / np.linalg.norm(exact))
+    assert errors[1] < 0.05 and errors[1] < errors[0] / 2
+
+
 # ------------------------------------------------------------------------------------------------ training
 
 

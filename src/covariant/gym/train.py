@@ -30,12 +30,13 @@ from covariant.gym.policies import FeaturePolicy, LinearSoftmaxFeaturePolicy
 from covariant.gym.sampler import EnvPaths, VectorEnvSampler, _episode_limit, check_registered
 from covariant.policies.base import check_theta
 from covariant.policies.gaussian import LinearGaussianPolicy
-from covariant.solvers import solve
+from covariant.critics import enac_fit
+from covariant.solvers import SolveResult, solve
 from covariant.steps import TrialOutcome
 
 __all__ = ["ENV_METHODS", "LEARNING_KEYS", "EnvTrainConfig", "EnvTrainResult", "build_policy", "evaluate_policy", "train_env"]
 
-ENV_METHODS: tuple[str, ...] = ("vanilla", "natural")
+ENV_METHODS: tuple[str, ...] = ("vanilla", "natural", "enac")
 
 #: The :class:`~covariant.algorithms.train.TrainConfig` settings that apply to environments.
 LEARNING_KEYS = ("method", "objective", "horizon", "discount", "iterations", "episodes", "step_rule", "step_size",
@@ -89,6 +90,8 @@ class EnvTrainConfig:
                              f"{', '.join(ENV_METHODS)})")
         if self.learning.objective == "average":
             raise ValueError("objective: environments are episodic here; use 'finite' or 'discounted'")
+        if self.learning.method == "enac" and self.learning.enac_start_features != "constant":
+            raise ValueError("enac_start_features: environments have no finite start observations; use 'constant'")
         if self.learning.termination != "horizon":
             raise ValueError("termination: environments end episodes themselves; use 'horizon'")
         for name in ("num_envs",):
@@ -317,9 +320,16 @@ def train_env(config: EnvTrainConfig, rng: np.random.Generator | None = None,
             bound = paths.bind(policy)
             est = estimate(bound, theta, batch, objective, settings)
             g = est.gradient.gradient
-            solved = solve(est.metric, g, method=learning.solver, damping=learning.damping, tol=learning.tol,
-                           max_iter=learning.max_iter)
-            direction = solved.x if learning.method == "natural" else g
+            if learning.method == "enac":  # the episodic critic's regression (covariant.critics.enac_fit)
+                fit = enac_fit(bound, theta, batch, objective, settings.termination)
+                finite = bool(np.all(np.isfinite(fit.natural)))
+                direction = fit.natural if finite else np.zeros_like(g)
+                solved = SolveResult(x=direction, method="enac-lstsq", residual=fit.residual, iterations=None,
+                                     converged=finite, message="" if finite else "the critic's weights are not finite")
+            else:
+                solved = solve(est.metric, g, method=learning.solver, damping=learning.damping, tol=learning.tol,
+                               max_iter=learning.max_iter)
+                direction = solved.x if learning.method == "natural" else g
             visit = metric_step_weights(batch, objective, settings.termination)
 
             def evaluate(delta: NDArray[np.float64], theta: NDArray[np.float64] = theta, paths: EnvPaths = paths,
