@@ -246,3 +246,38 @@ def test_cli_train_with_actor_critic(tmp_path, capsys):
     err = capsys.readouterr().err
     assert rc == 2 and "use 'enac'" in err and "Traceback" not in err
     assert not (tmp_path / "bad").exists()
+
+
+def test_statistics_gather_trains_exactly_like_the_path_gather():
+    """eNAC with the Algorithm-1 metric needs only per-path sums: gathering just those (gather="statistics")
+    gives the same steps as sampling whole paths (finite horizon, where both metrics are the mean of ΦΦᵀ)."""
+    model = random_model(4, 3, np.random.default_rng(70))
+    policy = TabularSoftmaxPolicy(4, 3)
+    common = dict(method="enac", objective="finite", horizon=6, iterations=8, episodes=40, metric="algorithm1",
+                  step_rule="metric-length", step_size=0.2, seed=5)
+    paths = train(model, policy, np.zeros(12), TrainConfig(**common))
+    stats = train(model, policy, np.zeros(12), TrainConfig(gather="statistics", **common))
+    np.testing.assert_allclose(stats.theta, paths.theta, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose([h["J"] for h in stats.history], [h["J"] for h in paths.history], rtol=1e-12)
+    assert all(h["kl"] is None for h in stats.history if h["accepted"])  # no per-step data to check a step with
+
+
+def test_statistics_gather_learns_the_two_state_mdp():
+    policy = TabularSoftmaxPolicy(2, 2)
+    config = TrainConfig(method="enac", gather="statistics", metric="algorithm1", objective="average", horizon=100,
+                         iterations=25, episodes=10, step_rule="constant", step_size=1.0, seed=3)
+    result = train(two_state_mdp(), policy, policy.theta_from_logits(START), config)
+    assert result.final_exact_J > 1.9
+
+
+@pytest.mark.parametrize("settings, match", [
+    (dict(method="natural", metric="algorithm1"), "needs method 'enac'"),
+    (dict(method="enac", metric="per-step"), "metric 'algorithm1'"),
+    (dict(method="enac", metric="algorithm1", step_rule="backtracking"), "backtracking"),
+    (dict(method="enac", metric="algorithm1", objective="discounted", discount=0.9), "geometric"),
+    (dict(gather="all"), "gather: unknown"),
+])
+def test_statistics_gather_settings_are_checked(settings, match):
+    settings = {"gather": "statistics", "step_rule": "constant", **settings}
+    with pytest.raises(ValueError, match=match):
+        TrainConfig(**settings)

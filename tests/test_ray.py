@@ -161,6 +161,19 @@ def test_training_on_ray_equals_local_training(cluster):
         assert comparable(remote.history) == comparable(local.history)
 
 
+def test_statistics_gather_training_on_ray_equals_local(cluster):
+    """eNAC trained from per-path statistics gathered from 1 or 2 workers: the same bytes as in this process."""
+    model = random_model(5, 3, np.random.default_rng(4))
+    policy = TabularSoftmaxPolicy(5, 3)
+    base = {"method": "enac", "gather": "statistics", "metric": "algorithm1", "objective": "average",
+            "horizon": 50, "iterations": 4, "episodes": 30, "seed": 2, "step_rule": "metric-length"}
+    local = train(model, policy, np.zeros(15), TrainConfig(**base))
+    for workers in (1, 2):
+        remote = train(model, policy, np.zeros(15), TrainConfig(**base, backend="ray", workers=workers))
+        assert remote.theta.tobytes() == local.theta.tobytes()
+        assert comparable(remote.history) == comparable(local.history)
+
+
 def test_cli_ray_backend_matches_local(cluster, tmp_path, capsys):
     common = ["train", "two-state", "--iterations", "4", "--episodes", "10", "--horizon", "100", "--json"]
     assert main([*common, "--out", str(tmp_path / "local")]) == 0

@@ -22,7 +22,7 @@ from rich.table import Table
 from covariant.argtypes import finite_float as _float
 from covariant.argtypes import integer as _int
 from covariant import __version__
-from covariant.algorithms.train import TRAIN_METHODS, TrainConfig, train
+from covariant.algorithms.train import GATHERS, TRAIN_METHODS, TrainConfig, train
 from covariant.critics import ENAC_START_FEATURES
 from covariant.estimators import (
     BASELINES,
@@ -157,6 +157,9 @@ def _build_parser() -> _Parser:
                    "(default 0)")
     t.add_argument("--enac-start-features", choices=ENAC_START_FEATURES, default=None,
                    help="enac: critic of the start, constant (default) or start-state")
+    t.add_argument("--gather", choices=GATHERS, default=None,
+                   help="what the sampler returns: paths (default) or statistics (per-path sums only; enac with "
+                   "--metric algorithm1 and a constant or metric-length step)")
     t.add_argument("--objective", choices=OBJECTIVE_KINDS, default=None, help="objective (default average)")
     t.add_argument("--horizon", type=_int, default=None, help="sampled path length (T for finite)")
     t.add_argument("--discount", type=_float, default=None, help="γ for the discounted objective")
@@ -396,7 +399,7 @@ def _resolve_train_settings(args: argparse.Namespace) -> dict[str, Any]:
              "baseline": args.baseline, "metric": args.metric, "beta": args.beta, "termination": args.termination,
              "solver": args.solver, "damping": args.damping, "tol": args.tol, "max_iter": args.max_iter,
              "seed": args.seed, "backend": args.backend, "critic_lambda": args.critic_lambda,
-             "enac_start_features": args.enac_start_features}
+             "enac_start_features": args.enac_start_features, "gather": args.gather}
     flags.update({"kernel": args.kernel, "workers": args.workers, "ray_address": args.ray_address,
                   "checkpoint_every": args.checkpoint_every})
     if args.step is not None:

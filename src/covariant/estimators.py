@@ -54,6 +54,7 @@ __all__ = [
     "metric_step_weights",
     "path_values",
     "reinforce",
+    "standard_errors",
 ]
 
 GRADIENT_ESTIMATORS: tuple[str, ...] = ("reinforce", "gpomdp")
@@ -85,7 +86,8 @@ class GradientEstimate:
     step_weights: NDArray[np.float64]
 
 
-def _stderr(samples: NDArray[np.float64]) -> NDArray[np.float64]:
+def standard_errors(samples: NDArray[np.float64]) -> NDArray[np.float64]:
+    """The standard error of the mean of (N, …) per-path samples along axis 0 (NaN for N < 2)."""
     n = samples.shape[0]
     if n < 2:
         return np.full(samples.shape[1:], np.nan)
@@ -100,8 +102,8 @@ def _check_choice(value: str, choices: tuple[str, ...], field: str) -> str:
 
 def _finish(per_path: NDArray[np.float64], values: NDArray[np.float64], estimator: str, baseline: str,
             step_weights: NDArray[np.float64]) -> GradientEstimate:
-    return GradientEstimate(gradient=per_path.mean(axis=0), stderr=_stderr(per_path), per_path=per_path,
-                            value=float(values.mean()), value_stderr=float(_stderr(values[:, None])[0]),
+    return GradientEstimate(gradient=per_path.mean(axis=0), stderr=standard_errors(per_path), per_path=per_path,
+                            value=float(values.mean()), value_stderr=float(standard_errors(values[:, None])[0]),
                             estimator=estimator, baseline=baseline, step_weights=step_weights)
 
 

@@ -21,22 +21,32 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from covariant.critics import ENAC_START_FEATURES, enac_fit, lstdq_fit
+from covariant.critics import (
+    ENAC_START_FEATURES,
+    CriticFit,
+    PathStatistics,
+    enac_fit,
+    enac_from_statistics,
+    lstdq_fit,
+)
 from covariant.estimators import (
     Estimate,
     EstimatorSettings,
+    GradientEstimate,
     default_horizon,
     estimate,
     metric_step_weights,
+    standard_errors,
 )
 from covariant.exact import objective_value
-from covariant.metric import Metric
+from covariant.metric import Metric, ScoreMatrixMetric
 from covariant.models import FiniteModel
 from covariant.objectives import OBJECTIVE_KINDS, Objective
 from covariant.paths import PathBatch
 from covariant.policies.base import Policy, check_theta
 from covariant.checkpoint import TrainState
 from covariant.samplers import BACKENDS, SAMPLER_BACKENDS, FiniteModelSampler, StreamKey
+from covariant.samplers.distributed import sample_statistics
 from covariant.solvers import SOLVER_METHODS, SolveResult, solve
 from covariant.steps import STEP_RULES, Step, TrialOutcome, backtracking_step, constant_step, metric_length_step
 
@@ -44,6 +54,7 @@ __all__ = ["TRAIN_METHODS", "TrainConfig", "TrainResult", "decide_step", "iterat
            "surrogate_improvement", "train"]
 
 TRAIN_METHODS: tuple[str, ...] = ("vanilla", "natural", "enac", "nac")
+GATHERS: tuple[str, ...] = ("paths", "statistics")
 
 
 @dataclass(frozen=True)
@@ -80,6 +91,13 @@ class TrainConfig:
         workers: ``ray``: the number of tasks a batch is split into (default: the cluster's CPUs).
         ray_address: ``ray``: the cluster to join (e.g. ``auto`` or ``ray://host:10001``; default: a new
             local one).
+        gather: ``paths`` (every step comes back from the sampler; all methods) or ``statistics`` (the sampler
+            returns only each path's Σ_t ψ_t, return, o_0 and length — see
+            :meth:`~covariant.samplers.distributed.RaySampler.sample_statistics`). ``statistics`` is for
+            ``enac`` with the ``algorithm1`` metric, whose estimates need nothing else, and a ``constant`` or
+            ``metric-length`` step (backtracking needs every step); not for the discounted objective truncated at
+            a horizon (use ``termination = "geometric"``). Its records estimate the gradient by REINFORCE with a
+            mean baseline from the same sums and carry no sampled KL or surrogate.
         track_exact: also record the exact J of each iterate (finite models only; not used for learning).
     """
 
@@ -111,6 +129,7 @@ class TrainConfig:
     kernel: str = "numpy"
     workers: int | None = None
     ray_address: str | None = None
+    gather: str = "paths"
     track_exact: bool = True
     _objective: Objective = field(init=False, repr=False, compare=False)
 
@@ -149,6 +168,15 @@ class TrainConfig:
         if isinstance(self.critic_lambda, bool) or not isinstance(self.critic_lambda, (int, float)) \
                 or not 0.0 <= self.critic_lambda <= 1.0:
             raise ValueError(f"critic_lambda: must be in [0, 1], got {self.critic_lambda!r}")
+        if self.gather not in GATHERS:
+            raise ValueError(f"gather: unknown '{self.gather}' (choose from {', '.join(GATHERS)})")
+        if self.gather == "statistics":
+            if self.method != "enac" or self.metric != "algorithm1" or self.step_rule == "backtracking":
+                raise ValueError("gather: 'statistics' needs method 'enac', metric 'algorithm1' and a constant or "
+                                 "metric-length step (the other estimators and backtracking need every step)")
+            if self.objective == "discounted" and self.termination != "geometric":
+                raise ValueError("gather: 'statistics' with the discounted objective needs termination "
+                                 "'geometric' (Algorithm 1's γᵗ weights are not eNAC's sums)")
         if self.method == "nac" and self.objective == "finite":
             raise ValueError("method: 'nac' needs a stationary value function; for the finite objective use 'enac'")
         positive_int("iterations", self.iterations, 0)
@@ -242,6 +270,35 @@ def surrogate_improvement(policy: Policy, theta: NDArray[np.float64], theta_new:
     return float((np.expm1(np.minimum(log_ratio, 700.0)) * step_weights).sum() / batch.n_paths)
 
 
+def _critic_direction(fit: CriticFit, method: str) -> tuple[NDArray[np.float64], SolveResult]:
+    """A critic's natural-gradient estimate as the step direction, with its fit reported as the solve."""
+    finite = bool(np.all(np.isfinite(fit.natural)))
+    x = fit.natural if finite else np.zeros_like(fit.natural)
+    return x, SolveResult(x=x, method=f"{method}-lstsq", residual=fit.residual, iterations=None, converged=finite,
+                          message="" if finite else "the critic's weights are not finite")
+
+
+def _statistics_estimate(stats: PathStatistics, objective: Objective) -> Estimate:
+    """J, a REINFORCE gradient with a mean baseline, and Algorithm 1's metric from per-path sums (c = 1).
+
+    The per-step weights of Algorithm 1 are 1 (finite), 1/L (average: z = Φ/√L) and 1 − γ (the 1 − γ
+    termination: z = √(1 − γ) Φ), so z comes from Φ = Σ_t ψ_t alone; the path values are R (finite, discounted)
+    or R/L (average), and g = mean((v − v̄) Φ).
+    """
+    lengths = np.maximum(stats.lengths, 1).astype(np.float64)
+    if objective.kind == "average":
+        values, z = stats.returns / lengths, stats.score_sums / np.sqrt(lengths)[:, None]
+    elif objective.kind == "discounted":
+        values, z = stats.returns, math.sqrt(1.0 - float(objective.discount)) * stats.score_sums  # type: ignore
+    else:
+        values, z = stats.returns, stats.score_sums
+    per_path = (values - values.mean())[:, None] * stats.score_sums
+    gradient = GradientEstimate(gradient=per_path.mean(axis=0), stderr=standard_errors(per_path), per_path=per_path,
+                                value=float(values.mean()), value_stderr=float(standard_errors(values[:, None])[0]),
+                                estimator="reinforce", baseline="mean", step_weights=np.zeros((stats.n_paths, 0)))
+    return Estimate(gradient=gradient, metric=ScoreMatrixMetric(z))
+
+
 def _direction(config: TrainConfig, est: Estimate, policy: Policy, theta: NDArray[np.float64],
                batch: PathBatch) -> tuple[NDArray[np.float64], SolveResult]:
     g = est.gradient.gradient
@@ -251,10 +308,7 @@ def _direction(config: TrainConfig, est: Estimate, policy: Policy, theta: NDArra
                            config.enac_start_features)
         else:
             fit = lstdq_fit(policy, theta, batch, config.objective_spec, config.critic_lambda, config.termination)
-        finite = bool(np.all(np.isfinite(fit.natural)))
-        x = fit.natural if finite else np.zeros_like(g)
-        return x, SolveResult(x=x, method=f"{config.method}-lstsq", residual=fit.residual, iterations=None,
-                              converged=finite, message="" if finite else "the critic's weights are not finite")
+        return _critic_direction(fit, config.method)
     result = solve(est.metric, g, method=config.solver, damping=config.damping, tol=config.tol,
                    max_iter=config.max_iter)
     return (result.x if config.method == "natural" else g), result
@@ -366,25 +420,41 @@ def train(model: FiniteModel, policy: Policy, theta0: ArrayLike, config: TrainCo
     cont = objective.discount if (objective.kind == "discounted" and settings.termination == "geometric") else None
     for k in range(first, config.iterations):
         started = time.perf_counter()
-        batch = sampler.sample(policy, theta, config.episodes, horizon, StreamKey.for_iteration(stream_seed, k),
-                               continue_prob=cont)
-        total_steps += batch.n_steps
-        est = estimate(policy, theta, batch, objective, settings)
-        direction, solved = _direction(config, est, policy, theta, batch)
-        obs_weights = np.bincount(batch.observations.ravel(),
-                                  weights=metric_step_weights(batch, objective, settings.termination).ravel(),
-                                  minlength=policy.n_observations) / batch.n_paths
+        key = StreamKey.for_iteration(stream_seed, k)
+        if config.gather == "statistics":
+            if isinstance(sampler, FiniteModelSampler):
+                stats = sample_statistics(model, policy, theta, config.episodes, horizon, key, cont,
+                                          kernel=config.kernel)
+            else:
+                stats = sampler.sample_statistics(policy, theta, config.episodes, horizon, key, cont)
+            n_paths, n_steps = stats.n_paths, stats.n_steps
+            est = _statistics_estimate(stats, objective)
+            direction, solved = _critic_direction(
+                enac_from_statistics(stats, policy.n_observations, objective, config.enac_start_features), "enac")
 
-        def evaluate(delta: NDArray[np.float64]) -> TrialOutcome:
-            new = theta + delta
-            return TrialOutcome(sampled_kl(policy, theta, new, obs_weights),
-                                surrogate_improvement(policy, theta, new, batch, est.gradient.step_weights))
+            def evaluate(delta: NDArray[np.float64]) -> TrialOutcome:
+                return TrialOutcome(math.nan, math.nan)  # the statistics hold no per-step (o, a) to check with
+        else:
+            batch = sampler.sample(policy, theta, config.episodes, horizon, key, continue_prob=cont)
+            n_paths, n_steps = batch.n_paths, batch.n_steps
+            est = estimate(policy, theta, batch, objective, settings)
+            direction, solved = _direction(config, est, policy, theta, batch)
+            obs_weights = np.bincount(batch.observations.ravel(),
+                                      weights=metric_step_weights(batch, objective, settings.termination).ravel(),
+                                      minlength=policy.n_observations) / batch.n_paths
 
+            def evaluate(delta: NDArray[np.float64], batch: PathBatch = batch, est: Estimate = est,
+                         obs_weights: NDArray[np.float64] = obs_weights) -> TrialOutcome:
+                new = theta + delta
+                return TrialOutcome(sampled_kl(policy, theta, new, obs_weights),
+                                    surrogate_improvement(policy, theta, new, batch, est.gradient.step_weights))
+
+        total_steps += n_steps
         step, kl, surrogate = decide_step(config, direction, solved, est.metric, evaluate)
         exact_J = _exact_value(model, policy, theta, objective) if config.track_exact else None
         if step.accepted:
             theta = theta + step.delta
-        record = iteration_record(k, est, solved, step, kl, surrogate, batch.n_paths, batch.n_steps, total_steps)
+        record = iteration_record(k, est, solved, step, kl, surrogate, n_paths, n_steps, total_steps)
         record["wall_time"] = time.perf_counter() - started
         if config.track_exact:
             record["exact_J"] = exact_J  # None where J is undefined (see _exact_value)

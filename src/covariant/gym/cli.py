@@ -27,7 +27,7 @@ _ENV_FLAGS = ("env", "features", "num_envs", "init_log_std", "mean_scale", "log_
               "eval_every", "target_return")
 #: finite-model options that have no meaning for an environment.
 _NOT_FOR_ENVS = ("model", "backend", "kernel", "workers", "ray_address", "checkpoint_every", "resume",
-                 "critic_lambda", "enac_start_features", "no_exact")
+                 "critic_lambda", "enac_start_features", "gather", "no_exact")
 
 
 def add_env_train_options(parser: argparse.ArgumentParser) -> None:
