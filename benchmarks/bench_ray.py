@@ -64,6 +64,29 @@ def _half(args):
     return batch.n_steps
 
 
+def train_timings(model, policy, args) -> dict[str, float]:
+    """Seconds per iteration of eNAC training (Algorithm-1 metric, metric-length step) for each backend and
+    gather — the end-to-end effect of returning per-path statistics instead of paths. Median over iterations."""
+    from covariant.algorithms import TrainConfig, train
+
+    out: dict[str, float] = {}
+    base = dict(method="enac", metric="algorithm1", objective="average", horizon=args.horizon,
+                episodes=args.episodes, iterations=args.train_iterations, step_rule="metric-length",
+                step_size=0.05, seed=0, kernel=args.kernel, track_exact=False)
+    theta0 = np.zeros(policy.n_params)
+    for _ in range(2):  # interleaved repeats; the first also warms the workers
+        for backend, workers in (("local", None), ("ray", 1), ("ray", 2)):
+            for gather in ("paths", "statistics"):
+                config = TrainConfig(backend=backend, workers=workers, gather=gather, **base)
+                result = train(model, policy, theta0, config)
+                name = f"{backend}{'' if workers is None else f'-{workers}'} {gather}"
+                out[name] = float(np.median([h["wall_time"] for h in result.history]))
+    local = out["local paths"]
+    for name, seconds in out.items():
+        print(f"train {name:>16}: {seconds:.3f} s/iteration  (×{local / seconds:.2f} vs local paths)")
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--states", type=int, default=50)
@@ -72,6 +95,8 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=2000)
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--kernel", choices=("numpy", "numba"), default="numba")
+    parser.add_argument("--train-iterations", type=int, default=3,
+                        help="iterations of each end-to-end eNAC training timing (0: skip)")
     parser.add_argument("--out", default=str(HERE / "out" / "ray.json"))
     args = parser.parse_args()
 
@@ -142,6 +167,8 @@ def main() -> None:
           + ", ".join(f"{w} worker(s) {v * 1e3:.1f} ms" for w, v in overhead.items())
           + f"; returned {sent / (N * T):.2f} B/step (local batch {local_bytes / (N * T):.0f} B/step); "
           f"driver assembly {assemble_s / (N * T) * 1e9:.1f} ns/step")
+    training = train_timings(model, policy, args) if args.train_iterations > 0 else {}
+    extra["training_s_per_iteration"] = training
     write_results(args.out, machine_meta(ray=ray.__version__, states=args.states, actions=args.actions,
                                          episodes=N, horizon=T, repeats=args.repeats, kernel=args.kernel,
                                          load_average_1_5_15=os.getloadavg(), **extra), rows)
