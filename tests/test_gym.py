@@ -290,3 +290,15 @@ def test_fourier_features_on_a_box_action_env():
 def test_every_estimator_and_metric_runs_on_environment_paths(estimator, baseline, metric):
     res = train_env(cartpole_config(iterations=2, estimator=estimator, baseline=baseline, metric=metric))
     assert all(h["accepted"] and math.isfinite(h["natural_sq"]) for h in res.history)
+
+
+def test_bound_samplers_draw_exactly_what_sample_and_mode_draw():
+    """The per-batch bound samplers (θ checked once, tables built once) give the very same numbers."""
+    x = np.random.default_rng(20).standard_normal((7, 3))
+    for policy, theta in ((LinearGaussianPolicy(3, 2), np.random.default_rng(21).standard_normal(8)),
+                          (LinearSoftmaxFeaturePolicy(3, 4), np.random.default_rng(22).standard_normal(12))):
+        draw = policy.bind_sampler(theta)
+        a, b = np.random.default_rng(5), np.random.default_rng(5)
+        for _ in range(3):
+            assert policy.sample(theta, x, a).tobytes() == draw(x, b).tobytes()
+        assert policy.mode(theta, x).tobytes() == policy.bind_sampler(theta, greedy=True)(x, a).tobytes()

@@ -15,6 +15,7 @@ over (path, time) indices, or a metric Σ_o v(o) F(o) over visited indices, is e
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
@@ -191,6 +192,14 @@ class LinearSoftmaxFeaturePolicy:
 
     def mode(self, theta: ArrayLike, x: ArrayLike) -> NDArray[np.int64]:
         return self.log_probs(theta, x).argmax(axis=-1).astype(np.int64)
+
+    def bind_sampler(self, theta: ArrayLike, greedy: bool = False
+                     ) -> Callable[[NDArray[np.float64], np.random.Generator], NDArray[np.int64]]:
+        """``draw(x, rng)``: :meth:`sample` (or :meth:`mode`) at a fixed θ, checked once — the same numbers."""
+        check_theta(theta, self.n_params)
+        if greedy:
+            return lambda x, rng: self.mode(theta, x)
+        return lambda x, rng: self.sample(theta, x, rng)
 
     def __repr__(self) -> str:
         return f"LinearSoftmaxFeaturePolicy(features={self._k}, actions={self.n_actions}, scale={self.scale:g})"

@@ -245,6 +245,13 @@ class VectorEnvSampler:
         terminated = np.zeros(N, dtype=bool)
         truncated = np.zeros(N, dtype=bool)
 
+        bind = getattr(policy, "bind_sampler", None)  # θ checked and the policy's tables built once per batch
+        if bind is not None:
+            draw = bind(theta, greedy)
+        elif greedy:
+            draw = lambda x, rng: policy.mode(theta, x)
+        else:
+            draw = lambda x, rng: policy.sample(theta, x, rng)
         seeds = [int(s) for s in rng.integers(0, 2**31 - 1, size=E)]
         obs, _ = self.envs.reset(seed=seeds)
         # Per copy: the episode it runs (-1: none), its step, and whether its next step is an autoreset.
@@ -258,7 +265,7 @@ class VectorEnvSampler:
         while (episode >= 0).any():
             obs = np.asarray(obs, dtype=np.float64)
             phi = self.features(obs)
-            actions = policy.mode(theta, phi) if greedy else policy.sample(theta, phi, rng)
+            actions = draw(phi, rng)
             active = (episode >= 0) & ~resetting
             lockstep = bool(active.all()) and step[0] == step[-1] and episode[-1] - episode[0] == E - 1 \
                 and bool((step == step[0]).all())

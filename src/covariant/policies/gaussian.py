@@ -22,6 +22,7 @@ Closed forms (with μ = s₁ K φ, D = diag σ², r = u − μ):
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -153,6 +154,18 @@ class LinearGaussianPolicy:
         """u = μ(x) + σ ε with ε ~ N(0, I), shape (..., m); one normal draw per action entry."""
         mu = self.mean(theta, x)
         return mu + self.std(theta) * rng.standard_normal(mu.shape)
+
+    def bind_sampler(self, theta: ArrayLike, greedy: bool = False
+                     ) -> Callable[[NDArray[np.float64], np.random.Generator], NDArray[np.float64]]:
+        """``draw(x, rng)``: :meth:`sample` (or :meth:`mode`) at a fixed θ, with θ checked and the gain and σ
+        computed once — the same numbers, for samplers that draw at every time step."""
+        gain_t, std = self.gain(theta).T, self.std(theta)
+
+        def draw(x: NDArray[np.float64], rng: np.random.Generator) -> NDArray[np.float64]:
+            mu = x @ gain_t
+            return mu if greedy else mu + std * rng.standard_normal(mu.shape)
+
+        return draw
 
     def log_prob(self, theta: ArrayLike, x: ArrayLike, u: ArrayLike) -> NDArray[np.float64]:
         """log π(u | x), shape (...)."""
