@@ -15,24 +15,35 @@ iteration.
 Second part: at the start θ of each problem, the spread of the natural direction at equal samples — eNAC's
 regression vs the solve G⁺g of the GPOMDP gradient in the per-step metric — over ``--repeats`` batches, as the
 mean squared error to the exact natural gradient (relative to its squared norm), split into bias² and variance.
+The batches come from ``FiniteModelSampler(model, horizon).sample`` (one generator, seed 123, per problem and
+batch size); eNAC is ``critics.enac_fit``, G⁺g is ``solvers.solve`` of ``estimators.estimate``'s metric and gradient.
+
+Each learning run is ``covariant.training.train(model=…, method=…, objective="average", horizon=…, episodes=…,
+step="RULE:SIZE", theta=…, seed=…)`` — the loop of ``covariant train`` (the random MDP goes in as a temporary
+JSON model file).
 
     python benchmarks/bench_actor_critic.py [--seeds 3] [--iterations 200] [--episodes 10] [--horizon 100]
+        [--repeats 200] [--out FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
+import tempfile
 import time
+from pathlib import Path
 
 import numpy as np
 from _common import machine_meta, write_results
 
 from covariant import FiniteModel, Objective, TabularSoftmaxPolicy, analyze, random_model, two_state_mdp
-from covariant.algorithms import TrainConfig, train
 from covariant.critics import enac_fit
-from covariant.estimators import EstimatorSettings, estimate
+from covariant.estimators import EstimatorSettings, Reduction, estimate
+from covariant.models import load_model
 from covariant.samplers import FiniteModelSampler
 from covariant.solvers import solve
+from covariant.training import train
 
 METHODS = ("vanilla", "natural", "enac", "nac")
 SWEEP = [("constant", a) for a in (0.1, 0.3, 1.0, 3.0, 10.0)] + [("backtracking", e) for e in (0.1, 0.3)]
@@ -72,9 +83,27 @@ def first_reaching(history: tuple[dict, ...], level: float) -> int | None:
     return None
 
 
+def model_spec(model: FiniteModel, folder: Path) -> str:
+    """What ``train(model=…)`` takes: the built-in name, or a JSON file of the model (read back identical)."""
+    if model.name == "two-state":
+        return "two-state"
+    path = folder / f"{model.name}.json"
+    path.write_text(json.dumps(model.to_mapping()))
+    back = load_model(str(path))
+    assert all(np.array_equal(a, b) for a, b in ((back.transitions, model.transitions),
+                                                 (back.rewards, model.rewards), (back.start, model.start)))
+    return str(path)
+
+
 def learning(args: argparse.Namespace) -> list[dict]:
+    with tempfile.TemporaryDirectory() as folder:
+        return _learning(args, Path(folder))
+
+
+def _learning(args: argparse.Namespace, folder: Path) -> list[dict]:
     rows = []
     for name, model, theta0, episodes, horizon in problems(args):
+        spec = model_spec(model, folder)
         steps_per_iteration = episodes * horizon
         policy = TabularSoftmaxPolicy(model.n_observations, model.n_actions)
         j_star = optimal_average_reward(model)
@@ -89,10 +118,10 @@ def learning(args: argparse.Namespace) -> list[dict]:
                 started = time.perf_counter()
                 hits = []
                 for seed in range(args.seeds):
-                    config = TrainConfig(method=method, objective="average", horizon=horizon,
-                                         iterations=args.iterations, episodes=episodes, step_rule=rule,
-                                         step_size=size, seed=seed)
-                    hit = first_reaching(train(model, policy, theta0, config).history, target)
+                    result = train(model=spec, method=method, objective="average", horizon=horizon,
+                                   iterations=args.iterations, episodes=episodes, step=f"{rule}:{size}", seed=seed,
+                                   theta=theta0.tolist())
+                    hit = first_reaching(result.history, target)
                     hits.append(None if hit is None else (hit + 1) * steps_per_iteration)
                 median = float(np.median([np.inf if h is None else h for h in hits]))
                 row = {"problem": name, "method": method, "rule": rule, "step_size": size,
@@ -113,20 +142,21 @@ def learning(args: argparse.Namespace) -> list[dict]:
 
 def direction_spread(args: argparse.Namespace) -> list[dict]:
     rows = []
-    settings = EstimatorSettings(estimator="gpomdp", baseline="mean", metric="per-step", beta=0.95)
+    reduction = Reduction(Objective.average(), EstimatorSettings(estimator="gpomdp", baseline="mean",
+                                                                  metric="per-step", beta=0.95))
     print(f"\nnatural direction at the start θ over {args.repeats} batches: MSE / ‖G⁺∇J‖² (bias², variance)")
     for name, model, theta0, _, horizon in problems(args):
         policy = TabularSoftmaxPolicy(model.n_observations, model.n_actions)
         objective = Objective.average()
         exact = analyze(model, policy, theta0, objective).natural_gradient
-        sampler = FiniteModelSampler(model)
+        sampler = FiniteModelSampler(model, horizon)
         for episodes in (10, 100, 1000):
             estimates: dict[str, list[np.ndarray]] = {"enac": [], "G+g": []}
             rng = np.random.default_rng(123)
             for _ in range(args.repeats):
-                batch = sampler.sample(policy, theta0, episodes, horizon, rng)
+                batch = sampler.sample(policy, theta0, episodes, rng)
                 estimates["enac"].append(enac_fit(policy, theta0, batch, objective).natural)
-                est = estimate(policy, theta0, batch, objective, settings)
+                est = estimate(policy, theta0, batch, reduction)
                 estimates["G+g"].append(solve(est.metric, est.gradient.gradient).x)
             norm2 = float(exact @ exact)
             for kind, values in estimates.items():

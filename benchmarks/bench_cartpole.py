@@ -9,7 +9,13 @@ hyperparameters (2048 env-steps per update), evaluated the same way after an upd
 ≥ 380 (benchmarks/peers/sb3_trpo_cartpole.py, its own venv). Wall times include the evaluations, which are also
 reported apart.
 
-    python benchmarks/bench_cartpole.py [--seeds 5] [--natural 4] [--vanilla 2] [--episodes 10] [--no-peer]
+Ours runs ``covariant.training.train(env="CartPole-v1", method=…, episodes=…, num_envs=episodes,
+step="metric-length:ε", damping=δ, eval_episodes=100, eval_every=…, target_return=475, seed=…)`` — the loop of
+``covariant train --env CartPole-v1`` (objective: the finite horizon of the 500-step time limit); its seconds are
+the wall time of the whole call (environments built, training, evaluations).
+
+    python benchmarks/bench_cartpole.py [--seeds 5] [--natural 4] [--vanilla 2] [--episodes 10] [--budget 300]
+        [--eval-every 5] [--only natural|vanilla|peer] [--no-peer] [--out FILE]
 """
 
 from __future__ import annotations
@@ -24,7 +30,7 @@ from pathlib import Path
 import numpy as np
 from _common import machine_meta, write_results
 
-from covariant.gym import EnvTrainConfig, train_env
+from covariant.training import train
 
 HERE = Path(__file__).resolve().parent
 PEER_PYTHON = HERE / ".venv-sb3" / "bin" / "python"
@@ -33,12 +39,10 @@ PEER_SCRIPT = HERE / "peers" / "sb3_trpo_cartpole.py"
 
 def ours(method: str, size: float, episodes: int, budget: int, eval_every: int, seed: int,
          damping: float = 0.0) -> dict:
-    config = EnvTrainConfig.from_dict({"env": "CartPole-v1", "method": method, "iterations": budget,
-                                       "episodes": episodes, "step_rule": "metric-length", "step_size": size,
-                                       "damping": damping, "seed": seed, "num_envs": episodes,
-                                       "eval_episodes": 100, "eval_every": eval_every, "target_return": 475.0})
     t0 = time.perf_counter()
-    result = train_env(config)
+    result = train(env="CartPole-v1", method=method, iterations=budget, episodes=episodes,
+                   step=f"metric-length:{size}", damping=damping, seed=seed, num_envs=episodes, eval_episodes=100,
+                   eval_every=eval_every, target_return=475.0)
     seconds = time.perf_counter() - t0
     solved = result.solved_at is not None
     done = result.history[-1]

@@ -9,11 +9,16 @@ run counts as converged at the first iterate within 1 % of the best stationary l
 sizes (ours: metric length ε of Δθ = ε d/√(dᵀĜd); MushroomRL: its AdaptiveOptimizer(eps), a Euclidean step of
 length √eps), over ``--seeds`` seeds.
 
-Speed: env-steps per second of the whole learning loop (sampling + estimation + step), ours through the native
-vector env ``covariant/LQR-v0`` at the same batch and at ``--big-batch`` episodes per update, the peer's through its
-Core, measured in the same run.
+Ours is ``covariant.training.train(env="covariant/LQR-v0", env_kwargs={"problem": mushroom_lqr()},
+objective="discounted", discount=0.99, horizon=100, num_envs=episodes, fixed_std=True, init_log_std=log σ,
+step="metric-length:ε", method=natural|vanilla)`` — the same loop as ``covariant train --env covariant/LQR-v0``.
 
-    python benchmarks/bench_lqr.py [--seeds 2] [--episodes 20] [--budget 100] [--sigma 0.5] [--no-peer]
+Speed: env-steps per second of the whole learning loop (sampling + estimation + step; the sum of the records'
+``wall_time_iteration`` — the exact J of each iterate is not computed in these runs, ``no_exact``), ours through
+the native vector env ``covariant/LQR-v0`` at the same batch and at ``--big-batch`` episodes per update, the peer's
+through its Core, measured in the same run. Rows ``{"speed": NAME, "values": [per repeat], "median": …}``.
+
+    python benchmarks/bench_lqr.py [--seeds 2] [--episodes 20] [--budget 100] [--sigma 0.5] [--no-peer] [--out FILE]
 """
 
 from __future__ import annotations
@@ -28,10 +33,9 @@ from pathlib import Path
 import numpy as np
 from _common import machine_meta, write_results
 
-from covariant.algorithms.train import TrainConfig
-from covariant.gym import EnvTrainConfig, train_env
 from covariant.lqr import best_linear_gain, lqr_value, mushroom_lqr
 from covariant.policies import LinearGaussianPolicy
+from covariant.training import train
 
 HERE = Path(__file__).resolve().parent
 PEER_PYTHON = HERE / ".venv-mushroom" / "bin" / "python"
@@ -40,15 +44,16 @@ PEER_SCRIPT = HERE / "peers" / "mushroom_lqr.py"
 
 def ours(method: str, size: float, episodes: int, iterations: int, sigma: float, seed: int,
          track_exact: bool = True) -> dict:
-    learning = TrainConfig(method=method, objective="discounted", discount=0.99, horizon=100, iterations=iterations,
-                           episodes=episodes, step_rule="metric-length", step_size=size, seed=seed,
-                           track_exact=track_exact)
-    config = EnvTrainConfig(env="covariant/LQR-v0", learning=learning, env_kwargs={"problem": mushroom_lqr()},
-                            num_envs=episodes, learn_std=False, init_log_std=math.log(sigma))
-    result = train_env(config)
-    wall = sum(h["wall_time"] for h in result.history)
+    """One run of ``covariant.training.train`` on the native vector env (``episodes`` copies side by side)."""
+    result = train(env="covariant/LQR-v0", env_kwargs={"problem": mushroom_lqr()}, method=method,
+                   objective="discounted", discount=0.99, horizon=100, iterations=iterations, episodes=episodes,
+                   num_envs=episodes, fixed_std=True, init_log_std=math.log(sigma), step=f"metric-length:{size}",
+                   seed=seed, no_exact=not track_exact)
+    wall = sum(h["wall_time_iteration"] for h in result.history)
     steps = result.history[-1]["total_steps"]
     exact = [h.get("exact_J") for h in result.history] + [result.final_exact_J]
+    if track_exact and all(J is None for J in exact):
+        raise RuntimeError("no exact J was recorded: the LQR objective and the training objective differ")
     return {"exact_J": exact, "steps": steps, "seconds": wall, "steps_per_second": steps / wall}
 
 

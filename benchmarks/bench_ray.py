@@ -10,23 +10,38 @@ Also measured, for the projection in docs/distributed.md:
 
 * the fixed cost of one distributed iteration — broadcast of π(a|o), one task per worker, gather — as the time
   of a one-step, two-path batch;
-* the bytes a worker returns per sampled step, and the driver's cost to assemble a batch (per step);
-* the statistics mode (``RaySampler.sample_statistics``): workers return only each path's Σ_t ψ_t, return, o_0,
-  length and termination flag — what eNAC's regression needs — against the same computation in this process
-  (``local statistics``, the baseline of those rows);
+* the bytes a worker returns per sampled step (``FiniteModelSampler.sample_packed``: narrow integers, no
+  rewards), and the driver's cost to assemble a batch (per step: ``StepBatch.concatenate`` of ``unpack``);
+* the statistics gather (``RaySampler.sample_sums(policy, θ, N, key, reduction)``): workers reduce their paths
+  to the per-path sums (:class:`~covariant.batch.PathSums`) of the reduction that eNAC training with the
+  Algorithm-1 metric gathers (``REDUCTION``: average objective, GPOMDP with the constant mean baseline,
+  Algorithm 1, eNAC's critic sums) and return only those, against the same computation in this process
+  (``local statistics`` = ``FiniteModelSampler.sample_sums``, the baseline of those rows). Since the one-pipeline
+  refactor these sums carry the gradient's and the metric's terms too (Σ_t β-trace ψ_t, Σ_t ψ_t, Σ_t √w_t ψ_t,
+  eNAC's Σ_t ψ_t and return, lengths); before it they were only Σ_t ψ_t, the return, o_0 and the length, so the
+  statistics rows now measure more work per path than older results;
 * a control, ``2 processes``: the batch's two halves sampled by two plain worker processes that return nothing
   (``concurrent.futures``, no Ray, no gather) — the parallel speed-up the machine actually offers at that moment,
   which on a shared machine can be far below 2.
 
+Last, unless ``--train-iterations 0``: seconds per iteration of end-to-end eNAC training
+(``covariant.training.train(model=…, method="enac", metric="algorithm1", objective="average",
+step="metric-length:0.05", backend="local"|"ray", workers=1|2, gather="paths"|"statistics", no_exact=True)``, the
+median of the records' ``wall_time_iteration``), by backend and gather. The model goes in as a temporary JSON
+file.
+
 Usage:
     python benchmarks/bench_ray.py [--episodes 1000] [--horizon 2000] [--repeats 7] [--kernel numba]
+        [--train-iterations 3] [--out FILE]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
+import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
@@ -36,10 +51,18 @@ import ray
 from _common import machine_meta, write_results
 
 from covariant import TabularSoftmaxPolicy, random_model
+from covariant.batch import PathSums, StepBatch
+from covariant.estimators import EstimatorSettings, Reduction
+from covariant.objectives import AverageReward
 from covariant.samplers import FiniteModelSampler, StreamKey
-from covariant.samplers.distributed import RaySampler, _assemble, _sample_range, sample_statistics
+from covariant.samplers.distributed import RaySampler
+from covariant.training import train
 
 HERE = Path(__file__).resolve().parent
+
+REDUCTION = Reduction(AverageReward(), EstimatorSettings(estimator="gpomdp", baseline="mean", metric="algorithm1"),
+                      critic="enac")
+"""What ``train(method="enac", metric="algorithm1", objective="average", gather="statistics")`` gathers per path."""
 
 
 def timed(fn) -> float:
@@ -56,31 +79,37 @@ def _half(args):
     states, actions, kernel, first, count, horizon = args
     if "sampler" not in _LOCAL:
         model = random_model(states, actions, np.random.default_rng(0))
-        _LOCAL["sampler"] = FiniteModelSampler(model, backend=kernel)
+        _LOCAL["sampler"] = FiniteModelSampler(model, horizon, kernel=kernel)
         _LOCAL["policy"] = TabularSoftmaxPolicy(states, actions)
         _LOCAL["theta"] = np.random.default_rng(1).standard_normal(states * actions)
-    batch = _LOCAL["sampler"].sample(_LOCAL["policy"], _LOCAL["theta"], count, horizon, StreamKey.for_iteration(0, 0),
+    batch = _LOCAL["sampler"].sample(_LOCAL["policy"], _LOCAL["theta"], count, StreamKey.for_iteration(0, 0),
                                      first_path=first)
     return batch.n_steps
 
 
-def train_timings(model, policy, args) -> dict[str, float]:
+def same_sums(a: PathSums, b: PathSums) -> bool:
+    """Whether two PathSums hold bit-identical arrays."""
+    names = [n for n in PathSums.__dataclass_fields__ if n != "summary"]
+    return all((getattr(a, n) is None) == (getattr(b, n) is None)
+               and (getattr(a, n) is None or getattr(a, n).tobytes() == getattr(b, n).tobytes()) for n in names)
+
+
+def train_timings(model, args) -> dict[str, float]:
     """Seconds per iteration of eNAC training (Algorithm-1 metric, metric-length step) for each backend and
     gather — the end-to-end effect of returning per-path statistics instead of paths. Median over iterations."""
-    from covariant.algorithms import TrainConfig, train
-
     out: dict[str, float] = {}
-    base = dict(method="enac", metric="algorithm1", objective="average", horizon=args.horizon,
-                episodes=args.episodes, iterations=args.train_iterations, step_rule="metric-length",
-                step_size=0.05, seed=0, kernel=args.kernel, track_exact=False)
-    theta0 = np.zeros(policy.n_params)
-    for _ in range(2):  # interleaved repeats; the first also warms the workers
-        for backend, workers in (("local", None), ("ray", 1), ("ray", 2)):
-            for gather in ("paths", "statistics"):
-                config = TrainConfig(backend=backend, workers=workers, gather=gather, **base)
-                result = train(model, policy, theta0, config)
-                name = f"{backend}{'' if workers is None else f'-{workers}'} {gather}"
-                out[name] = float(np.median([h["wall_time"] for h in result.history]))
+    with tempfile.TemporaryDirectory() as folder:
+        path = Path(folder) / "random.json"
+        path.write_text(json.dumps(model.to_mapping()))
+        base = {"model": str(path), "method": "enac", "metric": "algorithm1", "objective": "average",
+                "horizon": args.horizon, "episodes": args.episodes, "iterations": args.train_iterations,
+                "step": "metric-length:0.05", "seed": 0, "kernel": args.kernel, "no_exact": True}
+        for _ in range(2):  # interleaved repeats; the first also warms the workers
+            for backend, workers in (("local", None), ("ray", 1), ("ray", 2)):
+                for gather in ("paths", "statistics"):
+                    result = train(backend=backend, workers=workers, gather=gather, **base)
+                    name = f"{backend}{'' if workers is None else f'-{workers}'} {gather}"
+                    out[name] = float(np.median([h["wall_time_iteration"] for h in result.history]))
     local = out["local paths"]
     for name, seconds in out.items():
         print(f"train {name:>16}: {seconds:.3f} s/iteration  (×{local / seconds:.2f} vs local paths)")
@@ -109,46 +138,51 @@ def main() -> None:
     t0 = time.perf_counter()
     ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
     init_s = time.perf_counter() - t0
-    local = FiniteModelSampler(model, backend=args.kernel)
-    remote = {w: RaySampler(model, kernel=args.kernel, workers=w) for w in (1, 2)}
-    reference = local.sample(policy, theta, N, T, key)
+    local = FiniteModelSampler(model, T, kernel=args.kernel)
+    remote = {w: RaySampler(FiniteModelSampler(model, T, kernel=args.kernel), workers=w) for w in (1, 2)}
+    reference = local.sample(policy, theta, N, key)
     for w, sampler in remote.items():  # warm-up (workers start, numba loads its cache) and the identity check
-        batch = sampler.sample(policy, theta, N, T, key)
+        batch = sampler.sample(policy, theta, N, key)
         assert all(np.array_equal(getattr(batch, f), getattr(reference, f))
-                   for f in ("states", "observations", "actions", "rewards", "lengths")), f"ray-{w} differs"
+                   for f in ("states", "observations", "actions", "rewards", "lengths", "terminated")), \
+            f"ray-{w} differs"
 
     pool = ProcessPoolExecutor(2)
     halves = [(args.states, args.actions, args.kernel, a, b - a, T) for a, b in ((0, N // 2), (N // 2, N))]
     list(pool.map(_half, halves))  # warm-up
 
     def local_stats():
-        return sample_statistics(model, policy, theta, N, T, key, kernel=args.kernel)
+        return local.sample_sums(policy, theta, N, key, REDUCTION)
 
     reference_stats = local_stats()
     for w, sampler in remote.items():  # warm-up of the statistics tasks and their identity check
-        stats = sampler.sample_statistics(policy, theta, N, T, key)
-        assert stats.score_sums.tobytes() == reference_stats.score_sums.tobytes(), f"ray-{w} statistics differ"
+        stats = sampler.sample_sums(policy, theta, N, key, REDUCTION)
+        assert same_sums(stats, reference_stats), f"ray-{w} statistics differ"
 
     times: dict[str, list[float]] = {"local": [], "ray-1": [], "ray-2": [], "2 processes": [],
                                      "local statistics": [], "ray-1 statistics": [], "ray-2 statistics": []}
     for _ in range(args.repeats):
-        times["local"].append(timed(lambda: local.sample(policy, theta, N, T, key)))
+        times["local"].append(timed(lambda: local.sample(policy, theta, N, key)))
         for w, sampler in remote.items():
-            times[f"ray-{w}"].append(timed(lambda s=sampler: s.sample(policy, theta, N, T, key)))
+            times[f"ray-{w}"].append(timed(lambda s=sampler: s.sample(policy, theta, N, key)))
         times["2 processes"].append(timed(lambda: list(pool.map(_half, halves))))
         times["local statistics"].append(timed(local_stats))
         for w, sampler in remote.items():
-            times[f"ray-{w} statistics"].append(timed(lambda s=sampler: s.sample_statistics(policy, theta, N, T,
-                                                                                             key)))
+            times[f"ray-{w} statistics"].append(timed(lambda s=sampler: s.sample_sums(policy, theta, N, key,
+                                                                                       REDUCTION)))
     pool.shutdown()
     median = {k: statistics.median(v) for k, v in times.items()}
     best = {k: min(v) for k, v in times.items()}
 
-    overhead = {w: statistics.median(timed(lambda s=s: s.sample(policy, theta, 2, 1, key)) for _ in range(20))
-                for w, s in remote.items()}
-    part = _sample_range(model, args.kernel, policy.probs(theta), key, 0, N, T, None)
+    # A one-step, two-path batch: the horizon is the sampler's, so these are samplers of their own (warmed up).
+    tiny = {w: RaySampler(FiniteModelSampler(model, 1, kernel=args.kernel), workers=w) for w in (1, 2)}
+    for s in tiny.values():
+        s.sample(policy, theta, 2, key)
+    overhead = {w: statistics.median(timed(lambda s=s: s.sample(policy, theta, 2, key)) for _ in range(20))
+                for w, s in tiny.items()}
+    part = local.sample_packed(policy, theta, N, key)  # what one worker returns for the whole batch
     sent = sum(part[k].nbytes for k in ("states", "observations", "actions", "lengths", "terminated"))
-    assemble_s = statistics.median(timed(lambda: _assemble(model, [part])) for _ in range(5))
+    assemble_s = statistics.median(timed(lambda: StepBatch.concatenate([local.unpack(part)])) for _ in range(5))
     local_bytes = sum(getattr(reference, f).nbytes for f in ("states", "observations", "actions", "rewards"))
 
     rows = []
@@ -167,7 +201,7 @@ def main() -> None:
           + ", ".join(f"{w} worker(s) {v * 1e3:.1f} ms" for w, v in overhead.items())
           + f"; returned {sent / (N * T):.2f} B/step (local batch {local_bytes / (N * T):.0f} B/step); "
           f"driver assembly {assemble_s / (N * T) * 1e9:.1f} ns/step")
-    training = train_timings(model, policy, args) if args.train_iterations > 0 else {}
+    training = train_timings(model, args) if args.train_iterations > 0 else {}
     extra["training_s_per_iteration"] = training
     write_results(args.out, machine_meta(ray=ray.__version__, states=args.states, actions=args.actions,
                                          episodes=N, horizon=T, repeats=args.repeats, kernel=args.kernel,

@@ -2,7 +2,7 @@
 
 covariant, in this process (10×20, greedy play, every feature of every afterstate computed):
 
-* ``covariant tetris bench``'s measurement (:func:`covariant.tetris.cli.run_bench`): placements/s and
+* ``covariant tetris bench``'s measurement (:func:`covariant.cli.tetris.run_bench`): placements/s and
   afterstates/s with BT-22 features on one numba thread and on all, best of ``--repeats``;
 * the same with Dellacherie's features and his hand weights (−1, 1, −1, −1, −4, −1): rows cleared per second, the
   figure quoted for the C reference MDPtetris;
@@ -16,7 +16,8 @@ actions) for ``--peer-seconds``. Both run in this one invocation; compare the ra
 
 Usage:
     bash benchmarks/peers/setup_tetris_gymnasium.sh     # once
-    python benchmarks/bench_tetris.py [--pieces 2000000] [--repeats 3] [--peer-seconds 20] [--no-peer]
+    python benchmarks/bench_tetris.py [--pieces 2000000] [--repeats 3] [--peer-seconds 20] [--env-seconds 10]
+        [--no-peer] [--out FILE]
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ from pathlib import Path
 import numpy as np
 from _common import machine_meta, write_results
 
-from covariant.tetris.cli import run_bench
+from covariant.cli.tetris import run_bench
 from covariant.tetris.env import TetrisEnv
 from covariant.tetris.simulator import play_games, set_threads
 

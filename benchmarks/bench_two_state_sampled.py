@@ -3,9 +3,12 @@
 Average reward, the paper's start policy π(stay|0) = 0.8, π(stay|1) = 0.1, GPOMDP with the β trace and a mean
 baseline, per-step metric; both methods get the same samples per iteration (``--episodes`` paths of
 ``--horizon`` steps) and the same step rule. Reports, over ``--seeds`` seeds, the iterations (and env-steps)
-until the exact J of the iterate first reaches 1.9.
+until the exact J of the iterate first reaches 1.9. Each run is ``covariant.training.train(model="two-state",
+objective="average", horizon=…, episodes=…, step="constant:0.05" | "backtracking:0.1", theta=…, seed=…)`` — the
+loop of ``covariant train two-state`` (β = 0.95, the average objective's default).
 
     python benchmarks/bench_two_state_sampled.py [--seeds 5] [--iterations 400] [--episodes 10] [--horizon 100]
+        [--out FILE]
 """
 
 from __future__ import annotations
@@ -15,8 +18,8 @@ import argparse
 import numpy as np
 from _common import machine_meta, write_results
 
-from covariant import TabularSoftmaxPolicy, two_state_mdp
-from covariant.algorithms import TrainConfig, train
+from covariant import TabularSoftmaxPolicy
+from covariant.training import train
 
 START = np.log([[0.8, 0.2], [0.1, 0.9]])
 
@@ -29,7 +32,7 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=100)
     parser.add_argument("--out", default="benchmarks/out/two_state_sampled.json")
     args = parser.parse_args()
-    model = two_state_mdp()
+    theta0 = TabularSoftmaxPolicy(2, 2).theta_from_logits(START).tolist()
     rules = [("constant", 0.05), ("backtracking", 0.1)]
     rows = []
     print(f"iterations until exact J >= 1.9 ({args.episodes} paths x {args.horizon} steps per iteration, "
@@ -40,11 +43,9 @@ def main() -> None:
         for method in ("natural", "vanilla"):
             hits = []
             for seed in range(args.seeds):
-                policy = TabularSoftmaxPolicy(2, 2)
-                config = TrainConfig(method=method, objective="average", horizon=args.horizon,
-                                     iterations=args.iterations, episodes=args.episodes, step_rule=rule,
-                                     step_size=size, seed=seed)
-                result = train(model, policy, policy.theta_from_logits(START), config)
+                result = train(model="two-state", method=method, objective="average", horizon=args.horizon,
+                               iterations=args.iterations, episodes=args.episodes, step=f"{rule}:{size}",
+                               seed=seed, theta=theta0)
                 exact = np.array([h["exact_J"] for h in result.history])
                 reached = np.flatnonzero(exact >= 1.9)
                 hits.append(int(reached[0]) if reached.size else None)

@@ -4,14 +4,17 @@ many samples for the episodic (eNAC) and step-based (LSTD-Q(λ) NAC) critics."""
 import numpy as np
 import pytest
 
-from covariant.algorithms.train import TrainConfig, train
 from covariant.cli import main
-from covariant.critics import enac_fit, lstdq_fit
+from covariant.critics import enac_fit, enac_from_sums, lstdq_fit
+from covariant.estimators import EstimatorSettings, Reduction, estimate, reduce_steps
 from covariant.exact import analyze, compatible_critic_weights, compatible_regression_problem
+from covariant.loop import SampledSource, run
 from covariant.models import FiniteModel, random_model, two_state_mdp
 from covariant.objectives import Objective
 from covariant.policies import LinearReparameterizedPolicy, LinearSoftmaxPolicy, TabularSoftmaxPolicy
-from covariant.samplers import FiniteModelSampler
+from covariant.samplers import FiniteModelSampler, StreamKey
+from covariant.training import train
+from covariant.updates import Critic, MetricLength, Update
 
 EXACT_OBJECTIVES = [Objective.average(), Objective.discounted(0.8), Objective.finite(4)]
 
@@ -60,35 +63,34 @@ def test_tabular_compatible_critic_represents_the_advantage_exactly(random_mdp, 
         np.testing.assert_allclose(error[weights > 0], 0.0, atol=1e-10)
 
 
-def _sample(model, policy, theta, n_paths, horizon, seed, continue_prob=None):
-    return FiniteModelSampler(model).sample(policy, theta, n_paths, horizon, np.random.default_rng(seed),
-                                            continue_prob=continue_prob)
+def _sample(model, policy, theta, n_paths, horizon, seed, continuation=None):
+    return FiniteModelSampler(model, horizon, continuation).sample(policy, theta, n_paths,
+                                                                   np.random.default_rng(seed))
 
 
-# (objective, termination, horizon): paths long enough that the truncation bias is below the tolerances.
+# (objective, horizon): paths long enough that the truncation bias is below the tolerances.
 SAMPLED_CASES = [
-    (Objective.finite(5), "horizon", 5),
-    (Objective.discounted(0.8), "horizon", 60),
-    (Objective.discounted(0.8), "geometric", 200),
-    (Objective.average(), "horizon", 300),
+    (Objective.finite(5), 5),
+    (Objective.discounted(0.8), 60),
+    (Objective.discounted(0.8, termination="geometric"), 200),
+    (Objective.average(), 300),
 ]
 
 
-@pytest.mark.parametrize("case", SAMPLED_CASES, ids=lambda c: f"{c[0].describe()}-{c[1]}")
+@pytest.mark.parametrize("case", SAMPLED_CASES, ids=lambda c: f"{c[0].describe()}-{c[0].termination}")
 def test_enac_converges_to_the_natural_gradient(case):
     """Monte-Carlo limit (seed fixed): the relative error of eNAC's direction falls with N as ~1/√N; at
     N = 20 000 it is below 10% (below 3% without the termination's extra variance)."""
-    objective, termination, horizon = case
+    objective, horizon = case
     model = random_model(4, 3, np.random.default_rng(40))
     policy = TabularSoftmaxPolicy(4, 3)
     theta = _theta(policy, 41, 0.5)
     exact = analyze(model, policy, theta, objective).natural_gradient
-    cont = objective.discount if termination == "geometric" else None
     errors = []
     for n_paths in (1000, 20_000):
-        batch = _sample(model, policy, theta, n_paths, horizon, 42, cont)
-        errors.append(_rel(enac_fit(policy, theta, batch, objective, termination).natural, exact))
-    assert errors[1] < (0.1 if termination == "geometric" else 0.03)
+        batch = _sample(model, policy, theta, n_paths, horizon, 42, objective.continuation())
+        errors.append(_rel(enac_fit(policy, theta, batch, objective).natural, exact))
+    assert errors[1] < (0.1 if objective.termination == "geometric" else 0.03)
     assert errors[1] < errors[0] / 2
 
 
@@ -118,19 +120,18 @@ def test_enac_start_state_critic_has_the_same_limit():
     assert fit.critic.shape == (4,)
 
 
-@pytest.mark.parametrize("case", SAMPLED_CASES[1:], ids=lambda c: f"{c[0].describe()}-{c[1]}")
+@pytest.mark.parametrize("case", SAMPLED_CASES[1:], ids=lambda c: f"{c[0].describe()}-{c[0].termination}")
 @pytest.mark.parametrize("lam", [0.0, 0.9])
 def test_lstdq_critic_converges_to_the_natural_gradient(case, lam):
-    objective, termination, horizon = case
+    objective, horizon = case
     model = random_model(4, 3, np.random.default_rng(50))
     policy = TabularSoftmaxPolicy(4, 3)
     theta = _theta(policy, 51, 0.5)
     exact = analyze(model, policy, theta, objective).natural_gradient
-    cont = objective.discount if termination == "geometric" else None
     errors = []
     for n_paths in (200, 5000):
-        batch = _sample(model, policy, theta, n_paths, horizon, 52, cont)
-        fit = lstdq_fit(policy, theta, batch, objective, lam, termination)
+        batch = _sample(model, policy, theta, n_paths, horizon, 52, objective.continuation())
+        fit = lstdq_fit(policy, theta, batch, objective, lam)
         assert fit.residual < 1e-8
         errors.append(_rel(fit.natural, exact))
     assert errors[1] < 0.03
@@ -204,15 +205,16 @@ def test_critic_argument_errors():
         lstdq_fit(policy, np.zeros(4), batch, Objective.average(), lam=1.5)
     with pytest.raises(ValueError, match="start_features"):
         enac_fit(policy, np.zeros(4), batch, Objective.average(), start_features="bogus")
-    with pytest.raises(ValueError, match="termination"):
-        enac_fit(policy, np.zeros(4), batch, Objective.discounted(0.9), termination="bogus")
-    with pytest.raises(ValueError, match="nac"):
-        TrainConfig(method="nac", objective="finite", horizon=5)
-    with pytest.raises(ValueError, match="critic_lambda"):
-        TrainConfig(method="nac", critic_lambda=-0.1)
+    with pytest.raises(ValueError, match="termination: unknown 'bogus'"):
+        Objective.discounted(0.9, termination="bogus")  # the termination is the objective's now
+    with pytest.raises(ValueError, match="method: 'nac' needs a stationary value function.*use 'enac'"):
+        train(model="two-state", method="nac", objective="finite", horizon=5, iterations=1, episodes=4)
+    with pytest.raises(ValueError, match="critic-lambda: must be >= 0"):
+        train(model="two-state", method="nac", critic_lambda=-0.1)
 
 
 START = np.log([[0.8, 0.2], [0.1, 0.9]])
+START_THETA = START.ravel().tolist()  # TabularSoftmaxPolicy(2, 2) at scale 1: θ = the logits
 
 
 @pytest.mark.parametrize("method", ["enac", "nac"])
@@ -220,10 +222,8 @@ def test_actor_critic_training_on_two_state(method):
     """Both critics learn the two-state MDP like the natural gradient, and the step rule sizes their step in the
     estimated metric — backtracking's accepted steps have √(ΔθᵀĜΔθ) = ε·shrinkᵏ exactly — not in the Euclidean
     norm of w."""
-    policy = TabularSoftmaxPolicy(2, 2)
-    config = TrainConfig(method=method, objective="average", horizon=100, iterations=40, episodes=10, seed=3,
-                         step_rule="backtracking", step_size=0.2)
-    result = train(two_state_mdp(), policy, policy.theta_from_logits(START), config)
+    result = train(model="two-state", method=method, objective="average", horizon=100, iterations=40, episodes=10,
+                   seed=3, step="backtracking:0.2", theta=START_THETA)
     assert result.final_exact_J > 1.99
     accepted = [h for h in result.history if h["accepted"]]
     assert len(accepted) >= 10
@@ -239,7 +239,7 @@ def test_cli_train_with_actor_critic(tmp_path, capsys):
                "--episodes", "4", "--horizon", "50", "--out", str(out), "--json"])
     assert rc == 0
     assert (out / "history.jsonl").exists()
-    assert 'critic_lambda = 0.5' in (out / "config.toml").read_text()
+    assert 'critic-lambda = 0.5' in (out / "config.toml").read_text()
     capsys.readouterr()
     rc = main(["train", "two-state", "--method", "nac", "--objective", "finite", "--horizon", "5",
                "--out", str(tmp_path / "bad")])
@@ -248,36 +248,76 @@ def test_cli_train_with_actor_critic(tmp_path, capsys):
     assert not (tmp_path / "bad").exists()
 
 
+def _enac_run(model, gather, iterations=8):
+    """eNAC with the Algorithm-1 metric and metric-length steps on the one loop, sampled locally."""
+    objective = Objective.finite(6)
+    reduction = Reduction(objective, EstimatorSettings(metric="algorithm1", baseline="none"), critic="enac")
+    source = SampledSource(FiniteModelSampler(model, 6), reduction, episodes=40, seed=5, gather=gather)
+    return run(source, TabularSoftmaxPolicy(4, 3), np.zeros(12), Update(Critic("enac"), MetricLength(0.2)),
+               iterations)
+
+
 def test_statistics_gather_trains_exactly_like_the_path_gather():
-    """eNAC with the Algorithm-1 metric needs only per-path sums: gathering just those (gather="statistics")
-    gives the same steps as sampling whole paths (finite horizon, where both metrics are the mean of ΦΦᵀ)."""
+    """eNAC needs only per-path sums: gathering just those (gather="statistics") gives the same steps as sampling
+    whole paths (finite horizon, where both metrics are the mean of ΦΦᵀ)."""
     model = random_model(4, 3, np.random.default_rng(70))
-    policy = TabularSoftmaxPolicy(4, 3)
-    common = dict(method="enac", objective="finite", horizon=6, iterations=8, episodes=40, metric="algorithm1",
-                  step_rule="metric-length", step_size=0.2, seed=5)
-    paths = train(model, policy, np.zeros(12), TrainConfig(**common))
-    stats = train(model, policy, np.zeros(12), TrainConfig(gather="statistics", **common))
+    paths = _enac_run(model, "paths")
+    stats = _enac_run(model, "statistics")
     np.testing.assert_allclose(stats.theta, paths.theta, rtol=1e-12, atol=1e-12)
     np.testing.assert_allclose([h["J"] for h in stats.history], [h["J"] for h in paths.history], rtol=1e-12)
-    assert all(h["kl"] is None for h in stats.history if h["accepted"])  # no per-step data to check a step with
+    assert all(h["accepted"] for h in paths.history) and np.abs(paths.theta).max() > 0.1
+    assert all(h["kl"] is None for h in stats.history)  # a metric-length step is not re-measured by replay
+    assert all(h["kl"] > 0 for h in paths.history)  # while the stored steps measure it for free
+    # and the eNAC direction of the first iteration is the regression on that batch's sums
+    policy, theta = TabularSoftmaxPolicy(4, 3), np.zeros(12)
+    batch = FiniteModelSampler(model, 6).sample(policy, theta, 40, StreamKey.for_iteration(5, 0))
+    fit = enac_fit(policy, theta, batch, Objective.finite(6))
+    metric = estimate(policy, theta, batch, Reduction(Objective.finite(6), EstimatorSettings(metric="algorithm1"))
+                      ).metric
+    d = fit.natural
+    first = _enac_run(model, "statistics", iterations=1)
+    np.testing.assert_allclose(first.theta, 0.2 * d / np.sqrt(metric.quadratic(d)), rtol=1e-12, atol=1e-14)
+
+
+def test_enac_from_sums_is_enac_fit():
+    model = random_model(4, 3, np.random.default_rng(71))
+    policy = TabularSoftmaxPolicy(4, 3)
+    theta = _theta(policy, 72, 0.5)
+    for objective, horizon in SAMPLED_CASES:
+        batch = _sample(model, policy, theta, 200, horizon, 73, objective.continuation())
+        for start in ("constant", "start-state"):
+            reduction = Reduction(objective, EstimatorSettings(baseline="none"), critic="enac", start_features=start)
+            sums, _ = reduce_steps(policy, theta, batch, reduction)
+            a = enac_from_sums(sums, objective, start, policy.n_observations)
+            b = enac_fit(policy, theta, batch, objective, start_features=start)
+            np.testing.assert_allclose(a.natural, b.natural, rtol=1e-12, atol=1e-12)
+            # the regression written out: returns Σ cᵗr on [Σ cᵗψ, start features], minimum-norm least squares
+            c = objective.reward_discount() or 1.0
+            disc = batch.mask * c ** np.arange(batch.horizon)
+            X = np.einsum("it,itn->in", disc, policy.score(theta, batch.observations, batch.actions))
+            start_cols = np.ones((200, 1)) if start == "constant" else np.eye(4)[batch.observations[:, 0]]
+            coef = np.linalg.lstsq(np.hstack([X, start_cols]), (batch.rewards * disc).sum(axis=1), rcond=None)[0]
+            np.testing.assert_allclose(b.advantage_weights, coef[:12], rtol=1e-8, atol=1e-10)
+            np.testing.assert_allclose(b.natural, coef[:12] * objective.natural_scale(), rtol=1e-8, atol=1e-10)
 
 
 def test_statistics_gather_learns_the_two_state_mdp():
-    policy = TabularSoftmaxPolicy(2, 2)
-    config = TrainConfig(method="enac", gather="statistics", metric="algorithm1", objective="average", horizon=100,
-                         iterations=25, episodes=10, step_rule="constant", step_size=1.0, seed=3)
-    result = train(two_state_mdp(), policy, policy.theta_from_logits(START), config)
+    result = train(model="two-state", method="enac", gather="statistics", metric="algorithm1", baseline="constant",
+                   objective="average", horizon=100, iterations=25, episodes=10, step="constant:1.0", seed=3,
+                   theta=START_THETA)
     assert result.final_exact_J > 1.9
 
 
-@pytest.mark.parametrize("settings, match", [
-    (dict(method="natural", metric="algorithm1"), "needs method 'enac'"),
-    (dict(method="enac", metric="per-step"), "metric 'algorithm1'"),
-    (dict(method="enac", metric="algorithm1", step_rule="backtracking"), "backtracking"),
-    (dict(method="enac", metric="algorithm1", objective="discounted", discount=0.9), "geometric"),
-    (dict(gather="all"), "gather: unknown"),
-])
-def test_statistics_gather_settings_are_checked(settings, match):
-    settings = {"gather": "statistics", "step_rule": "constant", **settings}
-    with pytest.raises(ValueError, match=match):
-        TrainConfig(**settings)
+def test_statistics_gather_settings_are_checked():
+    """Per-path sums cannot carry a baseline taken per time step over every path. (The old restrictions of the
+    statistics gather to eNAC, the Algorithm-1 metric, non-backtracking rules and geometric termination are gone:
+    per-step metrics travel as Fisher rows and candidate steps are checked by replaying the paths.)"""
+    base = dict(model="two-state", objective="finite", horizon=5, iterations=1, episodes=4, gather="statistics")
+    for baseline in ("mean", "optimal"):
+        with pytest.raises(ValueError, match=f"baseline: '{baseline}' is taken per time step"):
+            train(**base, baseline=baseline)
+    with pytest.raises(ValueError, match="gather: unknown 'all'"):
+        train(**{**base, "gather": "all"})
+    for extra in (dict(method="natural", metric="per-step", step="backtracking:0.1"),
+                  dict(method="enac", objective="discounted", discount=0.9, horizon=20)):
+        assert len(train(**{**base, "baseline": "constant", **extra}).history) == 1

@@ -4,6 +4,7 @@ import hashlib
 import io
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -16,18 +17,25 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from covariant.algorithms.train import TrainConfig, train
-from covariant.checkpoint import TrainState, _manifest_digest, load_checkpoint, model_fingerprint, save_checkpoint
+from covariant.checkpoint import (
+    CHECKPOINT_VERSION,
+    TrainState,
+    _manifest_digest,
+    checkpoint_dir,
+    load_checkpoint,
+    save_checkpoint,
+)
 from covariant.cli import main
 from covariant.models import random_model
-from covariant.policies import TabularSoftmaxPolicy
+from covariant.problems import build_run
+from covariant.training import resume, settings_from, train
 
 SETTINGS = {"model": "m.json", "out": "x"}
 
 
 def comparable(history):
-    """History records without the wall time (the only field that may differ between runs)."""
-    return [{k: v for k, v in h.items() if k != "wall_time"} for h in history]
+    """History records without the timings (the only fields that may differ between runs)."""
+    return [{k: v for k, v in h.items() if not k.startswith("wall_time") and k != "eval_seconds"} for h in history]
 
 
 def run_cli(*args):
@@ -40,60 +48,101 @@ def read_outputs(out):
     return json.loads((out / "theta.json").read_text())["theta"], comparable(history)
 
 
-def small_run(iterations, **kw):
-    model = random_model(3, 2, np.random.default_rng(1))
-    policy = TabularSoftmaxPolicy(3, 2)
-    config = TrainConfig(objective="finite", horizon=6, iterations=iterations, episodes=30, seed=4,
-                         step_rule="metric-length", **kw)
-    return model, policy, config
+def write_model(path, seed, **kw):
+    path.write_text(json.dumps(random_model(3 if not kw else 4, 2 if not kw else 3, np.random.default_rng(seed),
+                                            **kw).to_mapping()))
+    return str(path)
+
+
+def fingerprint(settings):
+    parts = build_run(settings)
+    parts.close()
+    return parts.fingerprint
 
 
 def test_train_resumed_from_any_checkpoint_equals_unbroken_run(tmp_path):
-    model, policy, config = small_run(9)
-    saved = []
-    full = train(model, policy, np.zeros(6), config, on_checkpoint=saved.append, checkpoint_every=4)
-    assert [s.iteration for s in saved] == [4, 8, 9]
-    for state in saved[:2]:
-        save_checkpoint(tmp_path, state, SETTINGS, model_fingerprint(model))
-        loaded = load_checkpoint(tmp_path).state
-        assert loaded.theta.tobytes() == state.theta.tobytes()
-        assert loaded.history == state.history and loaded.stream_seed == 4
-        resumed = train(model, policy, np.full(6, 99.0), config, start=loaded)  # θ₀ ignored on resume
+    out = tmp_path / "run"
+    settings = settings_from(dict(model=write_model(tmp_path / "m.json", 1), objective="finite", horizon=6,
+                                  iterations=9, episodes=30, seed=4, step="metric-length", checkpoint_every=4,
+                                  out=str(out)))
+    copies = {}
+
+    def copy_checkpoint(state):  # callbacks run before the checkpoint of their iteration is written
+        if state.iteration in (4, 8):
+            copies[state.iteration] = shutil.copytree(checkpoint_dir(out), tmp_path / f"at{state.iteration}" /
+                                                      "checkpoint")
+
+    full = train(settings, callbacks=[copy_checkpoint])
+    last = load_checkpoint(out)
+    assert last.state.iteration == 9 and last.state.theta.tobytes() == full.theta.tobytes()
+    assert last.state.history == full.history and last.problem_sha256 == fingerprint(settings)
+    assert len(list(checkpoint_dir(out).glob("state-*.npz"))) == 1  # older array files removed
+    for done, folder in copies.items():
+        loaded = load_checkpoint(folder)
+        assert loaded.state.iteration == done and loaded.state.history == full.history[:done]
+        assert loaded.state.stream_seed == 4 and loaded.settings == settings
+        assert loaded.state.total_steps == full.history[done - 1]["total_steps"]
+        resumed = train({**loaded.settings, "theta": [99.0] * 6, "out": None}, start=loaded.state)  # θ₀ ignored
         assert resumed.theta.tobytes() == full.theta.tobytes()
         assert comparable(resumed.history) == comparable(full.history)
-    assert len(list(tmp_path.glob("state-*.npz"))) == 1  # older array files removed
+        again, checkpoint = resume(folder.parent)  # continues into at<done>/, checkpointing as it goes
+        assert checkpoint.state.iteration == done and again.settings["out"] == str(folder.parent)
+        assert again.theta.tobytes() == full.theta.tobytes()
+        assert comparable(again.history) == comparable(full.history)
+        assert load_checkpoint(folder).state.iteration == 9
 
 
-def test_sigkilled_cli_run_resumes_bit_identical(tmp_path):
-    model = random_model(4, 3, np.random.default_rng(2), n_observations=3)
-    (tmp_path / "m.json").write_text(json.dumps(model.to_mapping()))
-    common = ["train", str(tmp_path / "m.json"), "--objective", "discounted", "--discount", "0.9",
-              "--iterations", "30",
-              "--episodes", "200", "--seed", "7", "--step", "backtracking:0.1"]
+def killed_run_command(problem, tmp_path):
+    """A run of a second or so after its start-up, with a step check on every iteration and evaluations."""
+    if problem == "model":
+        return ["train", write_model(tmp_path / "m.json", 2, n_observations=3), "--objective", "discounted",
+                "--discount", "0.9", "--iterations", "30", "--episodes", "1000", "--seed", "7", "--step",
+                "backtracking:0.1"]
+    if problem == "env":
+        return ["train", "--env", "CartPole-v1", "--horizon", "100", "--episodes", "20", "--num-envs", "2",
+                "--iterations", "30", "--eval-episodes", "2", "--eval-every", "3", "--step", "backtracking:0.1",
+                "--seed", "5"]
+    return ["tetris", "train", "--features", "dellacherie", "--board", "6x8", "--episodes", "200", "--iterations",
+            "25", "--eval-episodes", "2", "--eval-every", "3", "--step", "backtracking:0.1", "--seed", "5"]
+
+
+@pytest.mark.parametrize("problem", ["model", "env", "tetris"])
+def test_sigkilled_cli_run_resumes_bit_identical(tmp_path, capsys, problem):
+    common = killed_run_command(problem, tmp_path)
+    iterations = int(common[common.index("--iterations") + 1])
     whole = tmp_path / "whole"
-    done = run_cli(*common, "--out", str(whole), "--json")
-    assert done.returncode == 0, done.stderr
+    assert main([*common, "--out", str(whole), "--json"]) == 0  # the unbroken run, in this process
 
     broken = tmp_path / "broken"
     proc = subprocess.Popen([sys.executable, "-m", "covariant.cli", *common, "--out", str(broken), "--json",
-                             "--checkpoint-every", "3"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                             "--checkpoint-every", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     manifest = broken / "checkpoint" / "checkpoint.json"
     deadline = time.time() + 90
-    while time.time() < deadline and proc.poll() is None:
-        if manifest.exists() and json.loads(manifest.read_text())["iteration"] >= 6:
+    while time.time() < deadline and proc.poll() is None:  # past the first evaluation (after iteration 2)
+        if manifest.exists() and json.loads(manifest.read_text())["iteration"] >= 4:
             break
-        time.sleep(0.01)
+        time.sleep(0.005)
     assert proc.poll() is None, "the run finished before it could be killed; make it longer"
     os.kill(proc.pid, signal.SIGKILL)
-    proc.wait()
+    assert proc.wait() == -signal.SIGKILL
     stopped_at = load_checkpoint(broken).state.iteration
-    assert 6 <= stopped_at < 30 and not (broken / "theta.json").exists()
-    resumed = run_cli("train", "--resume", str(broken), "--json")
-    assert resumed.returncode == 0, resumed.stderr
+    assert 4 <= stopped_at < iterations and not (broken / "theta.json").exists()
+    command = common[:2] if problem == "tetris" else common[:1]
+    assert main([*command, "--resume", str(broken), "--json"]) == 0
+    capsys.readouterr()
     theta_a, history_a = read_outputs(whole)
     theta_b, history_b = read_outputs(broken)
     assert np.array(theta_a).tobytes() == np.array(theta_b).tobytes()
-    assert history_a == history_b and len(history_b) == 30
+    assert history_a == history_b and len(history_b) == iterations
+    assert sum(h["accepted"] for h in history_a) > iterations // 2
+    if problem != "model":
+        evaluations = [json.loads((out / "evaluations.json").read_text())["evaluations"] for out in (whole, broken)]
+        assert [(e["iteration"], e["mean_return"]) for e in evaluations[0]] == \
+            [(e["iteration"], e["mean_return"]) for e in evaluations[1]]
+        assert len(evaluations[0]) == iterations // 3 + (iterations % 3 != 0)
+    if problem == "tetris":
+        weights = [json.loads((out / "weights.json").read_text())["weights"] for out in (whole, broken)]
+        assert weights[0] == weights[1] == theta_a
 
 
 def test_killed_during_writes_never_leaves_a_half_checkpoint(tmp_path):
@@ -150,7 +199,10 @@ CORRUPTIONS = {
     "truncated manifest": (lambda d, m, f: (d / "checkpoint.json").write_text(json.dumps(m)[:57]), "not valid JSON"),
     "manifest not an object": (lambda d, m, f: (d / "checkpoint.json").write_text("[1, 2]"), "JSON object"),
     "foreign format": (lambda d, m, f: rewrite(d, {**m, "format": "other-tool"}), "not a covariant checkpoint"),
-    "future version": (lambda d, m, f: rewrite(d, {**m, "version": 2}), "version 2 is not supported"),
+    "future version": (lambda d, m, f: rewrite(d, {**m, "version": CHECKPOINT_VERSION + 1}),
+                       f"version {CHECKPOINT_VERSION + 1} is not supported"),
+    "version 1 (before the one pipeline)": (lambda d, m, f: rewrite(d, {**m, "version": 1}),
+                                            "version 1 is not supported"),
     "missing key": (lambda d, m, f: rewrite(d, {k: v for k, v in m.items() if k != "rng"}), "missing 'rng'"),
     "wrong type": (lambda d, m, f: rewrite(d, {**m, "iteration": "2"}), "'iteration' has the wrong type"),
     "short history": (lambda d, m, f: rewrite(d, {**m, "history": m["history"][:1]}), "one record per iteration"),
@@ -184,23 +236,36 @@ def test_corrupted_or_foreign_checkpoints_are_refused(tmp_path, name):
 
 
 def test_cli_refuses_bad_resumes_with_one_line(tmp_path, capsys):
-    model = random_model(3, 2, np.random.default_rng(3))
-    (tmp_path / "m.json").write_text(json.dumps(model.to_mapping()))
+    model_file = write_model(tmp_path / "m.json", 3)
     out = tmp_path / "run"
-    assert main(["train", str(tmp_path / "m.json"), "--out", str(out), "--iterations", "3", "--episodes", "5",
+    assert main(["train", model_file, "--out", str(out), "--iterations", "3", "--episodes", "5",
                  "--checkpoint-every", "2", "--json"]) == 0
     capsys.readouterr()
-    other = random_model(3, 2, np.random.default_rng(4))
-    (tmp_path / "m.json").write_text(json.dumps(other.to_mapping()))  # the model changed under the checkpoint
+    assert load_checkpoint(out).state.iteration == 3  # the last iteration is always checkpointed
+    write_model(tmp_path / "m.json", 4)  # the model changed under the checkpoint
+    # a checkpoint whose settings describe another problem than the one it was written for (a Tetris run's
+    # settings sealed with the finite model's fingerprint)
+    foreign = tmp_path / "foreign"
+    tetris = settings_from({"problem": "tetris", "features": "dellacherie", "board": "6x8", "iterations": 3,
+                            "episodes": 4, "out": str(foreign)})
+    save_checkpoint(foreign / "checkpoint", load_checkpoint(out).state, tetris, load_checkpoint(out).problem_sha256)
+    # a checkpoint written through the Python API with no output folder in its settings
+    bare = tmp_path / "bare"
+    save_checkpoint(bare, load_checkpoint(out).state, {**load_checkpoint(out).settings, "out": None},
+                    load_checkpoint(out).problem_sha256)
     cases = [(["train", "--resume", str(out)], "is not the one checkpoint"),
+             (["tetris", "train", "--resume", str(foreign)], "the problem 'tetris dellacherie 6x8' is not the one"),
+             (["train", "--resume", str(bare)], "names no output folder"),
              (["train", "--resume", str(tmp_path / "nowhere")], "does not exist"),
              (["train", "--resume", str(tmp_path)], "no checkpoint.json"),
              (["train", "--resume", str(out), "--episodes", "9"], "drop --episodes"),
-             (["train", "two-state", "--out", str(tmp_path / "o"), "--checkpoint-every", "0"], "checkpoint_every")]
+             (["train", "two-state", "--out", str(tmp_path / "o"), "--checkpoint-every", "-1"],
+              "checkpoint-every: must be >= 0")]
     for argv, message in cases:
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert err.count("\n") == 1 and message in err and "Traceback" not in err, err
+    assert not (tmp_path / "o").exists()
 
 
 @settings(max_examples=300, deadline=None, derandomize=True)

@@ -57,21 +57,24 @@ def test_model_file(capsys, tmp_path):
 @pytest.mark.parametrize("args, message", [
     (["analyze", "nowhere"], "unknown built-in 'nowhere'"),
     (["analyze", "missing.json"], "missing.json: cannot read model file"),
-    (["analyze", "two-state", "--theta", "1,2,3"], "theta: expected 4 values"),
-    (["analyze", "two-state", "--theta", "1,x,3,4"], "theta: 'x' is not a number"),
+    (["analyze", "two-state", "--theta", "1,2,3"], "theta: expected 4 finite values"),
+    (["analyze", "two-state", "--theta", "1,x,3,4"], "theta: expected comma-separated numbers"),
     (["analyze", "two-state", "--theta", "1,,3,4"], "theta: expected comma-separated numbers"),
-    (["analyze", "two-state", "--theta", "1,nan,3,4"], "theta: 'nan' is not a finite number"),
-    (["analyze", "two-state", "--objective", "finite"], "horizon: --objective finite needs --horizon"),
-    (["analyze", "two-state", "--objective", "finite", "--horizon", "0"], "horizon: must be an integer >= 1"),
-    (["analyze", "two-state", "--objective", "discounted", "--discount", "1"], "discount: must be in [0, 1)"),
-    (["analyze", "two-state", "--objective", "discounted", "--discount", "-0.5"], "discount: must be in [0, 1)"),
-    (["analyze", "two-state", "--objective", "discounted"], "discount: --objective discounted needs"),
+    (["analyze", "two-state", "--theta", "1,nan,3,4"], "theta: expected 4 finite values"),
+    (["analyze", "two-state", "--objective", "finite"], "horizon: the finite objective needs a horizon"),
+    (["analyze", "two-state", "--objective", "finite", "--horizon", "0"], "horizon: must be >= 1"),
+    (["analyze", "two-state", "--objective", "discounted", "--discount", "1"], "discount: must be < 1"),
+    (["analyze", "two-state", "--objective", "discounted", "--discount", "-0.5"], "discount: must be >= 0"),
+    (["analyze", "two-state", "--objective", "discounted"], "discount: the discounted objective needs"),
     (["analyze", "two-state", "--objective", "nope"], "invalid choice: 'nope'"),
     (["analyze", "two-state", "--scale", "0"], "scale: must be finite and non-zero"),
     (["analyze", "two-state", "--damping", "-1"], "damping: must be >= 0"),
     (["analyze", "two-state", "--horizon", "ten"], "'ten' is not an integer"),
     (["reproduce", "two-state"], "the following arguments are required: --out"),
-    (["reproduce", "two-state", "--out", "x", "--step", "-1"], "must be a finite number > 0"),
+    (["reproduce", "two-state", "--out", "x", "--step", "constant:-1"], "must be a finite number > 0"),
+    (["reproduce", "two-state", "--out", "x", "--step", "0.1"], "expected constant:SIZE or metric-length:SIZE"),
+    (["reproduce", "lqr", "--out", "x", "--iterations", "0"], "iterations: must be an integer >= 1"),
+    (["reproduce"], "reproduce: name an experiment"),
     (["bogus"], "invalid choice: 'bogus'"),
 ])
 def test_bad_input_is_one_line_exit_2(capsys, tmp_path, monkeypatch, args, message):
@@ -94,10 +97,12 @@ def test_bad_model_file_keys(capsys, tmp_path):
 def test_reproduce_small(capsys, tmp_path):
     out_dir = tmp_path / "res"
     code, out, err = run_cli(capsys, "reproduce", "two-state", "--out", str(out_dir), "--iterations", "60",
-                             "--json")
+                             "--step", "constant:0.1", "--json")
     assert code == 0
     summary = json.loads(out)
     assert {r["method"] for r in summary["runs"]} == {"vanilla", "natural"}
+    sizes = {(r["step_rule"], r["step_size"]) for r in summary["runs"]}
+    assert sizes == {("constant", 0.1), ("metric-length", 0.05)}  # one rule's size given, the other's default
     assert json.loads((out_dir / "summary.json").read_text()) == summary
     assert (out_dir / "fig4.png").stat().st_size > 1000
 
@@ -118,3 +123,25 @@ def test_console_script_runs():
     bad = subprocess.run([sys.executable, "-m", "covariant.cli", "analyze", "two-state", "--theta", "1"],
                          capture_output=True, text=True, check=False)
     assert bad.returncode == 2 and bad.stderr.count("\n") == 1
+
+
+def test_reproduce_help_shows_each_experiments_own_defaults(capsys):
+    for name, expected in (("two-state", ["3000", "constant:0.05", "metric-length:0.05"]),
+                           ("lqr", ["5000", "constant:0.01", "metric-length:0.1", "600", "50"])):
+        with pytest.raises(SystemExit):
+            main(["reproduce", name, "--help"])
+        text = " ".join(capsys.readouterr().out.split())
+        for value in expected:
+            assert value in text, (name, value)
+
+
+def test_train_help_shows_defaults(capsys):
+    with pytest.raises(SystemExit):
+        main(["train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "--step RULE[:SIZE]" in text and "(default backtracking:0.05)" in text
+    assert "(default average for finite models; finite for environments)" in text
+    with pytest.raises(SystemExit):
+        main(["tetris", "train", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "(default metric-length:0.2)" in text and "--board" in text and "--model" not in text

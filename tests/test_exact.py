@@ -1,11 +1,12 @@
 import numpy as np
 import pytest
 
-from covariant.algorithms import exact_ascent
 from covariant.exact import analyze, compatible_critic_weights, objective_value, stationary_distribution
+from covariant.exact.oracles import FiniteOracle
+from covariant.experiments.two_state import exact_ascent
 from covariant.metric import BlockDiagonalMetric, DenseMetric
 from covariant.models import FiniteModel, random_model, two_state_mdp
-from covariant.objectives import Objective
+from covariant.objectives import Objective, make_objective
 from covariant.policies import LinearReparameterizedPolicy, LinearSoftmaxPolicy, ScaledPolicy, TabularSoftmaxPolicy
 from helpers import central_difference, duplicate_state, enumerate_paths, path_log_probs, sample_score_sums
 
@@ -282,15 +283,150 @@ def test_average_needs_unichain():
 def test_objective_validation():
     with pytest.raises(ValueError, match="horizon: must be an integer >= 1, got 0"):
         Objective.finite(0)
-    with pytest.raises(ValueError, match="horizon"):
-        Objective("finite")
     for g in (1.0, -0.1, float("nan")):
         with pytest.raises(ValueError, match="discount: must be in \\[0, 1\\)"):
             Objective.discounted(g)
-    with pytest.raises(ValueError, match="objective: unknown kind"):
-        Objective("total")  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="termination: unknown 'never'"):
+        Objective.discounted(0.5, termination="never")
+
+
+def test_make_objective_builds_each_kind_and_names_the_bad_setting():
+    assert make_objective("finite", horizon=7) == Objective.finite(7)
+    assert make_objective("finite", episodic=True).horizon is None
+    assert make_objective("average") == Objective.average()
+    assert make_objective("discounted", discount=0.5, termination="geometric") == Objective.discounted(0.5, "geometric")
+    for kwargs, match in [
+        (dict(kind="total"), "objective: unknown 'total' \\(choose from finite, average, discounted\\)"),
+        (dict(kind="finite"), "horizon: the finite objective needs a horizon"),
+        (dict(kind="finite", horizon=0), "horizon: must be an integer >= 1, got 0"),
+        (dict(kind="finite", horizon=2.5), "horizon: must be an integer"),
+        (dict(kind="discounted"), "discount: the discounted objective needs a discount factor"),
+        (dict(kind="discounted", discount=1.0), "discount: must be in \\[0, 1\\)"),
+        (dict(kind="discounted", discount=0.5, termination="often"), "termination: unknown 'often'"),
+        (dict(kind="average", termination="geometric"), "termination: 'geometric' applies to the discounted"),
+        (dict(kind="finite", horizon=3, termination="geometric"), "termination: 'geometric' applies"),
+    ]:
+        with pytest.raises(ValueError, match=match):
+            make_objective(**kwargs)
 
 
 def test_policy_model_mismatch():
     with pytest.raises(ValueError, match="policy: acts on 3 observation"):
         analyze(two_state_mdp(), TabularSoftmaxPolicy(3, 2), np.zeros(6), Objective.average())
+
+
+# --- exact oracles: the training loop's exact evidence -------------------------------------------------------------
+
+def discounted_value_by_series(model, policy, theta, gamma, steps=400):
+    """Σ_t γᵗ E[r_t] by propagating the state distribution (independent of the library's linear solves)."""
+    pi_s = model.observation_matrix @ policy.probs(theta)
+    P_pi = np.einsum("sa,sat->st", pi_s, model.transitions)
+    r_pi = (pi_s * model.rewards).sum(axis=1)
+    dist, total = model.start.copy(), 0.0
+    for t in range(steps):
+        total += gamma ** t * dist @ r_pi
+        dist = dist @ P_pi
+    return total
+
+
+def average_value_by_power_iteration(model, policy, theta, steps=5000):
+    pi_s = model.observation_matrix @ policy.probs(theta)
+    P_pi = np.einsum("sa,sat->st", pi_s, model.transitions)
+    d = np.full(model.n_states, 1.0 / model.n_states)
+    for _ in range(steps):
+        d = d @ P_pi
+    return float(d @ (pi_s * model.rewards).sum(axis=1))
+
+
+def test_finite_oracle_trial_is_the_exact_path_kl_and_change_of_J(random_pomdp):
+    """Finite horizon: the oracle's KL Σ_o w(o) KL_o is the path KL exactly (chain rule of the KL; the model part
+    of log p cancels) and its surrogate is J(θ + Δ) − J(θ); both checked by enumerating every path."""
+    T = 3
+    objective = Objective.finite(T)
+    policy = tabular_for(random_pomdp, scale=0.9)
+    theta = theta_for(policy, 21)
+    logp, returns, paths = enumerate_paths(random_pomdp, policy, theta, T)
+    evidence = FiniteOracle(random_pomdp, objective).evidence(policy, theta, 0)
+    exact = analyze(random_pomdp, policy, theta, objective)
+    assert evidence.J == pytest.approx(float(np.exp(logp) @ returns), abs=1e-12)
+    np.testing.assert_array_equal(evidence.gradient, exact.gradient)
+    np.testing.assert_array_equal(evidence.metric.to_dense(), exact.metric.to_dense())
+    assert not evidence.cheap_trial and evidence.n_paths == 0
+    for size in (0.05, 0.8):
+        delta = size * theta_for(policy, 22)
+        outcome = evidence.trial(delta)
+        path_kl = float(np.exp(logp) @ (logp - path_log_probs(policy, theta + delta, paths)))
+        new_J = float(np.exp(path_log_probs(policy, theta + delta, paths)) @ returns)
+        assert outcome.kl == pytest.approx(path_kl, rel=1e-10, abs=1e-14)
+        assert outcome.surrogate_improvement == pytest.approx(new_J - evidence.J, abs=1e-12)
+
+
+@pytest.mark.parametrize("objective", [Objective.finite(5), Objective.average(), Objective.discounted(0.8)],
+                         ids=lambda o: o.describe())
+def test_finite_oracle_kl_is_half_the_metric_quadratic_to_second_order(random_mdp, objective):
+    """§3: the trial KL is ½ΔᵀGΔ + O(|Δ|³) in the objective's own metric (the error ratio falls linearly)."""
+    policy = tabular_for(random_mdp, scale=1.2)
+    theta = theta_for(policy, 23)
+    evidence = FiniteOracle(random_mdp, objective).evidence(policy, theta, 0)
+    delta = theta_for(policy, 24)
+    quad = 0.5 * evidence.metric.quadratic(delta)
+    errors = [abs(evidence.trial(h * delta).kl / (h * h * quad) - 1.0) for h in (1e-2, 1e-3)]
+    assert errors[1] < 1e-2 and errors[1] < errors[0] / 5, errors
+
+
+@pytest.mark.parametrize("objective", [Objective.average(), Objective.discounted(0.8)], ids=lambda o: o.describe())
+def test_finite_oracle_surrogate_is_the_exact_change_of_J(random_pomdp, objective):
+    policy = tabular_for(random_pomdp)
+    theta = theta_for(policy, 25)
+    delta = 0.6 * theta_for(policy, 26)
+    if objective.kind == "average":
+        value = lambda th: average_value_by_power_iteration(random_pomdp, policy, th)  # noqa: E731
+    else:
+        value = lambda th: discounted_value_by_series(random_pomdp, policy, th, 0.8)  # noqa: E731
+    evidence = FiniteOracle(random_pomdp, objective).evidence(policy, theta, 0)
+    assert evidence.J == pytest.approx(value(theta), abs=1e-10)
+    assert evidence.trial(delta).surrogate_improvement == pytest.approx(value(theta + delta) - value(theta),
+                                                                        abs=1e-10)
+    # and its critic is the exact compatible critic, whose natural-gradient estimate is G⁺∇J (§5)
+    fit = evidence.critic("enac")
+    np.testing.assert_allclose(fit.natural, analyze(random_pomdp, policy, theta, objective).natural_gradient,
+                               atol=1e-9)
+
+
+def direct_exact_ascent(model, policy, theta0, objective, method, step_rule, step_size, iterations):
+    """Exact ascent written out: analyse θ, take ∇J or G⁺∇J, apply the step rule, repeat."""
+    from covariant.updates import constant_step, metric_length_step
+
+    theta, thetas, values, lengths, reasons = np.array(theta0, dtype=float), [], [], [], []
+    for _ in range(iterations):
+        result = analyze(model, policy, theta, objective)
+        thetas.append(theta)
+        values.append(result.J)
+        d = result.gradient if method == "vanilla" else result.natural_gradient
+        step = constant_step(d, step_size, result.metric) if step_rule == "constant" \
+            else metric_length_step(d, result.metric, step_size)
+        lengths.append(step.metric_length)
+        reasons.append(step.reason)
+        theta = theta + step.delta
+    thetas.append(theta)
+    values.append(objective_value(model, policy, theta, objective))
+    return np.array(thetas), np.array(values), np.array(lengths), tuple(reasons)
+
+
+@pytest.mark.parametrize("objective", [Objective.finite(6), Objective.average(), Objective.discounted(0.9)],
+                         ids=lambda o: o.describe())
+@pytest.mark.parametrize("method", ["natural", "vanilla"])
+@pytest.mark.parametrize("step_rule, step_size", [("constant", 0.3), ("metric-length", 0.1)])
+def test_exact_ascent_through_the_loop_is_plain_exact_ascent(objective, method, step_rule, step_size):
+    model = random_model(4, 3, np.random.default_rng(27), n_observations=3)
+    policy = TabularSoftmaxPolicy(3, 3, scale=1.3)
+    theta0 = theta_for(policy, 28)
+    trace = exact_ascent(model, policy, theta0, objective, method=method, step_rule=step_rule,
+                         step_size=step_size, iterations=20)
+    thetas, values, lengths, reasons = direct_exact_ascent(model, policy, theta0, objective, method, step_rule,
+                                                           step_size, 20)
+    np.testing.assert_allclose(trace.thetas, thetas, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(trace.values, values, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(trace.metric_lengths, lengths, rtol=1e-12)
+    assert trace.reasons == reasons == ("",) * 20 and trace.accepted.all()
+    assert values[-1] > values[0] + 1e-3  # the runs move: the comparison is not between two standing points

@@ -106,6 +106,59 @@ def test_sample_moments():
     np.testing.assert_array_equal(policy.mode(theta, X[2]), policy.mean(theta, X[2]))
 
 
+def test_actions_from_uniforms_are_the_gaussian_inverse_cdf(policy):
+    """u = μ(x) + σ Φ⁻¹(U) entry by entry (against scipy's normal quantile); sample draws U from the generator."""
+    theta = theta_for(policy, 10)
+    U = np.random.default_rng(12).random((5, 2))
+    expected = policy.mean(theta, X) + policy.std(theta) * scipy.stats.norm.ppf(U)
+    np.testing.assert_allclose(policy.actions_from_uniforms(theta, X, U), expected, rtol=1e-12, atol=1e-12)
+    np.testing.assert_array_equal(policy.sample(theta, X, np.random.default_rng(12)),
+                                  policy.actions_from_uniforms(theta, X, U))
+    np.testing.assert_array_equal(policy.actions_from_uniforms(theta, X, np.full((5, 2), 0.5)),
+                                  policy.mean(theta, X))  # the median uniform draws the mean
+
+
+def test_actions_from_uniforms_have_the_policy_moments(policy):
+    """From 200 000 uniform pairs (seed 13): sample mean within 4 s.e. of μ(x) (s.e. σ/√N), sample covariance within
+    4 s.e. of diag σ² (s.e. σ_iσ_j/√N off the diagonal, √2 σ²/√N on it)."""
+    theta = theta_for(policy, 11)
+    N = 200_000
+    x = np.broadcast_to(X[3], (N, 3))
+    a = policy.actions_from_uniforms(theta, x, np.random.default_rng(13).random((N, 2)))
+    sigma = policy.std(theta)
+    np.testing.assert_array_less(np.abs(a.mean(axis=0) - policy.mean(theta, X[3])), 4 * sigma / np.sqrt(N))
+    cov = np.cov(a, rowvar=False)
+    se = np.outer(sigma, sigma) / np.sqrt(N) * np.where(np.eye(2, dtype=bool), np.sqrt(2.0), 1.0)
+    np.testing.assert_array_less(np.abs(cov - np.diag(sigma ** 2)), 4 * se)
+
+
+def test_kl_from_moments_is_the_weighted_sum_of_state_kls(policy):
+    """Σ_i w_i KL(π_θ(·|x_i) ‖ π_θ'(·|x_i)) depends on the states only through C = Σ w φφᵀ and Σ w."""
+    theta = theta_for(policy, 14)
+    new = theta + 0.3 * np.random.default_rng(15).standard_normal(policy.n_params)
+    w = RNG.random(5)
+    expected = float(w @ policy.kl(theta, new, X))
+    C = (X * w[:, None]).T @ X
+    assert policy.kl_from_moments(theta, new, C, w.sum()) == pytest.approx(expected, rel=1e-12)
+    assert policy.kl_from_moments(theta, theta, C, w.sum()) == pytest.approx(0.0, abs=1e-15)
+
+
+def test_fisher_rows_add_up_to_the_fisher_metric(policy):
+    """Per-path rows [vec Σ_t w_t φφᵀ, Σ_t w_t]: their sum gives Σ_{i,t} w_{i,t} F(x_{i,t}) (what a worker sends
+    for the per-step metric), and one path's row gives that path's metric."""
+    theta = theta_for(policy, 16)
+    x = RNG.standard_normal((4, 6, 3))
+    w = RNG.random((4, 6))
+    rows = policy.fisher_rows(theta, x, w)
+    assert rows.shape == (4, 3 * 3 + 1)
+    expected = policy.fisher_metric(theta, x.reshape(-1, 3), w.reshape(-1)).to_dense()
+    np.testing.assert_allclose(policy.fisher_from_rows(theta, rows.sum(axis=0)).to_dense(), expected, rtol=1e-12)
+    np.testing.assert_allclose(policy.fisher_from_rows(theta, rows[2]).to_dense(),
+                               sum(w[2, t] * policy.fisher(theta, x[2, t]) for t in range(6)), rtol=1e-12)
+    with pytest.raises(ValueError, match="weights"):
+        policy.fisher_rows(theta, x, w[:, :5])
+
+
 def test_scales_reparameterize_the_same_controller():
     """θ_unit = s ⊙ θ_scaled: same distributions, scores multiplied by s (chain rule), Fisher by s sᵀ, so the natural
     direction maps back (covariance, paper §2.1) while the vanilla gradient does not."""

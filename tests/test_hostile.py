@@ -19,6 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from covariant.cli import main
+from covariant.config import OPTIONS, parse_step
 
 EXAMPLES = 400  # per generator; four generators give 1600 malformed inputs per run
 HYPOTHESIS = settings(max_examples=EXAMPLES, deadline=None, suppress_health_check=[HealthCheck.too_slow],
@@ -176,6 +177,16 @@ def test_malformed_model_files_give_one_line_errors(model_file, command):
 # --- training configs -------------------------------------------------------------------------------------
 
 WORDS = st.text(min_size=0, max_size=10)
+
+
+def _not_a_step(text):
+    try:
+        parse_step(text)
+    except ValueError:
+        return True
+    return False
+
+
 NEG_INT = st.integers(-10**6, -1)
 NON_FINITE = st.sampled_from([math.nan, math.inf, -math.inf])
 NOT_A_NUMBER = st.one_of(st.text(max_size=6), st.lists(st.integers(), max_size=2))
@@ -185,27 +196,31 @@ INVALID = {
     "horizon": st.one_of(st.just(0), NEG_INT, st.floats(0.5, 9.5), st.booleans(), NOT_A_NUMBER),
     "iterations": st.one_of(NEG_INT, st.floats(0.5, 3.5), st.booleans(), NOT_A_NUMBER),
     "episodes": st.one_of(st.integers(-10**6, 1), st.floats(2.5, 3.5), st.booleans(), NOT_A_NUMBER),
-    "step_rule": WORDS.filter(lambda s: s not in ("constant", "metric-length", "backtracking")),
-    "step_size": st.one_of(st.floats(-1e6, 0.0), NON_FINITE, st.booleans(), NOT_A_NUMBER),
+    "step": st.one_of(WORDS.filter(_not_a_step), st.floats(-1e6, 0.0), NON_FINITE, st.booleans(),
+                      st.lists(st.integers(), max_size=2),
+                      st.sampled_from(["constant:0", "metric-length:-1", "backtracking:nan", "constant:x"])),
     "max_kl": st.one_of(st.floats(-1e6, 0.0), NON_FINITE, NOT_A_NUMBER),
     "max_backtracks": st.one_of(NEG_INT, st.floats(0.5, 3.5), NOT_A_NUMBER),
     "shrink": st.one_of(st.floats(-10.0, 0.0), st.floats(1.0, 10.0), NON_FINITE, NOT_A_NUMBER),
     "estimator": WORDS.filter(lambda s: s not in ("reinforce", "gpomdp")),
-    "baseline": WORDS.filter(lambda s: s not in ("none", "mean", "optimal")),
+    "baseline": WORDS.filter(lambda s: s not in ("none", "mean", "constant", "optimal")),
+    "metric_scale": WORDS.filter(lambda s: s not in ("path", "step")),
+    "gather": WORDS.filter(lambda s: s not in ("paths", "statistics")),
+    "no_exact": st.one_of(st.sampled_from(["no", "yes", "true", "false", ""]), st.integers(0, 1)),
     "metric": WORDS.filter(lambda s: s not in ("per-step", "algorithm1")),
     "beta": st.one_of(st.floats(-10.0, -1e-9), st.floats(1.0 + 1e-9, 10.0), NON_FINITE, NOT_A_NUMBER),
     "termination": WORDS.filter(lambda s: s not in ("horizon", "geometric")),
-    "solver": WORDS.filter(lambda s: s not in ("auto", "pinv", "cholesky", "cg", "dual")),
+    "solver": WORDS.filter(lambda s: s not in ("auto", "pinv", "cholesky", "cg", "woodbury")),
     "damping": st.one_of(st.floats(-1e6, -1e-9), NON_FINITE, NOT_A_NUMBER),
     "tol": st.one_of(st.floats(-1e6, 0.0), NON_FINITE, NOT_A_NUMBER),
     "max_iter": st.one_of(st.integers(-10**6, 0), st.floats(0.5, 3.5), NOT_A_NUMBER),
     "scale": st.one_of(st.just(0.0), NON_FINITE, NOT_A_NUMBER),
     "seed": st.one_of(NEG_INT, st.floats(0.5, 3.5), st.booleans(), NOT_A_NUMBER),
-    "backend": WORDS.filter(lambda s: s not in ("local", "ray", "numpy", "numba")),
+    "backend": WORDS.filter(lambda s: s not in ("local", "ray")),
     "kernel": WORDS.filter(lambda s: s not in ("numpy", "numba")),
     "workers": st.one_of(st.integers(-10**6, 0), st.floats(0.5, 3.5), st.booleans(), NOT_A_NUMBER),
     "ray_address": st.one_of(st.just(""), st.just("   "), st.integers(), st.booleans()),
-    "checkpoint_every": st.one_of(st.integers(-10**6, 0), st.floats(0.5, 3.5), st.booleans(), NOT_A_NUMBER),
+    "checkpoint_every": st.one_of(st.integers(-10**6, -1), st.floats(0.5, 3.5), st.booleans(), NOT_A_NUMBER),
     "critic_lambda": st.one_of(st.floats(-10.0, -1e-9), st.floats(1.0 + 1e-9, 10.0), NON_FINITE, NOT_A_NUMBER),
     "enac_start_features": WORDS.filter(lambda s: s not in ("constant", "start-state")),
     "theta": st.one_of(st.lists(st.floats(-1, 1), min_size=0, max_size=3), st.just("1,2"), st.just("a,b,c,d"),
@@ -213,6 +228,7 @@ INVALID = {
     "model": st.one_of(st.just("no/such/file.json"), st.just("not-a-builtin"), st.integers()),
 }
 BASE_CONFIG = {"model": "two-state", "iterations": 1, "episodes": 2, "horizon": 5}
+VALID_KEYS = {o.key for o in OPTIONS}
 
 
 @st.composite
@@ -229,8 +245,7 @@ def malformed_configs(draw):
             config["method"] = "nac"
     elif kind == "unknown":
         config[draw(st.text(min_size=1, max_size=10).filter(
-            lambda k: k.replace("-", "_") not in INVALID and k.replace("-", "_") not in (
-                "discount", "out", "track_exact")))] = 1
+            lambda k: k.replace("-", "_") not in INVALID and k.replace("-", "_") not in VALID_KEYS))] = 1
     else:
         text = tomli_w.dumps(config)
         junk = draw(st.sampled_from(["= 3\n", "episodes = \n", "[[[\n", "x = 'unterminated\n", "iterations = 1\n",
@@ -273,7 +288,7 @@ INT_OPTIONS = {"analyze": ["--horizon"], "estimate": ["--episodes", "--seed", "-
 FLOAT_OPTIONS = {"analyze": ["--scale", "--damping", "--discount"], "estimate": ["--scale", "--damping", "--beta"],
                  "train": ["--scale", "--damping", "--tol", "--shrink", "--max-kl", "--beta", "--discount"]}
 CHOICE_OPTIONS = {"analyze": ["--objective"], "estimate": ["--objective", "--estimator", "--baseline", "--metric",
-                                                           "--backend", "--solver", "--termination"],
+                                                           "--kernel", "--solver", "--termination"],
                   "train": ["--objective", "--method", "--estimator", "--baseline", "--backend", "--kernel",
                             "--solver", "--step"]}
 BASE_ARGV = {"analyze": ["analyze", "two-state"],
@@ -314,7 +329,7 @@ def malformed_argv(draw):
             "analyze": [("--discount", "1.5"), ("--damping", "-1"), ("--scale", "0"), ("--horizon", "0")],
             "estimate": [("--episodes", "1"), ("--seed", "-1"), ("--beta", "1.5"), ("--horizon", "0")],
             "train": [("--episodes", "1"), ("--seed", "-3"), ("--shrink", "1"), ("--workers", "0"),
-                      ("--checkpoint-every", "0"), ("--iterations", "-1"), ("--step", "0"), ("--tol", "0")]}[command]))
+                      ("--checkpoint-every", "-1"), ("--iterations", "-1"), ("--step", "0"), ("--tol", "0")]}[command]))
         argv += [option, value]
         if option == "--discount" or command == "analyze" and option == "--horizon":
             argv += ["--objective", "discounted" if option == "--discount" else "finite"]

@@ -270,13 +270,172 @@ def test_env_returns_match_the_exact_value():
 
 
 def test_vector_env_autoresets_on_the_next_step():
+    """NEXT_STEP (the default): the step after a truncation resets the copy — action ignored, reward 0 — into a
+    new episode (another start state than the first episode's), which then runs its own horizon."""
     venv = LQRVectorEnv(3, kakade_lqr(horizon=2))
-    venv.reset(seed=0)
+    first, _ = venv.reset(seed=0)
     venv.step(np.zeros((3, 1)))
     _, _, _, trunc, _ = venv.step(np.zeros((3, 1)))
     assert trunc.all()
     obs, r, _, trunc, _ = venv.step(np.full((3, 1), 100.0))  # the reset step: action ignored, reward 0
     np.testing.assert_array_equal(r, 0.0)
     assert not trunc.any()
-    _, r, _, _, _ = venv.step(np.zeros((3, 1)))
+    assert np.all(obs != first) and np.all(np.abs(obs) < 10)  # a fresh start, not 100 pushed through B
+    _, r, _, trunc, _ = venv.step(np.zeros((3, 1)))
     np.testing.assert_allclose(r, -obs[:, 0] ** 2)
+    assert not trunc.any()
+    _, _, _, trunc, _ = venv.step(np.zeros((3, 1)))
+    assert trunc.all()
+
+
+def run_copies(venv, actions):
+    """Step ``venv`` with the per-step actions (T, num_envs, m); the observations and rewards (T, num_envs, …)."""
+    obs, rewards = [], []
+    for u in actions:
+        o, r, term, _, _ = venv.step(u)
+        assert not term.any()
+        obs.append(o)
+        rewards.append(r)
+    return np.stack(obs), np.stack(rewards)
+
+
+def test_vector_env_copies_depend_only_on_their_seeds():
+    """Autoreset disabled: a copy's episode (start state and noise) is a function of its seed alone — the same
+    trajectory for the same seed and actions whatever the other copies are seeded with or do, and a copy reset
+    alone through reset_mask starts the episode a fresh copy with that seed would, the others carrying on."""
+    from gymnasium.vector import AutoresetMode
+
+    problem = random_problem(13, 6, 1.0)
+    rng = np.random.default_rng(3)
+    acts = rng.standard_normal((6, 3, 2))
+    a = LQRVectorEnv(3, problem, autoreset_mode=AutoresetMode.DISABLED)
+    b = LQRVectorEnv(2, problem, autoreset_mode=AutoresetMode.DISABLED)
+    obs_a, _ = a.reset(seed=[10, 20, 30])
+    obs_b, _ = b.reset(seed=[20, 99])
+    np.testing.assert_array_equal(obs_a[1], obs_b[0])
+    assert not np.array_equal(obs_a[0], obs_a[1])
+    other = rng.standard_normal((6, 2, 2))
+    other[:, 0] = acts[:, 1]  # copy 1 of a and copy 0 of b get the same actions, the rest differ
+    xa, ra = run_copies(a, acts)
+    xb, rb = run_copies(b, other)
+    np.testing.assert_array_equal(xa[:, 1], xb[:, 0])
+    np.testing.assert_array_equal(ra[:, 1], rb[:, 0])
+    # the trajectory follows x' = Ax + Bu + w with the copy's own noise w: recover w, then replay it with other
+    # actions in a single copy with the same seed — the same noise, so x' − Ax − Bu is unchanged
+    x0 = obs_a[1]
+    states = np.vstack([x0[None], xa[:, 1]])
+    noise = states[1:] - states[:-1] @ problem.A.T - acts[:, 1] @ problem.B.T
+    single = LQRVectorEnv(1, problem, autoreset_mode=AutoresetMode.DISABLED)
+    s0, _ = single.reset(seed=[20])
+    np.testing.assert_array_equal(s0[0], x0)
+    new_acts = rng.standard_normal((6, 1, 2))
+    xs, _ = run_copies(single, new_acts)
+    states = np.vstack([s0, xs[:, 0]])
+    np.testing.assert_allclose(states[1:] - states[:-1] @ problem.A.T - new_acts[:, 0] @ problem.B.T, noise,
+                               rtol=1e-9, atol=1e-12)
+    # reset copy 0 of a alone (the None seeds of the copies left alone are ignored); copies 1 and 2 carry on
+    c = LQRVectorEnv(3, problem, autoreset_mode=AutoresetMode.DISABLED)
+    c.reset(seed=[10, 20, 30])
+    run_copies(c, acts[:3])
+    obs_c, _ = c.reset(seed=[77, None, None], options={"reset_mask": np.array([True, False, False])})
+    np.testing.assert_array_equal(obs_c[1:], xa[2, 1:])
+    fresh = LQRVectorEnv(1, problem, autoreset_mode=AutoresetMode.DISABLED)
+    f0, _ = fresh.reset(seed=[77])
+    np.testing.assert_array_equal(obs_c[0], f0[0])
+    rest = np.concatenate([acts[3:], acts[:3]])  # steps 3..5 of the old copies, then 3 more
+    xc, rc = run_copies(c, rest)
+    np.testing.assert_array_equal(xc[:3, 1:], xa[3:, 1:])
+    xf, rf = run_copies(fresh, rest[:, :1])
+    np.testing.assert_array_equal(xc[:, 0], xf[:, 0])
+    np.testing.assert_array_equal(rc[:, 0], rf[:, 0])
+
+
+def test_vector_env_without_autoreset_runs_on_past_the_horizon():
+    from gymnasium.vector import AutoresetMode
+
+    venv = LQRVectorEnv(2, kakade_lqr(horizon=2), autoreset_mode=AutoresetMode.DISABLED)
+    obs, _ = venv.reset(seed=4)
+    for _ in range(2):
+        obs, _, _, trunc, _ = venv.step(np.zeros((2, 1)))
+    assert trunc.all()
+    nxt, r, _, trunc, _ = venv.step(np.zeros((2, 1)))  # no reset: the step is a real one
+    np.testing.assert_allclose(r, -obs[:, 0] ** 2)
+    assert trunc.all()
+    with pytest.raises(ValueError, match="reset_mask: expected shape"):
+        venv.reset(seed=0, options={"reset_mask": np.array([True])})
+    with pytest.raises(ValueError, match="seed: expected 2 seeds"):
+        venv.reset(seed=[1, 2, 3])
+
+
+# ------------------------------------------------------------------------------------------------ exact oracle
+
+def test_oracle_evidence_is_the_exact_analysis(problem):
+    from covariant.exact.oracles import LQROracle
+
+    policy = scaled_policy()
+    theta = some_theta(policy, 14)
+    ev = LQROracle(problem).evidence(policy, theta, 0)
+    ref = analyze_lqr(problem, policy, theta)
+    assert ev.J == ref.J and ev.J_stderr is None and not ev.cheap_trial
+    np.testing.assert_array_equal(ev.gradient, ref.gradient)
+    np.testing.assert_array_equal(ev.metric.to_dense(), ref.metric.to_dense())
+    np.testing.assert_array_equal(ev.critic("enac").natural, ref.natural_gradient)
+
+
+def test_oracle_trial_kl_is_the_quadratic_form_for_small_steps(problem):
+    """§3: the path KL of θ → θ + εd has second-order term ½ε²dᵀGd (the metric of the same weighting); the
+    error is O(ε³), so ε = 10⁻³ agrees to 10⁻² relative and 10× smaller steps agree 10× better."""
+    from covariant.exact.oracles import LQROracle
+
+    policy = scaled_policy()
+    theta = some_theta(policy, 15)
+    ev = LQROracle(problem).evidence(policy, theta, 0)
+    G = ev.metric.to_dense()
+    d = np.random.default_rng(16).standard_normal(policy.n_params)
+    errors = []
+    for eps in (1e-2, 1e-3):
+        quad = 0.5 * eps ** 2 * d @ G @ d
+        kl = ev.trial(eps * d).kl
+        errors.append(abs(kl - quad) / quad)
+    assert errors[1] < 1e-2 and errors[1] < errors[0] / 5
+
+
+def test_oracle_trial_kl_matches_monte_carlo():
+    """The exact path KL Σ_t E_{x_t~θ}[KL(π_θ(·|x_t) ‖ π_θ'(·|x_t))] (finite horizon, w_t = 1) against its average
+    over simulated states, for a step that is not small (4 s.e.)."""
+    from covariant.exact.oracles import LQROracle
+
+    problem = random_problem(17, 10, 1.0)
+    policy = scaled_policy()
+    theta = some_theta(policy, 18)
+    new = theta + 0.3 * np.random.default_rng(19).standard_normal(policy.n_params)
+    x, _, _ = simulate(problem, policy, theta, 20_000, np.random.default_rng(20))
+    per_path = policy.kl(theta, new, x).sum(axis=1)
+    kl = LQROracle(problem).evidence(policy, theta, 0).trial(new - theta).kl
+    assert abs(per_path.mean() - kl) < 4 * per_path.std(ddof=1) / math.sqrt(per_path.size)
+
+
+def test_oracle_surrogate_is_the_exact_change_of_J(problem):
+    """The oracle's surrogate is J(θ + Δ) − J(θ) exactly (to first order gᵀΔ); an unstable step reports −∞
+    with an infinite KL, and evidence at an unstable θ ends the run."""
+    from covariant.exact.oracles import LQROracle
+    from covariant.loop import Diverged
+
+    policy = scaled_policy()
+    theta = some_theta(policy, 21)
+    oracle = LQROracle(problem)
+    ev = oracle.evidence(policy, theta, 0)
+    d = np.random.default_rng(22).standard_normal(policy.n_params)
+    for delta in (0.3 * d, 1e-5 * d):
+        gain = ev.trial(delta).surrogate_improvement
+        assert gain == pytest.approx(lqr_value(problem, policy, theta + delta) - lqr_value(problem, policy, theta),
+                                     rel=1e-9, abs=1e-12 * abs(ev.J))
+    first = ev.trial(1e-5 * d).surrogate_improvement
+    assert first == pytest.approx(1e-5 * ev.gradient @ d, rel=1e-3)
+    if problem.horizon is None:  # a gain that makes the closed loop unstable
+        gain = policy.gain(theta).copy()
+        big = policy.theta_from(gain + 50.0, policy.log_std(theta))
+        outcome = ev.trial(big - theta)
+        assert outcome.kl == math.inf and outcome.surrogate_improvement == -math.inf
+        with pytest.raises(Diverged, match="diverged"):
+            oracle.evidence(policy, big, 1)

@@ -6,7 +6,12 @@ import numpy as np
 import pytest
 
 from covariant.cli import main
+from covariant.exact.lqr import analyze_lqr, kakade_lqr
+from covariant.exact.oracles import LQROracle
 from covariant.experiments.lqr import LQRExperimentConfig, run_lqr_experiment
+from covariant.loop import run
+from covariant.policies import LinearGaussianPolicy
+from covariant.updates import Update, constant_step, make_direction, make_step_rule, metric_length_step
 
 
 @pytest.fixture(scope="module")
@@ -56,3 +61,42 @@ def test_cli_writes_figure_and_summary(tmp_path, capsys):
 def test_cli_rejects_bad_settings(tmp_path, capsys):
     assert main(["reproduce", "lqr", "--out", str(tmp_path), "--episodes", "1"]) == 2
     assert "episodes: must be an integer >= 2" in capsys.readouterr().err
+
+
+def direct_ascent(scaling, method, rule, size, iterations):
+    """Exact ascent written out: θ ← θ + α d or ε d/√(dᵀGd) with d = ∇J or G⁺∇J from analyze_lqr."""
+    policy = LinearGaussianPolicy(1, 1, mean_scale=scaling[0], log_std_scale=scaling[1])
+    theta = policy.theta_from([[-0.8]], [-0.8])
+    costs, controller, lengths = [], [], []
+    for _ in range(iterations):
+        a = analyze_lqr(kakade_lqr(), policy, theta)
+        costs.append(-a.J)
+        controller.append([policy.gain(theta)[0, 0], policy.log_std(theta)[0]])
+        d = a.natural_gradient if method == "natural" else a.gradient
+        step = metric_length_step(d, a.metric, size) if rule == "metric-length" else constant_step(d, size, a.metric)
+        assert step.accepted
+        lengths.append(step.metric_length)
+        theta = theta + step.delta
+    return policy, theta, np.array(costs), np.array(controller), np.array(lengths)
+
+
+@pytest.mark.parametrize("method, rule, size, scaling", [("natural", "metric-length", 0.1, (10.0, 1.0)),
+                                                         ("natural", "constant", 0.01, (0.1, 1.0)),
+                                                         ("vanilla", "constant", 0.01, (1.0, 1.0)),
+                                                         ("vanilla", "metric-length", 0.1, (0.1, 1.0))])
+def test_exact_ascent_on_the_loop_is_the_direct_iteration(short_result, method, rule, size, scaling):
+    """covariant.loop.run with the LQROracle takes the steps of the written-out iteration — the same numbers, bit for
+    bit: J, step lengths and θ at every iterate — and the experiment's exact runs are that loop."""
+    n = 40
+    policy, theta, costs, controller, lengths = direct_ascent(scaling, method, rule, size, n)
+    theta0 = policy.theta_from([[-0.8]], [-0.8])
+    result = run(LQROracle(kakade_lqr()), policy, theta0, Update(make_direction(method), make_step_rule(rule, size)),
+                 n)
+    assert len(result.history) == n and all(h["accepted"] for h in result.history)
+    np.testing.assert_array_equal([-h["J"] for h in result.history], costs)
+    np.testing.assert_array_equal([h["step_metric_length"] for h in result.history], lengths)
+    np.testing.assert_array_equal(result.theta, theta)
+    assert costs[-1] < costs[0] - 0.5  # it did climb
+    experiment = short_result.run(method, "exact", rule, scaling)
+    np.testing.assert_array_equal(experiment.costs[:n], costs)
+    np.testing.assert_array_equal(experiment.controller[:n], controller)

@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from covariant.metric import BlockDiagonalMetric, DenseMetric, natural_gradient
-from covariant.steps import constant_step, metric_length_step
+from covariant.updates import Constant, MetricLength, constant_step, make_step_rule, metric_length_step
 
 
 def random_blocks(n_blocks=5, k=3, seed=0, rank=None):
@@ -84,3 +84,23 @@ def test_metric_length_step():
     rejected = metric_length_step(np.array([0.0, 1.0]), singular, 0.3)
     assert not rejected.accepted and "not positive" in rejected.reason
     assert not metric_length_step(np.array([np.nan, 1.0]), G, 0.3).accepted
+
+
+def test_step_rule_values_are_the_step_functions():
+    G = DenseMetric(np.diag([4.0, 1.0]))
+    d = np.array([1.0, 2.0])
+
+    def no_trial(delta):
+        raise AssertionError("constant and metric-length rules never trial a step")
+
+    for rule, expected in ((make_step_rule("constant", 0.5), constant_step(d, 0.5, G)),
+                           (make_step_rule("metric-length", 0.3), metric_length_step(d, G, 0.3))):
+        step = rule(d, G, no_trial)
+        np.testing.assert_array_equal(step.delta, expected.delta)
+        assert step.metric_length == expected.metric_length and step.accepted
+    assert isinstance(make_step_rule("constant", 0.5), Constant)
+    assert isinstance(make_step_rule("metric-length", 0.5), MetricLength)
+    with pytest.raises(ValueError, match="step: unknown rule 'huge'"):
+        make_step_rule("huge", 0.5)
+    with pytest.raises(ValueError, match="step: must be a finite number > 0"):
+        Constant(0.0)

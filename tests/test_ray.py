@@ -1,5 +1,6 @@
-"""The Ray sampler backend on a real local cluster: the same numbers for 1, 2, N workers and the local backend,
-also when a worker process is killed mid-iteration."""
+"""The Ray sampler backend on a real local cluster: it wraps any sampler (finite model, Gymnasium environment,
+Tetris) and gives the same numbers for 1, 2, N workers and the local sampler, also when a worker process is
+killed mid-iteration; training on Ray equals local training bit for bit."""
 
 import json
 import os
@@ -12,14 +13,20 @@ import pytest
 
 ray = pytest.importorskip("ray")
 
-from covariant.algorithms.train import TrainConfig, train
-from covariant.cli import main
-from covariant.models import random_model, two_state_mdp
-from covariant.policies import TabularSoftmaxPolicy
-from covariant.samplers import FiniteModelSampler, StreamKey
-from covariant.samplers.distributed import RaySampler, split_paths
+from covariant.batch import PathSums  # noqa: E402
+from covariant.cli import main  # noqa: E402
+from covariant.estimators import EstimatorSettings, Reduction  # noqa: E402
+from covariant.models import random_model  # noqa: E402
+from covariant.objectives import Discounted, make_objective  # noqa: E402
+from covariant.policies import TabularSoftmaxPolicy  # noqa: E402
+from covariant.samplers import FiniteModelSampler, StreamKey  # noqa: E402
+from covariant.samplers.distributed import RaySampler, split_paths  # noqa: E402
+from covariant.training import train  # noqa: E402
 
 FIELDS = ("states", "observations", "actions", "rewards", "lengths", "terminated")
+SUM_FIELDS = ("values", "lengths", "terminated", "signal_scores", "unit_scores", "baseline_total", "baseline_count",
+              "scores", "returns", "metric_scores", "fisher", "metric_weight", "critic_scores", "critic_returns",
+              "first_observations", "lstdq_matrix", "lstdq_vector", "lstdq_rows")
 
 
 @pytest.fixture(scope="module")
@@ -37,10 +44,25 @@ def setup(seed, pomdp):
     return model, policy, rng.standard_normal(policy.n_params)
 
 
-def assert_same_batch(a, b):
-    for name in FIELDS:
+def assert_same_batch(a, b, fields=FIELDS):
+    for name in fields:
         x, y = getattr(a, name), getattr(b, name)
         assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
+    assert a.summary == b.summary
+
+
+def assert_same_sums(a, b):
+    for name in SUM_FIELDS:
+        x, y = getattr(a, name), getattr(b, name)
+        assert (x is None) == (y is None), name
+        if x is not None:
+            assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
+    assert a.summary == b.summary
+
+
+def comparable(history):
+    """History records without the timings (the only fields that may differ between runs)."""
+    return [{k: v for k, v in h.items() if not k.startswith("wall_time") and k != "eval_seconds"} for h in history]
 
 
 def test_split_paths_covers_every_path_once():
@@ -50,46 +72,92 @@ def test_split_paths_covers_every_path_once():
         assert all(parts[i][1] == parts[i + 1][0] for i in range(len(parts) - 1))
 
 
+# ---------------------------------------------------------------------------------------------------------------
+# The same numbers for any split
+# ---------------------------------------------------------------------------------------------------------------
+
 @pytest.mark.parametrize("kernel", ["numpy", "numba"])
 @pytest.mark.parametrize("pomdp", [False, True])
 def test_bit_identical_for_1_2_and_n_workers_and_local(cluster, kernel, pomdp):
     model, policy, theta = setup(1 if pomdp else 2, pomdp)
     key = StreamKey.for_iteration(17, 3)
     for cont in (None, 0.9):
-        local = FiniteModelSampler(model, "numpy").sample(policy, theta, 53, 40, key, continue_prob=cont)
+        local = FiniteModelSampler(model, 40, cont, "numpy").sample(policy, theta, 53, key)
         for workers in (1, 2, 7):
-            remote = RaySampler(model, kernel=kernel, workers=workers).sample(policy, theta, 53, 40, key,
-                                                                             continue_prob=cont)
+            remote = RaySampler(FiniteModelSampler(model, 40, cont, kernel), workers=workers).sample(
+                policy, theta, 53, key)
             assert_same_batch(local, remote)
 
 
 @pytest.mark.parametrize("discount", [None, 0.9])
-def test_path_statistics_identical_for_any_split_and_equal_to_the_batch(cluster, discount):
+def test_path_sums_identical_for_any_split_and_equal_to_the_batch(cluster, discount):
     """Workers reduce their paths to per-path sums: the same bytes for 1, 2 and 5 workers and in this process,
-    the same numbers as the sums over the whole batch, and the same eNAC fit."""
-    from covariant.critics import enac_fit, enac_from_statistics, path_statistics
-    from covariant.objectives import Objective
-    from covariant.samplers.distributed import sample_statistics
-
+    and the sums the estimators read equal their definitions on the whole batch."""
     model, policy, theta = setup(3, False)
     key = StreamKey.for_iteration(5, 2)
-    cont = 0.95 if discount is None else None
-    local = sample_statistics(model, policy, theta, 41, 30, key, continue_prob=cont, discount=discount)
-    for workers in (1, 2, 5):
-        remote = RaySampler(model, kernel="numba", workers=workers).sample_statistics(
-            policy, theta, 41, 30, key, continue_prob=cont, discount=discount)
-        for name in ("score_sums", "returns", "first_observations", "lengths", "terminated"):
-            x, y = getattr(local, name), getattr(remote, name)
-            assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
-    batch = FiniteModelSampler(model).sample(policy, theta, 41, 30, key, continue_prob=cont)
-    np.testing.assert_allclose(local.score_sums, path_statistics(policy, theta, batch, discount).score_sums,
-                               rtol=0, atol=0)
-    np.testing.assert_allclose(local.returns, batch.returns(discount), rtol=1e-12, atol=1e-12)
     # γ = 0.9 truncated at the horizon (sums weighted by γᵗ), or γ = 0.95 carried by the 1 − γ termination
-    objective, termination = (Objective.discounted(0.9), "horizon") if discount else (Objective.discounted(0.95),
-                                                                                      "geometric")
-    np.testing.assert_array_equal(enac_from_statistics(local, model.n_observations, objective).natural,
-                                  enac_fit(policy, theta, batch, objective, termination).natural)
+    objective = Discounted(0.9, "horizon") if discount else Discounted(0.95, "geometric")
+    reduction = Reduction(objective, EstimatorSettings(baseline="constant"), critic="enac",
+                          start_features="start-state")
+    inner = FiniteModelSampler(model, 30, objective.continuation(), "numba")
+    local = inner.sample_sums(policy, theta, 41, key, reduction)
+    for workers in (1, 2, 5):
+        assert_same_sums(local, RaySampler(inner, workers=workers).sample_sums(policy, theta, 41, key, reduction))
+    batch = FiniteModelSampler(model, 30, objective.continuation()).sample(policy, theta, 41, key)
+    assert batch.terminated.any() == (discount is None)
+    c = (discount or 1.0) ** np.arange(batch.horizon)[None, :] * batch.mask
+    psi = policy.score(theta, batch.observations, batch.actions)
+    np.testing.assert_allclose(local.critic_scores, np.einsum("it,itn->in", c, psi), rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(local.critic_returns, batch.returns(discount), rtol=1e-12, atol=1e-12)
+    assert local.lengths.tolist() == batch.lengths.tolist()
+    assert local.first_observations.tolist() == batch.observations[:, 0].tolist()
+
+
+@pytest.mark.parametrize("estimator, baseline", [("reinforce", "none"), ("reinforce", "constant"),
+                                                 ("gpomdp", "none"), ("gpomdp", "constant")])
+def test_estimates_from_worker_sums_equal_those_from_the_whole_batch(cluster, estimator, baseline):
+    """The gradient from per-path sums gathered from two workers is the whole batch's, baseline or none."""
+    from covariant.estimators import estimate
+
+    model, policy, theta = setup(5, True)
+    reduction = Reduction(make_objective("finite", 12), EstimatorSettings(estimator, baseline))
+    inner = FiniteModelSampler(model, 12)
+    key = StreamKey.for_iteration(2, 7)
+    whole = estimate(policy, theta, inner.sample(policy, theta, 37, key), reduction).gradient
+    sums = estimate(policy, theta, RaySampler(inner, workers=2).sample_sums(policy, theta, 37, key, reduction),
+                    reduction).gradient
+    np.testing.assert_allclose(sums.gradient, whole.gradient, rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(sums.stderr, whole.stderr, rtol=1e-10, atol=1e-12)
+    assert sums.baseline_value == pytest.approx(whole.baseline_value, rel=1e-12)
+    assert (sums.baseline_value == 0) == (baseline == "none")
+
+
+def test_worker_killed_mid_iteration_is_replaced_with_identical_numbers(cluster):
+    model, policy, theta = setup(3, True)
+    key = StreamKey.for_iteration(5, 0)
+    N, T = 1200, 1200  # each of the two tasks runs for a few tenths of a second
+    inner = FiniteModelSampler(model, T)
+    sampler = RaySampler(inner, workers=2)
+    sampler.sample(policy, theta, 2, key)  # workers up
+    killed = []
+
+    def killer():
+        deadline = time.time() + 30
+        while time.time() < deadline and not killed:
+            pids = _our_busy_workers()
+            if pids:
+                os.kill(pids[0], signal.SIGKILL)
+                killed.append(pids[0])
+            time.sleep(0.002)
+
+    thread = threading.Thread(target=killer)
+    thread.start()
+    remote = sampler.sample(policy, theta, N, key)
+    thread.join()
+    assert killed, "no sampling worker was caught running"
+    with pytest.raises(OSError):
+        os.kill(killed[0], 0)  # that process is gone
+    assert_same_batch(inner.sample(policy, theta, N, key), remote)
 
 
 def _our_busy_workers():
@@ -100,7 +168,7 @@ def _our_busy_workers():
             continue
         try:
             with open(f"/proc/{name}/cmdline", "rb") as f:
-                if not f.read().startswith(b"ray::_sample_range"):
+                if not f.read().startswith(b"ray::_run_range"):
                     continue
         except OSError:
             continue
@@ -117,61 +185,100 @@ def _our_busy_workers():
     return found
 
 
-def test_worker_killed_mid_iteration_is_replaced_with_identical_numbers(cluster):
-    model, policy, theta = setup(3, True)
-    key = StreamKey.for_iteration(5, 0)
-    N, T = 1200, 1200  # each of the two tasks runs for a few tenths of a second
-    sampler = RaySampler(model, workers=2)
-    sampler.sample(policy, theta, 2, 2, key)  # workers up
-    killed = []
+def test_tetris_sums_and_trials_identical_on_any_split(cluster):
+    from covariant.samplers.tetris import TetrisSampler
+    from covariant.tetris.policy import GibbsPolicy
 
-    def killer():
-        deadline = time.time() + 30
-        while time.time() < deadline and not killed:
-            pids = _our_busy_workers()
-            if pids:
-                os.kill(pids[0], signal.SIGKILL)
-                killed.append(pids[0])
-            time.sleep(0.002)
-
-    thread = threading.Thread(target=killer)
-    thread.start()
-    remote = sampler.sample(policy, theta, N, T, key)
-    thread.join()
-    assert killed, "no sampling worker was caught running"
-    with pytest.raises(OSError):
-        os.kill(killed[0], 0)  # that process is gone
-    assert_same_batch(FiniteModelSampler(model).sample(policy, theta, N, T, key), remote)
-
-
-def comparable(history):
-    return [{k: v for k, v in h.items() if k != "wall_time"} for h in history]
-
-
-def test_training_on_ray_equals_local_training(cluster):
-    model = two_state_mdp()
-    policy = TabularSoftmaxPolicy(2, 2)
-    base = {"objective": "average", "horizon": 200, "iterations": 6, "episodes": 20, "seed": 3,
-            "step_rule": "metric-length"}
-    local = train(model, policy, np.zeros(4), TrainConfig(**base))
+    inner = TetrisSampler("dellacherie", "6x8", max_pieces=20)
+    policy = GibbsPolicy(inner.n_params)
+    theta = np.array([-0.3, 0.6, -0.2, -0.25, -0.5, -0.15])
+    reduction = Reduction(make_objective("finite", 20, episodic=True),
+                          EstimatorSettings("gpomdp", "constant", "per-step", 0.9, "step"))
+    key = StreamKey.for_iteration(3, 1)
+    whole = inner.sample_sums(policy, theta, 17, key, reduction)
+    joined = PathSums.concatenate([inner.sample_sums(policy, theta, 8, key, reduction),
+                                   inner.sample_sums(policy, theta, 9, key, reduction, first_path=8)])
+    assert_same_sums(whole, joined)
+    assert whole.values.sum() > 0 and whole.summary["truncated_games"] > 0
+    trials = theta + 0.05 * np.random.default_rng(2).normal(size=(3, 6))
+    local_trials = inner.trial_sums(policy, theta, trials, 17, key, reduction)
     for workers in (1, 2):
-        remote = train(model, policy, np.zeros(4), TrainConfig(**base, backend="ray", workers=workers,
-                                                               kernel="numba"))
+        sampler = RaySampler(inner, workers=workers)
+        assert_same_sums(whole, sampler.sample_sums(policy, theta, 17, key, reduction))
+        remote = sampler.trial_sums(policy, theta, trials, 17, key, reduction)
+        for name in ("kl", "signal", "unit"):
+            assert getattr(remote, name).tobytes() == getattr(local_trials, name).tobytes(), name
+    with pytest.raises(ValueError, match="gather: Tetris games are reduced"):
+        RaySampler(inner, workers=2).sample(policy, theta, 4, key)
+
+
+def test_gymnasium_episodes_identical_on_any_split(cluster):
+    from covariant.gym.features import make_features
+    from covariant.policies import LinearSoftmaxFeaturePolicy
+    from covariant.samplers.gym import VectorEnvSampler
+
+    features = make_features("identity", 4, np.random.default_rng(0))
+    inner = VectorEnvSampler("CartPole-v1", features, num_envs=3, horizon=60)
+    policy = LinearSoftmaxFeaturePolicy(features.n_features, 2)
+    theta = np.random.default_rng(1).normal(scale=0.5, size=policy.n_params)
+    key = StreamKey.for_iteration(8, 2)
+    try:
+        local = inner.sample(policy, theta, 11, key)
+        assert local.lengths.min() < local.lengths.max()  # episodes of different lengths, some cut at 60
+        for workers in (1, 2):
+            remote = RaySampler(inner, workers=workers).sample(policy, theta, 11, key)
+            assert_same_batch(local, remote, FIELDS[1:])
+            assert remote.states is None
+    finally:
+        inner.close()
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Training
+# ---------------------------------------------------------------------------------------------------------------
+
+TRAINING = {
+    "model": dict(model="two-state", objective="average", horizon=200, episodes=20, step="metric-length:0.1",
+                  kernel="numba"),
+    "env": dict(env="CartPole-v1", horizon=40, episodes=6, num_envs=2, step="backtracking:0.1", eval_episodes=2,
+                eval_every=2),
+    "tetris": dict(problem="tetris", features="dellacherie", board="6x8", episodes=10, step="metric-length:0.1",
+                   eval_episodes=2, eval_every=2),
+}
+
+
+@pytest.mark.parametrize("problem", sorted(TRAINING))
+def test_training_on_ray_equals_local_training(cluster, problem):
+    options = dict(TRAINING[problem], iterations=4, seed=3)
+    local = train(**options)
+    assert sum(h["accepted"] for h in local.history) >= 2
+    for workers in (1, 2) if problem == "model" else (2,):
+        remote = train(**options, backend="ray", workers=workers)
+        assert remote.theta.tobytes() == local.theta.tobytes()
+        assert comparable(remote.history) == comparable(local.history)
+        assert [{k: v for k, v in e.items() if k != "seconds"} for e in remote.evaluations] == \
+            [{k: v for k, v in e.items() if k != "seconds"} for e in local.evaluations]
+
+
+@pytest.mark.parametrize("method, extra", [("vanilla", {}), ("natural", {}),
+                                           ("enac", {"metric": "algorithm1"})])
+def test_statistics_gather_training_on_ray_equals_local(cluster, tmp_path, method, extra):
+    """Trained from per-path sums gathered from 1 or 2 workers (the constant baseline): the same bytes as from
+    the sums made in this process."""
+    path = tmp_path / "m.json"
+    path.write_text(json.dumps(random_model(5, 3, np.random.default_rng(4)).to_mapping()))
+    base = dict(model=str(path), method=method, gather="statistics", baseline="constant", objective="average",
+                horizon=50, iterations=4, episodes=30, seed=2, step="metric-length:0.1", **extra)
+    local = train(**base)
+    assert all(h["accepted"] for h in local.history)
+    for workers in (1, 2):
+        remote = train(**base, backend="ray", workers=workers)
         assert remote.theta.tobytes() == local.theta.tobytes()
         assert comparable(remote.history) == comparable(local.history)
 
 
-def test_statistics_gather_training_on_ray_equals_local(cluster):
-    """eNAC trained from per-path statistics gathered from 1 or 2 workers: the same bytes as in this process."""
-    model = random_model(5, 3, np.random.default_rng(4))
-    policy = TabularSoftmaxPolicy(5, 3)
-    base = {"method": "enac", "gather": "statistics", "metric": "algorithm1", "objective": "average",
-            "horizon": 50, "iterations": 4, "episodes": 30, "seed": 2, "step_rule": "metric-length"}
-    local = train(model, policy, np.zeros(15), TrainConfig(**base))
-    for workers in (1, 2):
-        remote = train(model, policy, np.zeros(15), TrainConfig(**base, backend="ray", workers=workers))
-        assert remote.theta.tobytes() == local.theta.tobytes()
-        assert comparable(remote.history) == comparable(local.history)
+def _history(out):
+    return comparable(json.loads(line) for line in (out / "history.jsonl").read_text().splitlines())
 
 
 def test_cli_ray_backend_matches_local(cluster, tmp_path, capsys):
@@ -180,8 +287,7 @@ def test_cli_ray_backend_matches_local(cluster, tmp_path, capsys):
     assert main([*common, "--out", str(tmp_path / "ray"), "--backend", "ray", "--workers", "2"]) == 0
     capsys.readouterr()
     theta = [json.loads((tmp_path / run / "theta.json").read_text()) for run in ("local", "ray")]
-    history = [[{k: v for k, v in json.loads(line).items() if k != "wall_time"}
-                for line in (tmp_path / run / "history.jsonl").read_text().splitlines()] for run in ("local", "ray")]
+    history = [_history(tmp_path / run) for run in ("local", "ray")]
     assert theta[0] == theta[1] and history[0] == history[1] and len(history[0]) == 4
 
 
@@ -198,19 +304,25 @@ def test_unreachable_cluster_address_is_one_line_error(tmp_path):
 
 def test_ray_sampler_refuses_what_it_cannot_split(cluster):
     model, policy, theta = setup(4, False)
-    sampler = RaySampler(model, workers=2)
+    inner = FiniteModelSampler(model, 4)
+    sampler = RaySampler(inner, workers=2)
     with pytest.raises(ValueError, match="rng: the ray backend needs a StreamKey"):
-        sampler.sample(policy, theta, 4, 4, np.random.default_rng(0))
+        sampler.sample(policy, theta, 4, np.random.default_rng(0))
     with pytest.raises(ValueError, match="episodes"):
-        sampler.sample(policy, theta, 0, 4, StreamKey(0))
+        sampler.sample(policy, theta, 0, StreamKey(0))
+    with pytest.raises(ValueError, match="first_path: the Ray backend samples whole batches"):
+        sampler.sample(policy, theta, 4, StreamKey(0), first_path=2)
     with pytest.raises(ValueError, match="workers"):
-        RaySampler(model, workers=0)
-    with pytest.raises(ValueError, match="kernel"):
-        RaySampler(model, kernel="cuda")
+        RaySampler(inner, workers=0)
+    with pytest.raises(ValueError, match="max_retries"):
+        RaySampler(inner, max_retries=-1)
     with pytest.raises(ValueError, match="policy: acts on"):
-        sampler.sample(TabularSoftmaxPolicy(2, 3), np.zeros(6), 4, 4, StreamKey(0))
+        sampler.sample(TabularSoftmaxPolicy(2, 3), np.zeros(6), 4, StreamKey(0))
+    with pytest.raises(ValueError, match="^baseline: 'mean' is taken per time step"):  # needs every path at once
+        sampler.sample_sums(policy, theta, 4, StreamKey(0), Reduction(make_objective("finite", 4)))
     with pytest.raises(ValueError, match="the Ray sampling tasks failed .*MemoryError"):  # a task that cannot run
-        RaySampler(model, workers=1, max_retries=0).sample(policy, theta, 4, 10**13, StreamKey(0))
+        RaySampler(FiniteModelSampler(model, 10**13), workers=1, max_retries=0).sample(policy, theta, 4,
+                                                                                        StreamKey(0))
 
 
 def test_joins_an_existing_cluster_with_ray_address(tmp_path):
@@ -257,6 +369,5 @@ def test_joins_an_existing_cluster_with_ray_address(tmp_path):
     assert local.returncode == 0, local.stderr
     for name in ("theta.json",):
         assert (tmp_path / "ray" / name).read_text() == (tmp_path / "local" / name).read_text()
-    history = [[{k: v for k, v in json.loads(line).items() if k != "wall_time"}
-                for line in (tmp_path / run / "history.jsonl").read_text().splitlines()] for run in ("local", "ray")]
+    history = [_history(tmp_path / run) for run in ("local", "ray")]
     assert history[0] == history[1] and len(history[0]) == 3

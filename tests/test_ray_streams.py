@@ -51,7 +51,7 @@ def test_each_path_reads_its_own_block_of_the_keyed_stream(backend, cont):
     model, policy, theta = setup(1)
     key = StreamKey.for_iteration(11, 4)
     N, T = 30, 12
-    batch = FiniteModelSampler(model, backend).sample(policy, theta, N, T, key, continue_prob=cont)
+    batch = FiniteModelSampler(model, T, cont, backend).sample(policy, theta, N, key)
     stream = np.random.Generator(np.random.PCG64(np.random.SeedSequence(11, spawn_key=(4,)))).random(N * (1 + 4 * T))
     L = uniforms_per_path(T)
     for i in range(N):
@@ -67,10 +67,10 @@ def test_each_path_reads_its_own_block_of_the_keyed_stream(backend, cont):
 def test_any_range_of_paths_equals_those_rows_of_the_whole_batch(backend, cont):
     model, policy, theta = setup(2)
     key = StreamKey.for_iteration(5, 0)
-    sampler = FiniteModelSampler(model, backend)
-    whole = sampler.sample(policy, theta, 40, 25, key, continue_prob=cont)
+    sampler = FiniteModelSampler(model, 25, cont, backend)
+    whole = sampler.sample(policy, theta, 40, key)
     for a, b in [(0, 1), (0, 40), (7, 19), (39, 40), (13, 35)]:
-        part = sampler.sample(policy, theta, b - a, 25, key, continue_prob=cont, first_path=a)
+        part = sampler.sample(policy, theta, b - a, key, first_path=a)
         assert_rows_equal(whole, part, slice(a, b))
 
 
@@ -78,8 +78,8 @@ def test_numpy_and_numba_bit_identical_on_keyed_streams():
     model, policy, theta = setup(3)
     key = StreamKey(123, (9, 2))
     for cont in (None, 0.95):
-        a = FiniteModelSampler(model, "numpy").sample(policy, theta, 64, 40, key, continue_prob=cont)
-        b = FiniteModelSampler(model, "numba").sample(policy, theta, 64, 40, key, continue_prob=cont)
+        a = FiniteModelSampler(model, 40, cont, "numpy").sample(policy, theta, 64, key)
+        b = FiniteModelSampler(model, 40, cont, "numba").sample(policy, theta, 64, key)
         for name in FIELDS:
             assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name
 
@@ -89,11 +89,11 @@ def test_blocked_reading_matches_one_read(backend, monkeypatch):
     """Batches too large to hold at once are read a block of steps at a time, per path: same numbers."""
     model, policy, theta = setup(4)
     key = StreamKey(8)
-    sampler = FiniteModelSampler(model, backend)
-    whole = sampler.sample(policy, theta, 20, 50, key, continue_prob=0.97)
+    sampler = FiniteModelSampler(model, 50, 0.97, backend)
+    whole = sampler.sample(policy, theta, 20, key)
     monkeypatch.setattr(finite_module, "_TIME_CHUNK_ELEMENTS", 4 * 20 * 7)  # 7 steps per block
-    blocked = sampler.sample(policy, theta, 20, 50, key, continue_prob=0.97)
-    part = sampler.sample(policy, theta, 9, 50, key, continue_prob=0.97, first_path=6)
+    blocked = sampler.sample(policy, theta, 20, key)
+    part = sampler.sample(policy, theta, 9, key, first_path=6)
     for name in FIELDS:
         np.testing.assert_array_equal(getattr(whole, name), getattr(blocked, name))
     assert_rows_equal(whole, part, slice(6, 15))
@@ -105,7 +105,7 @@ def test_generator_stream_is_read_in_place_and_advanced_exactly():
     N, T = 12, 9
     for make in (lambda: np.random.default_rng(3), lambda: np.random.Generator(np.random.MT19937(3))):
         rng = make()
-        batch = FiniteModelSampler(model).sample(policy, theta, N, T, rng)
+        batch = FiniteModelSampler(model, T).sample(policy, theta, N, rng)
         ref = make()
         stream = ref.random(uniforms_needed(N, T))
         assert rng.random() == ref.random()
@@ -117,16 +117,16 @@ def test_generator_stream_is_read_in_place_and_advanced_exactly():
 
 def test_different_keys_give_different_paths_and_bad_keys_are_refused():
     model, policy, theta = setup(6)
-    sampler = FiniteModelSampler(model)
-    a = sampler.sample(policy, theta, 50, 20, StreamKey.for_iteration(1, 0))
-    b = sampler.sample(policy, theta, 50, 20, StreamKey.for_iteration(1, 1))
-    c = sampler.sample(policy, theta, 50, 20, StreamKey.for_iteration(2, 0))
+    sampler = FiniteModelSampler(model, 20)
+    a = sampler.sample(policy, theta, 50, StreamKey.for_iteration(1, 0))
+    b = sampler.sample(policy, theta, 50, StreamKey.for_iteration(1, 1))
+    c = sampler.sample(policy, theta, 50, StreamKey.for_iteration(2, 0))
     assert not np.array_equal(a.actions, b.actions) and not np.array_equal(a.actions, c.actions)
     with pytest.raises(ValueError, match="seed"):
         StreamKey(-1)
     with pytest.raises(ValueError, match="key"):
         StreamKey(0, (1, -2))
     with pytest.raises(ValueError, match="first_path"):
-        sampler.sample(policy, theta, 5, 5, np.random.default_rng(0), first_path=3)
+        sampler.sample(policy, theta, 5, np.random.default_rng(0), first_path=3)
     with pytest.raises(ValueError, match="probs"):
-        sampler.sample_with_probs(np.full((4, 3), 0.5), 5, 5, StreamKey(0))
+        sampler.sample_with_probs(np.full((4, 3), 0.5), 5, StreamKey(0))

@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from covariant.cli import main
+from covariant.cli.tetris import load_weights
+from covariant.tetris import WEIGHTS_DIR
 from covariant.tetris.board import Board
-from covariant.tetris.cli import WEIGHTS_DIR, load_weights
 
 BOARD = "..........\n..........\n#.........\n##..#.....\n###.##.###\n"
 
@@ -39,21 +40,25 @@ def test_afterstates_json(tmp_path, capsys):
 def test_train_play_round_trip(tmp_path, capsys):
     out = tmp_path / "run"
     code, stdout, _ = run(capsys, "tetris", "train", "--features", "dellacherie", "--method", "natural",
-                          "--iterations", "3", "--games", "20", "--board", "6x8", "--seed", "1", "--out", str(out),
-                          "--json")
+                          "--iterations", "3", "--episodes", "20", "--board", "6x8", "--seed", "1", "--out",
+                          str(out), "--json")
     assert code == 0
-    final = json.loads(stdout)["final"]
-    assert final["iteration"] == 2 and final["total_games"] == 60
+    printed = json.loads(stdout)
+    final = printed["final"]
+    assert final["iteration"] == 2 and final["episodes"] == 20
     history = [json.loads(line) for line in (out / "history.jsonl").read_text().splitlines()]
     assert len(history) == 3 and all(h["accepted"] for h in history)
+    assert history[-1]["total_steps"] == sum(h["steps"] for h in history) and all(h["pieces"] > 0 for h in history)
     doc = load_weights(str(out / "weights.json"))
     assert doc["features"] == "dellacherie" and len(doc["weights"]) == 6 and doc["iterations"] == 3
+    assert doc["total_games"] == 60 and doc["total_pieces"] == sum(h["pieces"] for h in history)
+    assert doc["weights"] == printed["theta"] == json.loads((out / "theta.json").read_text())["theta"]
     assert (out / "learning.png").stat().st_size > 1000
-    # same seed, same run
-    code, stdout2, _ = run(capsys, "tetris", "train", "--features", "dellacherie", "--iterations", "3", "--games",
+    # same seed, same run (the natural method is the default)
+    code, stdout2, _ = run(capsys, "tetris", "train", "--features", "dellacherie", "--iterations", "3", "--episodes",
                            "20", "--board", "6x8", "--seed", "1", "--out", str(tmp_path / "again"), "--json")
-    assert json.loads(stdout2)["weights"] == doc["weights"]
-    code, stdout, _ = run(capsys, "tetris", "play", "--weights", str(out / "weights.json"), "--games", "5",
+    assert code == 0 and json.loads(stdout2)["theta"] == doc["weights"]
+    code, stdout, _ = run(capsys, "tetris", "play", "--weights", str(out / "weights.json"), "--episodes", "5",
                           "--board", "6x8", "--greedy", "--json")
     assert code == 0
     res = json.loads(stdout)
@@ -65,7 +70,7 @@ def test_train_play_round_trip(tmp_path, capsys):
 @pytest.mark.parametrize("name", sorted(p.stem for p in WEIGHTS_DIR.glob("*.json")))
 def test_committed_weights_load_and_play(name, capsys):
     doc = load_weights(name)
-    code, stdout, _ = run(capsys, "tetris", "play", "--weights", name, "--games", "2", "--max-pieces", "300",
+    code, stdout, _ = run(capsys, "tetris", "play", "--weights", name, "--episodes", "2", "--max-pieces", "300",
                           "--greedy", "--json")
     assert code == 0 and json.loads(stdout)["games"] == 2
     assert doc["iterations"] >= 1 and doc["total_games"] >= 1 and doc["wall_time_s"] > 0
@@ -82,10 +87,12 @@ def test_bench_json(capsys):
 
 
 @pytest.mark.parametrize("argv, needle", [
-    (["tetris", "train", "--iterations", "1", "--games", "1", "--out", "{tmp}"], "games: must be an integer >= 2"),
-    (["tetris", "train", "--iterations", "1", "--games", "4", "--board", "3x20", "--out", "{tmp}"], "board: width"),
-    (["tetris", "play", "--weights", "{tmp}/missing.json", "--games", "2"], "weights: cannot read"),
-    (["tetris", "play", "--weights", "{tmp}/bad.json", "--games", "2"], "needs the keys"),
+    (["tetris", "train", "--iterations", "1", "--episodes", "1", "--out", "{tmp}"], "episodes: must be >= 2"),
+    (["tetris", "train", "--iterations", "1", "--episodes", "4", "--board", "3x20", "--out", "{tmp}"],
+     "board: width"),
+    (["tetris", "train", "--games", "4", "--out", "{tmp}"], "unrecognized arguments: --games"),  # now --episodes
+    (["tetris", "play", "--weights", "{tmp}/missing.json", "--episodes", "2"], "weights: cannot read"),
+    (["tetris", "play", "--weights", "{tmp}/bad.json", "--episodes", "2"], "needs the keys"),
     (["tetris", "afterstates", "--board", "{tmp}/board.txt", "--piece", "Q"], "invalid choice"),
     (["tetris", "afterstates", "--board", "{tmp}/ragged.txt", "--piece", "I"], "line 2 has 3 cells"),
     (["tetris"], "give a sub-command"),

@@ -2,7 +2,9 @@
 
 On a 4-wide, 4-high board every reachable board can be enumerated, so the expected rows cleared per game J(θ) is
 the solution of one linear system; its finite-difference gradient and the exact visit-weighted Fisher are the
-independent references for the estimators of covariant.tetris.train.
+independent references for the estimators the Tetris run uses: the per-game sums of
+:class:`~covariant.samplers.tetris.TetrisSampler` reduced by :func:`covariant.estimators.estimate` (GPOMDP with the
+'constant' baseline, the per-step metric normalised per decision step, ``metric_scale`` 'step').
 """
 
 from __future__ import annotations
@@ -12,10 +14,35 @@ import pytest
 import scipy.sparse
 import scipy.sparse.linalg
 
+from covariant.estimators import EstimatorSettings, Reduction, estimate
+from covariant.objectives import make_objective
+from covariant.samplers.streams import StreamKey, path_words
+from covariant.samplers.tetris import TetrisSampler
 from covariant.tetris.board import Board
-from covariant.tetris.policy import gibbs_fisher, gibbs_log_probs, gibbs_probs, gibbs_score, greedy_action
-from covariant.tetris.simulator import sample_learning_batch
-from covariant.tetris.train import gradient_estimate, per_step_metric
+from covariant.tetris.policy import (
+    GibbsPolicy,
+    gibbs_fisher,
+    gibbs_log_probs,
+    gibbs_probs,
+    gibbs_score,
+    greedy_action,
+)
+from covariant.tetris.simulator import learning_sums
+
+
+def tetris_reduction(baseline="constant", beta=None):
+    """What a Tetris run reduces its games with (the defaults of `covariant tetris train`)."""
+    return Reduction(make_objective("finite", None, episodic=True),
+                     EstimatorSettings("gpomdp", baseline, "per-step", beta, "step"))
+
+
+def sampled(theta, n, key, board, baseline="constant", features="dellacherie"):
+    """(per-game sums, their estimate, the policy, the reduction) for n games keyed by ``key``."""
+    sampler = TetrisSampler(features, board)
+    policy = GibbsPolicy(sampler.n_params)
+    reduction = tetris_reduction(baseline)
+    sums = sampler.sample_sums(policy, theta, n, key, reduction)
+    return sums, estimate(policy, theta, sums, reduction), policy, reduction
 
 
 def _random_case(seed=0, n=9, d=5):
@@ -137,21 +164,57 @@ def _exact(theta):
 THETA = np.array([-0.3, 0.6, -0.2, -0.25, -0.5, -0.15])
 
 
+def test_training_reduces_tetris_games_with_these_estimators():
+    from covariant.problems import build_run
+    from covariant.training import settings_from
+
+    parts = build_run(settings_from({"problem": "tetris", "features": FS, "board": "4x4", "iterations": 1,
+                                     "episodes": 2}))
+    try:
+        assert parts.source.reduction == tetris_reduction() and parts.source.gather == "statistics"
+    finally:
+        parts.close()
+
+
+def test_estimate_is_gpomdp_with_a_constant_baseline_and_the_per_step_metric():
+    # The formulas of the Tetris learner by their definitions, on the per-game sums of the very same games:
+    # g = (1/N) Σ_i (Σ_t ψ_t R_t − b Σ_t ψ_t) with b = Σ_i Σ_t R_t / Σ_i T_i, its standard errors over games, and
+    # G = Σ_i Σ_t Cov_π[φ(s_t, ·)] / Σ_i T_i.
+    key = StreamKey(9, (2,))
+    sums, est, _, _ = sampled(THETA, 300, key, (6, 8))
+    games = learning_sums(THETA, FS, path_words(key, 0, 300), board=(6, 8))
+    steps = games.steps.sum()
+    b = games.return_sums.sum() / steps
+    per_game = games.trace_sums - b * games.score_sums
+    g = est.gradient
+    assert g.baseline_value == pytest.approx(b, rel=1e-12) and b > 0
+    np.testing.assert_allclose(g.gradient, per_game.mean(axis=0), rtol=1e-10, atol=1e-12)
+    np.testing.assert_allclose(g.stderr, per_game.std(axis=0, ddof=1) / np.sqrt(300), rtol=1e-10)
+    np.testing.assert_allclose(est.metric.to_dense(), games.fisher_sums.sum(axis=0) / steps, rtol=1e-12)
+    assert g.value == pytest.approx(games.lines.mean()) and est.metric_factor == 1.0 / steps
+    assert sums.lengths.tolist() == games.steps.tolist() and sums.summary["pieces"] == games.pieces.sum()
+    _, plain, _, _ = sampled(THETA, 300, key, (6, 8), baseline="none")
+    assert plain.gradient.baseline_value == 0
+    np.testing.assert_allclose(plain.gradient.gradient, games.trace_sums.mean(axis=0), rtol=1e-12)
+
+
 def test_sampled_gradient_and_metric_match_the_exact_ones():
     J, steps, fisher_total = _exact(THETA)
     h = 1e-5
     grad = np.array([(_exact(THETA + h * e)[0] - _exact(THETA - h * e)[0]) / (2 * h) for e in np.eye(6)])
-    batch = sample_learning_batch(THETA, FS, 40_000, np.random.default_rng(0), board=(W, H))
+    sums, est, policy, _ = sampled(THETA, 40_000, StreamKey(0), (W, H))
     # J and the expected number of decisions per game, within 4 standard errors of their Monte-Carlo means
-    lines = batch.lines.astype(float)
+    lines = sums.values
     assert abs(lines.mean() - J) < 4 * lines.std() / np.sqrt(lines.size)
-    assert abs(batch.steps.mean() - steps) < 4 * batch.steps.std() / np.sqrt(batch.steps.size)
-    g, se, _ = gradient_estimate(batch, "mean")
+    assert abs(sums.lengths.mean() - steps) < 4 * sums.lengths.std() / np.sqrt(sums.lengths.size)
+    assert est.gradient.value == lines.mean()
+    g, se = est.gradient.gradient, est.gradient.stderr
     assert np.all(np.abs(g - grad) < 4 * se + 1e-3 * np.abs(grad)), (g, grad, se)
-    g0, se0, b0 = gradient_estimate(batch, "none")
-    assert b0 == 0 and np.all(np.abs(g0 - grad) < 4 * se0)
-    assert np.all(se <= se0 * 1.05)  # the mean baseline does not hurt here
-    G = per_step_metric(batch).to_dense()
+    no_baseline = estimate(policy, THETA, sums, tetris_reduction("none")).gradient
+    g0, se0 = no_baseline.gradient, no_baseline.stderr
+    assert no_baseline.baseline_value == 0 and np.all(np.abs(g0 - grad) < 4 * se0)
+    assert np.all(se <= se0 * 1.05)  # the constant baseline does not hurt here
+    G = est.metric.to_dense()
     np.testing.assert_allclose(G, fisher_total / steps, rtol=0.05, atol=0.02 * np.abs(fisher_total / steps).max())
     assert grad @ g > 0
 
@@ -163,16 +226,17 @@ def test_natural_direction_is_covariant_under_feature_rescaling():
     from dataclasses import replace
 
     from covariant.solvers import solve
-    from covariant.steps import metric_length_step
+    from covariant.updates import metric_length_step
 
-    batch = sample_learning_batch(THETA, FS, 400, np.random.default_rng(3), board=(6, 8))
+    sums, _, policy, reduction = sampled(THETA, 400, StreamKey(3), (6, 8))
     C = np.diag([2.0, 0.1, 5.0, 1.0, 0.3, 7.0])
-    scaled = replace(batch, score_sums=batch.score_sums @ C, trace_sums=batch.trace_sums @ C,
-                     fisher_sums=np.einsum("ij,njk,kl->nil", C, batch.fisher_sums, C))
+    vectors = ("signal_scores", "unit_scores", "scores", "metric_scores", "critic_scores")
+    scaled = replace(sums, **{name: getattr(sums, name) @ C for name in vectors},
+                     fisher=np.einsum("ij,njk,kl->nil", C, sums.fisher, C))
     steps = []
-    for b in (batch, scaled):
-        g, _, _ = gradient_estimate(b)
-        G = per_step_metric(b)
+    for s in (sums, scaled):
+        est = estimate(policy, THETA, s, reduction)
+        g, G = est.gradient.gradient, est.metric
         nat = metric_length_step(solve(G, g).x, G, 0.1).delta
         van = metric_length_step(g, G, 0.1).delta
         steps.append((nat, van))

@@ -334,3 +334,101 @@ def test_feature_names_and_bad_weights():
         play_games(np.zeros(3), "bt22", 1, np.random.default_rng(0))
     with pytest.raises(ValueError, match="features: unknown"):
         play_games(np.zeros(3), "nope", 1, np.random.default_rng(0))
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# The Tetris sampler: games seeded from the keyed stream, any split of a batch gives the same per-game sums
+# ---------------------------------------------------------------------------------------------------------------
+
+SUM_FIELDS = ("values", "lengths", "terminated", "signal_scores", "unit_scores", "baseline_total", "baseline_count",
+              "scores", "returns", "metric_scores", "fisher", "metric_weight", "critic_scores", "critic_returns")
+DELL_THETA = np.array([-0.3, 0.6, -0.2, -0.25, -0.5, -0.15])
+
+
+def tetris_setup(max_pieces=0, beta=None, estimator="gpomdp"):
+    from covariant.estimators import EstimatorSettings, Reduction
+    from covariant.objectives import make_objective
+    from covariant.samplers.tetris import TetrisSampler
+    from covariant.tetris.policy import GibbsPolicy
+
+    sampler = TetrisSampler("dellacherie", "6x8", max_pieces)
+    reduction = Reduction(make_objective("finite", max_pieces or None, episodic=True),
+                          EstimatorSettings(estimator, "constant", "per-step", beta, "step"))
+    return sampler, GibbsPolicy(sampler.n_params), reduction
+
+
+def assert_same_sums(a, b):
+    for name in SUM_FIELDS:
+        x, y = getattr(a, name), getattr(b, name)
+        assert (x is None) == (y is None), name
+        if x is not None:
+            assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
+    assert a.summary == b.summary
+
+
+@pytest.mark.parametrize("max_pieces, beta", [(0, None), (12, 0.9)])
+def test_tetris_sampler_ranges_join_to_the_whole_batch(max_pieces, beta):
+    from covariant.batch import PathSums
+    from covariant.samplers.streams import StreamKey, path_words
+
+    sampler, policy, reduction = tetris_setup(max_pieces, beta)
+    key = StreamKey.for_iteration(4, 2)
+    whole = sampler.sample_sums(policy, DELL_THETA, 23, key, reduction)
+    for cut in (1, 9, 22):
+        parts = [sampler.sample_sums(policy, DELL_THETA, cut, key, reduction),
+                 sampler.sample_sums(policy, DELL_THETA, 23 - cut, key, reduction, first_path=cut)]
+        assert_same_sums(whole, PathSums.concatenate(parts))
+    # game i is the simulator's game seeded by the i-th word of the key's stream, and the sums are its sums
+    from covariant.tetris.simulator import learning_sums
+
+    ref = learning_sums(DELL_THETA, "dellacherie", path_words(key, 0, 23), board=(6, 8), beta=beta or 1.0,
+                        max_pieces=max_pieces)
+    assert whole.values.tolist() == ref.lines.tolist() and whole.lengths.tolist() == ref.steps.tolist()
+    assert whole.signal_scores.tobytes() == ref.trace_sums.tobytes()
+    assert whole.unit_scores.tobytes() == ref.score_sums.tobytes()
+    assert whole.fisher.tobytes() == ref.fisher_sums.tobytes()
+    assert whole.baseline_total.tobytes() == ref.return_sums.tobytes()
+    assert whole.terminated.tolist() == (~ref.truncated).tolist()
+    assert whole.summary == {"pieces": int(ref.pieces.sum()), "truncated_games": int(ref.truncated.sum()),
+                             "afterstates": int(ref.afterstates.sum())}
+    assert whole.values.sum() > 0 and (ref.truncated.any() if max_pieces else not ref.truncated.any())
+    other = sampler.sample_sums(policy, DELL_THETA, 23, StreamKey.for_iteration(4, 3), reduction)
+    assert other.lengths.tolist() != whole.lengths.tolist()
+
+
+def test_tetris_sampler_trial_sums_replay_ranges_and_refusals():
+    from covariant.batch import TrialSums
+    from covariant.samplers.streams import StreamKey, path_words
+    from covariant.tetris.policy import GibbsPolicy
+    from covariant.tetris.simulator import trial_sums
+
+    sampler, policy, reduction = tetris_setup(beta=0.9)
+    key = StreamKey(7, (1,))
+    trials = DELL_THETA + 0.1 * np.random.default_rng(0).normal(size=(3, 6))
+    whole = sampler.trial_sums(policy, DELL_THETA, trials, 15, key, reduction)
+    joined = TrialSums.concatenate([sampler.trial_sums(policy, DELL_THETA, trials, 6, key, reduction),
+                                    sampler.trial_sums(policy, DELL_THETA, trials, 9, key, reduction, first_path=6)])
+    ref = trial_sums(DELL_THETA, trials, "dellacherie", path_words(key, 0, 15), board=(6, 8), beta=0.9)
+    for name in ("kl", "signal", "unit"):
+        assert getattr(whole, name).tobytes() == getattr(joined, name).tobytes(), name
+    assert whole.kl.tobytes() == ref.kl.tobytes() and whole.signal.tobytes() == ref.ratio_trace.tobytes()
+    assert whole.unit.tobytes() == ref.ratio_sum.tobytes() and np.all(whole.kl > 0)
+    with pytest.raises(ValueError, match="gather: Tetris games are reduced"):
+        sampler.sample(policy, DELL_THETA, 4, key)
+    with pytest.raises(ValueError, match="rng: Tetris games are seeded from a StreamKey"):
+        sampler.sample_sums(policy, DELL_THETA, 4, np.random.default_rng(0), reduction)
+    with pytest.raises(ValueError, match="policy: Tetris with the dellacherie features"):
+        sampler.sample_sums(GibbsPolicy(5), np.zeros(5), 4, key, reduction)
+
+
+def test_tetris_sampler_play_is_the_simulator_on_the_keyed_seeds():
+    from covariant.samplers.streams import StreamKey, path_words
+
+    sampler, _, _ = tetris_setup()
+    key = StreamKey(3, (0, 1))
+    theta = np.array([-1.0, 1, -1, -1, -4, -1])
+    for greedy in (True, False):
+        got = sampler.play(theta, 6, key, board=(8, 8), greedy=greedy, max_pieces=200)
+        ref = play_games(theta, "dellacherie", seeds=path_words(key, 0, 6), board=(8, 8), greedy=greedy,
+                         max_pieces=200).summary()
+        assert got == ref and got["games"] == 6

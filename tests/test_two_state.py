@@ -51,9 +51,17 @@ def test_outputs(tmp_path, demo):
     summary = json.loads(paths["summary"].read_text())
     assert len(summary["runs"]) == 12
     required = {"method", "scale", "step_rule", "iterations_to_1.9", "iterations_to_1.99", "final_J",
-                "covariance_gap"}
+                "covariance_gap", "rejected_steps"}
     for row in summary["runs"]:
         assert required <= set(row)
+        if row["step_rule"] == "constant":
+            assert row["rejected_steps"] == 0
+        else:  # a metric-length step is refused only once the policy is deterministic in floating point (dᵀGd = 0)
+            run = demo.run(row["method"], row["scale"], row["step_rule"])
+            assert row["rejected_steps"] == int((~run.trace.accepted).sum()) > 0
+            assert np.all(run.trace.values[:-1][~run.trace.accepted] > 2.0 - 1e-9)
+            assert {r for r in run.trace.reasons if r} == {"dᵀGd = 0 is not positive: the direction has no length "
+                                                           "in the metric"}
     assert not list((tmp_path / "out").glob(".*.tmp"))
 
 

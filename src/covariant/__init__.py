@@ -1,30 +1,32 @@
 """covariant — covariant (natural) policy search after Bagnell & Schneider, *Covariant Policy Search* (IJCAI 2003).
 
-The main entry points:
+One pipeline for every problem (docs/architecture.md):
 
-* :mod:`covariant.models` — finite MDPs/POMDPs (:class:`FiniteModel`, :func:`load_model`);
-* :mod:`covariant.policies` — the :class:`Policy` protocol, softmax policies and reparameterizations;
-* :mod:`covariant.exact` — exact J, ∇J, path metrics and natural gradients (:func:`analyze`);
-* :mod:`covariant.metric` — metric representations and the natural gradient G⁺∇J;
-* :mod:`covariant.samplers`, :mod:`covariant.estimators`, :mod:`covariant.solvers` — sampled paths, gradient and
-  metric estimators, linear solvers for the natural direction;
-* :mod:`covariant.steps` and :mod:`covariant.algorithms` — step rules, exact ascent and the training loop
-  (:func:`train` with a :class:`TrainConfig`).
+* :mod:`covariant.objectives` — the finite-horizon, average-reward and discounted objectives as values;
+* :mod:`covariant.policies` — the one policy protocol: softmax, linear Gaussian, reparameterizations;
+* :mod:`covariant.samplers` — keyed batches from finite models, Gymnasium environments and Tetris, on Ray too;
+* :mod:`covariant.batch`, :mod:`covariant.estimators`, :mod:`covariant.critics` — per-step paths and per-path
+  sums; J, ∇J and the path metric (Algorithm 1, Theorems 1–2); compatible critics (§5);
+* :mod:`covariant.metric`, :mod:`covariant.solvers`, :mod:`covariant.updates` — the natural direction G⁺∇J and
+  the step rules;
+* :mod:`covariant.loop` — the one training loop; :mod:`covariant.exact` — exact analysis and exact oracles;
+* :mod:`covariant.training` — training from settings, as the ``covariant`` command does.
 """
 
 from covariant.envs import register_envs
-from covariant.algorithms import TrainConfig, TrainResult, exact_ascent, train
-from covariant.estimators import EstimatorSettings, estimate
+from covariant.estimators import EstimatorSettings, Reduction, estimate
 from covariant.exact import ExactAnalysis, analyze, objective_value
 from covariant.metric import BlockDiagonalMetric, DenseMetric, Metric, natural_gradient
 from covariant.models import FiniteModel, load_model, random_model, two_state_mdp
-from covariant.objectives import Objective
-from covariant.paths import PathBatch
+from covariant.objectives import AverageReward, Discounted, FiniteHorizon, Objective
+from covariant.batch import PathSums, StepBatch
 from covariant.samplers import FiniteModelSampler, StreamKey
 from covariant.solvers import SolveResult, solve
 from covariant.policies import (
+    FinitePolicy,
     LinearGaussianPolicy,
     LinearReparameterizedPolicy,
+    LinearSoftmaxFeaturePolicy,
     LinearSoftmaxPolicy,
     Policy,
     ReparameterizedPolicy,
@@ -37,35 +39,38 @@ __version__ = "0.1.0"
 register_envs()
 
 __all__ = [
+    "AverageReward",
     "BlockDiagonalMetric",
     "DenseMetric",
+    "Discounted",
     "EstimatorSettings",
     "ExactAnalysis",
+    "FiniteHorizon",
     "FiniteModel",
     "FiniteModelSampler",
+    "FinitePolicy",
     "LinearGaussianPolicy",
     "LinearReparameterizedPolicy",
+    "LinearSoftmaxFeaturePolicy",
     "LinearSoftmaxPolicy",
     "Metric",
     "Objective",
-    "PathBatch",
+    "PathSums",
     "Policy",
+    "Reduction",
     "ReparameterizedPolicy",
     "ScaledPolicy",
     "SolveResult",
+    "StepBatch",
     "StreamKey",
     "TabularSoftmaxPolicy",
-    "TrainConfig",
-    "TrainResult",
     "__version__",
     "analyze",
     "estimate",
-    "exact_ascent",
     "load_model",
     "natural_gradient",
     "objective_value",
     "random_model",
     "solve",
-    "train",
     "two_state_mdp",
 ]

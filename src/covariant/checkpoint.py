@@ -3,7 +3,7 @@
 A checkpoint folder holds
 
 * ``checkpoint.json`` — the manifest, and the commit point: format tag and version, the iterations done, the
-  random-stream state, the step rule's state, the run's resolved settings, a fingerprint of the model, the history
+  random-stream state, the step rule's state, the run's resolved settings, a fingerprint of the problem, the history
   so far, the name and SHA-256 of the array file, and a SHA-256 of the manifest's own canonical JSON;
 * ``state-<iteration>-<hash>.npz`` — θ (and any other arrays), written with ``numpy.savez``, read with
   ``allow_pickle=False``. Nothing is ever pickled.
@@ -14,9 +14,10 @@ any moment therefore leaves either the previous checkpoint or the new one, never
 an array file that does not belong to its manifest.
 
 Random-stream state: the sampler draws the paths of iteration k from the per-path streams of
-``StreamKey.for_iteration(stream_seed, k)`` (:mod:`covariant.samplers.finite`), so the stream seed and the number
-of iterations done *are* the whole RNG state. The step rules of :mod:`covariant.steps` keep no state between
-iterations; ``step_state`` is stored (empty for them) so that a rule that does can be resumed the same way.
+``StreamKey.for_iteration(stream_seed, k)`` (:mod:`covariant.samplers.streams`), evaluations and random feature
+maps from keys of their own, so the stream seed and the number of iterations done *are* the whole RNG state, for
+every problem. The step rules of :mod:`covariant.updates` keep no state between iterations; ``step_state`` is
+stored (empty for them) so that a rule that does can be resumed the same way.
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ from __future__ import annotations
 import hashlib
 import io
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -32,56 +33,25 @@ import numpy as np
 from numpy.typing import NDArray
 
 from covariant.io import atomic_write, atomic_write_text, ensure_output_dir
-from covariant.models import FiniteModel
+from covariant.loop import TrainState
 
 __all__ = ["CHECKPOINT_FORMAT", "CHECKPOINT_VERSION", "Checkpoint", "TrainState", "checkpoint_dir",
-           "find_checkpoint", "load_checkpoint", "model_fingerprint", "save_checkpoint"]
+           "find_checkpoint", "load_checkpoint", "save_checkpoint"]
 
 CHECKPOINT_FORMAT = "covariant-checkpoint"
-CHECKPOINT_VERSION = 1
+CHECKPOINT_VERSION = 2
 MANIFEST = "checkpoint.json"
 _SUBDIR = "checkpoint"
 
 
 @dataclass(frozen=True)
-class TrainState:
-    """Where a training run stands after ``iteration`` iterations.
-
-    Attributes:
-        iteration: iterations completed (the next one to run).
-        theta: the current parameters.
-        history: one record per completed iteration.
-        total_steps: environment steps sampled so far.
-        stream_seed: the seed of the per-iteration random streams.
-        step_state: the step rule's state (JSON values; empty for the stateless rules).
-    """
-
-    iteration: int
-    theta: NDArray[np.float64]
-    history: tuple[dict[str, Any], ...]
-    total_steps: int
-    stream_seed: int
-    step_state: dict[str, Any] = field(default_factory=dict)
-
-
-@dataclass(frozen=True)
 class Checkpoint:
-    """A loaded checkpoint: the state, the run's settings and the fingerprint of the model it was made on."""
+    """A loaded checkpoint: the state, the run's settings and the fingerprint of the problem it was made on."""
 
     state: TrainState
     settings: dict[str, Any]
-    model_sha256: str
+    problem_sha256: str
     path: Path
-
-
-def model_fingerprint(model: FiniteModel) -> str:
-    """SHA-256 over the model's arrays (shapes, dtypes and bytes): a checkpoint belongs to one model."""
-    h = hashlib.sha256()
-    for arr in (model.transitions, model.rewards, model.start, model.observation_matrix):
-        a = np.ascontiguousarray(arr, dtype=np.float64)
-        h.update(str(a.shape).encode())
-        h.update(a.tobytes())
-    return h.hexdigest()
 
 
 def _manifest_digest(manifest: dict[str, Any]) -> str:
@@ -97,7 +67,7 @@ def _npz_bytes(arrays: dict[str, NDArray[Any]]) -> bytes:
     return buffer.getvalue()
 
 
-def save_checkpoint(directory: str | Path, state: TrainState, settings: dict[str, Any], model_sha256: str) -> Path:
+def save_checkpoint(directory: str | Path, state: TrainState, settings: dict[str, Any], problem_sha256: str) -> Path:
     """Write ``state`` into ``directory`` (created if needed) atomically; return the manifest's path.
 
     ``settings`` (the run's resolved settings) and every history record must be JSON with finite numbers.
@@ -116,7 +86,7 @@ def save_checkpoint(directory: str | Path, state: TrainState, settings: dict[str
                 "next_iteration_key": [int(state.stream_seed), int(state.iteration)]},
         "step_state": state.step_state,
         "settings": settings,
-        "model_sha256": model_sha256,
+        "problem_sha256": problem_sha256,
         "arrays": {"file": name, "sha256": digest, "theta_size": int(theta.size)},
         "history": list(state.history),
     }
@@ -192,7 +162,7 @@ def load_checkpoint(directory: str | Path) -> Checkpoint:
     stream_seed = _require(rng, "stream_seed", (int,), where)
     step_state = _require(data, "step_state", (dict,), where)
     settings = _require(data, "settings", (dict,), where)
-    model_sha = _require(data, "model_sha256", (str,), where)
+    problem_sha = _require(data, "problem_sha256", (str,), where)
     arrays = _require(data, "arrays", (dict,), where)
     history = _require(data, "history", (list,), where)
     if iteration < 0 or total_steps < 0 or stream_seed < 0:
@@ -225,4 +195,4 @@ def load_checkpoint(directory: str | Path) -> Checkpoint:
                          f"{theta.dtype} shape {theta.shape}")
     state = TrainState(iteration=iteration, theta=theta, history=tuple(history), total_steps=total_steps,
                        stream_seed=stream_seed, step_state=step_state)
-    return Checkpoint(state=state, settings=settings, model_sha256=model_sha, path=path)
+    return Checkpoint(state=state, settings=settings, problem_sha256=problem_sha, path=path)

@@ -1,80 +1,142 @@
 """Sampled estimators of J, ∇J and the path-distribution metric (paper §4, Algorithm 1, Theorems 1–2).
 
-Gradient estimators (each returns per-path contributions whose mean is the estimate, so standard errors come
-for free):
+Every estimate is made in two steps (docs/architecture.md):
 
-* :func:`reinforce` — whole-path return times the score sum (Williams 1992);
-* :func:`gpomdp` — each score weighted by the reward that follows it (Baxter & Bartlett 2001; the policy-gradient
-  theorem of Sutton et al. 1999), with optional γᵗ discounting for the start-state objective;
-* :func:`gpomdp_average` — the β-discounted eligibility trace for the average reward (Baxter & Bartlett 2001),
-  whose mean is Σ_s d(s) Σ_a ∇π(a|s) Q_β(s, a), tending to ∇J as β → 1.
+1. :func:`reduce_steps` turns a :class:`~covariant.batch.StepBatch` into per-path sums
+   (:class:`~covariant.batch.PathSums`) — a sampler's worker can do this for its range of paths, and the Tetris
+   kernel does it in place;
+2. :func:`estimate` turns per-path sums into J, ∇J with standard errors and the metric.
 
-Baselines: ``none``; ``mean`` (the batch mean of the return, per time step for GPOMDP); ``optimal`` — the
-per-component variance-minimising baseline b_k = E[z_k² R] / E[z_k²] (Greensmith, Bartlett & Baxter 2004; Peters &
-Schaal 2008), per time step for GPOMDP. A baseline estimated from the same batch adds an O(1/N) bias.
+Gradient estimators (per-path contributions whose mean is the estimate, so standard errors come for free):
+
+* ``reinforce`` — the whole-path return times the score sum (Williams 1992);
+* ``gpomdp`` — each score weighted by the reward that follows it, Σ_{t≥u} β^{t−u} r_t (Baxter & Bartlett 2001;
+  the policy-gradient theorem of Sutton et al. 1999); β = 1 is unbiased, and for the average reward the trace is
+  normalised by the path length (:meth:`covariant.objectives.AverageReward.gradient_terms`).
+
+Baselines: ``none``; ``mean`` — per time step for GPOMDP on episodic objectives (the batch mean of the
+reward-to-go over the paths alive at u; whether a path is alive at u depends only on actions before u, so this
+stays unbiased up to the O(1/N) of a batch baseline even when paths end by their own actions), and the constant
+below otherwise; ``constant`` — one number: the mean reward-to-go over visited steps (the mean return for
+REINFORCE, the mean reward for the average objective); ``optimal`` — the per-component variance-minimising
+b_k = E[z_k² R] / E[z_k²] (Greensmith, Bartlett & Baxter 2004; Peters & Schaal 2008), per time step for GPOMDP.
+Per-time baselines need every path of the batch; the others are computed from per-path sums.
 
 Metric estimators (the expectation of each is the exact metric of :mod:`covariant.exact`):
 
-* ``algorithm1`` — the mean of z zᵀ over paths, z = Σ_t √w_t ∇log π(a_t|o_t), as a matrix-free
-  :class:`~covariant.metric.ScoreMatrixMetric` (Algorithm 1; cross-time terms vanish in expectation);
-* ``per-step`` — Σ_t w_t F(o_t) averaged over paths, using the policy's closed-form F (same expectation, lower
-  variance; block-diagonal for a tabular policy).
+* ``algorithm1`` — the mean of z zᵀ over paths, z = Σ_t √w_t ∇log π(a_t|o_t), matrix-free (Algorithm 1;
+  cross-time terms vanish in expectation);
+* ``per-step`` — Σ_t w_t F(o_t) averaged over paths with the policy's closed-form F (same expectation, lower
+  variance).
 
-The per-step weights w_t select the problem: 1 (finite horizon, Algorithm 1), 1/L (average reward, Theorem 1),
-(1 − γ)γᵗ (discounted by horizon, Theorem 2) or (1 − γ) (discounted by 1 − γ termination, §4.2).
+The objective's weights w_t select the problem (Algorithm 1, Theorem 1 or 2). ``metric_scale`` ``path`` keeps the
+path metric; ``step`` divides it by the mean total weight per path — for the finite horizon the mean of F over
+visited steps, the normalisation of TRPO's mean KL and of Kakade's (2002) Tetris metric.
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
+import scipy.signal
 from numpy.typing import ArrayLike, NDArray
 
+from covariant.batch import PathSums, StepBatch, TrialSums
 from covariant.metric import Metric, ScoreMatrixMetric
-from covariant.objectives import Objective
-from covariant.paths import PathBatch, discounted_suffix_sums
+from covariant.objectives import GradientTerms, Objective
 from covariant.policies.base import Policy, check_theta
 
-__all__ = [
-    "BASELINES",
-    "GRADIENT_ESTIMATORS",
-    "METRIC_ESTIMATORS",
-    "TERMINATIONS",
-    "Estimate",
-    "EstimatorSettings",
-    "GradientEstimate",
-    "default_horizon",
-    "estimate",
-    "gpomdp",
-    "gpomdp_average",
-    "metric_algorithm1",
-    "metric_per_step",
-    "metric_step_weights",
-    "path_values",
-    "reinforce",
-    "standard_errors",
-]
+__all__ = ["BASELINES", "GRADIENT_ESTIMATORS", "METRIC_ESTIMATORS", "METRIC_SCALES", "Estimate",
+           "EstimatorSettings", "GradientEstimate", "Reduction", "estimate", "metric_factor", "reduce_steps",
+           "standard_errors", "step_trial", "trial_terms"]
 
 GRADIENT_ESTIMATORS: tuple[str, ...] = ("reinforce", "gpomdp")
-BASELINES: tuple[str, ...] = ("none", "mean", "optimal")
+BASELINES: tuple[str, ...] = ("none", "mean", "constant", "optimal")
 METRIC_ESTIMATORS: tuple[str, ...] = ("per-step", "algorithm1")
-TERMINATIONS: tuple[str, ...] = ("horizon", "geometric")
+METRIC_SCALES: tuple[str, ...] = ("path", "step")
 
 _DENSE_SCORE_LIMIT = 2**27
 """The largest N·T·n for which the per-time, per-component optimal GPOMDP baseline builds its (N, T, n) array."""
+
+
+def _check_choice(value: Any, choices: tuple[str, ...], field: str) -> str:
+    if value not in choices:
+        raise ValueError(f"{field}: unknown '{value}' (choose from {', '.join(choices)})")
+    return str(value)
+
+
+@dataclass(frozen=True)
+class EstimatorSettings:
+    """Which estimators to use (module docstring).
+
+    Attributes:
+        estimator: ``reinforce`` or ``gpomdp``.
+        baseline: ``none``, ``mean``, ``constant`` or ``optimal``.
+        metric: ``per-step`` (closed-form F) or ``algorithm1`` (mean of z zᵀ).
+        beta: GPOMDP's trace factor in [0, 1]; None takes the objective's default (0.95 for the average reward,
+            1 otherwise).
+        metric_scale: ``path`` (the path metric) or ``step`` (normalised per unit of step weight).
+    """
+
+    estimator: str = "gpomdp"
+    baseline: str = "mean"
+    metric: str = "per-step"
+    beta: float | None = None
+    metric_scale: str = "path"
+
+    def __post_init__(self) -> None:
+        _check_choice(self.estimator, GRADIENT_ESTIMATORS, "estimator")
+        _check_choice(self.baseline, BASELINES, "baseline")
+        _check_choice(self.metric, METRIC_ESTIMATORS, "metric")
+        _check_choice(self.metric_scale, METRIC_SCALES, "metric_scale")
+        if self.beta is not None and (isinstance(self.beta, bool) or not isinstance(self.beta, (int, float))
+                                      or not 0.0 <= self.beta <= 1.0):
+            raise ValueError(f"beta: must be in [0, 1], got {self.beta!r}")
+
+    def trace(self, objective: Objective) -> float:
+        """β for this objective."""
+        return objective.default_beta if self.beta is None else float(self.beta)
+
+
+@dataclass(frozen=True)
+class Reduction:
+    """What per-path sums must carry for one estimate: the objective, the estimators, and the critic (``enac``
+    with its start features, or ``nac`` with its trace λ), if the direction comes from one."""
+
+    objective: Objective
+    settings: EstimatorSettings = EstimatorSettings()
+    critic: str | None = None
+    start_features: str = "constant"
+    critic_lambda: float = 0.0
+
+    def __post_init__(self) -> None:
+        self.objective.check_estimator(self.settings.estimator, self.settings.baseline)
+
+    @property
+    def per_time_baseline(self) -> bool:
+        """Whether the baseline is taken per time step over the whole batch (``mean`` for episodic GPOMDP, or
+        ``optimal``)."""
+        s = self.settings
+        if s.baseline == "optimal":
+            return s.estimator == "gpomdp"
+        return s.baseline == "mean" and s.estimator == "gpomdp" and self.objective.per_time_baseline()
+
+    def check_sums(self) -> None:
+        """A ValueError unless these estimates can come from per-path sums alone (the statistics gather)."""
+        if self.per_time_baseline:
+            raise ValueError(f"baseline: '{self.settings.baseline}' is taken per time step over every path; from "
+                             "per-path sums use 'constant' or 'none' (or gather paths)")
 
 
 @dataclass(frozen=True)
 class GradientEstimate:
     """A sampled gradient: the mean of ``per_path`` (N, n) contributions, with standard errors.
 
-    ``value`` and ``value_stderr`` estimate J from the same paths. ``step_weights`` (N, T) are scalar weights
-    c_{i,t} with gradient ≈ (1/N) Σ_i Σ_t c_{i,t} ∇log π(a_{i,t}|o_{i,t}) — exactly for the ``none`` and ``mean``
-    baselines, and with the ``mean`` baseline's weights for ``optimal`` (whose baseline is per component). They
-    define the importance-sampled surrogate (1/N) Σ_i Σ_t ρ_{i,t} c_{i,t} used to check a step.
-    """
+    ``value`` and ``value_stderr`` estimate J from the same paths; ``baseline_value`` is the constant baseline b
+    (0 without one, NaN for per-time baselines, which are in ``per_path`` already)."""
 
     gradient: NDArray[np.float64]
     stderr: NDArray[np.float64]
@@ -83,7 +145,7 @@ class GradientEstimate:
     value_stderr: float
     estimator: str
     baseline: str
-    step_weights: NDArray[np.float64]
+    baseline_value: float = 0.0
 
 
 def standard_errors(samples: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -94,211 +156,227 @@ def standard_errors(samples: NDArray[np.float64]) -> NDArray[np.float64]:
     return samples.std(axis=0, ddof=1) / math.sqrt(n)
 
 
-def _check_choice(value: str, choices: tuple[str, ...], field: str) -> str:
-    if value not in choices:
-        raise ValueError(f"{field}: unknown '{value}' (choose from {', '.join(choices)})")
-    return value
-
-
-def _finish(per_path: NDArray[np.float64], values: NDArray[np.float64], estimator: str, baseline: str,
-            step_weights: NDArray[np.float64]) -> GradientEstimate:
-    return GradientEstimate(gradient=per_path.mean(axis=0), stderr=standard_errors(per_path), per_path=per_path,
-                            value=float(values.mean()), value_stderr=float(standard_errors(values[:, None])[0]),
-                            estimator=estimator, baseline=baseline, step_weights=step_weights)
-
-
-def reinforce(policy: Policy, theta: ArrayLike, batch: PathBatch, discount: float | None = None,
-              baseline: str = "none") -> GradientEstimate:
-    """REINFORCE (Williams 1992): g_i = (R_i − b) z_i with R_i = Σ_t γᵗ r_t and z_i = Σ_t ∇log π(a_t|o_t).
-
-    ``discount`` γ weights rewards for the start-state objective; None for the finite horizon (or for paths that
-    already end by 1 − γ termination).
-    """
-    _check_choice(baseline, BASELINES, "baseline")
-    theta = check_theta(theta, policy.n_params)
-    mask = batch.mask.astype(np.float64)
-    z = policy.path_score_sums(theta, batch.observations, batch.actions, mask)
-    R = batch.returns(discount)
-    centred = R if baseline == "none" else R - R.mean()
-    if baseline == "optimal":
-        z2 = z * z
-        denom = z2.sum(axis=0)
-        b = np.divide((z2 * R[:, None]).sum(axis=0), denom, out=np.zeros_like(denom), where=denom > 0)
-        per_path = (R[:, None] - b[None, :]) * z
-    else:
-        per_path = centred[:, None] * z
-    return _finish(per_path, R, "reinforce", baseline, centred[:, None] * mask)
-
-
-def gpomdp(policy: Policy, theta: ArrayLike, batch: PathBatch, discount: float | None = None,
-           baseline: str = "none") -> GradientEstimate:
-    """GPOMDP / reward-to-go (Baxter & Bartlett 2001; Sutton et al. 1999):
-    g_i = Σ_t (Σ_{u≤t} ∇log π(a_u|o_u)) (γᵗ r_t − b_t) = Σ_u ∇log π(a_u|o_u) Σ_{t≥u} (γᵗ r_t − b_t).
-
-    Rewards never multiply the scores of later actions, which lowers the variance of :func:`reinforce` without
-    changing its mean. ``mean`` subtracts from each reward-to-go G_u = Σ_{t≥u} γᵗ r_t the batch mean of G_u over
-    the paths alive at u. Whether a path is alive at u depends only on actions before u, so this stays unbiased
-    (up to the O(1/N) of a batch baseline) even when paths end by their own actions; a per-reward baseline
-    b_t = mean of γᵗ r_t over paths alive at t would not be — it would cancel a constant reward entirely. With
-    paths of equal length the two coincide. ``optimal`` uses the per-time, per-component
-    b_{t,k} = E[Z_{t,k}² γᵗ r_t] / E[Z_{t,k}²] with Z_t the cumulative score, which assumes the end of a path
-    does not depend on its actions (true of every finite model here: the horizon and the 1 − γ termination).
-    """
-    _check_choice(baseline, BASELINES, "baseline")
-    theta = check_theta(theta, policy.n_params)
-    weights = batch.step_discounts(discount)
-    signal = batch.rewards * weights  # γᵗ r_t on valid steps
-    mask = batch.mask
-    R = signal.sum(axis=1)
-    alive = mask.sum(axis=0)
-    to_go = discounted_suffix_sums(signal, 1.0) * mask  # G_{i,u} on valid steps
-    if baseline != "none":
-        b_u = np.divide(to_go.sum(axis=0), alive, out=np.zeros(batch.horizon), where=alive > 0)
-        to_go = (to_go - b_u[None, :]) * mask
-    if baseline == "optimal":
-        N, T = batch.observations.shape
-        if N * T * policy.n_params > _DENSE_SCORE_LIMIT:
-            raise ValueError(f"baseline: 'optimal' for GPOMDP needs an (N, T, n) = ({N}, {T}, {policy.n_params}) "
-                             "array; use 'mean', or reinforce with 'optimal'")
-        scores = policy.score(theta, batch.observations, batch.actions) * mask[:, :, None]
-        Z = np.cumsum(scores, axis=1)
-        Z2 = Z * Z
-        denom = Z2.sum(axis=0)
-        b = np.divide((Z2 * signal[:, :, None]).sum(axis=0), denom, out=np.zeros_like(denom), where=denom > 0)
-        per_path = np.einsum("itn,itn->in", Z, (signal[:, :, None] - b[None]) * mask[:, :, None])
-    else:
-        per_path = policy.path_score_sums(theta, batch.observations, batch.actions, to_go)
-    return _finish(per_path, R, "gpomdp", baseline, to_go)
-
-
-def gpomdp_average(policy: Policy, theta: ArrayLike, batch: PathBatch, beta: float,
-                   baseline: str = "mean") -> GradientEstimate:
-    """GPOMDP for the average reward (Baxter & Bartlett 2001): with the trace z_t = β z_{t−1} + ∇log π(a_t|o_t),
-    g_i = (1/L_i) Σ_t (r_t − b) z_t = (1/L_i) Σ_u ∇log π(a_u|o_u) Σ_{t≥u} β^{t−u} (r_t − b).
-
-    Its mean is Σ_s d(s) Σ_a ∇π(a|s) Q_β(s, a) (β-discounted action values under the stationary distribution),
-    biased for β < 1, tending to ∇J as β → 1; the constant baseline b (``mean``: the batch's mean reward) does
-    not change that mean since each trace has mean zero. ``optimal`` is not defined here.
-    """
-    if baseline not in ("none", "mean"):
-        raise ValueError(f"baseline: the average-reward estimator takes 'none' or 'mean', got '{baseline}'")
-    if not 0.0 <= beta <= 1.0:
-        raise ValueError(f"beta: the trace factor must be in [0, 1], got {beta}")
-    theta = check_theta(theta, policy.n_params)
-    mask = batch.mask.astype(np.float64)
-    lengths = np.maximum(batch.lengths, 1).astype(np.float64)
-    per_step = batch.rewards.sum(axis=1) / lengths
-    b = float((batch.rewards * mask).sum() / mask.sum()) if baseline == "mean" else 0.0
-    centred = (batch.rewards - b) * mask
-    weights = discounted_suffix_sums(centred, beta) * mask / lengths[:, None]
-    per_path = policy.path_score_sums(theta, batch.observations, batch.actions, weights)
-    return _finish(per_path, per_step, "gpomdp", baseline, weights)
-
-
-def metric_step_weights(batch: PathBatch, objective: Objective, termination: str = "horizon") -> NDArray[np.float64]:
-    """The per-step weights w_t whose Σ_t w_t F(o_t) has the objective's exact metric as its mean (§4)."""
-    _check_choice(termination, TERMINATIONS, "termination")
-    mask = batch.mask.astype(np.float64)
-    if objective.kind == "finite":
-        return mask  # Algorithm 1: G_T = E[Σ_t F(o_t)], unnormalised
-    if objective.kind == "average":
-        return mask / np.maximum(batch.lengths, 1)[:, None]  # Theorem 1: normalised by path length
-    gamma = float(objective.discount)  # type: ignore[arg-type]
-    if termination == "geometric":
-        return (1.0 - gamma) * mask  # Theorem 2 with the 1 − γ termination of §4.2
-    return (1.0 - gamma) * batch.step_discounts(gamma)  # Theorem 2: d_γ = (1 − γ) Σ_t γᵗ P(o_t = ·)
-
-
-def metric_per_step(policy: Policy, theta: ArrayLike, batch: PathBatch, step_weights: ArrayLike) -> Metric:
-    """(1/N) Σ_i Σ_t w_{i,t} F(o_{i,t}) = Σ_o v(o) F(o) with v the weighted visit frequencies (Theorems 1–2)."""
-    w = np.asarray(step_weights, dtype=np.float64)
-    visits = np.bincount(batch.observations.ravel(), weights=w.ravel(), minlength=policy.n_observations)
-    return policy.fisher_metric(theta, visits / batch.n_paths)
-
-
-def metric_algorithm1(policy: Policy, theta: ArrayLike, batch: PathBatch, step_weights: ArrayLike) -> Metric:
-    """Algorithm 1: the mean of z_i z_iᵀ with z_i = Σ_t √w_{i,t} ∇log π(a_{i,t}|o_{i,t}), matrix-free."""
-    w = np.asarray(step_weights, dtype=np.float64)
-    if np.any(w < 0):
-        raise ValueError("step_weights: must be non-negative")
-    z = policy.path_score_sums(theta, batch.observations, batch.actions, np.sqrt(w))
-    return ScoreMatrixMetric(z)
-
-
-@dataclass(frozen=True)
-class EstimatorSettings:
-    """Which estimators to use.
-
-    Attributes:
-        estimator: ``reinforce`` or ``gpomdp`` (for the average objective GPOMDP uses the β trace).
-        baseline: ``none``, ``mean`` or ``optimal``.
-        metric: ``per-step`` (closed-form F) or ``algorithm1`` (mean of z zᵀ).
-        beta: the trace factor of the average-reward estimator, in [0, 1].
-        termination: for the discounted objective, ``horizon`` (truncate and weight by γᵗ) or ``geometric``
-            (end each path with probability 1 − γ per step, §4.2).
-    """
-
-    estimator: str = "gpomdp"
-    baseline: str = "mean"
-    metric: str = "per-step"
-    beta: float = 0.95
-    termination: str = "horizon"
-
-    def __post_init__(self) -> None:
-        _check_choice(self.estimator, GRADIENT_ESTIMATORS, "estimator")
-        _check_choice(self.baseline, BASELINES, "baseline")
-        _check_choice(self.metric, METRIC_ESTIMATORS, "metric")
-        _check_choice(self.termination, TERMINATIONS, "termination")
-        if not (isinstance(self.beta, (int, float)) and 0.0 <= self.beta <= 1.0):
-            raise ValueError(f"beta: must be in [0, 1], got {self.beta}")
-
-
-def default_horizon(objective: Objective, termination: str = "horizon") -> int:
-    """A path length for sampling: T for the finite objective, 1000 steps for the average reward, and for the
-    discounted objective the T with γᵀ ≤ 10⁻⁴ (truncation bias below 10⁻⁴ of the reward scale / (1 − γ))."""
-    if objective.kind == "finite":
-        return int(objective.horizon)  # type: ignore[arg-type]
-    if objective.kind == "average":
-        return 1000
-    gamma = float(objective.discount)  # type: ignore[arg-type]
-    if gamma == 0.0:
-        return 1
-    return int(min(100_000, math.ceil(math.log(1e-4) / math.log(gamma))))
-
-
-def path_values(batch: PathBatch, objective: Objective, termination: str = "horizon") -> NDArray[np.float64]:
-    """Per-path samples whose mean estimates J."""
-    if objective.kind == "average":
-        return batch.rewards.sum(axis=1) / np.maximum(batch.lengths, 1)
-    if objective.kind == "discounted" and termination == "horizon":
-        return batch.returns(objective.discount)
-    return batch.returns(None)
-
-
 @dataclass(frozen=True)
 class Estimate:
-    """A gradient estimate and a metric estimate from one batch."""
+    """J, ∇J and the metric from one batch, and what a step check needs to re-weigh the same batch.
+
+    ``step_weights`` (N, T) are the c_{i,t} with ∇J ≈ (1/N) Σ_i Σ_t c_{i,t} ∇log π(a_{i,t}|o_{i,t}) (the mean
+    baseline's weights stand in for ``optimal``), defining the importance-sampled surrogate
+    (1/N) Σ_i Σ_t (ρ_{i,t} − 1) c_{i,t}; ``metric_step_weights`` (N, T) are w_{i,t} times ``metric_factor``, so the
+    sampled KL Σ_{i,t} w_{i,t} KL(π_θ(·|o_{i,t}) ‖ π_θ'(·|o_{i,t})) has ½ΔᵀĜΔ as its second-order term (§3). Both
+    are None for estimates from per-path sums (whose checks re-sample, :mod:`covariant.samplers.base`).
+    """
 
     gradient: GradientEstimate
     metric: Metric
+    sums: PathSums
+    metric_factor: float
+    step_weights: NDArray[np.float64] | None = None
+    metric_step_weights: NDArray[np.float64] | None = None
 
 
-def estimate(policy: Policy, theta: ArrayLike, batch: PathBatch, objective: Objective,
-             settings: EstimatorSettings | None = None) -> Estimate:
-    """Estimate ∇J and the objective's metric from one batch of paths."""
-    settings = settings or EstimatorSettings()
+def _whole_batch_weights(terms: GradientTerms, mask: NDArray[np.bool_], reduction: Reduction
+                         ) -> tuple[NDArray[np.float64], float]:
+    """GPOMDP's per-step weights with the batch baseline subtracted, and the constant b (NaN if per-time)."""
+    baseline = reduction.settings.baseline
+    if baseline == "none":
+        return terms.signal, 0.0
+    if reduction.per_time_baseline:  # mean over the paths alive at each u (optimal's weights for the surrogate)
+        alive = mask.sum(axis=0)
+        b_u = np.divide(terms.signal.sum(axis=0), alive, out=np.zeros(mask.shape[1]), where=alive > 0)
+        return (terms.signal - b_u[None, :]) * mask, math.nan
+    b = float(terms.total.sum() / max(terms.count.sum(), np.finfo(np.float64).tiny))
+    return terms.signal - b * terms.unit, b
+
+
+def _optimal_gpomdp(policy: Policy, theta: NDArray[np.float64], batch: StepBatch, to_go: NDArray[np.float64],
+                    mask: NDArray[np.bool_], beta: float) -> NDArray[np.float64]:
+    """Per path Σ_t Z_t (r_t − b_t) with the score trace Z_t = β Z_{t−1} + ψ_t, the per-step reward signal
+    r_t = G_t − β G_{t+1} of the reward-to-go G, and the per-time, per-component
+    b_{t,k} = E[Z_{t,k}² r_t] / E[Z_{t,k}²] (assumes a path's end does not depend on its actions)."""
+    N, T = mask.shape
+    if N * T * policy.n_params > _DENSE_SCORE_LIMIT:
+        raise ValueError(f"baseline: 'optimal' for GPOMDP needs an (N, T, n) = ({N}, {T}, {policy.n_params}) array; "
+                         "use 'mean', or reinforce with 'optimal'")
+    signal = (to_go - beta * np.concatenate([to_go[:, 1:], np.zeros((N, 1))], axis=1)) * mask
+    scores = policy.score(theta, batch.observations, batch.actions) * mask[:, :, None]
+    Z = scipy.signal.lfilter([1.0], [1.0, -beta], scores, axis=1) if beta != 1.0 else np.cumsum(scores, axis=1)
+    Z2 = Z * Z
+    denom = Z2.sum(axis=0)
+    b = np.divide((Z2 * signal[:, :, None]).sum(axis=0), denom, out=np.zeros_like(denom), where=denom > 0)
+    return np.einsum("itn,itn->in", Z, (signal[:, :, None] - b[None]) * mask[:, :, None])
+
+
+def reduce_steps(policy: Policy, theta: ArrayLike, batch: StepBatch, reduction: Reduction,
+                 whole_batch: bool = False) -> tuple[PathSums, NDArray[np.float64] | None]:
+    """The per-path sums of ``batch`` that ``reduction`` asks for, and (``whole_batch``) the surrogate weights.
+
+    With ``whole_batch`` the batch is all of it, so per-time baselines are subtracted here and the returned
+    weights c_{i,t} include the baseline; otherwise (a worker's range) only sums that add up over paths are made
+    and the constant baseline is left to :func:`estimate`.
+    """
     theta = check_theta(theta, policy.n_params)
-    if objective.kind == "average":
-        if settings.estimator == "reinforce":
-            raise ValueError("estimator: the average objective uses 'gpomdp' (the β-trace estimator)")
-        if settings.baseline == "optimal":
-            raise ValueError("baseline: the average-reward estimator takes 'none' or 'mean'")
-        grad = gpomdp_average(policy, theta, batch, settings.beta, settings.baseline)
+    objective, settings = reduction.objective, reduction.settings
+    if not whole_batch:
+        reduction.check_sums()
+    mask = batch.mask
+    rewards, lengths = batch.rewards, batch.lengths
+    obs, actions = batch.observations, batch.actions
+    out: dict[str, Any] = {"values": objective.path_values(rewards, mask, lengths), "lengths": lengths,
+                           "terminated": batch.terminated}
+    valid = mask.astype(np.float64)
+    weights: NDArray[np.float64] | None = None
+    if settings.estimator == "reinforce":
+        z = policy.path_score_sums(theta, obs, actions, valid)
+        R = objective.path_values(rewards, mask, lengths)
+        out.update(scores=z, returns=R)
+        if whole_batch:
+            b = float(R.mean()) if settings.baseline in ("mean", "constant", "optimal") else 0.0
+            weights = (R - b)[:, None] * valid
+        # the constant baseline is subtracted by estimate() from these sums (so that it is reported), whole or not
+        out["signal_scores"] = R[:, None] * z
+        if settings.baseline != "none":
+            out.update(unit_scores=z, baseline_total=R, baseline_count=np.ones_like(R))
     else:
-        discount = objective.discount if (objective.kind == "discounted" and settings.termination == "horizon") \
-            else None
-        fn = reinforce if settings.estimator == "reinforce" else gpomdp
-        grad = fn(policy, theta, batch, discount=discount, baseline=settings.baseline)
-    weights = metric_step_weights(batch, objective, settings.termination)
-    metric_fn = metric_per_step if settings.metric == "per-step" else metric_algorithm1
-    return Estimate(gradient=grad, metric=metric_fn(policy, theta, batch, weights))
+        terms = objective.gradient_terms(rewards, mask, lengths, settings.trace(objective))
+        if whole_batch:
+            weights, _ = _whole_batch_weights(terms, mask, reduction)
+        if whole_batch and settings.baseline == "optimal":
+            out["signal_scores"] = _optimal_gpomdp(policy, theta, batch, terms.signal, mask,
+                                                   settings.trace(objective))
+        elif whole_batch and reduction.per_time_baseline:
+            out["signal_scores"] = policy.path_score_sums(theta, obs, actions, weights)
+        else:
+            out["signal_scores"] = policy.path_score_sums(theta, obs, actions, terms.signal)
+            if settings.baseline != "none":
+                out.update(unit_scores=policy.path_score_sums(theta, obs, actions, terms.unit),
+                           baseline_total=terms.total, baseline_count=terms.count)
+    w = objective.metric_weights(mask, lengths)
+    out["metric_weight"] = w.sum(axis=1)
+    if settings.metric == "algorithm1":
+        if np.any(w < 0):
+            raise ValueError("metric: step weights must be non-negative")
+        out["metric_scores"] = policy.path_score_sums(theta, obs, actions, np.sqrt(w))
+    elif not whole_batch:
+        out["fisher"] = policy.fisher_rows(theta, obs, w)
+    if reduction.critic == "enac":
+        c = objective.reward_discount()
+        discounts = valid if c is None else valid * c ** np.arange(batch.horizon)[None, :]
+        out["critic_scores"] = policy.path_score_sums(theta, obs, actions, discounts)
+        out["critic_returns"] = np.cumsum(rewards * discounts, axis=1)[:, -1]  # left to right: split-invariant
+    if (reduction.critic == "enac" and reduction.start_features == "start-state") or reduction.critic == "nac":
+        if obs.ndim != 2 or not np.issubdtype(obs.dtype, np.integer):
+            raise ValueError(f"method: the {reduction.critic} critic's state features need finite observations")
+        out["first_observations"] = obs[:, 0].astype(np.int64)
+    if reduction.critic == "nac" and not whole_batch:
+        from covariant.critics import lstdq_terms
+
+        A, bvec, rows = lstdq_terms(policy, theta, batch, objective, reduction.critic_lambda, per_path=True)
+        out.update(lstdq_matrix=A, lstdq_vector=bvec, lstdq_rows=rows)
+    return PathSums(**out, summary=dict(batch.summary)), weights
+
+
+def _gradient(sums: PathSums, reduction: Reduction) -> GradientEstimate:
+    settings = reduction.settings
+    per_path = sums.require("signal_scores", "the gradient")
+    b = 0.0
+    if settings.baseline == "optimal" and settings.estimator == "reinforce":
+        z, R = sums.require("scores", "the optimal baseline"), sums.require("returns", "the optimal baseline")
+        z2 = z * z
+        denom = z2.sum(axis=0)
+        bk = np.divide((z2 * R[:, None]).sum(axis=0), denom, out=np.zeros_like(denom), where=denom > 0)
+        per_path = (R[:, None] - bk[None, :]) * z
+        b = math.nan
+    elif sums.unit_scores is not None and settings.baseline != "none":  # a constant baseline from per-path sums
+        total = sums.require("baseline_total", "the baseline")
+        count = sums.require("baseline_count", "the baseline")
+        b = float(total.sum() / max(count.sum(), np.finfo(np.float64).tiny))
+        per_path = per_path - b * sums.unit_scores
+    elif reduction.per_time_baseline:
+        b = math.nan
+    values = sums.values
+    return GradientEstimate(gradient=per_path.mean(axis=0), stderr=standard_errors(per_path), per_path=per_path,
+                            value=float(values.mean()), value_stderr=float(standard_errors(values[:, None])[0]),
+                            estimator=settings.estimator, baseline=settings.baseline, baseline_value=b)
+
+
+def metric_factor(sums: PathSums, scale: str) -> float:
+    """The factor c of G = c Σ_i Σ_t w_{i,t} F: 1/N (``path``) or 1/Σ_{i,t} w_{i,t} (``step``)."""
+    if scale == "path":
+        return 1.0 / sums.n_paths
+    total = float(sums.require("metric_weight", "the per-step normalisation").sum())
+    if not total > 0:
+        raise ValueError("metric_scale: 'step' needs steps with positive weight")
+    return 1.0 / total
+
+
+def estimate(policy: Policy, theta: ArrayLike, batch: StepBatch | PathSums, reduction: Reduction) -> Estimate:
+    """J, ∇J and the metric from a whole batch of paths or from per-path sums."""
+    theta = check_theta(theta, policy.n_params)
+    settings = reduction.settings
+    weights = w_steps = None
+    if isinstance(batch, StepBatch):
+        sums, weights = reduce_steps(policy, theta, batch, reduction, whole_batch=True)
+    else:
+        reduction.check_sums()
+        sums = batch
+    factor = metric_factor(sums, settings.metric_scale)
+    if settings.metric == "algorithm1":
+        rows = sums.require("metric_scores", "Algorithm 1's metric")
+        metric: Metric = ScoreMatrixMetric(rows, scale=factor * sums.n_paths)
+    elif isinstance(batch, StepBatch):
+        w = reduction.objective.metric_weights(batch.mask, batch.lengths)
+        flat = batch.observations.reshape((-1,) + batch.observations.shape[2:])
+        metric = policy.fisher_metric(theta, flat, (w * factor).reshape(-1))
+    else:
+        metric = policy.fisher_from_rows(theta, sums.require("fisher", "the per-step metric").sum(axis=0) * factor)
+    if isinstance(batch, StepBatch):
+        w_steps = reduction.objective.metric_weights(batch.mask, batch.lengths) * factor
+    return Estimate(gradient=_gradient(sums, reduction), metric=metric, sums=sums, metric_factor=factor,
+                    step_weights=weights, metric_step_weights=w_steps)
+
+
+def _log_ratio(policy: Policy, theta: NDArray[np.float64], theta_new: NDArray[np.float64],
+               batch: StepBatch) -> NDArray[np.float64]:
+    """log π_θ'(a|o) − log π_θ(a|o) on every step, capped at 700 (so exp stays finite)."""
+    new = policy.log_prob(theta_new, batch.observations, batch.actions)
+    old = policy.log_prob(theta, batch.observations, batch.actions)
+    return np.minimum(np.where(batch.mask, new - old, 0.0), 700.0)
+
+
+def step_trial(policy: Policy, theta: ArrayLike, theta_new: ArrayLike, batch: StepBatch,
+               est: Estimate) -> tuple[float, float]:
+    """The sampled KL Σ_{i,t} w_{i,t} KL_t (the metric's weights and normalisation) and the importance-sampled
+    surrogate change (1/N) Σ_{i,t} (ρ_{i,t} − 1) c_{i,t} of a whole batch, for θ' (see :class:`Estimate`)."""
+    assert est.step_weights is not None and est.metric_step_weights is not None
+    theta, theta_new = check_theta(theta, policy.n_params), check_theta(theta_new, policy.n_params)
+    kl = policy.kl(theta, theta_new, batch.observations)
+    kl_total = float((np.where(batch.mask, kl, 0.0) * est.metric_step_weights).sum())
+    surrogate = float((np.expm1(_log_ratio(policy, theta, theta_new, batch)) * est.step_weights).sum())
+    return kl_total, surrogate / batch.n_paths
+
+
+def trial_terms(policy: Policy, theta: ArrayLike, trials: ArrayLike, batch: StepBatch,
+                reduction: Reduction) -> TrialSums:
+    """Per-path :class:`~covariant.batch.TrialSums` of candidate parameters ``trials`` (K, n) on a range of
+    paths: what a worker returns to check steps without sending its paths."""
+    theta = check_theta(theta, policy.n_params)
+    candidates = np.asarray(trials, dtype=np.float64)
+    objective, settings = reduction.objective, reduction.settings
+    mask, lengths = batch.mask, batch.lengths
+    w = objective.metric_weights(mask, lengths)
+    if settings.estimator == "reinforce":
+        R = objective.path_values(batch.rewards, mask, lengths)
+        signal, unit = R[:, None] * mask, mask.astype(np.float64)
+    else:
+        terms = objective.gradient_terms(batch.rewards, mask, lengths, settings.trace(objective))
+        signal, unit = terms.signal, terms.unit
+    N, K = batch.n_paths, candidates.shape[0]
+    out = [np.zeros((N, K)) for _ in range(3)]
+    for k in range(K):
+        theta_k = check_theta(candidates[k], policy.n_params)
+        out[0][:, k] = (np.where(mask, policy.kl(theta, theta_k, batch.observations), 0.0) * w).sum(axis=1)
+        excess = np.expm1(_log_ratio(policy, theta, theta_k, batch))
+        out[1][:, k] = (excess * signal).sum(axis=1)
+        out[2][:, k] = (excess * unit).sum(axis=1)
+    return TrialSums(*out)

@@ -1,4 +1,5 @@
-"""Training outputs: the per-iteration history, the final parameters, the resolved config and a learning curve.
+"""Training outputs, the same for every problem: the per-iteration history, the final parameters, the resolved
+settings, the evaluations and a learning curve.
 
 Every file is written atomically (:mod:`covariant.io`), so an interrupted run never leaves a half-written file
 over an earlier one.
@@ -11,50 +12,63 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import tomli_w
 from matplotlib.figure import Figure
 
-from covariant.algorithms.train import TrainResult
+from covariant.config import to_toml
 from covariant.io import atomic_write, atomic_write_json, atomic_write_text, ensure_output_dir
 
-__all__ = ["plot_learning_curve", "write_training_outputs"]
+__all__ = ["plot_learning_curve", "write_outputs"]
 
 
-def plot_learning_curve(result: TrainResult, title: str = "") -> Figure:
-    """J against iteration and against samples (estimated J with ±2 standard errors, and the exact J if known)."""
-    history = result.history
-    it = np.array([h["iteration"] for h in history])
-    samples = np.array([h["total_steps"] - h["steps"] for h in history])  # samples spent before this θ
-    J = np.array([h["J"] for h in history])
-    se = np.array([h["J_stderr"] if h["J_stderr"] is not None else np.nan for h in history])
+def plot_learning_curve(history: list[dict[str, Any]] | tuple[dict[str, Any], ...], title: str = "",
+                        log: bool = False) -> Figure:
+    """J against iteration and against steps sampled: the estimate with ±2 standard errors, the exact J where
+    known, and the evaluations."""
+    rows = [h for h in history if h.get("J") is not None]
+    it = np.array([h["iteration"] for h in rows])
+    samples = np.array([h["total_steps"] - h.get("steps", 0) for h in rows])  # steps spent before this θ
+    J = np.array([h["J"] for h in rows], dtype=float)
+    se = np.array([np.nan if h.get("J_stderr") is None else h["J_stderr"] for h in rows], dtype=float)
     fig = Figure(figsize=(11, 4))
     axes = fig.subplots(1, 2)
-    for ax, x, label in ((axes[0], it, "iteration"), (axes[1], samples, "environment steps sampled")):
+    for ax, x, label in ((axes[0], it, "iteration"), (axes[1], samples, "steps sampled")):
         ax.plot(x, J, color="tab:blue", label="estimated J")
         ax.fill_between(x, J - 2 * se, J + 2 * se, color="tab:blue", alpha=0.2, label="±2 s.e.")
-        if history and "exact_J" in history[0]:
-            ax.plot(x, [np.nan if h["exact_J"] is None else h["exact_J"] for h in history], color="k", linestyle="--", label="exact J")
+        if rows and "exact_J" in rows[0]:
+            ax.plot(x, [np.nan if h["exact_J"] is None else h["exact_J"] for h in rows], color="k", linestyle="--",
+                    label="exact J")
+        ev = [(xv, h["eval_return"]) for xv, h in zip(x, rows) if h.get("eval_return") is not None]
+        if ev:
+            ax.plot(*zip(*ev), "o", color="tab:orange", markersize=4, label="evaluation")
+        if log and np.all(J > 0):
+            ax.set_yscale("log")
         ax.set_xlabel(label)
         ax.set_ylabel("J")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
-    fig.suptitle(title or f"{result.config.method} gradient, {result.config.step_rule} step")
+    fig.suptitle(title)
     return fig
 
 
-def write_training_outputs(result: TrainResult, out_dir: str | Path, config: dict[str, Any]) -> dict[str, Path]:
-    """Write ``history.jsonl``, ``theta.json``, ``config.toml`` and ``learning.png`` into ``out_dir``."""
+def write_outputs(out_dir: str | Path, history: tuple[dict[str, Any], ...], theta: np.ndarray,
+                  settings: dict[str, Any], final_exact_J: float | None = None,
+                  evaluations: tuple[dict[str, Any], ...] = (), title: str = "") -> dict[str, Path]:
+    """Write ``history.jsonl``, ``theta.json``, ``config.toml`` (the resolved settings, accepted back by
+    ``--config``), ``learning.png`` and, when there are evaluations, ``evaluations.json``."""
     out = ensure_output_dir(out_dir)
     paths = {"history": out / "history.jsonl", "theta": out / "theta.json", "config": out / "config.toml",
              "plot": out / "learning.png"}
-    lines = "".join(json.dumps(h, allow_nan=False) + "\n" for h in result.history)
-    atomic_write_text(paths["history"], lines)
-    final = result.history[-1] if result.history else {}
-    atomic_write_json(paths["theta"], {"theta": result.theta.tolist(),
-                                       "final_J_estimate": final.get("J"),
-                                       "final_exact_J": result.final_exact_J,
-                                       "iterations": len(result.history)})
-    atomic_write_text(paths["config"], tomli_w.dumps({k: v for k, v in config.items() if v is not None}))
-    fig = plot_learning_curve(result)
+    atomic_write_text(paths["history"], "".join(json.dumps(h, allow_nan=False) + "\n" for h in history))
+    final = history[-1] if history else {}
+    atomic_write_json(paths["theta"], {"theta": np.asarray(theta).tolist(), "final_J_estimate": final.get("J"),
+                                       "final_exact_J": final_exact_J, "iterations": len(history)})
+    atomic_write_text(paths["config"], to_toml({k: v for k, v in settings.items() if k != "env-kwargs"
+                                                or all(isinstance(x, (int, float, str, bool, list))
+                                                       for x in (v or {}).values())}))
+    fig = plot_learning_curve(history, title, log=settings.get("problem") == "tetris")
     atomic_write(paths["plot"], lambda handle: fig.savefig(handle, format="png", dpi=110, bbox_inches="tight"))
+    if evaluations:
+        paths["evaluations"] = out / "evaluations.json"
+        atomic_write_json(paths["evaluations"], {"evaluations": list(evaluations),
+                                                 "target_return": settings.get("target-return")})
     return paths

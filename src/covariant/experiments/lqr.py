@@ -1,7 +1,7 @@
 """Kakade's LQR experiment (Kakade 2002, §5; paper §1): vanilla vs natural gradient under rescaled parameters.
 
 The problem is x' = 0.7x + u + ε, ε ~ N(0, 1), cost x², horizon 20, x₀ ~ N(0, 1)
-(:func:`~covariant.lqr.analysis.kakade_lqr`), and the policy u ~ N(θ₁s₁x, σ²) with log σ = θ₂s₂
+(:func:`~covariant.exact.lqr.kakade_lqr`), and the policy u ~ N(θ₁s₁x, σ²) with log σ = θ₂s₂
 (:class:`~covariant.policies.LinearGaussianPolicy` with scales s₁, s₂), started at θ₁s₁ = θ₂s₂ = −0.8 for every
 scaling (s₁, s₂) ∈ {(1, 1), (0.1, 1), (10, 1)}: the same controller in three coordinate systems.
 
@@ -9,8 +9,8 @@ Runs, for each method (vanilla ∇J, natural G_T⁺∇J with Algorithm 1's path 
 
 * exact: the closed-form J, ∇J and G_T of :mod:`covariant.lqr` with a constant step α (one α for every run) and
   with a fixed metric-length step ε;
-* sampled: the Gymnasium loop of :mod:`covariant.gym` on ``covariant/LQR-v0`` (GPOMDP with a per-time baseline,
-  the per-step metric) with the metric-length step, each iterate scored by its exact cost.
+* sampled: the same loop with samples from ``covariant/LQR-v0`` (GPOMDP with a per-time baseline, the per-step
+  metric) with the metric-length step, each iterate scored by its exact cost.
 
 The optimal cost is 20 (u = −0.7x and σ → 0 leave E[x_t²] = 1 for t ≥ 1, and E[x₀²] = 1); it is an infimum, so
 runs are compared by the first iteration whose exact cost is within 1 % of it (and within 10 %, cost ≤ 22).
@@ -28,11 +28,12 @@ import numpy as np
 from matplotlib.figure import Figure
 from numpy.typing import NDArray
 
-from covariant.algorithms.train import TrainConfig
+from covariant.exact.lqr import LQRProblem, kakade_lqr, optimal_control
+from covariant.exact.oracles import LQROracle
 from covariant.io import atomic_write, atomic_write_json, ensure_output_dir
-from covariant.lqr.analysis import LQRProblem, analyze_lqr, kakade_lqr, optimal_control
+from covariant.loop import Diverged, LoopState, run
 from covariant.policies.gaussian import LinearGaussianPolicy
-from covariant.steps import constant_step, metric_length_step
+from covariant.updates import Update, make_direction, make_step_rule
 
 __all__ = ["LQRExperimentConfig", "LQRExperimentResult", "LQRRun", "n_runs", "run_lqr_experiment",
            "write_lqr_experiment"]
@@ -145,54 +146,77 @@ def _controller(policy: LinearGaussianPolicy, theta: NDArray[np.float64]) -> NDA
     return np.array([policy.gain(theta)[0, 0], policy.log_std(theta)[0]])
 
 
+def _record_path(policy: LinearGaussianPolicy, theta0: NDArray[np.float64], iterations: int
+                 ) -> tuple[list[NDArray[np.float64]], Callable[[LoopState], None]]:
+    thetas = [theta0]
+
+    def keep(state: LoopState) -> None:
+        thetas.append(state.theta.copy())
+
+    return thetas, keep
+
+
+def _costs(history: tuple[dict[str, Any], ...], final: float | None, length: int, key: str) -> NDArray[np.float64]:
+    costs = np.full(length, np.nan)
+    values = [h.get(key) for h in history] + [final]
+    for k, J in enumerate(values[:length]):
+        if J is not None:
+            costs[k] = -J
+    return costs
+
+
 def _exact_run(problem: LQRProblem, scaling: tuple[float, float], method: str, rule: str, size: float,
                config: LQRExperimentConfig) -> LQRRun:
-    """Exact ascent: Δθ = α d or ε d/√(dᵀG_Td), d = ∇J or G_T⁺∇J; stops if the cost stops being finite."""
+    """Exact ascent on the one loop (:class:`~covariant.exact.oracles.LQROracle`): Δθ = α d or ε d/√(dᵀG_Td),
+    d = ∇J or G_T⁺∇J; it ends where the cost stops being finite or a step is refused (θ would stay put)."""
     policy = LinearGaussianPolicy(1, 1, mean_scale=scaling[0], log_std_scale=scaling[1])
-    theta = policy.theta_from([[config.start[0]]], [config.start[1]])
-    costs = np.full(config.iterations + 1, np.nan)
-    ctrl = np.full((config.iterations + 1, 2), np.nan)
-    diverged = None
-    for k in range(config.iterations + 1):
-        with np.errstate(over="ignore", invalid="ignore"):
-            try:
-                a = analyze_lqr(problem, policy, theta)
-            except ValueError:
-                a = None
-        if a is None or not math.isfinite(a.J) or -a.J > 1e12:
+    theta0 = policy.theta_from([[config.start[0]]], [config.start[1]])
+    thetas, keep = _record_path(policy, theta0, config.iterations)
+
+    def stop_on_refusal(state: LoopState) -> None:
+        state.stop = state.stop or not state.record["accepted"]
+
+    oracle = LQROracle(problem)
+    result = run(oracle, policy, theta0, Update(make_direction(method), make_step_rule(rule, size)),
+                 config.iterations, callbacks=[keep, stop_on_refusal])
+    good = [h for h in result.history if not h.get("diverged")]
+    diverged = None if len(good) == len(result.history) else len(good)
+    n = config.iterations + 1
+    costs, ctrl = np.full(n, np.nan), np.full((n, 2), np.nan)
+    for k, h in enumerate(good):
+        costs[k], ctrl[k] = -h["J"], _controller(policy, thetas[k])
+    if diverged is None:
+        k = len(good)  # the final θ
+        try:
+            costs[k] = -oracle.evidence(policy, result.theta, k).J
+            ctrl[k] = _controller(policy, result.theta)
+            costs[k + 1:], ctrl[k + 1:] = costs[k], ctrl[k]  # a refused step: θ stays put from here on
+        except Diverged:
             diverged = k
-            break
-        costs[k], ctrl[k] = -a.J, _controller(policy, theta)
-        if k == config.iterations:
-            break
-        d = a.natural_gradient if method == "natural" else a.gradient
-        step = constant_step(d, size, a.metric) if rule == "constant" else metric_length_step(d, a.metric, size)
-        if not step.accepted:
-            costs[k + 1:], ctrl[k + 1:] = costs[k], ctrl[k]  # θ stays put
-            break
-        theta = theta + step.delta
     return LQRRun(method, "exact", rule, size, tuple(scaling), costs, ctrl, diverged)
 
 
-def _sampled_run(problem: LQRProblem, scaling: tuple[float, float], method: str, config: LQRExperimentConfig,
-                 rng: np.random.Generator) -> LQRRun:
-    from covariant.gym.train import EnvTrainConfig, train_env
+def _sampled_run(problem: LQRProblem, scaling: tuple[float, float], method: str,
+                 config: LQRExperimentConfig) -> LQRRun:
+    """Sampled training on ``covariant/LQR-v0`` (the one loop, :func:`covariant.training.train`), each iterate
+    scored by its exact cost."""
+    from covariant.training import train
 
-    learning = TrainConfig(method=method, objective="finite", horizon=config.horizon,
-                           iterations=config.sampled_iterations, episodes=config.episodes,
-                           step_rule="metric-length", step_size=config.metric_length, estimator="gpomdp",
-                           baseline="mean", metric="per-step", track_exact=True)
-    env_config = EnvTrainConfig(env="covariant/LQR-v0", learning=learning, env_kwargs={"problem": problem},
-                                num_envs=config.episodes, mean_scale=scaling[0], log_std_scale=scaling[1],
-                                init_log_std=config.start[1])
     policy = LinearGaussianPolicy(1, 1, mean_scale=scaling[0], log_std_scale=scaling[1])
     theta0 = policy.theta_from([[config.start[0]]], [config.start[1]])
-    result = train_env(env_config, rng=rng, theta0=theta0, keep_iterates=True)
-    exact = [h.get("exact_J") for h in result.history] + [result.final_exact_J]
-    costs = np.array([np.inf if J is None else -J for J in exact])
-    controllers = np.array([_controller(policy, th) for th in (*result.iterates, result.theta)])
-    diverged = next((h["iteration"] for h in result.history if h.get("diverged")), None)
-    steps = result.history[-1]["total_steps"] if result.history else 0
+    thetas, keep = _record_path(policy, theta0, config.sampled_iterations)
+    result = train(env="covariant/LQR-v0", env_kwargs={"problem": problem}, method=method, objective="finite",
+                   horizon=config.horizon, iterations=config.sampled_iterations, episodes=config.episodes,
+                   step=f"metric-length:{config.metric_length!r}", estimator="gpomdp", baseline="mean",
+                   metric="per-step", num_envs=config.episodes, mean_scale=scaling[0], log_std_scale=scaling[1],
+                   init_log_std=config.start[1], theta=theta0.tolist(), seed=config.seed, callbacks=[keep])
+    history = result.history
+    n = len(history) + 1
+    costs = _costs(history, result.final_exact_J, n, "exact_J")
+    costs[np.isnan(costs)] = np.inf
+    controllers = np.array([_controller(policy, th) for th in thetas])
+    diverged = next((h["iteration"] for h in history if h.get("diverged")), None)
+    steps = history[-1]["total_steps"] if history else 0
     return LQRRun(method, "sampled", "metric-length", config.metric_length, tuple(scaling), costs, controllers,
                   diverged, env_steps=steps)
 
@@ -213,7 +237,7 @@ def run_lqr_experiment(config: LQRExperimentConfig | None = None,
     if config.sampled_iterations:
         for method in ("vanilla", "natural"):
             for scaling in config.scalings:
-                runs.append(_sampled_run(problem, scaling, method, config, np.random.default_rng(config.seed)))
+                runs.append(_sampled_run(problem, scaling, method, config))
                 if on_run is not None:
                     on_run(len(runs))
     return LQRExperimentResult(config, -J_star, tuple(runs))

@@ -21,13 +21,17 @@ import numpy as np
 from matplotlib.figure import Figure
 from numpy.typing import NDArray
 
-from covariant.algorithms.exact_ascent import AscentTrace, exact_ascent
+from covariant.exact.finite import objective_value
+from covariant.exact.oracles import FiniteOracle
 from covariant.io import atomic_write, atomic_write_json, ensure_output_dir
-from covariant.models import two_state_mdp
+from covariant.loop import LoopState, run
+from covariant.models import FiniteModel, two_state_mdp
 from covariant.objectives import Objective
 from covariant.policies.softmax import TabularSoftmaxPolicy
+from covariant.updates import Update, make_direction, make_step_rule
 
-__all__ = ["TwoStateConfig", "TwoStateResult", "TwoStateRun", "log_odds", "run_two_state", "write_two_state"]
+__all__ = ["AscentTrace", "TwoStateConfig", "TwoStateResult", "TwoStateRun", "exact_ascent", "log_odds",
+           "run_two_state", "write_two_state"]
 
 LEVELS = (1.9, 1.99)
 
@@ -60,6 +64,47 @@ class TwoStateConfig:
             raise ValueError(f"start_stay: need two probabilities strictly between 0 and 1, got {self.start_stay}")
         if self.iterations < 1:
             raise ValueError(f"iterations: must be >= 1, got {self.iterations}")
+
+
+@dataclass(frozen=True)
+class AscentTrace:
+    """The iterates of one exact run: ``thetas[k]`` and ``values[k]`` = J(θ_k) for k = 0 … K, and for each of the K
+    steps whether it was ``accepted``, its metric length and the rejection reason (empty when accepted)."""
+
+    method: str
+    step_rule: str
+    step_size: float
+    thetas: NDArray[np.float64]
+    values: NDArray[np.float64]
+    accepted: NDArray[np.bool_]
+    metric_lengths: NDArray[np.float64]
+    reasons: tuple[str, ...]
+
+    def first_iteration_reaching(self, level: float) -> int | None:
+        """The smallest k with J(θ_k) ≥ level, or None if the run never gets there."""
+        hits = np.flatnonzero(self.values >= level)
+        return int(hits[0]) if hits.size else None
+
+
+def exact_ascent(model: FiniteModel, policy: TabularSoftmaxPolicy, theta0: NDArray[np.float64],
+                 objective: Objective, method: str = "natural", step_rule: str = "constant", step_size: float = 0.1,
+                 iterations: int = 100) -> AscentTrace:
+    """``iterations`` steps of exact ascent from θ₀: the one loop (:func:`covariant.loop.run`) on the exact oracle
+    (:class:`~covariant.exact.oracles.FiniteOracle`), every iterate kept."""
+    thetas = [np.asarray(theta0, dtype=np.float64).copy()]
+
+    def keep(state: LoopState) -> None:
+        thetas.append(state.theta.copy())
+
+    update = Update(make_direction(method), make_step_rule(step_rule, step_size))
+    result = run(FiniteOracle(model, objective), policy, theta0, update, iterations, callbacks=[keep])
+    history = result.history
+    values = np.array([h["J"] for h in history] + [objective_value(model, policy, result.theta, objective)])
+    return AscentTrace(method=method, step_rule=step_rule, step_size=float(step_size), thetas=np.array(thetas),
+                       values=values, accepted=np.array([h["accepted"] for h in history], dtype=bool),
+                       metric_lengths=np.array([h["step_metric_length"] if h["accepted"] else np.nan
+                                                for h in history], dtype=float),
+                       reasons=tuple(h["reason"] for h in history))
 
 
 @dataclass(frozen=True)

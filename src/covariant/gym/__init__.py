@@ -1,5 +1,5 @@
-"""Covariant policy search on Gymnasium environments: feature maps, linear policies over features, a vector-env
-path sampler and the training loop."""
+"""Gymnasium environments: feature maps φ(x) of continuous observations (the sampler is
+:class:`covariant.samplers.gym.VectorEnvSampler`; training is ``covariant train --env ID``)."""
 
 from covariant.gym.features import (
     FEATURE_KINDS,
@@ -9,27 +9,6 @@ from covariant.gym.features import (
     RandomFourierFeatures,
     make_features,
 )
-from covariant.gym.policies import FeaturePolicy, LinearSoftmaxFeaturePolicy, StepIndexedPolicy
-from covariant.gym.sampler import EnvPaths, VectorEnvSampler, make_vector_env
-from covariant.gym.train import ENV_METHODS, EnvTrainConfig, EnvTrainResult, build_policy, evaluate_policy, train_env
 
-__all__ = [
-    "ENV_METHODS",
-    "FEATURE_KINDS",
-    "EnvPaths",
-    "EnvTrainConfig",
-    "EnvTrainResult",
-    "FeatureMap",
-    "FeaturePolicy",
-    "IdentityFeatures",
-    "LinearSoftmaxFeaturePolicy",
-    "PolynomialFeatures",
-    "RandomFourierFeatures",
-    "StepIndexedPolicy",
-    "VectorEnvSampler",
-    "build_policy",
-    "evaluate_policy",
-    "make_features",
-    "make_vector_env",
-    "train_env",
-]
+__all__ = ["FEATURE_KINDS", "FeatureMap", "IdentityFeatures", "PolynomialFeatures", "RandomFourierFeatures",
+           "make_features"]

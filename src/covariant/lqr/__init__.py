@@ -1,6 +1,7 @@
-"""Linear-quadratic problems: exact J, ∇J and path metric under linear Gaussian policies, and the Gymnasium envs."""
+"""Linear-quadratic problems: exact J, ∇J and path metric under linear Gaussian policies (:mod:`covariant.exact.lqr`),
+and the Gymnasium envs (:mod:`covariant.lqr.env`)."""
 
-from covariant.lqr.analysis import (
+from covariant.exact.lqr import (
     METRIC_WEIGHTINGS,
     LQRAnalysis,
     LQRProblem,
@@ -9,6 +10,7 @@ from covariant.lqr.analysis import (
     kakade_lqr,
     lqr_cost,
     lqr_gradient,
+    lqr_kl,
     lqr_metric,
     lqr_value,
     mushroom_lqr,
@@ -25,6 +27,7 @@ __all__ = [
     "kakade_lqr",
     "lqr_cost",
     "lqr_gradient",
+    "lqr_kl",
     "lqr_metric",
     "lqr_value",
     "mushroom_lqr",

@@ -2,23 +2,25 @@
 ``covariant/LQR-v0``) and a natively vectorized batch (:class:`LQRVectorEnv`) that steps every copy in one numpy
 operation.
 
-Both follow :class:`~covariant.lqr.analysis.LQRProblem`: x' = Ax + Bu + w, reward −(xᵀQx + uᵀRu) for the state
+Both follow :class:`~covariant.exact.lqr.LQRProblem`: x' = Ax + Bu + w, reward −(xᵀQx + uᵀRu) for the state
 and action of the step, truncation after ``horizon`` steps (never termination). The default problem is Kakade's
-1-D LQR (:func:`~covariant.lqr.analysis.kakade_lqr`).
+1-D LQR (:func:`~covariant.exact.lqr.kakade_lqr`).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from typing import Any, ClassVar
 
 import gymnasium
 import numpy as np
+import scipy.special
 from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
-from covariant.lqr.analysis import LQRProblem, kakade_lqr
+from covariant.exact.lqr import LQRProblem, kakade_lqr
 
 __all__ = ["LQREnv", "LQRVectorEnv"]
 
@@ -70,45 +72,119 @@ class LQREnv(gymnasium.Env):
         return self._state.copy(), reward, False, self._t >= self.horizon, {}
 
 
-class LQRVectorEnv(VectorEnv):
-    """``num_envs`` copies of the problem stepped together (Gymnasium ``VectorEnv``, next-step autoreset).
+_GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 
-    After a copy is truncated, its next ``step`` resets it instead (its action is ignored, reward 0), as
-    Gymnasium's own vector environments do by default.
+
+def _splitmix_normals(seeds: NDArray[np.uint64], counters: NDArray[np.uint64], n: int) -> NDArray[np.float64]:
+    """Standard normals (len(seeds), n): entry (e, j) is Φ⁻¹ of the (counter_e·n + j + 1)-th output of SplitMix64
+    seeded with seeds[e] (Steele, Lea & Flood 2014) — a counter-based stream, so copy e's noise at step t depends
+    on its episode's seed and t alone, vectorized over copies."""
+    with np.errstate(over="ignore"):
+        index = counters[:, None] * np.uint64(n) + np.arange(1, n + 1, dtype=np.uint64)[None, :]
+        z = seeds[:, None] + index * _GOLDEN
+        z = (z ^ (z >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
+        z = (z ^ (z >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
+        z = z ^ (z >> np.uint64(31))
+    u = ((z >> np.uint64(11)).astype(np.float64) + 0.5) * (1.0 / 9007199254740992.0)
+    return scipy.special.ndtri(u)
+
+
+def _rows_times(MT: NDArray[np.float64]) -> Callable[[NDArray[np.float64]], NDArray[np.float64]]:
+    """x ↦ x @ MT with each row summed in one fixed order whatever the number of rows (BLAS takes other paths for
+    other row counts, which would make a copy's trajectory depend on how many copies are stepped with it): an
+    elementwise product for a diagonal MT, else a sum over its rows in order."""
+    M = np.array(MT, dtype=np.float64)
+    if M.shape[0] == M.shape[1] and np.array_equal(M, np.diag(np.diagonal(M))):
+        d = np.diagonal(M).copy()
+        return lambda x: x * d
+    rows = [M[j].copy() for j in range(M.shape[0])]
+
+    def product(x: NDArray[np.float64]) -> NDArray[np.float64]:
+        out = x[:, 0:1] * rows[0]
+        for j in range(1, len(rows)):
+            out = out + x[:, j:j + 1] * rows[j]
+        return out
+
+    return product
+
+
+def _row_dot(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Σ_j a[:, j] b[:, j] in a fixed order, column by column (numpy's reduction over a short last axis costs a
+    per-row overhead that dominates for small state dimensions)."""
+    out = a[:, 0] * b[:, 0]
+    for j in range(1, a.shape[1]):
+        out = out + a[:, j] * b[:, j]
+    return out
+
+
+class LQRVectorEnv(VectorEnv):
+    """``num_envs`` copies of the problem stepped together (a Gymnasium ``VectorEnv``).
+
+    ``autoreset_mode`` is ``NEXT_STEP`` (after a copy is truncated its next ``step`` resets it instead, its action
+    ignored and reward 0, as Gymnasium's own vector environments do by default) or ``DISABLED`` (the caller resets
+    copies with ``reset(seed=[…], options={"reset_mask": mask})``). Each copy's start state and noise come from its
+    own seed through a counter-based stream (:func:`_splitmix_normals`), so an episode depends on its seed alone;
+    ``reset(seed=s)`` with an int seeds copy e with s + e, as Gymnasium does.
     """
 
-    metadata: ClassVar[dict[str, Any]] = {"autoreset_mode": AutoresetMode.NEXT_STEP}
-
-    def __init__(self, num_envs: int, problem: LQRProblem | None = None, max_steps: int = 1000) -> None:
+    def __init__(self, num_envs: int, problem: LQRProblem | None = None, max_steps: int = 1000,
+                 autoreset_mode: AutoresetMode = AutoresetMode.NEXT_STEP, horizon: int | None = None) -> None:
         if isinstance(num_envs, bool) or int(num_envs) != num_envs or num_envs < 1:
             raise ValueError(f"num_envs: must be an integer >= 1, got {num_envs!r}")
         self.problem = kakade_lqr() if problem is None else problem
         self.num_envs = int(num_envs)
-        self.horizon = self.problem.horizon if self.problem.horizon is not None else int(max_steps)
+        self.metadata = {"autoreset_mode": AutoresetMode(autoreset_mode)}
+        self.horizon = int(horizon or (self.problem.horizon if self.problem.horizon is not None else max_steps))
         self.single_observation_space, self.single_action_space = _spaces(self.problem)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._noise_root_T = _psd_root(self.problem.noise_cov).T
         self._start_root_T = _psd_root(self.problem.start_cov).T
         self._noisy = bool(np.any(self.problem.noise_cov != 0))  # deterministic dynamics draw no noise
-        self._AT, self._BT = self.problem.A.T.copy(), self.problem.B.T.copy()
-        self._rng = np.random.default_rng()
+        p = self.problem
+        self._by_A, self._by_B = _rows_times(p.A.T), _rows_times(p.B.T)
+        self._by_Q, self._by_R = _rows_times(p.Q), _rows_times(p.R)
+        self._by_noise, self._by_start = _rows_times(self._noise_root_T), _rows_times(self._start_root_T)
+        self._seeds = np.arange(self.num_envs, dtype=np.uint64)
         self._x = np.zeros((self.num_envs, self.problem.state_dim))
         self._t = np.zeros(self.num_envs, dtype=np.int64)
+        self._noise = np.zeros((self.num_envs, self.horizon, p.state_dim) if self._noisy else (0,))
         self._pending_reset = np.zeros(self.num_envs, dtype=bool)
 
-    def _starts(self, count: int) -> NDArray[np.float64]:
+    def _starts(self, copies: NDArray[np.int64]) -> NDArray[np.float64]:
+        """The start states of ``copies`` (counter 0 of their streams), and their noise for steps 1 … horizon,
+        drawn for the whole episode at once."""
         p = self.problem
-        return p.start_mean + self._rng.standard_normal((count, p.state_dim)) @ self._start_root_T
+        normals = _splitmix_normals(self._seeds[copies], np.zeros(copies.size, dtype=np.uint64), p.state_dim)
+        if self._noisy:
+            steps = np.arange(1, self.horizon + 1, dtype=np.uint64)
+            counters = np.broadcast_to(steps[None, :], (copies.size, self.horizon)).reshape(-1)
+            episode = _splitmix_normals(np.repeat(self._seeds[copies], self.horizon), counters, p.state_dim)
+            self._noise[copies] = episode.reshape(copies.size, self.horizon, p.state_dim)
+        return p.start_mean + self._by_start(normals)
 
-    def reset(self, *, seed: int | list[int] | None = None,
+    def reset(self, *, seed: int | list[int | None] | None = None,
               options: dict[str, Any] | None = None) -> tuple[NDArray[np.float64], dict[str, Any]]:
-        """Reset every copy; ``seed`` (an int, or a list whose entries are combined) seeds the one generator."""
-        if seed is not None:
-            self._rng = np.random.default_rng(seed)
-        self._x = self._starts(self.num_envs)
-        self._t[:] = 0
-        self._pending_reset[:] = False
+        """Reset every copy, or those of ``options["reset_mask"]``; ``seed`` seeds them (module docstring)."""
+        mask = np.ones(self.num_envs, dtype=bool)
+        if options is not None and "reset_mask" in options:
+            mask = np.asarray(options["reset_mask"], dtype=bool)
+            if mask.shape != (self.num_envs,):
+                raise ValueError(f"reset_mask: expected shape ({self.num_envs},), got {mask.shape}")
+        if seed is None:
+            fresh = np.random.SeedSequence().generate_state(self.num_envs, dtype=np.uint64)
+            self._seeds[mask] = fresh[mask]
+        elif isinstance(seed, (int, np.integer)):
+            self._seeds[mask] = (int(seed) + np.arange(self.num_envs, dtype=np.uint64))[mask]
+        else:
+            if len(seed) != self.num_envs:
+                raise ValueError(f"seed: expected {self.num_envs} seeds, got {len(seed)}")
+            for e in np.flatnonzero(mask):
+                self._seeds[e] = np.uint64(0 if seed[e] is None else int(seed[e]) % 2**64)
+        copies = np.flatnonzero(mask)
+        self._x[copies] = self._starts(copies)
+        self._t[copies] = 0
+        self._pending_reset[copies] = False
         return self._x.copy(), {}
 
     def step(self, actions: Any) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.bool_],
@@ -116,17 +192,24 @@ class LQRVectorEnv(VectorEnv):
         p = self.problem
         u = np.asarray(actions, dtype=np.float64).reshape(self.num_envs, p.action_dim)
         x = self._x
-        reward = -(((x @ p.Q) * x).sum(axis=1) + ((u @ p.R) * u).sum(axis=1))
-        new = x @ self._AT + u @ self._BT
-        if self._noisy:
-            new += self._rng.standard_normal(x.shape) @ self._noise_root_T
+        reward = -(_row_dot(self._by_Q(x), x) + _row_dot(self._by_R(u), u))
+        new = self._by_A(x) + self._by_B(u)
         self._t += 1
+        if self._noisy:
+            late = self._t > self.horizon  # stepped past the horizon without a reset: drawn on the fly
+            normals = self._noise[np.arange(self.num_envs), np.minimum(self._t, self.horizon) - 1]
+            if late.any():
+                normals[late] = _splitmix_normals(self._seeds[late], self._t[late].astype(np.uint64), p.state_dim)
+            new += self._by_noise(normals)
         resetting = self._pending_reset
         if resetting.any():
-            new[resetting] = self._starts(int(resetting.sum()))
-            reward[resetting] = 0.0
-            self._t[resetting] = 0
+            copies = np.flatnonzero(resetting)
+            self._seeds[copies] += np.uint64(1_000_003)  # a next-step reset starts a new episode's stream
+            new[copies] = self._starts(copies)
+            reward[copies] = 0.0
+            self._t[copies] = 0
         truncated = self._t >= self.horizon
-        self._pending_reset = truncated.copy()
+        if self.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP:
+            self._pending_reset = truncated.copy()
         self._x = new
         return new.copy(), reward, np.zeros(self.num_envs, dtype=bool), truncated, {}

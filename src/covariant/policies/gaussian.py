@@ -1,9 +1,8 @@
 """Linear Gaussian policies u ~ N(s₁ K φ(x), diag σ²) with log σ = s₂ ψ, over continuous observations.
 
 These are the controllers of Kakade's LQR experiment (Kakade 2002, §5) and of Peters' robot-control work, the
-continuous counterpart of the softmax policies of paper §2.2. They act on a *feature vector* φ(x) ∈ ℝᵏ of the
-observation rather than on a finite observation index, so they are not the finite-model :class:`Policy`;
-:mod:`covariant.gym.policies` describes the protocol they share with the linear softmax over features.
+continuous counterpart of the softmax policies of paper §2.2. Their observation input is a *feature vector*
+φ(x) ∈ ℝᵏ (:class:`~covariant.policies.base.Policy` over feature rows).
 
 Parameters are one flat vector θ = [vec(K), ψ]: K is m×k stored row by row (K[j, l] at index j·k + l) and ψ has
 one entry per action dimension (absent when the standard deviation is fixed). The scales s₁ (``mean_scale``) and
@@ -27,15 +26,24 @@ from collections.abc import Callable
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+import scipy.special
+
 from covariant.metric import DenseMetric
-from covariant.policies.base import check_theta
+from covariant.policies.base import PolicyBase, check_path_weights, check_theta
 
 __all__ = ["LinearGaussianPolicy"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
-class LinearGaussianPolicy:
+def _mean_rows(phi: ArrayLike, gain: NDArray[np.float64]) -> NDArray[np.float64]:
+    """φ @ gainᵀ with each row summed in one fixed order (BLAS rounds one row differently from several, and an
+    episode's actions must not depend on how many copies a sampler steps together)."""
+    x = np.asarray(phi, dtype=np.float64)
+    return np.multiply(x[..., None, :], np.ascontiguousarray(gain), order="C").sum(axis=-1)
+
+
+class LinearGaussianPolicy(PolicyBase):
     """u ~ N(s₁ K φ(x), diag σ²), log σ = s₂ ψ, with θ = [vec(K), ψ] (module docstring for the formulas).
 
     Args:
@@ -94,6 +102,14 @@ class LinearGaussianPolicy:
         """False: actions are real vectors."""
         return False
 
+    @property
+    def uniforms_per_step(self) -> int:
+        """m: one uniform per action dimension (u = μ + σΦ⁻¹(U))."""
+        return self._m
+
+    def _obs_batch_shape(self, obs: ArrayLike) -> tuple[int, ...]:
+        return np.shape(obs)[:-1]
+
     # ------------------------------------------------------------------------------------ parameterization
 
     def gain(self, theta: ArrayLike) -> NDArray[np.float64]:
@@ -144,26 +160,26 @@ class LinearGaussianPolicy:
 
     def mean(self, theta: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
         """μ(x) = s₁ K φ(x), shape (..., m)."""
-        return self._features(x) @ self.gain(theta).T
+        return _mean_rows(self._features(x), self.gain(theta))
 
     def mode(self, theta: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
         """The most likely action, μ(x) (for greedy evaluation)."""
         return self.mean(theta, x)
 
-    def sample(self, theta: ArrayLike, x: ArrayLike, rng: np.random.Generator) -> NDArray[np.float64]:
-        """u = μ(x) + σ ε with ε ~ N(0, I), shape (..., m); one normal draw per action entry."""
+    def actions_from_uniforms(self, theta: ArrayLike, x: ArrayLike, uniforms: ArrayLike) -> NDArray[np.float64]:
+        """u = μ(x) + σ Φ⁻¹(U), U uniform of shape (..., m)."""
         mu = self.mean(theta, x)
-        return mu + self.std(theta) * rng.standard_normal(mu.shape)
+        return mu + self.std(theta) * scipy.special.ndtri(np.asarray(uniforms, dtype=np.float64))
 
     def bind_sampler(self, theta: ArrayLike, greedy: bool = False
-                     ) -> Callable[[NDArray[np.float64], np.random.Generator], NDArray[np.float64]]:
-        """``draw(x, rng)``: :meth:`sample` (or :meth:`mode`) at a fixed θ, with θ checked and the gain and σ
-        computed once — the same numbers, for samplers that draw at every time step."""
-        gain_t, std = self.gain(theta).T, self.std(theta)
+                     ) -> Callable[[NDArray[np.float64], NDArray[np.float64]], NDArray[np.float64]]:
+        """``draw(x, uniforms)``: :meth:`actions_from_uniforms` (or :meth:`mode`) at a fixed θ, with θ checked and
+        the gain and σ computed once — the same numbers, for samplers that draw at every time step."""
+        gain, std = np.ascontiguousarray(self.gain(theta)), self.std(theta)
 
-        def draw(x: NDArray[np.float64], rng: np.random.Generator) -> NDArray[np.float64]:
-            mu = x @ gain_t
-            return mu if greedy else mu + std * rng.standard_normal(mu.shape)
+        def draw(x: NDArray[np.float64], uniforms: NDArray[np.float64]) -> NDArray[np.float64]:
+            mu = _mean_rows(x, gain)
+            return mu if greedy else mu + std * scipy.special.ndtri(uniforms)
 
         return draw
 
@@ -238,6 +254,29 @@ class LinearGaussianPolicy:
         if not np.all(np.isfinite(w)) or np.any(w < 0):
             raise ValueError("weights: must be finite and non-negative")
         return DenseMetric(self.fisher_from_moments(theta, (phi * w[:, None]).T @ phi, float(w.sum())))
+
+    def fisher_rows(self, theta: ArrayLike, x: ArrayLike, weights: ArrayLike) -> NDArray[np.float64]:
+        """Per path, [vec(Σ_t w_t φ_tφ_tᵀ), Σ_t w_t] (N, k² + 1): the metric depends on the states only through
+        these moments (:meth:`fisher_from_moments`)."""
+        phi = self._features(x)
+        w = check_path_weights(phi.shape, weights)
+        moments = np.einsum("it,itk,itl->ikl", w, phi, phi).reshape(w.shape[0], -1)
+        return np.concatenate([moments, w.sum(axis=1)[:, None]], axis=1)
+
+    def fisher_from_rows(self, theta: ArrayLike, total: ArrayLike) -> DenseMetric:
+        t = np.asarray(total, dtype=np.float64)
+        return DenseMetric(self.fisher_from_moments(theta, t[:-1].reshape(self._k, self._k), float(t[-1])))
+
+    def kl_from_moments(self, theta: ArrayLike, theta_new: ArrayLike, second_moment: ArrayLike,
+                        total_weight: float) -> float:
+        """Σ_i w_i KL(π_θ(·|x_i) ‖ π_θ'(·|x_i)) from C = Σ w φφᵀ and Σ w: the KL depends on x only through
+        ½ Σ_j (ΔG_j x)²/σ'_j², whose weighted sum is ½ Σ_j ΔG_j C ΔG_jᵀ/σ'_j² (ΔG = gain(θ) − gain(θ'))."""
+        C = np.asarray(second_moment, dtype=np.float64)
+        dG = self.gain(theta) - self.gain(theta_new)
+        ls, ls_new = self.log_std(theta), self.log_std(theta_new)
+        const = float((ls_new - ls + 0.5 * np.exp(2.0 * (ls - ls_new)) - 0.5).sum())
+        quad = np.einsum("jk,kl,jl->j", dG, C, dG)
+        return const * float(total_weight) + 0.5 * float((quad * np.exp(-2.0 * ls_new)).sum())
 
     def fisher_from_moments(self, theta: ArrayLike, second_moment: ArrayLike, total_weight: float
                             ) -> NDArray[np.float64]:

@@ -8,6 +8,7 @@ pulled back as Jᵀ F J.
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -19,13 +20,17 @@ __all__ = ["LinearReparameterizedPolicy", "ReparameterizedPolicy", "ScaledPolicy
 
 
 class ReparameterizedPolicy:
-    """The policy ``inner`` seen through θ = forward(η), with Jacobian ``jacobian(η)`` of shape (n_θ, n_η)."""
+    """The policy ``inner`` seen through θ = forward(η), with Jacobian ``jacobian(η)`` of shape (n_θ, n_η).
+
+    Every part of the protocol is the inner policy's at f(η): scores and score sums are multiplied by J, metrics
+    pulled back as Jᵀ G J; sampling, probabilities and KL are unchanged. A finite inner policy keeps its table.
+    """
 
     def __init__(self, inner: Policy, n_params: int,
                  forward: Callable[[NDArray[np.float64]], NDArray[np.float64]],
                  jacobian: Callable[[NDArray[np.float64]], NDArray[np.float64]]) -> None:
-        if int(n_params) < 1:
-            raise ValueError(f"n_params: must be positive, got {n_params}")
+        if isinstance(n_params, bool) or int(n_params) != n_params or int(n_params) < 1:
+            raise ValueError(f"n_params: must be a positive integer, got {n_params!r}")
         self.inner = inner
         self._n_params = int(n_params)
         self._forward = forward
@@ -36,12 +41,16 @@ class ReparameterizedPolicy:
         return self._n_params
 
     @property
+    def uniforms_per_step(self) -> int:
+        return self.inner.uniforms_per_step
+
+    @property
     def n_observations(self) -> int:
-        return self.inner.n_observations
+        return self.inner.n_observations  # type: ignore[attr-defined, no-any-return]
 
     @property
     def n_actions(self) -> int:
-        return self.inner.n_actions
+        return self.inner.n_actions  # type: ignore[attr-defined, no-any-return]
 
     def inner_theta(self, eta: ArrayLike) -> NDArray[np.float64]:
         """θ = f(η)."""
@@ -55,16 +64,38 @@ class ReparameterizedPolicy:
         return J
 
     def log_probs(self, theta: ArrayLike) -> NDArray[np.float64]:
-        return self.inner.log_probs(self.inner_theta(theta))
+        return self.inner.log_probs(self.inner_theta(theta))  # type: ignore[attr-defined, no-any-return]
 
     def probs(self, theta: ArrayLike) -> NDArray[np.float64]:
-        return self.inner.probs(self.inner_theta(theta))
+        return self.inner.probs(self.inner_theta(theta))  # type: ignore[attr-defined, no-any-return]
+
+    def actions_from_uniforms(self, theta: ArrayLike, obs: ArrayLike, uniforms: ArrayLike) -> NDArray[Any]:
+        return self.inner.actions_from_uniforms(self.inner_theta(theta), obs, uniforms)
+
+    def sample(self, theta: ArrayLike, obs: ArrayLike, rng: np.random.Generator) -> NDArray[Any]:
+        return self.inner.sample(self.inner_theta(theta), obs, rng)
+
+    def bind_sampler(self, theta: ArrayLike, greedy: bool = False) -> Callable[[Any, Any], NDArray[Any]]:
+        return self.inner.bind_sampler(self.inner_theta(theta), greedy)
+
+    def mode(self, theta: ArrayLike, obs: ArrayLike) -> NDArray[Any]:
+        return self.inner.mode(self.inner_theta(theta), obs)
+
+    def log_prob(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
+        return self.inner.log_prob(self.inner_theta(theta), obs, actions)
+
+    def kl(self, theta: ArrayLike, theta_new: ArrayLike, obs: ArrayLike) -> NDArray[np.float64]:
+        return self.inner.kl(self.inner_theta(theta), self.inner_theta(theta_new), obs)
+
+    def kl_table(self, theta: ArrayLike, theta_new: ArrayLike) -> NDArray[np.float64]:
+        return self.inner.kl_table(self.inner_theta(theta), self.inner_theta(theta_new))  # type: ignore[attr-defined]
 
     def score(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
         return self.inner.score(self.inner_theta(theta), obs, actions) @ self.jacobian(theta)
 
     def weighted_score_sum(self, theta: ArrayLike, weights: ArrayLike) -> NDArray[np.float64]:
-        return self.jacobian(theta).T @ self.inner.weighted_score_sum(self.inner_theta(theta), weights)
+        inner = self.inner.weighted_score_sum(self.inner_theta(theta), weights)  # type: ignore[attr-defined]
+        return self.jacobian(theta).T @ inner
 
     def path_score_sums(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike,
                         weights: ArrayLike) -> NDArray[np.float64]:
@@ -72,13 +103,23 @@ class ReparameterizedPolicy:
 
     def fisher(self, theta: ArrayLike, obs: int) -> NDArray[np.float64]:
         J = self.jacobian(theta)
-        return J.T @ self.inner.fisher(self.inner_theta(theta), obs) @ J
+        return J.T @ self.inner.fisher(self.inner_theta(theta), obs) @ J  # type: ignore[attr-defined]
 
-    def fisher_metric(self, theta: ArrayLike, obs_weights: ArrayLike) -> Metric:
-        return self.inner.fisher_metric(self.inner_theta(theta), obs_weights).congruent(self.jacobian(theta))
+    def _pull_back(self, theta: ArrayLike, metric: Metric) -> Metric:
+        return metric.congruent(self.jacobian(theta))
 
-    def sample(self, theta: ArrayLike, obs: ArrayLike, rng: np.random.Generator) -> NDArray[np.int64]:
-        return self.inner.sample(self.inner_theta(theta), obs, rng)
+    def fisher_metric(self, theta: ArrayLike, obs: ArrayLike, weights: ArrayLike) -> Metric:
+        return self._pull_back(theta, self.inner.fisher_metric(self.inner_theta(theta), obs, weights))
+
+    def observation_metric(self, theta: ArrayLike, obs_weights: ArrayLike) -> Metric:
+        inner = self.inner.observation_metric(self.inner_theta(theta), obs_weights)  # type: ignore[attr-defined]
+        return self._pull_back(theta, inner)
+
+    def fisher_rows(self, theta: ArrayLike, obs: ArrayLike, weights: ArrayLike) -> NDArray[np.float64]:
+        return self.inner.fisher_rows(self.inner_theta(theta), obs, weights)
+
+    def fisher_from_rows(self, theta: ArrayLike, total: ArrayLike) -> Metric:
+        return self._pull_back(theta, self.inner.fisher_from_rows(self.inner_theta(theta), total))
 
 
 class LinearReparameterizedPolicy(ReparameterizedPolicy):
@@ -120,14 +161,14 @@ class ScaledPolicy(ReparameterizedPolicy):
         return self.scale * self.inner.score(self.inner_theta(theta), obs, actions)
 
     def weighted_score_sum(self, theta: ArrayLike, weights: ArrayLike) -> NDArray[np.float64]:
-        return self.scale * self.inner.weighted_score_sum(self.inner_theta(theta), weights)
+        return self.scale * self.inner.weighted_score_sum(self.inner_theta(theta), weights)  # type: ignore
 
     def path_score_sums(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike,
                         weights: ArrayLike) -> NDArray[np.float64]:
         return self.scale * self.inner.path_score_sums(self.inner_theta(theta), obs, actions, weights)
 
     def fisher(self, theta: ArrayLike, obs: int) -> NDArray[np.float64]:
-        return self.scale ** 2 * self.inner.fisher(self.inner_theta(theta), obs)
+        return self.scale ** 2 * self.inner.fisher(self.inner_theta(theta), obs)  # type: ignore[attr-defined]
 
-    def fisher_metric(self, theta: ArrayLike, obs_weights: ArrayLike) -> Metric:
-        return self.inner.fisher_metric(self.inner_theta(theta), obs_weights).scaled(self.scale ** 2)
+    def _pull_back(self, theta: ArrayLike, metric: Metric) -> Metric:
+        return metric.scaled(self.scale ** 2)

@@ -6,13 +6,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from covariant.metric import BlockDiagonalMetric, DenseMetric
-from covariant.policies.base import (
-    check_obs_actions,
-    check_path_weights,
-    check_theta,
-    dense_path_score_sums,
-    sample_from_probs,
-)
+from covariant.policies.base import PolicyBase, check_obs_actions, check_path_weights, check_theta, sample_from_probs
 
 __all__ = ["LinearSoftmaxPolicy", "TabularSoftmaxPolicy", "softmax_fisher_blocks"]
 
@@ -53,11 +47,12 @@ def _check_action_weights(weights: ArrayLike, shape: tuple[int, int]) -> NDArray
     return W
 
 
-class _SoftmaxPolicyBase:
-    """Shared machinery of softmax policies: log-sum-exp normalisation and a one-entry cache of π(·|·; θ).
+class _SoftmaxPolicyBase(PolicyBase):
+    """Shared machinery of softmax policies over finite observations: log-sum-exp normalisation, a one-entry cache
+    of π(·|·; θ), and the per-observation parts of the protocol read off the table.
 
-    The cache holds the read-only probabilities of the most recent θ, since exact analysis asks for π several
-    times at the same θ (gradient, metric, value).
+    The cache holds the read-only probabilities of the most recent θ, since exact analysis and the estimators ask
+    for π several times at the same θ (gradient, metric, value, KL).
     """
 
     _cache_key: bytes | None = None
@@ -72,8 +67,15 @@ class _SoftmaxPolicyBase:
     def n_observations(self) -> int:
         raise NotImplementedError
 
+    @property
+    def n_actions(self) -> int:
+        raise NotImplementedError
+
     def logits(self, theta: ArrayLike) -> NDArray[np.float64]:
         """The (Ω, A) logits at θ."""
+        raise NotImplementedError
+
+    def observation_metric(self, theta: ArrayLike, obs_weights: ArrayLike) -> BlockDiagonalMetric | DenseMetric:
         raise NotImplementedError
 
     def _log_and_probs(self, theta: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -102,13 +104,52 @@ class _SoftmaxPolicyBase:
             raise ValueError(f"obs: expected an integer in [0, {self.n_observations}), got {obs}")
         return int(obs)
 
-    def sample(self, theta: ArrayLike, obs: ArrayLike, rng: np.random.Generator) -> NDArray[np.int64]:
-        """Draw a ~ π(·|o; θ) for every entry of ``obs``."""
+    def _obs_index(self, obs: ArrayLike) -> NDArray[np.int64]:
         obs = np.asarray(obs)
         if obs.size and (not np.issubdtype(obs.dtype, np.integer) or obs.min() < 0
                          or obs.max() >= self.n_observations):
             raise ValueError(f"obs: expected integers in [0, {self.n_observations})")
-        return sample_from_probs(self.probs(theta)[obs], rng)
+        return obs.astype(np.int64, copy=False)
+
+    def actions_from_uniforms(self, theta: ArrayLike, obs: ArrayLike, uniforms: ArrayLike) -> NDArray[np.int64]:
+        """Inverse-CDF draws from π(·|o), one uniform per observation (shape obs.shape + (1,))."""
+        o = self._obs_index(obs)
+        return sample_from_probs(self.probs(theta)[o], np.asarray(uniforms, dtype=np.float64)[..., 0])
+
+    def mode(self, theta: ArrayLike, obs: ArrayLike) -> NDArray[np.int64]:
+        return self.log_probs(theta)[self._obs_index(obs)].argmax(axis=-1).astype(np.int64)
+
+    def log_prob(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
+        o, a = check_obs_actions(obs, actions, self.n_observations, self.n_actions)
+        return self.log_probs(theta)[o, a]
+
+    def kl_table(self, theta: ArrayLike, theta_new: ArrayLike) -> NDArray[np.float64]:
+        """KL(π_θ(·|o) ‖ π_θ'(·|o)) for every observation, shape (Ω,)."""
+        logp, logq = self.log_probs(theta), self.log_probs(theta_new)
+        p = np.exp(logp)
+        return np.maximum(np.where(p > 0, p * (logp - logq), 0.0).sum(axis=1), 0.0)
+
+    def kl(self, theta: ArrayLike, theta_new: ArrayLike, obs: ArrayLike) -> NDArray[np.float64]:
+        return self.kl_table(theta, theta_new)[self._obs_index(obs)]
+
+    def fisher_metric(self, theta: ArrayLike, obs: ArrayLike, weights: ArrayLike):  # type: ignore[override]
+        """Σ_i w_i F(o_i) = Σ_o v(o) F(o) with v the weighted visit counts."""
+        o = self._obs_index(obs).reshape(-1)
+        w = np.asarray(weights, dtype=np.float64).reshape(-1)
+        if w.shape != o.shape:
+            raise ValueError(f"weights: expected {o.size} weights like the observations, got shape {w.shape}")
+        return self.observation_metric(theta, np.bincount(o, weights=w, minlength=self.n_observations))
+
+    def fisher_rows(self, theta: ArrayLike, obs: ArrayLike, weights: ArrayLike) -> NDArray[np.float64]:
+        """Per-path weighted visit counts (N, Ω): F(o) depends on θ alone, so these are the whole statistic."""
+        o = self._obs_index(obs)
+        w = check_path_weights(o.shape, weights)
+        N, n_obs = o.shape[0], self.n_observations
+        rows = np.broadcast_to(np.arange(N)[:, None], o.shape)
+        return np.bincount((rows * n_obs + o).ravel(), weights=w.ravel(), minlength=N * n_obs).reshape(N, n_obs)
+
+    def fisher_from_rows(self, theta: ArrayLike, total: ArrayLike):  # type: ignore[override]
+        return self.observation_metric(theta, total)
 
 
 class TabularSoftmaxPolicy(_SoftmaxPolicyBase):
@@ -176,7 +217,7 @@ class TabularSoftmaxPolicy(_SoftmaxPolicyBase):
                         weights: ArrayLike) -> NDArray[np.float64]:
         """Σ_t w_{i,t} λ (e_{o_t, a_t} − π(·|o_t)) per path, by scatter-adds: O(N·T + N·Ω·A), no (N, T, n)."""
         obs, actions = check_obs_actions(obs, actions, self._n_obs, self._n_actions)
-        w = check_path_weights(obs, weights)
+        w = check_path_weights(obs.shape, weights)
         N = obs.shape[0]
         n_obs, n_act = self._n_obs, self._n_actions
         rows = np.broadcast_to(np.arange(N)[:, None], obs.shape)
@@ -186,11 +227,12 @@ class TabularSoftmaxPolicy(_SoftmaxPolicyBase):
         return (self._scale * (chosen - visits[:, :, None] * self.probs(theta)[None])).reshape(N, -1)
 
     def fisher(self, theta: ArrayLike, obs: int) -> NDArray[np.float64]:
+        """F(o) at one observation, dense."""
         w = np.zeros(self._n_obs)
         w[self._check_obs(obs)] = 1.0
-        return self.fisher_metric(theta, w).to_dense()
+        return self.observation_metric(theta, w).to_dense()
 
-    def fisher_metric(self, theta: ArrayLike, obs_weights: ArrayLike) -> BlockDiagonalMetric:
+    def observation_metric(self, theta: ArrayLike, obs_weights: ArrayLike) -> BlockDiagonalMetric:
         w = _check_obs_weights(obs_weights, self._n_obs)
         blocks = softmax_fisher_blocks(self.probs(theta))
         return BlockDiagonalMetric((self.scale ** 2) * w[:, None, None] * blocks)
@@ -245,16 +287,13 @@ class LinearSoftmaxPolicy(_SoftmaxPolicyBase):
         _, centred = self._centred_features(theta)
         return np.einsum("oa,oan->n", W, centred)
 
-    def path_score_sums(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike,
-                        weights: ArrayLike) -> NDArray[np.float64]:
-        return dense_path_score_sums(self, theta, obs, actions, weights)
-
     def fisher(self, theta: ArrayLike, obs: int) -> NDArray[np.float64]:
+        """F(o) at one observation."""
         o = self._check_obs(obs)
         pi, centred = self._centred_features(theta)
         return (centred[o] * pi[o][:, None]).T @ centred[o]
 
-    def fisher_metric(self, theta: ArrayLike, obs_weights: ArrayLike) -> DenseMetric:
+    def observation_metric(self, theta: ArrayLike, obs_weights: ArrayLike) -> DenseMetric:
         w = _check_obs_weights(obs_weights, self.n_observations)
         pi, centred = self._centred_features(theta)
         weighted = (w[:, None] * pi)[:, :, None] * centred
@@ -264,3 +303,123 @@ class LinearSoftmaxPolicy(_SoftmaxPolicyBase):
     def __repr__(self) -> str:
         return (f"LinearSoftmaxPolicy(observations={self.n_observations}, actions={self.n_actions}, "
                 f"params={self.n_params})")
+
+
+class LinearSoftmaxFeaturePolicy(PolicyBase):
+    """π(a|x) = exp(λ w_aᵀφ) / Σ_b exp(λ w_bᵀφ) over feature rows φ(x) (k,), with θ = vec(W), W (A, k) row by row.
+
+    Score: λ (e_a − π(·|x)) ⊗ φ(x). Fisher: F(x) = λ² (diag π − ππᵀ) ⊗ φφᵀ (paper §2.2's softmax Fisher with state
+    features; Sutton et al. 1999's compatible form). At θ = 0 the policy is uniform.
+    """
+
+    def __init__(self, n_features: int, n_actions: int, scale: float = 1.0) -> None:
+        if isinstance(n_features, bool) or int(n_features) != n_features or n_features < 1:
+            raise ValueError(f"n_features: must be an integer >= 1, got {n_features!r}")
+        if isinstance(n_actions, bool) or int(n_actions) != n_actions or n_actions < 2:
+            raise ValueError(f"n_actions: must be an integer >= 2, got {n_actions!r}")
+        if isinstance(scale, bool) or not (isinstance(scale, (int, float)) and np.isfinite(scale) and scale != 0):
+            raise ValueError(f"scale: must be finite and non-zero, got {scale!r}")
+        self._k = int(n_features)
+        self.n_actions = int(n_actions)
+        self.scale = float(scale)
+
+    @property
+    def n_features(self) -> int:
+        """k."""
+        return self._k
+
+    @property
+    def n_params(self) -> int:
+        return self.n_actions * self._k
+
+    @property
+    def discrete(self) -> bool:
+        """True: actions are integers."""
+        return True
+
+    def _obs_batch_shape(self, obs: ArrayLike) -> tuple[int, ...]:
+        return np.shape(obs)[:-1]
+
+    def _features(self, x: ArrayLike) -> NDArray[np.float64]:
+        phi = np.asarray(x, dtype=np.float64)
+        if phi.ndim < 1 or phi.shape[-1] != self._k:
+            raise ValueError(f"features: expected shape (..., {self._k}), got {phi.shape}")
+        return phi
+
+    def _actions(self, u: ArrayLike, shape: tuple[int, ...]) -> NDArray[np.int64]:
+        a = np.asarray(u)
+        if a.shape != shape:
+            raise ValueError(f"actions: expected shape {shape}, got {a.shape}")
+        if a.size and (not np.issubdtype(a.dtype, np.integer) or a.min() < 0 or a.max() >= self.n_actions):
+            raise ValueError(f"actions: expected integers in [0, {self.n_actions})")
+        return a.astype(np.int64, copy=False)
+
+    def log_probs(self, theta: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
+        """log π(·|x) for every action, shape (…, A), by log-sum-exp."""
+        W = check_theta(theta, self.n_params).reshape(self.n_actions, self._k)
+        logits = self.scale * (self._features(x) @ W.T)
+        shifted = logits - logits.max(axis=-1, keepdims=True)
+        return shifted - np.log(np.exp(shifted).sum(axis=-1, keepdims=True))
+
+    def probs(self, theta: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
+        """π(·|x), shape (…, A)."""
+        return np.exp(self.log_probs(theta, x))
+
+    def log_prob(self, theta: ArrayLike, x: ArrayLike, u: ArrayLike) -> NDArray[np.float64]:
+        lp = self.log_probs(theta, x)
+        a = self._actions(u, lp.shape[:-1])
+        return np.take_along_axis(lp, a[..., None], axis=-1)[..., 0]
+
+    def _centred(self, theta: ArrayLike, phi: NDArray[np.float64], u: ArrayLike) -> NDArray[np.float64]:
+        """e_a − π(·|x), shape (…, A)."""
+        pi = self.probs(theta, phi)
+        a = self._actions(u, pi.shape[:-1])
+        out = -pi
+        np.put_along_axis(out, a[..., None], np.take_along_axis(out, a[..., None], axis=-1) + 1.0, axis=-1)
+        return out
+
+    def score(self, theta: ArrayLike, x: ArrayLike, u: ArrayLike) -> NDArray[np.float64]:
+        phi = self._features(x)
+        c = self._centred(theta, phi, u)
+        return self.scale * (c[..., :, None] * phi[..., None, :]).reshape(phi.shape[:-1] + (self.n_params,))
+
+    def path_score_sums(self, theta: ArrayLike, x: ArrayLike, u: ArrayLike,
+                        weights: ArrayLike) -> NDArray[np.float64]:
+        phi = self._features(x)
+        w = check_path_weights(phi.shape, weights)
+        c = self._centred(theta, phi, u) * w[..., None]
+        return self.scale * np.einsum("ita,itl->ial", c, phi).reshape(phi.shape[0], -1)
+
+    def fisher_metric(self, theta: ArrayLike, x: ArrayLike, weights: ArrayLike) -> DenseMetric:
+        """Σ_i w_i λ² (diag π_i − π_iπ_iᵀ) ⊗ φ_iφ_iᵀ: block (a, b) is λ² Φᵀ diag(w F_i[a, b]) Φ."""
+        phi = self._features(x)
+        w = np.asarray(weights, dtype=np.float64)
+        if phi.ndim != 2 or w.shape != (phi.shape[0],):
+            raise ValueError(f"weights: expected shape ({phi.shape[0]},) for features {phi.shape}, got {w.shape}")
+        if not np.all(np.isfinite(w)) or np.any(w < 0):
+            raise ValueError("weights: must be finite and non-negative")
+        keep = w > 0
+        phi, w = phi[keep], w[keep]
+        F = softmax_fisher_blocks(self.probs(theta, phi)) * w[:, None, None]  # (M, A, A)
+        A, k = self.n_actions, self._k
+        G = np.empty((A, k, A, k))
+        for a in range(A):
+            for b in range(a, A):
+                block = (phi * F[:, a, b][:, None]).T @ phi
+                G[a, :, b, :] = block
+                G[b, :, a, :] = block.T
+        return DenseMetric(self.scale ** 2 * G.reshape(A * k, A * k))
+
+    def kl(self, theta: ArrayLike, theta_new: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
+        lp, lq = self.log_probs(theta, x), self.log_probs(theta_new, x)
+        return np.maximum((np.exp(lp) * (lp - lq)).sum(axis=-1), 0.0)
+
+    def actions_from_uniforms(self, theta: ArrayLike, x: ArrayLike, uniforms: ArrayLike) -> NDArray[np.int64]:
+        """Inverse-CDF draws, one uniform per row."""
+        return sample_from_probs(self.probs(theta, x), np.asarray(uniforms, dtype=np.float64)[..., 0])
+
+    def mode(self, theta: ArrayLike, x: ArrayLike) -> NDArray[np.int64]:
+        return self.log_probs(theta, x).argmax(axis=-1).astype(np.int64)
+
+    def __repr__(self) -> str:
+        return f"LinearSoftmaxFeaturePolicy(features={self._k}, actions={self.n_actions}, scale={self.scale:g})"

@@ -3,8 +3,9 @@
 A board is an int64 array ``rows`` of length H + 4 (row 0 at the bottom; bit c of a row is column c; the four
 extra rows hold a piece that sticks out above the top), its column heights ``heights`` (int64, W) and its count of
 filled cells. Every function here is allocation-free per placement; only :func:`play_game` allocates, once per
-game. Randomness is a per-game SplitMix64 stream (Steele, Lea & Flood, OOPSLA 2014) seeded from the caller's
-numpy Generator, so results do not depend on how games are spread over threads.
+game. Randomness is a per-game SplitMix64 stream (Steele, Lea & Flood, OOPSLA 2014) from a seed the caller gives
+(drawn from its numpy Generator, or chosen to replay a batch), so results do not depend on how games are spread
+over threads.
 
 Feature sets (the order is the one documented in docs/tetris.md):
 
@@ -43,6 +44,13 @@ ST_LEARN_STEPS = 3
 ST_BASELINE_SUM = 4
 ST_TRUNCATED = 5
 N_STATS = 6
+
+# Per-game, per-candidate columns of the trial sums written by play_game (see there), and the cap on log ρ.
+TR_KL = 0
+TR_RATIO_TRACE = 1
+TR_RATIO_SUM = 2
+N_TRIAL = 3
+MAX_LOG_RATIO = 700.0
 
 _M1 = np.int64(0x5555555555555555)
 _M2 = np.int64(0x3333333333333333)
@@ -327,16 +335,44 @@ def draw_uniform(bits):
 
 
 @njit(cache=True)
-def play_game(theta, fset, width, height, seed, greedy, max_pieces, learn, beta, z_sum, y_sum, f_sum, stats):
+def play_game(theta, fset, width, height, seed, greedy, max_pieces, learn, beta, trials, z_sum, y_sum, f_sum,
+              trial_sums, stats):
     """Play one game with the Gibbs policy π(a|s) ∝ exp(θᵀφ(s, a)) over non-losing placements (or its argmax).
 
     Losing placements (a piece sticking out) are chosen only when nothing else is possible, and then end the game.
-    With ``learn``, accumulates over the steps where the policy had a choice: z_sum = Σ_t ψ_t with the score
-    ψ_t = φ(s_t, a_t) − E_π[φ(s_t, ·)], y_sum = Σ_t r_t e_t with the trace e_t = β e_{t−1} + ψ_t (so
-    y_sum = Σ_t ψ_t Σ_{t'≥t} β^{t'−t} r_{t'}), f_sum = Σ_t Cov_π[φ(s_t, ·)] (the per-state Fisher), and in
-    stats the baseline sum Σ_t Σ_{t'≥t} β^{t'−t} r_{t'}. Stops after ``max_pieces`` pieces when > 0.
+    The random stream is used the same way whatever is accumulated: one draw per piece and, unless ``greedy``, one
+    per action, so a seed plays the same game with or without ``learn`` and trials.
+
+    With ``learn``, accumulates over the decision steps t (every piece with a non-losing placement): z_sum = Σ_t ψ_t
+    with the score ψ_t = φ(s_t, a_t) − E_π[φ(s_t, ·)] (Kakade 2002, §4), y_sum = Σ_t r_t e_t with the trace
+    e_t = β e_{t−1} + ψ_t (so y_sum = Σ_t ψ_t Σ_{t'≥t} β^{t'−t} r_{t'}: each reward is credited to the scores of
+    the decisions before it, discounted by β per step), f_sum = Σ_t Cov_π[φ(s_t, ·)] (the per-state Fisher,
+    Bagnell & Schneider 2003, §2.4), and in stats the baseline sum Σ_t Σ_{t'≥t} β^{t'−t} r_{t'}.
+
+    Trial mode: ``trials`` holds K candidate weight vectors θ_k = θ + Δ_k, shape (K, d); K = 0 (``np.zeros((0, d))``)
+    turns it off and costs nothing per afterstate. The game is still played with π_θ (sampled unless ``greedy``),
+    and at every decision step t, for every k, with δ_j = Δ_kᵀφ(s_t, j) over the allowed placements j:
+
+    * the KL of the two Gibbs distributions, KL(π_θ ‖ π_θk)(s_t) = log Σ_j π_θ(j|s_t) e^{δ_j} − Σ_j π_θ(j|s_t) δ_j
+      = (log Z_k − log Z) − E_πθ[δ], the log-normalisers taken by log-sum-exp (never exp of a large score) and
+      tiny negative rounding clipped to 0, is added to trial_sums[k, TR_KL]; to second order it is ½Δ_kᵀF(s_t)Δ_k,
+      the per-state Fisher above being the Hessian of the KL (Kakade 2002; Bagnell & Schneider 2003 bound the KL
+      of the path distributions, whose per-step form this is);
+    * the likelihood ratio of the action taken, ρ_t = π_θk(a_t|s_t)/π_θ(a_t|s_t) = exp(δ_{a_t} − (log Z_k − log Z))
+      (the log-ratio capped at MAX_LOG_RATIO), gives trial_sums[k, TR_RATIO_SUM] += ρ_t − 1 and, with the trace
+      e_t = β e_{t−1} + (ρ_t − 1) that plays the role of the score trace above, trial_sums[k, TR_RATIO_TRACE] +=
+      r_t e_t, i.e. Σ_t (ρ_t − 1) Σ_{t'≥t} β^{t'−t} r_{t'}: the importance-sampled change of the return-weighted
+      sum when the decisions are re-weighted by π_θk. Since ρ_t − 1 = Δ_kᵀψ_t + O(|Δ_k|²), the two sums are
+      Δ_kᵀy_sum and Δ_kᵀz_sum to first order.
+
+    With θ_k = θ the three sums are exactly 0 (δ = 0 reproduces the normaliser bit for bit). Trial mode does not
+    need ``learn``; the caller runs it with ``learn`` off so that the O(n d²) Fisher is skipped. The decision
+    steps are counted in stats[ST_LEARN_STEPS] when ``learn`` or K > 0. Stops after ``max_pieces`` pieces when > 0.
     """
     d = theta.shape[0]
+    ntrial = trials.shape[0]
+    count_steps = learn or ntrial > 0
+    gibbs = not greedy or count_steps
     nmax = max_placements(width)
     rows = np.zeros(height + EXTRA_ROWS, dtype=np.int64)
     heights = np.zeros(width, dtype=np.int64)
@@ -349,6 +385,12 @@ def play_game(theta, fset, width, height, seed, greedy, max_pieces, learn, beta,
     prob = np.zeros(nmax)
     mean = np.zeros(d)
     trace = np.zeros(d)
+    delta = np.zeros((ntrial, d))
+    for k in range(ntrial):
+        for i in range(d):
+            delta[k, i] = trials[k, i] - theta[i]
+    dscore = np.zeros(nmax)
+    ratio_trace = np.zeros(ntrial)
     nfilled = 0
     state = np.uint64(seed)
     lines = 0
@@ -381,7 +423,8 @@ def play_game(theta, fset, width, height, seed, greedy, max_pieces, learn, beta,
         if best < 0:  # every placement loses: the game ends
             break
         chosen = best
-        if not greedy or learn:
+        total = 1.0
+        if gibbs:
             total = 0.0
             for j in range(n):
                 if info[j, 3] == 0:
@@ -422,13 +465,47 @@ def play_game(theta, fset, width, height, seed, greedy, max_pieces, learn, beta,
                 z_sum[i] += psi
                 trace[i] = beta * trace[i] + psi
             ret_trace = beta * ret_trace + 1.0
+        if ntrial > 0:
+            log_total = np.log(total)  # log Z − max_j θᵀφ_j
+            for k in range(ntrial):
+                # log-sum-exp of (θᵀφ_j − max θᵀφ) + δ_j over the allowed j, shifted by its own maximum
+                top = -np.inf
+                mean_delta = 0.0
+                for j in range(n):
+                    if info[j, 3] == 0:
+                        dj = 0.0
+                        for i in range(d):
+                            dj += delta[k, i] * feats[j, i]
+                        dscore[j] = dj
+                        a = (score[j] - best_score) + dj
+                        if a > top:
+                            top = a
+                        mean_delta += prob[j] * dj
+                acc_k = 0.0
+                for j in range(n):
+                    if info[j, 3] == 0:
+                        acc_k += np.exp((score[j] - best_score) + dscore[j] - top)
+                shift = top + np.log(acc_k) - log_total  # log Z_k − log Z
+                kl = shift - mean_delta
+                if kl > 0.0:
+                    trial_sums[k, TR_KL] += kl
+                log_ratio = dscore[chosen] - shift
+                if log_ratio > MAX_LOG_RATIO:
+                    log_ratio = MAX_LOG_RATIO
+                excess = np.exp(log_ratio) - 1.0
+                trial_sums[k, TR_RATIO_SUM] += excess
+                ratio_trace[k] = beta * ratio_trace[k] + excess
+        if count_steps:
             learn_steps += 1
         r, _, nfilled = place(rows, heights, nfilled, width, height, piece, info[chosen, 0], info[chosen, 1])
         lines += r
-        if learn and r > 0:
-            for i in range(d):
-                y_sum[i] += r * trace[i]
-            baseline_sum += r * ret_trace
+        if r > 0:
+            if learn:
+                for i in range(d):
+                    y_sum[i] += r * trace[i]
+                baseline_sum += r * ret_trace
+            for k in range(ntrial):
+                trial_sums[k, TR_RATIO_TRACE] += r * ratio_trace[k]
     if learn:
         for a in range(d):
             for b in range(a + 1, d):
@@ -442,9 +519,10 @@ def play_game(theta, fset, width, height, seed, greedy, max_pieces, learn, beta,
 
 
 @njit(cache=True, parallel=True)
-def play_games(theta, fset, width, height, seeds, greedy, max_pieces, learn, beta, z_sum, y_sum, f_sum, stats):
-    """:func:`play_game` for every seed, spread over numba's threads; game i writes only row i of the outputs."""
+def play_games(theta, fset, width, height, seeds, greedy, max_pieces, learn, beta, trials, z_sum, y_sum, f_sum,
+               trial_sums, stats):
+    """:func:`play_game` for every seed, spread over numba's threads; game i writes only row i of the outputs
+    (z_sum, y_sum, f_sum, trial_sums of shape (N, K, N_TRIAL) and stats); ``trials`` (K, d) is shared."""
     for i in prange(seeds.shape[0]):
-        play_game(theta, fset, width, height, seeds[i], greedy, max_pieces, learn, beta, z_sum[i], y_sum[i],
-                  f_sum[i], stats[i])
-
+        play_game(theta, fset, width, height, seeds[i], greedy, max_pieces, learn, beta, trials, z_sum[i],
+                  y_sum[i], f_sum[i], trial_sums[i], stats[i])

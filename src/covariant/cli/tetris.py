@@ -1,4 +1,5 @@
-"""The ``covariant tetris {train,play,afterstates,bench}`` commands.
+"""The ``covariant tetris {train,play,afterstates,bench}`` commands (``train`` is the shared training command,
+:mod:`covariant.cli.train`).
 
 :func:`add_tetris_parser` adds the sub-command group to the main parser; :func:`run_tetris` runs a parsed
 command. Bad input raises ValueError (the main command turns it into one line on stderr and exit status 2).
@@ -16,19 +17,15 @@ from typing import Any
 import numba
 import numpy as np
 from rich.console import Console
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from covariant.argtypes import finite_float as _float
-from covariant.argtypes import integer as _int
-from covariant.solvers import SOLVER_METHODS
+from covariant.cli.argtypes import integer as _int
+from covariant.cli.train import add_train_parser, run_train
+from covariant.tetris import WEIGHTS_DIR
 from covariant.tetris.features import FEATURE_SETS, n_features
 from covariant.tetris.pieces import PIECE_NAMES
-from covariant.tetris.train import TETRIS_METHODS, TETRIS_STEP_RULES
 
 __all__ = ["add_tetris_parser", "load_weights", "run_tetris"]
-
-WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 
 
 def add_tetris_parser(sub: Any) -> None:
@@ -39,30 +36,8 @@ def add_tetris_parser(sub: Any) -> None:
                         "BCTS feature sets and a Gibbs policy over afterstates.")
     tsub = tp.add_subparsers(dest="tetris_command", metavar="TETRIS_COMMAND", parser_class=type(tp))
 
-    t = tsub.add_parser("train", help="vanilla or natural policy gradient from θ = 0",
-                        description="Learn the weights of the Gibbs policy π(a|s) ∝ exp(θᵀφ(s,a)) by vanilla or "
-                        "natural policy gradient; writes history.jsonl, weights.json and learning.png to --out.")
-    t.add_argument("--features", choices=FEATURE_SETS, default="bcts", help="feature set (default bcts)")
-    t.add_argument("--method", choices=TETRIS_METHODS, default="natural", help="natural (default) or vanilla")
-    t.add_argument("--iterations", type=_int, required=True, help="number of steps K")
-    t.add_argument("--games", type=_int, required=True, help="games sampled per iteration N")
-    t.add_argument("--board", default="10x20", help="training board WIDTHxHEIGHT (default 10x20)")
-    t.add_argument("--seed", type=_int, default=0, help="seed of the random generator (default 0)")
-    t.add_argument("--out", required=True, help="output folder")
-    t.add_argument("--step-rule", choices=TETRIS_STEP_RULES, default="metric-length",
-                   help="metric-length (default: Δθ = ε d/√(dᵀGd)) or constant (Δθ = α d)")
-    t.add_argument("--step-size", type=_float, default=0.2, help="ε or α (default 0.2)")
-    t.add_argument("--beta", type=_float, default=1.0, help="discount of later rows in the gradient (default 1)")
-    t.add_argument("--baseline", choices=("mean", "none"), default="mean", help="reward baseline (default mean)")
-    t.add_argument("--solver", choices=SOLVER_METHODS, default="auto", help="linear solver for G⁺g")
-    t.add_argument("--damping", type=_float, default=0.0, help="solve (G + εI)x = g instead of G⁺g")
-    t.add_argument("--max-pieces", type=_int, default=0, help="cut training games after this many pieces")
-    t.add_argument("--eval-every", type=_int, default=0, help="greedy evaluation every K iterations (0: never)")
-    t.add_argument("--eval-games", type=_int, default=10, help="games per greedy evaluation (default 10)")
-    t.add_argument("--eval-board", default=None, help="board of the greedy evaluation (default: --board)")
-    t.add_argument("--eval-max-pieces", type=_int, default=0, help="cut evaluation games after this many pieces")
-    t.add_argument("--init", default=None, metavar="WEIGHTS", help="start from these weights instead of θ = 0")
-    t.add_argument("--json", action="store_true", help="print the last record as JSON")
+    add_train_parser(tsub, "train", ("tetris",), "vanilla or natural policy gradient (any method and step rule) "
+                     "from θ = 0 or given weights")
 
     p = tsub.add_parser("play", help="play games with learned weights",
                         description="Play games with the weights of a weights file (greedy argmax with --greedy, "
@@ -70,7 +45,7 @@ def add_tetris_parser(sub: Any) -> None:
                         "error.")
     p.add_argument("--weights", required=True, help="a weights JSON file, or the name of a committed one "
                    f"({', '.join(sorted(x.stem for x in WEIGHTS_DIR.glob('*.json'))) or 'none yet'})")
-    p.add_argument("--games", type=_int, required=True, help="number of games")
+    p.add_argument("--episodes", type=_int, required=True, help="number of games")
     p.add_argument("--greedy", action="store_true", help="argmax policy instead of the Gibbs policy")
     p.add_argument("--board", default="10x20", help="board WIDTHxHEIGHT (default 10x20)")
     p.add_argument("--seed", type=_int, default=0, help="seed (default 0)")
@@ -116,82 +91,6 @@ def load_weights(path_or_name: str) -> dict[str, Any]:
     return doc
 
 
-def _progress(json_mode: bool) -> Progress:
-    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                    TextColumn("{task.fields[status]}"), console=Console(stderr=True), transient=True,
-                    disable=json_mode)
-
-
-def _plot(history: list[dict[str, Any]], title: str, eval_board: str = ""):  # type: ignore[no-untyped-def]
-    from matplotlib.figure import Figure
-
-    it = np.array([h["iteration"] for h in history])
-    mean = np.array([h["mean_lines"] for h in history])
-    se = np.array([h["stderr_lines"] or 0.0 for h in history])
-    fig = Figure(figsize=(7, 4))
-    ax = fig.subplots()
-    ax.plot(it, np.maximum(mean, 1e-2), label="mean lines per game (Gibbs policy)")
-    ax.fill_between(it, np.maximum(mean - 2 * se, 1e-2), np.maximum(mean + 2 * se, 1e-2), alpha=0.2)
-    ev = [(h["iteration"], h["greedy_mean_lines"]) for h in history if "greedy_mean_lines" in h]
-    if ev:
-        ax.plot(*zip(*ev), "o-", label=f"greedy evaluation {eval_board}".strip())
-    ax.set_yscale("log")
-    ax.set_xlabel("iteration")
-    ax.set_ylabel("rows cleared per game")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=8)
-    ax.set_title(title)
-    return fig
-
-
-def _cmd_train(args: argparse.Namespace, console: Console) -> int:
-    from covariant.io import atomic_write, atomic_write_json, atomic_write_text, ensure_output_dir
-    from covariant.tetris.train import TetrisTrainConfig, train_tetris, weights_document
-
-    config = TetrisTrainConfig(features=args.features, method=args.method, iterations=args.iterations,
-                               games=args.games, board=args.board, step_rule=args.step_rule,
-                               step_size=args.step_size, beta=args.beta, baseline=args.baseline, solver=args.solver,
-                               damping=args.damping, max_pieces=args.max_pieces, eval_every=args.eval_every,
-                               eval_games=args.eval_games, eval_board=args.eval_board,
-                               eval_max_pieces=args.eval_max_pieces, seed=args.seed)
-    theta0 = None
-    if args.init is not None:
-        doc = load_weights(args.init)
-        if doc["features"] != config.features or len(doc["weights"]) != config.n_params:
-            raise ValueError(f"init: '{args.init}' holds {len(doc['weights'])} {doc['features']} weights, the run "
-                             f"needs {config.n_params} {config.features} weights")
-        theta0 = np.array(doc["weights"], dtype=np.float64)
-    out = ensure_output_dir(args.out)
-    with _progress(args.json) as progress:
-        task = progress.add_task(f"{config.method} {config.features}", total=config.iterations, status="")
-
-        def update(record: dict[str, Any]) -> None:
-            progress.update(task, advance=1, status=f"lines ≈ {record['mean_lines']:.4g}")
-
-        result = train_tetris(config, theta0=theta0, rng=np.random.default_rng(config.seed), on_iteration=update)
-    history = list(result.history)
-    atomic_write_text(out / "history.jsonl", "".join(json.dumps(h, allow_nan=False) + "\n" for h in history))
-    atomic_write_json(out / "weights.json", weights_document(result, init=args.init))
-    eb = config.eval_board or config.board
-    fig = _plot(history, f"{config.method} gradient, {config.features}, board {config.board[0]}x{config.board[1]}",
-                f"({eb[0]}x{eb[1]})")
-    atomic_write(out / "learning.png", lambda h: fig.savefig(h, format="png", dpi=110, bbox_inches="tight"))
-    files = {"history": str(out / "history.jsonl"), "weights": str(out / "weights.json"),
-             "plot": str(out / "learning.png")}
-    last = history[-1] if history else {}
-    if args.json:
-        console.file.write(json.dumps({"final": last, "weights": result.theta.tolist(), "files": files}) + "\n")
-        return 0
-    console.print(f"[bold]tetris[/bold] {config.features}, {config.method} gradient, {config.iterations} "
-                  f"iterations × {config.games} games on {config.board[0]}x{config.board[1]} "
-                  f"({last.get('total_pieces', 0)} pieces, {result.wall_time:.1f} s)")
-    if last:
-        console.print(f"last iteration: {last['mean_lines']:.1f} ± {last['stderr_lines'] or 0:.1f} lines per game"
-                      + (f"; greedy {last['greedy_mean_lines']:.1f}" if "greedy_mean_lines" in last else ""))
-    console.print("wrote " + ", ".join(files.values()))
-    return 0
-
-
 def _cmd_play(args: argparse.Namespace, console: Console) -> int:
     from covariant.tetris.board import parse_board_size
     from covariant.tetris.simulator import play_games, set_threads
@@ -202,13 +101,13 @@ def _cmd_play(args: argparse.Namespace, console: Console) -> int:
     if len(doc["weights"]) != need:
         raise ValueError(f"weights: {doc['features']} on a {width}-wide board needs {need} weights, the file has "
                          f"{len(doc['weights'])}")
-    if args.games < 1:
-        raise ValueError(f"games: must be an integer >= 1, got {args.games}")
+    if args.episodes < 1:
+        raise ValueError(f"episodes: must be an integer >= 1, got {args.episodes}")
     if args.threads is not None and args.threads < 1:
         raise ValueError(f"threads: must be an integer >= 1, got {args.threads}")
     threads = set_threads(args.threads)
     started = time.perf_counter()
-    res = play_games(np.array(doc["weights"]), doc["features"], args.games, np.random.default_rng(args.seed),
+    res = play_games(np.array(doc["weights"]), doc["features"], args.episodes, np.random.default_rng(args.seed),
                      board=(width, height), greedy=args.greedy, max_pieces=args.max_pieces)
     wall = time.perf_counter() - started
     summary = {**res.summary(), "policy": "greedy" if args.greedy else "gibbs", "features": doc["features"],
@@ -217,7 +116,7 @@ def _cmd_play(args: argparse.Namespace, console: Console) -> int:
     if args.json:
         console.file.write(json.dumps(summary) + "\n")
         return 0
-    table = Table(title=f"{args.games} games, {summary['policy']} policy, {doc['features']}, {width}x{height}")
+    table = Table(title=f"{args.episodes} games, {summary['policy']} policy, {doc['features']}, {width}x{height}")
     for col in ("mean lines", "± s.e.", "median", "max", "pieces", "time [s]"):
         table.add_column(col, justify="right")
     table.add_row(f"{summary['mean_lines']:.1f}", f"{summary['stderr_lines']:.1f}",
@@ -314,7 +213,7 @@ def _cmd_bench(args: argparse.Namespace, console: Console) -> int:
 
 def run_tetris(args: argparse.Namespace, console: Console) -> int:
     """Run the parsed ``covariant tetris …`` command; returns the exit status."""
-    commands = {"train": _cmd_train, "play": _cmd_play, "afterstates": _cmd_afterstates, "bench": _cmd_bench}
+    commands = {"train": run_train, "play": _cmd_play, "afterstates": _cmd_afterstates, "bench": _cmd_bench}
     if args.tetris_command is None:
         raise ValueError("tetris: give a sub-command (train, play, afterstates or bench)")
     return commands[args.tetris_command](args, console)

@@ -50,6 +50,7 @@ __all__ = [
     "kakade_lqr",
     "lqr_cost",
     "lqr_gradient",
+    "lqr_kl",
     "lqr_metric",
     "lqr_value",
     "mushroom_lqr",
@@ -303,20 +304,35 @@ def lqr_gradient(problem: LQRProblem, policy: LinearGaussianPolicy, theta: Array
     return _theta_gradient(policy, theta, _solve(problem, G, var))
 
 
-def _metric_from(problem: LQRProblem, policy: LinearGaussianPolicy, theta: NDArray[np.float64], sol: _Solution,
-                 weighting: str) -> DenseMetric:
+def _weighted_moment(problem: LQRProblem, sol: _Solution, weighting: str) -> tuple[NDArray[np.float64], float]:
+    """(Σ_t w_t X_t, Σ_t w_t) of a metric weighting: w_t = 1 (``path``) or (1 − γ)γᵗ (``discounted``)."""
     if weighting not in METRIC_WEIGHTINGS:
         raise ValueError(f"weighting: unknown '{weighting}' (choose from {', '.join(METRIC_WEIGHTINGS)})")
     gamma = problem.discount
     if weighting == "path":
         if sol.path_moment is None:
             raise ValueError("weighting: the 'path' metric (Algorithm 1) needs a finite horizon")
-        return DenseMetric(policy.fisher_from_moments(theta, sol.path_moment, float(problem.horizon)))
+        return sol.path_moment, float(problem.horizon)  # type: ignore[arg-type]
     if gamma == 1.0:
         raise ValueError("weighting: the 'discounted' metric (Theorem 2) needs discount < 1")
     steps = math.inf if problem.horizon is None else problem.horizon
-    total = 1.0 - gamma ** steps  # Σ_{t<T} (1 − γ)γᵗ
-    return DenseMetric(policy.fisher_from_moments(theta, (1.0 - gamma) * sol.moment_sum, total))
+    return (1.0 - gamma) * sol.moment_sum, 1.0 - gamma ** steps  # Σ_{t<T} (1 − γ)γᵗ
+
+
+def _metric_from(problem: LQRProblem, policy: LinearGaussianPolicy, theta: NDArray[np.float64], sol: _Solution,
+                 weighting: str) -> DenseMetric:
+    C, total = _weighted_moment(problem, sol, weighting)
+    return DenseMetric(policy.fisher_from_moments(theta, C, total))
+
+
+def lqr_kl(problem: LQRProblem, policy: LinearGaussianPolicy, theta: ArrayLike, theta_new: ArrayLike,
+           weighting: str | None = None) -> float:
+    """The exact path KL Σ_t w_t E_{x_t ~ θ}[KL(π_θ(·|x_t) ‖ π_θ'(·|x_t))] under θ's state distribution, with the
+    metric's weights (its second-order term is ½ΔᵀGΔ, §3)."""
+    theta = check_theta(theta, policy.n_params)
+    G, var = _gain_and_variance(problem, policy, theta)
+    C, total = _weighted_moment(problem, _solve(problem, G, var), weighting or problem.default_weighting())
+    return policy.kl_from_moments(theta, theta_new, C, total)
 
 
 def lqr_metric(problem: LQRProblem, policy: LinearGaussianPolicy, theta: ArrayLike,

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
+from functools import singledispatch
 
 import numpy as np
 import scipy.linalg
@@ -28,8 +29,9 @@ from scipy.sparse.csgraph import connected_components
 
 from covariant.metric import DEFAULT_RTOL, Metric
 from covariant.models import FiniteModel
-from covariant.objectives import Objective
-from covariant.policies.base import Policy, check_theta
+from covariant.objectives import AverageReward, Discounted, FiniteHorizon, Objective
+from covariant.policies.base import FinitePolicy as Policy
+from covariant.policies.base import check_theta
 
 __all__ = [
     "ExactAnalysis",
@@ -143,50 +145,68 @@ class ObjectiveSolution:
     state_values: NDArray[np.float64] | None
 
 
+@singledispatch
+def _solution(objective: Objective, model: FiniteModel, pi_s: NDArray[np.float64], P_pi: NDArray[np.float64],
+              r_pi: NDArray[np.float64]) -> tuple[float, NDArray[np.float64], NDArray[np.float64],
+                                                  NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """(J, state weights for ∇J, state occupancy, metric state weights, Q, V) of one objective (§4.1–4.3)."""
+    raise TypeError(f"objective: no exact analysis for {type(objective).__name__}")
+
+
+@_solution.register
+def _(objective: AverageReward, model, pi_s, P_pi, r_pi):  # type: ignore[no-untyped-def]
+    d = stationary_distribution(P_pi)
+    J = float(d @ r_pi)
+    S = model.n_states
+    # Differential values: (I − P_π + 1 dᵀ) h = r_π − J 1, normalised so that d·h = 0.
+    # The chain passed the unichain check, so this system is non-singular; near-deterministic policies make
+    # it ill-conditioned (rcond ≪ eps) without affecting J = d·r_π, so no condition warning is raised here.
+    h = np.linalg.solve(np.eye(S) - P_pi + np.outer(np.ones(S), d), r_pi - J)
+    Q = model.rewards - J + np.einsum("sat,t->sa", model.transitions, h)
+    return J, d[:, None] * Q, d, d, Q, h
+
+
+@_solution.register
+def _(objective: Discounted, model, pi_s, P_pi, r_pi):  # type: ignore[no-untyped-def]
+    gamma = objective.discount
+    V = scipy.linalg.solve(np.eye(model.n_states) - gamma * P_pi, r_pi, check_finite=False)
+    Q = model.rewards + gamma * np.einsum("sat,t->sa", model.transitions, V)
+    rho = discounted_occupancy(model.start, P_pi, gamma)
+    return float(model.start @ V), rho[:, None] * Q, rho, (1.0 - gamma) * rho, Q, V
+
+
+def _horizon(objective: FiniteHorizon) -> int:
+    if objective.horizon is None:
+        raise ValueError("horizon: exact analysis of the finite objective needs a horizon T")
+    return objective.horizon
+
+
+@_solution.register
+def _(objective: FiniteHorizon, model, pi_s, P_pi, r_pi):  # type: ignore[no-untyped-def]
+    T = _horizon(objective)
+    P, R = model.transitions, model.rewards
+    dists = finite_horizon_state_distributions(model.start, P_pi, T)
+    J = float(dists.sum(axis=0) @ r_pi)
+    weights = np.zeros_like(R)
+    V_next = np.zeros(model.n_states)  # V_{k-1}, values with k − 1 steps to go
+    Q = V = V_next
+    for t in range(T - 1, -1, -1):  # at time t there are T − t steps to go
+        Q_k = R + np.einsum("sat,t->sa", P, V_next)
+        weights += dists[t][:, None] * Q_k
+        V_next = np.einsum("sa,sa->s", pi_s, Q_k)
+        if t == 0:
+            Q, V = Q_k, V_next
+    occupancy = dists.sum(axis=0)
+    return J, weights, occupancy, occupancy, Q, V
+
+
 def solve_objective(model: FiniteModel, obs_probs: NDArray[np.float64], objective: Objective) -> ObjectiveSolution:
     """Solve the model under a policy for one objective (§4.1–4.3)."""
     pi_s = state_policy(model, obs_probs)
     P_pi = policy_transition(model, pi_s)
     r_pi = policy_reward(model, pi_s)
-    P, R, O = model.transitions, model.rewards, model.observation_matrix
-    if objective.kind == "average":
-        d = stationary_distribution(P_pi)
-        J = float(d @ r_pi)
-        S = model.n_states
-        # Differential values: (I − P_π + 1 dᵀ) h = r_π − J 1, normalised so that d·h = 0.
-        # The chain passed the unichain check, so this system is non-singular; near-deterministic policies make
-        # it ill-conditioned (rcond ≪ eps) without affecting J = d·r_π, so no condition warning is raised here.
-        h = np.linalg.solve(np.eye(S) - P_pi + np.outer(np.ones(S), d), r_pi - J)
-        Q = R - J + np.einsum("sat,t->sa", P, h)
-        occupancy = d
-        metric_state_weights = d
-        weights = d[:, None] * Q
-        V = h
-    elif objective.kind == "discounted":
-        gamma = float(objective.discount)  # type: ignore[arg-type]
-        S = model.n_states
-        V = scipy.linalg.solve(np.eye(S) - gamma * P_pi, r_pi, check_finite=False)
-        Q = R + gamma * np.einsum("sat,t->sa", P, V)
-        rho = discounted_occupancy(model.start, P_pi, gamma)
-        J = float(model.start @ V)
-        occupancy = rho
-        metric_state_weights = (1.0 - gamma) * rho
-        weights = rho[:, None] * Q
-    else:
-        T = int(objective.horizon)  # type: ignore[arg-type]
-        dists = finite_horizon_state_distributions(model.start, P_pi, T)
-        J = float(dists.sum(axis=0) @ r_pi)
-        weights = np.zeros_like(R)
-        V_next = np.zeros(model.n_states)  # V_{k-1}, values with k − 1 steps to go
-        for t in range(T - 1, -1, -1):  # at time t there are T − t steps to go
-            Q_k = R + np.einsum("sat,t->sa", P, V_next)
-            weights += dists[t][:, None] * Q_k
-            V_next = np.einsum("sa,sa->s", pi_s, Q_k)
-            if t == 0:
-                Q, V = Q_k, V_next
-        occupancy = dists.sum(axis=0)
-        metric_state_weights = occupancy
-    obs_weights = metric_state_weights @ O if model.is_pomdp else metric_state_weights
+    J, weights, occupancy, metric_state_weights, Q, V = _solution(objective, model, pi_s, P_pi, r_pi)
+    obs_weights = metric_state_weights @ model.observation_matrix if model.is_pomdp else metric_state_weights
     return ObjectiveSolution(value=J, state_weights=weights, state_occupancy=occupancy,
                              obs_weights=np.clip(obs_weights, 0.0, None), q_values=Q, state_values=V)
 
@@ -228,9 +248,7 @@ class ExactAnalysis:
     def to_dict(self) -> dict[str, object]:
         """A JSON-ready summary (the ``covariant analyze --json`` object)."""
         return {
-            "objective": self.objective.kind,
-            "horizon": self.objective.horizon,
-            "discount": self.objective.discount,
+            **self.objective.to_settings(),
             "damping": self.damping,
             "J": self.J,
             "gradient": self.gradient.tolist(),
@@ -261,7 +279,7 @@ def analyze(model: FiniteModel, policy: Policy, theta: ArrayLike, objective: Obj
     obs_state_weights = model.observation_matrix.T @ solution.state_weights if model.is_pomdp \
         else solution.state_weights
     gradient = policy.weighted_score_sum(theta, obs_probs * obs_state_weights)
-    metric = policy.fisher_metric(theta, solution.obs_weights)
+    metric = policy.observation_metric(theta, solution.obs_weights)
     natural = metric.solve(gradient, damping=damping, rtol=rtol)
     return ExactAnalysis(objective=objective, J=solution.value, gradient=gradient, metric=metric,
                          natural_gradient=natural, obs_weights=solution.obs_weights, q_values=solution.q_values,
@@ -288,16 +306,31 @@ def compatible_regression_problem(model: FiniteModel, policy: Policy, theta: Arr
                                                                 indexing="ij"))
     features = policy.score(theta, o_idx, a_idx)
     sa_weight = model.observation_matrix[s_idx, o_idx] * pi[o_idx, a_idx]
-    if objective.kind in ("average", "discounted"):
-        solution = solve_objective(model, pi, objective)
-        assert solution.q_values is not None and solution.state_values is not None
-        advantages = solution.q_values - solution.state_values[:, None]
-        occupancy = solution.state_occupancy  # d for the average objective, ρ_γ for the discounted one
-        return features, advantages[s_idx, a_idx], occupancy[s_idx] * sa_weight
-    T = int(objective.horizon)  # type: ignore[arg-type]
+    return _regression_targets(objective, model, pi, pi_s, P_pi, features,
+                               (s_idx, a_idx, sa_weight))
+
+
+@singledispatch
+def _regression_targets(objective: Objective, model: FiniteModel, pi: NDArray[np.float64],
+                        pi_s: NDArray[np.float64], P_pi: NDArray[np.float64], features: NDArray[np.float64],
+                        index: tuple[NDArray[np.int64], NDArray[np.int64], NDArray[np.float64]]
+                        ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+    """Stationary objectives: A(s, a) weighted by d (average) or the unnormalised ρ_γ (discounted)."""
+    s_idx, a_idx, sa_weight = index
+    solution = solve_objective(model, pi, objective)
+    assert solution.q_values is not None and solution.state_values is not None
+    advantages = solution.q_values - solution.state_values[:, None]
+    return features, advantages[s_idx, a_idx], solution.state_occupancy[s_idx] * sa_weight
+
+
+@_regression_targets.register
+def _(objective: FiniteHorizon, model, pi, pi_s, P_pi, features, index):  # type: ignore[no-untyped-def]
+    """The finite horizon: A_t(s, a) = Q_t − V_t at every t < T, weighted by P(s_t = s)."""
+    s_idx, a_idx, sa_weight = index
+    T = _horizon(objective)
     dists = finite_horizon_state_distributions(model.start, P_pi, T)
     targets, weights = [], []
-    V_next = np.zeros(S)
+    V_next = np.zeros(model.n_states)
     for t in range(T - 1, -1, -1):  # A_t(s, a) = Q_t(s, a) − V_t(s) with T − t steps to go
         Q_t = model.rewards + np.einsum("sat,t->sa", model.transitions, V_next)
         V_t = np.einsum("sa,sa->s", pi_s, Q_t)

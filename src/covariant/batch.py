@@ -1,0 +1,223 @@
+"""The two batch types every sampler returns (docs/architecture.md): per-step paths and per-path sums.
+
+Paths ξ = (o_0, a_0, r_0, o_1, …) are drawn from p(ξ; θ) (paper §1.1). A :class:`StepBatch` keeps every step,
+padded to the longest path: entry [i, t] is meaningful when t < lengths[i]. A :class:`PathSums` keeps, per path,
+only the sums the estimators need (:func:`covariant.estimators.reduce_steps` makes one from a StepBatch; the
+Tetris kernel makes one in place). Both concatenate in path order, so a batch split over workers and joined again
+is the batch sampled in one piece.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field, fields, replace
+from typing import Any
+
+import numpy as np
+import scipy.signal
+from numpy.typing import NDArray
+
+__all__ = ["PathSums", "StepBatch", "TrialSums", "discounted_suffix_sums"]
+
+
+def discounted_suffix_sums(values: NDArray[np.float64], factor: float) -> NDArray[np.float64]:
+    """c[i, t] = Σ_{u ≥ t} factor^{u − t} values[i, u] along axis 1 (a reversed first-order IIR filter)."""
+    if factor == 0.0:
+        return np.array(values, dtype=np.float64)
+    reversed_values = values[:, ::-1]
+    return scipy.signal.lfilter([1.0], [1.0, -factor], reversed_values, axis=1)[:, ::-1]
+
+
+def _pad_concatenate(arrays: list[NDArray[Any]], width: int) -> NDArray[Any]:
+    """Rows of (n_i, T_i, …) arrays stacked and zero-padded to T = ``width``."""
+    if all(a.shape[1] == width for a in arrays):
+        return np.concatenate(arrays)
+    first = arrays[0]
+    out = np.zeros((sum(a.shape[0] for a in arrays), width) + first.shape[2:], dtype=first.dtype)
+    row = 0
+    for a in arrays:
+        out[row:row + a.shape[0], :a.shape[1]] = a
+        row += a.shape[0]
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class StepBatch:
+    """N sampled paths padded to the longest one.
+
+    Attributes:
+        observations: (N, T) observation indices (finite models) or (N, T, k) feature rows (environments).
+        actions: (N, T) action indices or (N, T, m) continuous actions (as sampled, before any clipping).
+        rewards: (N, T), 0 on padding.
+        lengths: (N,) valid steps per path.
+        terminated: (N,) whether a path ended by itself (the 1 − γ termination of §4.2, an episode's end) rather
+            than at the horizon.
+        states: (N, T) hidden states of a finite model, or None.
+        summary: figures for the iteration record that only the sampler knows (e.g. truncated episodes).
+    """
+
+    observations: NDArray[Any]
+    actions: NDArray[Any]
+    rewards: NDArray[np.float64]
+    lengths: NDArray[np.int64]
+    terminated: NDArray[np.bool_]
+    states: NDArray[np.int64] | None = None
+    summary: dict[str, Any] = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        shape = self.rewards.shape
+        if len(shape) != 2:
+            raise ValueError(f"rewards: expected (N, T), got shape {shape}")
+        for name in ("observations", "actions", "states"):
+            value = getattr(self, name)
+            if value is not None and value.shape[:2] != shape:
+                raise ValueError(f"{name}: shape {value.shape} does not start with the rewards' (N, T) = {shape}")
+        if self.lengths.shape != (shape[0],) or self.terminated.shape != (shape[0],):
+            raise ValueError(f"lengths/terminated: expected shape ({shape[0]},)")
+        if np.any(self.lengths < 0) or np.any(self.lengths > shape[1]):
+            raise ValueError(f"lengths: must lie in [0, {shape[1]}]")
+
+    @property
+    def n_paths(self) -> int:
+        """N."""
+        return int(self.rewards.shape[0])
+
+    @property
+    def horizon(self) -> int:
+        """The padded length T."""
+        return int(self.rewards.shape[1])
+
+    @property
+    def n_steps(self) -> int:
+        """Σ_i lengths[i], the steps these paths cost."""
+        return int(self.lengths.sum())
+
+    @property
+    def mask(self) -> NDArray[np.bool_]:
+        """(N, T): True where a step is valid."""
+        return np.arange(self.horizon)[None, :] < self.lengths[:, None]
+
+    def returns(self, discount: float | None = None) -> NDArray[np.float64]:
+        """Σ_t γᵗ r_t per path (γ = 1 when ``discount`` is None)."""
+        if discount is None:
+            return self.rewards.sum(axis=1)
+        return self.rewards @ (discount ** np.arange(self.horizon))
+
+    @staticmethod
+    def concatenate(parts: list[StepBatch]) -> StepBatch:
+        """Consecutive ranges of one batch as one batch, padded to the longest path of all."""
+        if not parts:
+            raise ValueError("parts: need at least one range")
+        lengths = np.concatenate([p.lengths for p in parts]).astype(np.int64)
+        width = max(1, int(lengths.max()))
+
+        def join(name: str) -> NDArray[Any] | None:
+            arrays = [getattr(p, name) for p in parts]
+            return None if arrays[0] is None else _pad_concatenate(arrays, width)
+
+        summary: dict[str, Any] = {}
+        for p in parts:
+            for key, value in p.summary.items():
+                summary[key] = summary.get(key, 0) + value
+        return StepBatch(observations=join("observations"), actions=join("actions"), rewards=join("rewards"),
+                         lengths=lengths, terminated=np.concatenate([p.terminated for p in parts]).astype(bool),
+                         states=join("states"), summary=summary)
+
+
+@dataclass(frozen=True, eq=False)
+class PathSums:
+    """Per-path sums of a batch: everything the estimators and critics read, n + a few numbers a path.
+
+    ``values``, ``lengths`` and ``terminated`` are always present; the others only when the estimate asked for
+    them (:class:`covariant.estimators.Reduction`). With ψ_t = ∇θ log π(a_t|o_t) and the per-step weights of
+    :class:`~covariant.objectives.GradientTerms`:
+
+    Attributes:
+        values: (N,) per-path samples of J.
+        lengths, terminated: as in :class:`StepBatch`.
+        signal_scores: (N, n) Σ_t signal_t ψ_t (a per-time baseline, when one is used, already subtracted).
+        unit_scores: (N, n) Σ_t unit_t ψ_t, and ``baseline_total``, ``baseline_count`` (N,): the parts of a
+            constant baseline b = Σ total / Σ count, applied by the estimator as signal − b·unit.
+        scores, returns: (N, n) Σ_t ψ_t and (N,) the return, for REINFORCE's per-component baseline.
+        metric_scores: (N, n) Σ_t √w_t ψ_t, the rows of Algorithm 1's metric.
+        fisher: (N, …) per-path Σ_t w_t F(o_t) in the policy's statistic (:meth:`Policy.fisher_rows`).
+        metric_weight: (N,) Σ_t w_t (the metric's total weight per path).
+        critic_scores, critic_returns: (N, n) Σ_t cᵗψ_t and (N,) Σ_t cᵗr_t for the episodic critic (§5).
+        first_observations: (N,) o_0 (finite observations only).
+        lstdq_matrix, lstdq_vector, lstdq_rows: per-path terms of LSTD-Q(λ)'s A, b and transition count.
+        summary: figures for the iteration record (added up over parts).
+    """
+
+    values: NDArray[np.float64]
+    lengths: NDArray[np.int64]
+    terminated: NDArray[np.bool_]
+    signal_scores: NDArray[np.float64] | None = None
+    unit_scores: NDArray[np.float64] | None = None
+    baseline_total: NDArray[np.float64] | None = None
+    baseline_count: NDArray[np.float64] | None = None
+    scores: NDArray[np.float64] | None = None
+    returns: NDArray[np.float64] | None = None
+    metric_scores: NDArray[np.float64] | None = None
+    fisher: NDArray[np.float64] | None = None
+    metric_weight: NDArray[np.float64] | None = None
+    critic_scores: NDArray[np.float64] | None = None
+    critic_returns: NDArray[np.float64] | None = None
+    first_observations: NDArray[np.int64] | None = None
+    lstdq_matrix: NDArray[np.float64] | None = None
+    lstdq_vector: NDArray[np.float64] | None = None
+    lstdq_rows: NDArray[np.int64] | None = None
+    summary: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def n_paths(self) -> int:
+        """N."""
+        return int(self.values.shape[0])
+
+    @property
+    def n_steps(self) -> int:
+        """Σ_i lengths[i]."""
+        return int(self.lengths.sum())
+
+    def require(self, name: str, purpose: str) -> NDArray[Any]:
+        """The array ``name``, or a ValueError saying that ``purpose`` needs it."""
+        value = getattr(self, name)
+        if value is None:
+            raise ValueError(f"gather: {purpose} needs per-path '{name}', which this batch does not carry")
+        return value
+
+    def with_summary(self, **figures: Any) -> PathSums:
+        """The same sums with more figures for the record."""
+        return replace(self, summary={**self.summary, **figures})
+
+    @staticmethod
+    def concatenate(parts: list[PathSums]) -> PathSums:
+        """The sums of consecutive ranges of one batch, as one (rows in order; figures added up)."""
+        if not parts:
+            raise ValueError("parts: need at least one range")
+        out: dict[str, Any] = {}
+        for f in fields(PathSums):
+            if f.name == "summary":
+                continue
+            arrays = [getattr(p, f.name) for p in parts]
+            out[f.name] = None if arrays[0] is None else np.concatenate(arrays)
+        summary: dict[str, Any] = {}
+        for p in parts:
+            for key, value in p.summary.items():
+                summary[key] = summary.get(key, 0) + value
+        return PathSums(**out, summary=summary)
+
+
+@dataclass(frozen=True, eq=False)
+class TrialSums:
+    """Per-path sums that check K candidate steps θ_k = θ + Δ_k on the paths of a batch (replayed from their
+    streams): ``kl`` (N, K) Σ_t w_t KL(π_θ(·|o_t) ‖ π_θk(·|o_t)) with the metric's weights, and ``signal``,
+    ``unit`` (N, K) Σ_t (ρ_t − 1)·signal_t and Σ_t (ρ_t − 1)·unit_t with ρ_t = π_θk(a_t|o_t)/π_θ(a_t|o_t), the
+    parts of the importance-sampled surrogate change (1/N) Σ_i (signal − b·unit) for a constant baseline b."""
+
+    kl: NDArray[np.float64]
+    signal: NDArray[np.float64]
+    unit: NDArray[np.float64]
+
+    @staticmethod
+    def concatenate(parts: list[TrialSums]) -> TrialSums:
+        """The trial sums of consecutive ranges of one batch, as one."""
+        return TrialSums(*(np.concatenate([getattr(p, name) for p in parts]) for name in ("kl", "signal", "unit")))

@@ -1,0 +1,152 @@
+"""``covariant analyze`` (exact) and ``covariant estimate`` (sampled) on a finite model."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+import numpy as np
+from rich.console import Console
+from rich.markup import escape
+from rich.table import Table
+
+from covariant.cli.options import add_named_options
+from covariant.models import BUILTIN_MODELS, load_model
+
+__all__ = ["add_finite_parsers", "run_analyze", "run_estimate"]
+
+_MATRIX_PRINT_LIMIT = 16
+_OBJECTIVE = ("objective", "horizon", "discount", "termination", "scale", "theta")
+
+
+def add_finite_parsers(sub: Any) -> None:
+    """The ``analyze`` and ``estimate`` sub-commands."""
+    p = sub.add_parser("analyze", help="exact J, gradient, path metric and natural gradient of a finite model",
+                       description="Exact analysis of a finite MDP/POMDP under a tabular softmax policy: J, ∇J, "
+                       "the path-distribution metric (Algorithm 1 / Theorem 1 / Theorem 2) and the natural "
+                       "gradient G⁺∇J.")
+    p.add_argument("model", metavar="MODEL",
+                   help=f"a .json/.toml model file or a built-in name ({', '.join(sorted(BUILTIN_MODELS))})")
+    add_named_options(p, (*_OBJECTIVE, "damping"))
+    p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
+    e = sub.add_parser("estimate", help="sampled J, gradient (with standard errors), metric and natural gradient",
+                       description="Estimate J, ∇J (with standard errors), the path metric and the natural gradient "
+                       "from sampled paths of a finite model under a tabular softmax policy.")
+    e.add_argument("model", metavar="MODEL",
+                   help=f"a .json/.toml model file or a built-in name ({', '.join(sorted(BUILTIN_MODELS))})")
+    add_named_options(e, (*_OBJECTIVE, "episodes", "seed", "estimator", "baseline", "metric", "metric-scale", "beta",
+                          "damping", "solver", "kernel"), defaults={"episodes": 1000})
+    e.add_argument("--exact", action="store_true", help="also report the exact values for comparison")
+    e.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.6g}"
+
+
+def _setup(args: argparse.Namespace) -> tuple[Any, Any, Any, np.ndarray]:
+    from covariant.config import resolve
+    from covariant.problems import parse_theta
+    from covariant.objectives import make_objective
+    from covariant.policies.softmax import TabularSoftmaxPolicy
+
+    model = load_model(args.model)
+    flags = {name: getattr(args, name.replace("-", "_")) for name in ("objective", "horizon", "discount",
+                                                                      "termination", "scale")}
+    checked = resolve("model", None, {"model": args.model, **flags})
+    objective = make_objective(checked["objective"], checked["horizon"], checked["discount"], checked["termination"])
+    policy = TabularSoftmaxPolicy(model.n_observations, model.n_actions, scale=checked["scale"])
+    theta = np.zeros(policy.n_params) if args.theta is None else parse_theta(
+        args.theta, policy.n_params, f"observations {model.n_observations} × actions {model.n_actions}")
+    return model, objective, policy, theta
+
+
+def run_analyze(args: argparse.Namespace, console: Console) -> int:
+    from covariant.exact.finite import analyze
+
+    model, objective, policy, theta = _setup(args)
+    if args.damping < 0:
+        raise ValueError(f"damping: must be >= 0, got {args.damping}")
+    result = analyze(model, policy, theta, objective, damping=args.damping)
+    if args.json:
+        data: dict[str, Any] = {"model": model.name, "scale": policy.scale, "theta": theta.tolist(),
+                                **result.to_dict()}
+        console.file.write(json.dumps(data, allow_nan=False) + "\n")
+        return 0
+    console.print(f"[bold]{escape(model.name)}[/bold]: {objective.describe()} objective, tabular softmax λ = "
+                  f"{policy.scale:g}" + (f", damping {result.damping:g}" if result.damping else ""))
+    console.print(f"J = {_fmt(result.J)}   ‖∇J‖ = {_fmt(float(np.linalg.norm(result.gradient)))}   "
+                  f"∇Jᵀ G⁺ ∇J = {_fmt(float(result.gradient @ result.natural_gradient))}")
+    table = Table(title="per parameter")
+    for col in ("θ index", "obs", "action", "θ", "π(a|o)", "∇J", "natural gradient", "metric weight w(o)"):
+        table.add_column(col, justify="right")
+    probs = policy.probs(theta)
+    for i in range(policy.n_params):
+        o, a = divmod(i, model.n_actions)
+        table.add_row(str(i), str(o), str(a), _fmt(theta[i]), _fmt(probs[o, a]), _fmt(result.gradient[i]),
+                      _fmt(result.natural_gradient[i]), _fmt(result.obs_weights[o]))
+    console.print(table)
+    if policy.n_params <= _MATRIX_PRINT_LIMIT:
+        metric = Table(title="metric G (Σ_o w(o) F(o))", show_header=False)
+        for row in result.metric.to_dense():
+            metric.add_row(*(_fmt(v) for v in row))
+        console.print(metric)
+    else:
+        console.print(f"metric G: {policy.n_params}×{policy.n_params} ({result.metric!r}); use --json for it")
+    return 0
+
+
+def run_estimate(args: argparse.Namespace, console: Console) -> int:
+    from covariant.estimators import EstimatorSettings, Reduction, estimate
+    from covariant.exact.finite import analyze
+    from covariant.samplers.finite import FiniteModelSampler
+    from covariant.solvers import solve
+
+    model, objective, policy, theta = _setup(args)
+    if args.episodes < 2:
+        raise ValueError(f"episodes: must be an integer >= 2 (standard errors need two paths), got {args.episodes}")
+    if args.seed < 0:
+        raise ValueError(f"seed: must be an integer >= 0, got {args.seed}")
+    settings = EstimatorSettings(args.estimator, args.baseline, args.metric, args.beta, args.metric_scale)
+    reduction = Reduction(objective, settings)
+    horizon = args.horizon or objective.sampling_horizon()
+    sampler = FiniteModelSampler(model, horizon, objective.continuation(), args.kernel)
+    batch = sampler.sample(policy, theta, args.episodes, np.random.default_rng(args.seed))
+    est = estimate(policy, theta, batch, reduction)
+    solved = solve(est.metric, est.gradient.gradient, method=args.solver, damping=args.damping)
+    data: dict[str, Any] = {
+        "model": model.name, **objective.to_settings(), "horizon": horizon, "scale": policy.scale,
+        "theta": theta.tolist(), "episodes": batch.n_paths, "steps": batch.n_steps, "seed": args.seed,
+        "estimator": settings.estimator, "baseline": settings.baseline, "metric_estimator": settings.metric,
+        "J": est.gradient.value, "J_stderr": est.gradient.value_stderr, "gradient": est.gradient.gradient.tolist(),
+        "gradient_stderr": est.gradient.stderr.tolist(), "metric": est.metric.to_dense().tolist(),
+        "natural_gradient": solved.x.tolist(),
+        "solver": {"method": solved.method, "residual": solved.residual, "iterations": solved.iterations,
+                   "converged": solved.converged, "message": solved.message},
+    }
+    exact = analyze(model, policy, theta, objective, damping=args.damping) if args.exact else None
+    if exact is not None:
+        data["exact"] = {"J": exact.J, "gradient": exact.gradient.tolist(),
+                         "natural_gradient": exact.natural_gradient.tolist()}
+    if args.json:
+        console.file.write(json.dumps(data) + "\n")
+        return 0
+    console.print(f"[bold]{escape(model.name)}[/bold]: {objective.describe()}, {batch.n_paths} paths, "
+                  f"{batch.n_steps} steps, {settings.estimator} / {settings.baseline} baseline / {settings.metric} "
+                  "metric")
+    console.print(f"J = {_fmt(est.gradient.value)} ± {_fmt(est.gradient.value_stderr)}"
+                  + (f"   (exact {_fmt(exact.J)})" if exact is not None else ""))
+    table = Table(title="per parameter")
+    cols = ["θ index", "∇J", "± s.e.", "natural gradient"] + (["exact ∇J", "exact natural"] if exact else [])
+    for col in cols:
+        table.add_column(col, justify="right")
+    for i in range(policy.n_params):
+        row = [str(i), _fmt(est.gradient.gradient[i]), _fmt(est.gradient.stderr[i]), _fmt(solved.x[i])]
+        if exact is not None:
+            row += [_fmt(exact.gradient[i]), _fmt(exact.natural_gradient[i])]
+        table.add_row(*row)
+    console.print(table)
+    console.print(f"solver {solved.method}: residual {solved.residual:.2e}"
+                  + ("" if solved.converged else f" — NOT CONVERGED: {solved.message}"))
+    return 0

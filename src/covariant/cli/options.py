@@ -1,0 +1,86 @@
+"""The command grammar shared by every sub-command: options made from the one settings schema
+(:mod:`covariant.config`), progress bars, and the flags' values as settings."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from typing import Any
+
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+from covariant.cli.argtypes import finite_float, integer
+from covariant.config import OPTIONS, Option
+
+__all__ = ["add_named_options", "add_training_options", "flag_values", "progress"]
+
+_TYPES = {"int": integer, "float": finite_float}
+_PROBLEM_WORDS = {"model": "finite models", "env": "environments", "tetris": "Tetris"}
+
+
+def _default_text(option: Option, problems: tuple[str, ...]) -> str:
+    values = {p: option.default_for(p) for p in problems if p in option.problems}
+    shown = {p: v for p, v in values.items() if v is not None}
+    if not shown:
+        return ""
+    if len(set(map(str, shown.values()))) == 1:
+        value = next(iter(shown.values()))
+        return "" if value is False else f" (default {value})"
+    return " (default " + "; ".join(f"{v} for {_PROBLEM_WORDS[p]}" for p, v in shown.items()) + ")"
+
+
+def add_training_options(parser: argparse.ArgumentParser, problems: tuple[str, ...]) -> None:
+    """``--name`` for every option of ``problems`` (defaults None, so that only what was given overrides the
+    config file); the help shows each default."""
+    groups: dict[str, argparse._ArgumentGroup] = {}
+    for option in OPTIONS:
+        applies = [p for p in problems if p in option.problems]
+        if not applies or not option.cli:
+            continue
+        label = "training" if len(applies) == len(problems) or len(problems) == 1 else _PROBLEM_WORDS[applies[0]]
+        group = groups.setdefault(label, parser.add_argument_group(f"{label} options" if label != "training"
+                                                                   else "training options"))
+        help_text = option.help + _default_text(option, tuple(applies))
+        choices = None if isinstance(option.choices, dict) else option.choices
+        if option.kind == "bool":
+            group.add_argument(f"--{option.name}", action="store_true", default=None, help=help_text)
+        else:
+            group.add_argument(f"--{option.name}", type=_TYPES.get(option.kind, str), default=None, choices=choices,
+                               metavar=option.metavar or (None if choices else option.name.split("-")[-1].upper()),
+                               help=help_text)
+
+
+def flag_values(args: argparse.Namespace) -> dict[str, Any]:
+    """The schema's options that were given on the command line, by option name."""
+    out: dict[str, Any] = {}
+    for option in OPTIONS:
+        value = getattr(args, option.key, None)
+        if value is not None:
+            out[option.name] = value
+    return out
+
+
+def progress(json_mode: bool) -> Progress:
+    """A progress bar on stderr, shown only on a terminal and not with ``--json``."""
+    return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                    TextColumn("{task.fields[status]}"), console=Console(stderr=True), transient=True,
+                    disable=json_mode or not sys.stderr.isatty())
+
+
+def add_named_options(parser: argparse.ArgumentParser, names: tuple[str, ...], problem: str = "model",
+                      defaults: dict[str, Any] | None = None) -> None:
+    """The schema's options ``names`` with their defaults for ``problem`` (or ``defaults``) filled in — for the
+    commands that do not train (``analyze``, ``estimate``), whose settings do not come from a config file."""
+    by_name = {o.name: o for o in OPTIONS}
+    for name in names:
+        option = by_name[name]
+        default = (defaults or {}).get(name, option.default_for(problem))
+        choices = option.choices_for(problem)
+        help_text = option.help + ("" if default in (None, False) else f" (default {default})")
+        if option.kind == "bool":
+            parser.add_argument(f"--{name}", action="store_true", help=help_text)
+        else:
+            parser.add_argument(f"--{name}", type=_TYPES.get(option.kind, str), default=default, choices=choices,
+                                metavar=option.metavar or (None if choices else name.split("-")[-1].upper()),
+                                help=help_text)

@@ -1,0 +1,143 @@
+"""``covariant reproduce two-state`` and ``covariant reproduce lqr``: the paper's experiments, each with its own
+options and defaults (``reproduce NAME --help``)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from rich.console import Console
+from rich.table import Table
+
+from covariant.cli.argtypes import integer
+from covariant.cli.options import progress
+from covariant.config import parse_step
+
+__all__ = ["add_reproduce_parser", "run_reproduce"]
+
+
+def _step_list(text: str) -> tuple[str, float]:
+    try:
+        rule, size = parse_step(text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
+    if rule not in ("constant", "metric-length") or size is None:
+        raise argparse.ArgumentTypeError(f"expected constant:SIZE or metric-length:SIZE, got '{text}'")
+    return rule, size
+
+
+def add_reproduce_parser(sub: Any) -> None:
+    """``reproduce`` with one sub-command per experiment."""
+    from covariant.experiments.lqr import LQRExperimentConfig
+    from covariant.experiments.two_state import TwoStateConfig
+
+    r = sub.add_parser("reproduce", help="reproduce one of the paper's experiments",
+                       description="Reproduce an experiment of the paper into a folder of figures and a summary.")
+    rsub = r.add_subparsers(dest="experiment", metavar="EXPERIMENT", parser_class=type(r))
+    two, lqr = TwoStateConfig(), LQRExperimentConfig()
+    t = rsub.add_parser("two-state", help="Kakade's two-state MDP, vanilla vs natural, exact (§2.2, §6)",
+                        description="Exact vanilla and natural ascent on Kakade's two-state MDP for λ ∈ "
+                        f"{{{', '.join(f'{s:g}' for s in two.scales)}}}, with a constant and a metric-length step.")
+    t.add_argument("--iterations", type=integer, default=two.iterations,
+                   help=f"steps per run (default {two.iterations})")
+    t.add_argument("--step", type=_step_list, action="append", default=None, metavar="RULE:SIZE",
+                   help=f"the size of a rule, repeatable (default constant:{two.constant_step:g} and "
+                   f"metric-length:{two.metric_length:g})")
+    q = rsub.add_parser("lqr", help="Kakade's LQR under rescaled parameters, exact and sampled",
+                        description="Kakade's 1-D LQR: vanilla vs natural under the rescalings (s₁, s₂), exact "
+                        "(constant and metric-length steps) and sampled (metric-length step).")
+    q.add_argument("--iterations", type=integer, default=lqr.iterations,
+                   help=f"steps of each exact run (default {lqr.iterations})")
+    q.add_argument("--step", type=_step_list, action="append", default=None, metavar="RULE:SIZE",
+                   help=f"the size of a rule, repeatable (default constant:{lqr.constant_step:g} and "
+                   f"metric-length:{lqr.metric_length:g}; the sampled runs use the metric length)")
+    q.add_argument("--sampled-iterations", type=integer, default=lqr.sampled_iterations,
+                   help=f"steps of each sampled run (default {lqr.sampled_iterations}; 0 skips them)")
+    q.add_argument("--episodes", type=integer, default=lqr.episodes,
+                   help=f"episodes per sampled step (default {lqr.episodes})")
+    q.add_argument("--seed", type=integer, default=lqr.seed, help=f"seed of the sampled runs (default {lqr.seed})")
+    for p in (t, q):
+        p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
+        p.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
+
+
+def _sizes(steps: list[tuple[str, float]] | None) -> dict[str, float]:
+    return {"constant_step" if rule == "constant" else "metric_length": size for rule, size in (steps or [])}
+
+
+def _run_two_state(args: argparse.Namespace, console: Console) -> int:
+    from covariant.experiments.two_state import TwoStateConfig, run_two_state, write_two_state
+
+    if args.iterations < 1:
+        raise ValueError(f"iterations: must be an integer >= 1, got {args.iterations}")
+    config = TwoStateConfig(iterations=args.iterations, **_sizes(args.step))
+    n_runs = len(config.scales) * len(config.methods) * len(config.step_rules)
+    with progress(args.json) as bar:
+        task = bar.add_task("two-state runs", total=n_runs, status="")
+        result = run_two_state(config, on_run=lambda done: bar.update(task, completed=done))
+    paths = write_two_state(result, args.out)
+    summary = result.summary()
+    if args.json:
+        console.file.write(json.dumps(summary) + "\n")
+        return 0
+    table = Table(title=f"two-state MDP, average reward, {config.iterations} iterations")
+    for col in ("method", "λ", "rule", "size", "→1.9", "→1.99", "J@1000", "final J", "gap", "rejected"):
+        table.add_column(col, justify="right")
+    for row in summary["runs"]:
+        def it(v: int | None) -> str:
+            return "never" if v is None else str(v)
+        rule = {"constant": "const α", "metric-length": "metric ε"}.get(row["step_rule"], row["step_rule"])
+        table.add_row(row["method"], f"{row['scale']:g}", rule, f"{row['step_size']:g}",
+                      it(row["iterations_to_1.9"]), it(row["iterations_to_1.99"]), f"{row['J_at_1000']:.4f}",
+                      f"{row['final_J']:.4f}", f"{row['covariance_gap']:.1e}", str(row["rejected_steps"]))
+    console.print(table)
+    console.print("→L: first iteration with J ≥ L.  gap: largest log-odds difference from the λ = "
+                  f"{config.scales[0]:g} run of the same method and rule, at matched iterations.")
+    console.print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+def _run_lqr(args: argparse.Namespace, console: Console) -> int:
+    from covariant.experiments.lqr import LQRExperimentConfig, n_runs, run_lqr_experiment, write_lqr_experiment
+
+    config = LQRExperimentConfig(iterations=args.iterations, sampled_iterations=args.sampled_iterations,
+                                 episodes=args.episodes, seed=args.seed, **_sizes(args.step))
+    with progress(args.json) as bar:
+        task = bar.add_task("LQR runs", total=n_runs(config), status="")
+        result = run_lqr_experiment(config, on_run=lambda done: bar.update(task, completed=done))
+    paths = write_lqr_experiment(result, args.out)
+    summary = result.summary()
+    if args.json:
+        console.file.write(json.dumps(summary) + "\n")
+        return 0
+    level = f"{100 * config.level:g} %"
+    table = Table(title=f"Kakade's LQR (T = {config.horizon}, optimal cost {result.optimal_cost:g}): iterations "
+                  f"to within {level} of the optimum")
+    for col in ("method", "mode", "rule", "size", "(s₁, s₂)", f"→{level}", "→22", "final cost", "gap"):
+        table.add_column(col, justify="right")
+    key = f"iterations_to_{config.level:g}"
+
+    def it(row: dict[str, Any], name: str) -> str:
+        if row[name] is not None:
+            return str(row[name])
+        return f"diverged@{row['diverged_at']}" if row["diverged_at"] is not None else "never"
+
+    for row in summary["runs"]:
+        cost = "—" if row["final_cost"] is None else f"{row['final_cost']:.4f}"
+        gap = "—" if row["controller_gap"] is None else f"{row['controller_gap']:.1e}"
+        table.add_row(row["method"], row["mode"], row["step_rule"], f"{row['step_size']:g}",
+                      f"({row['scaling'][0]:g}, {row['scaling'][1]:g})", it(row, key), it(row, "iterations_to_22"),
+                      cost, gap)
+    console.print(table)
+    console.print("gap: largest difference of (θ₁s₁, θ₂s₂) from the (1, 1) run of the same kind, up to the "
+                  "iteration where that run reaches the target.")
+    console.print("wrote " + ", ".join(str(p) for p in paths.values()))
+    return 0
+
+
+def run_reproduce(args: argparse.Namespace, console: Console) -> int:
+    """Run the parsed ``reproduce NAME`` command."""
+    if args.experiment is None:
+        raise ValueError("reproduce: name an experiment (two-state or lqr)")
+    return {"two-state": _run_two_state, "lqr": _run_lqr}[args.experiment](args, console)

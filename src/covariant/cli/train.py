@@ -1,0 +1,143 @@
+"""``covariant train`` and ``covariant tetris train``: one runner for every problem (settings, progress, outputs)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from typing import Any
+
+from rich.console import Console
+from rich.markup import escape
+
+from covariant.cli.options import add_training_options, flag_values, progress
+from covariant.config import load_config_file
+from covariant.io import atomic_write_json, ensure_output_dir
+from covariant.loop import LoopState
+from covariant.problems import build_run, problem_label
+from covariant.reporting import write_outputs
+from covariant.training import TrainingResult, resume, settings_from, train
+
+__all__ = ["add_train_parser", "run_train"]
+
+_DESCRIPTION = ("Sampled policy search — vanilla or natural gradient, eNAC or NAC, any step rule — with the history, "
+                "final θ, resolved settings and a learning curve written to --out. Every option can come from a TOML "
+                "file given with --config (keys are the option names); flags override it, and the config.toml a run "
+                "writes is accepted back.")
+
+
+def add_train_parser(sub: Any, name: str, problems: tuple[str, ...], help_text: str) -> argparse.ArgumentParser:
+    """The ``train`` parser for ``problems`` (``model`` and ``env``, or ``tetris``)."""
+    t = sub.add_parser(name, help=help_text, description=_DESCRIPTION)
+    if "model" in problems:
+        t.add_argument("model", metavar="MODEL", nargs="?", default=None,
+                       help="a .json/.toml model file or a built-in name (or `model` in the config file); "
+                       "or give --env ID")
+    t.add_argument("--config", default=None, metavar="FILE", help="TOML file of settings")
+    t.add_argument("--resume", default=None, metavar="DIR",
+                   help="continue the run whose output (or checkpoint) folder is DIR; its settings are reused")
+    t.add_argument("--json", action="store_true", help="print the last record as JSON instead of a summary")
+    add_training_options(t, problems)
+    t.set_defaults(train_problems=problems)
+    return t
+
+
+def _settings(args: argparse.Namespace) -> dict[str, Any]:
+    flags = flag_values(args)
+    if getattr(args, "model", None) is not None:
+        flags["model"] = args.model
+    file_settings = load_config_file(args.config) if args.config is not None else None
+    if args.train_problems == ("tetris",):
+        flags["problem"] = "tetris"
+        if file_settings is not None and file_settings.get("problem", "tetris") != "tetris":
+            raise ValueError(f"config: '{args.config}' is not a Tetris run (problem = {file_settings['problem']!r})")
+    settings = settings_from(flags, file_settings)
+    if settings.get("out") is None:
+        raise ValueError("out: give --out DIR on the command line or `out` in the config file")
+    return settings
+
+
+def _weights_document(result: TrainingResult) -> dict[str, Any]:
+    s = result.settings
+    last = result.history[-1] if result.history else {}
+    from covariant.tetris.features import feature_names
+    from covariant.tetris.board import parse_board_size
+
+    width = parse_board_size(s["board"])[0]
+    return {"features": s["features"], "train_board": s["board"], "feature_names": list(feature_names(
+        s["features"], width)), "weights": result.theta.tolist(), "method": s["method"],
+        "iterations": len(result.history), "games_per_iteration": s["episodes"],
+        "total_games": sum(h.get("episodes", 0) for h in result.history),
+        "total_pieces": sum(h.get("pieces", 0) for h in result.history),
+        "wall_time_s": round(float(last.get("wall_time_total") or 0.0), 3), "seed": s["seed"], "config": s}
+
+
+def run_train(args: argparse.Namespace, console: Console) -> int:
+    """Train, with a progress bar, write the outputs and print a summary (or the last record with ``--json``)."""
+    if args.resume is not None:
+        given = sorted(k for k, v in flag_values(args).items())
+        if given or args.config is not None or getattr(args, "model", None) is not None:
+            first = given[0] if given else ("config" if args.config is not None else "MODEL")
+            raise ValueError(f"resume: the settings come from the checkpoint; drop --{first}")
+        from covariant.checkpoint import load_checkpoint
+
+        checkpoint = load_checkpoint(args.resume)
+        settings = dict(checkpoint.settings)
+        if checkpoint.path.parent.name == "checkpoint":  # where resume() writes the outputs
+            settings["out"] = str(checkpoint.path.parent.parent)
+        if settings.get("out") is None:
+            raise ValueError(f"out: checkpoint '{checkpoint.path}' names no output folder; resume it from a run's "
+                             "folder or with covariant.training.resume")
+        done = checkpoint.state.iteration
+        parts = None
+    else:
+        settings = _settings(args)
+        done = 0
+        parts = build_run(settings)  # every setting checked, the model loaded, before anything is written
+    out = settings["out"]
+    try:
+        ensure_output_dir(out)  # fail before spending the compute
+    except ValueError:
+        if parts is not None:
+            parts.close()
+        raise
+    label = problem_label(settings)
+    with progress(args.json) as bar:
+        task = bar.add_task(f"{escape(label)} {settings['method']}", total=settings["iterations"], completed=done,
+                            status="")
+
+        def show(state: LoopState) -> None:
+            J = state.record.get("J")
+            bar.update(task, advance=1, status="" if J is None else f"J ≈ {J:.4g}")
+
+        if args.resume is not None:
+            result, _ = resume(args.resume, callbacks=[show])
+            out = result.settings["out"]
+        else:
+            result = train(settings, callbacks=[show], parts=parts)
+    settings = result.settings
+    paths = write_outputs(out, result.history, result.theta, settings, result.final_exact_J, result.evaluations,
+                          title=f"{label}: {settings['method']} gradient, step {settings['step']}")
+    if settings["problem"] == "tetris":
+        paths["weights"] = atomic_write_json(ensure_output_dir(out) / "weights.json", _weights_document(result))
+    last = result.history[-1] if result.history else {}
+    if args.json:
+        console.file.write(json.dumps({"final": last, "theta": result.theta.tolist(),
+                                       "final_exact_J": result.final_exact_J, "solved_at": result.solved_at,
+                                       "files": {k: str(v) for k, v in paths.items()}}, allow_nan=False) + "\n")
+        return 0
+    accepted = sum(bool(h.get("accepted")) for h in result.history)
+    total = last.get("total_steps", 0)
+    console.print(f"[bold]{escape(label)}[/bold]: {settings['method']} gradient, step {settings['step']}, "
+                  f"{len(result.history)} iterations × {settings['episodes']} episodes ({total} steps), "
+                  f"{accepted} steps accepted")
+    if last.get("J") is not None:
+        se = last.get("J_stderr")
+        exact = result.final_exact_J
+        console.print(f"last estimate J = {last['J']:.6g} ± {'n/a' if se is None else f'{se:.3g}'}"
+                      + (f"; exact J at the final θ = {exact:.6g}" if exact is not None else ""))
+    if result.evaluations:
+        ev = result.evaluations[-1]
+        console.print(f"last evaluation: mean return {ev['mean_return']:.6g}"
+                      + (f"; target reached at iteration {result.solved_at}" if result.solved_at is not None else ""))
+    console.print("wrote " + ", ".join(escape(str(p)) for p in paths.values()))
+    return 0

@@ -1,0 +1,288 @@
+"""One schema for every training setting: command-line options, TOML keys and saved configs (docs/architecture.md).
+
+Each setting is an :class:`Option` whose name is both the long command-line option (``--max-kl``) and the TOML
+key (``max-kl``; ``max_kl`` is accepted too). The same name means the same thing for every problem — a finite
+model (``covariant train MODEL``), a Gymnasium environment (``covariant train --env ID``) and Tetris
+(``covariant tetris train``) — with defaults that may differ by problem. :func:`resolve` merges a config file
+and the flags given (flags win), checks every value's type and range with a one-line error naming the setting,
+and fills the defaults; the resolved settings a run saves (:func:`to_toml`) are accepted back by ``--config``.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover
+    import tomli as tomllib
+
+__all__ = ["OPTIONS", "PROBLEMS", "Option", "load_config_file", "options_for", "parse_step", "resolve", "to_toml"]
+
+PROBLEMS: tuple[str, ...] = ("model", "env", "tetris")
+"""What a run trains on: a finite model, a Gymnasium environment, or Tetris."""
+
+_ALL = PROBLEMS
+
+
+@dataclass(frozen=True)
+class Option:
+    """One setting. ``kind`` is ``int``, ``float``, ``str``, ``bool``, ``step`` (RULE[:SIZE]), ``vector`` (numbers,
+    or a file of them) or ``table`` (TOML only). ``default`` is a value or a mapping problem → value; ``choices``
+    may also be per problem. ``minimum`` bounds numbers (``exclusive`` for > rather than ≥)."""
+
+    name: str
+    kind: str
+    help: str
+    default: Any = None
+    choices: tuple[str, ...] | dict[str, tuple[str, ...]] | None = None
+    problems: tuple[str, ...] = _ALL
+    minimum: float | None = None
+    exclusive: bool = False
+    maximum: float | None = None
+    cli: bool = True
+    metavar: str | None = None
+
+    @property
+    def key(self) -> str:
+        """The Python name (``max_kl``)."""
+        return self.name.replace("-", "_")
+
+    def default_for(self, problem: str) -> Any:
+        if isinstance(self.default, dict):
+            return self.default.get(problem)
+        return self.default
+
+    def choices_for(self, problem: str) -> tuple[str, ...] | None:
+        if isinstance(self.choices, dict):
+            return self.choices.get(problem)
+        return self.choices
+
+
+def _o(name: str, kind: str, help: str, default: Any = None, **kw: Any) -> Option:
+    return Option(name, kind, help, default, **kw)
+
+
+_TETRIS_FEATURES = ("bt22", "dellacherie", "bcts")
+
+OPTIONS: tuple[Option, ...] = (
+    _o("model", "str", "a .json/.toml model file or a built-in name", problems=("model",), cli=False),
+    _o("env", "str", "a registered Gymnasium environment id (e.g. CartPole-v1, covariant/LQR-v0)", problems=("env",),
+       metavar="ID"),
+    _o("problem", "str", "what is trained", choices=PROBLEMS, cli=False),
+    _o("method", "str", "direction: natural (G⁺g), vanilla (g), enac (episodic natural actor-critic) or nac "
+       "(LSTD-Q(λ) natural actor-critic)", "natural", choices=("vanilla", "natural", "enac", "nac")),
+    _o("objective", "str", "objective", {"model": "average", "env": "finite", "tetris": "finite"},
+       choices=("finite", "average", "discounted")),
+    _o("horizon", "int", "sampled path length (T of the finite objective); default: the objective's (finite model), "
+       "the time limit (environment)", minimum=1, problems=("model", "env")),
+    _o("discount", "float", "γ of the discounted objective, in [0, 1)", minimum=0.0, maximum=1.0),
+    _o("termination", "str", "discounted objective: truncate at the horizon with γᵗ weights, or end each path with "
+       "probability 1 − γ", "horizon", choices=("horizon", "geometric")),
+    _o("iterations", "int", "number of steps", {"model": 100, "env": 100, "tetris": 50}, minimum=0),
+    _o("episodes", "int", "paths (episodes, games) per iteration", 100, minimum=2),
+    _o("step", "step", "step rule backtracking, constant or metric-length with its size α or ε "
+       "(e.g. backtracking:0.05, or a bare size)",
+       {"model": "backtracking:0.05", "env": "backtracking:0.05", "tetris": "metric-length:0.2"},
+       metavar="RULE[:SIZE]"),
+    _o("max-kl", "float", "backtracking: bound on the sampled KL (default ε²)", minimum=0.0, exclusive=True),
+    _o("max-backtracks", "int", "backtracking: trials", 10, minimum=0),
+    _o("shrink", "float", "backtracking: shrink factor in (0, 1)", 0.5, minimum=0.0, exclusive=True, maximum=1.0),
+    _o("estimator", "str", "gradient estimator", "gpomdp", choices=("reinforce", "gpomdp")),
+    _o("baseline", "str", "baseline (mean: per time step for GPOMDP; constant: one number)",
+       {"model": "mean", "env": "mean", "tetris": "constant"}, choices=("none", "mean", "constant", "optimal")),
+    _o("metric", "str", "metric estimator", "per-step", choices=("per-step", "algorithm1")),
+    _o("metric-scale", "str", "path: the path metric; step: normalised per visited step (TRPO's mean KL)",
+       {"model": "path", "env": "path", "tetris": "step"}, choices=("path", "step")),
+    _o("beta", "float", "GPOMDP's trace factor in [0, 1] (default 0.95 for the average reward, else 1)",
+       minimum=0.0, maximum=1.0),
+    _o("solver", "str", "linear solver for G⁺g", "auto", choices=("auto", "pinv", "cholesky", "cg", "woodbury")),
+    _o("damping", "float", "metric damping δ: solve (G + δI)x = g", 0.0, minimum=0.0),
+    _o("tol", "float", "CG relative tolerance", 1e-10, minimum=0.0, exclusive=True),
+    _o("max-iter", "int", "CG iteration limit (default min(10n, 1000))", minimum=1),
+    _o("critic-lambda", "float", "nac: the critic's trace λ in [0, 1]", 0.0, minimum=0.0, maximum=1.0),
+    _o("enac-start-features", "str", "enac: critic of the start, constant or start-state", "constant",
+       choices=("constant", "start-state")),
+    _o("scale", "float", "softmax scale λ", 1.0, problems=("model", "env")),
+    _o("theta", "vector", "start parameters: v1,v2,…, or a theta.json / weights file (Tetris: or a committed "
+       "weights name)", metavar="THETA"),
+    _o("seed", "int", "seed of the run's random streams", 0, minimum=0),
+    _o("backend", "str", "where paths are sampled: local or ray", "local", choices=("local", "ray")),
+    _o("kernel", "str", "finite model: the path kernel (identical paths)", "numpy", choices=("numpy", "numba"),
+       problems=("model",)),
+    _o("workers", "int", "ray: tasks per batch (default: the cluster's CPUs)", minimum=1),
+    _o("ray-address", "str", "ray: join this cluster (auto, or ray://HEAD:10001) instead of starting one"),
+    _o("gather", "str", "what the sampler returns: paths, or per-path statistics (sums only; Tetris always)",
+       {"model": "paths", "env": "paths", "tetris": "statistics"},
+       choices={"model": ("paths", "statistics"), "env": ("paths", "statistics"), "tetris": ("statistics",)}),
+    _o("checkpoint-every", "int", "write a checkpoint into OUT/checkpoint every K iterations (and after the last; "
+       "0: never)", 0, minimum=0, metavar="K"),
+    _o("no-exact", "bool", "do not record the exact J of each iterate", False, problems=("model", "env")),
+    _o("out", "str", "output folder", metavar="DIR"),
+    # Gymnasium environments
+    _o("env-kwargs", "table", "keyword arguments of the environment (TOML table)", problems=("env",), cli=False),
+    _o("features", "str", "environment: observation features identity, polynomial:DEGREE or "
+       "fourier:COUNT[:BANDWIDTH]; Tetris: the afterstate feature set",
+       {"env": "identity", "tetris": "bcts"}, choices={"tetris": _TETRIS_FEATURES}, problems=("env", "tetris")),
+    _o("bias", "bool", "append a constant feature 1", False, problems=("env",)),
+    _o("num-envs", "int", "environment copies run side by side", 8, minimum=1, problems=("env",)),
+    _o("init-log-std", "float", "Box actions: log σ at the start", 0.0, problems=("env",)),
+    _o("fixed-std", "bool", "Box actions: keep σ fixed", False, problems=("env",)),
+    _o("mean-scale", "float", "Box actions: scale s₁ of the gain", 1.0, problems=("env",)),
+    _o("log-std-scale", "float", "Box actions: scale s₂ of log σ", 1.0, problems=("env",)),
+    _o("eval-episodes", "int", "episodes (games) per evaluation (0: none)", {"env": 0, "tetris": 0}, minimum=0,
+       problems=("env", "tetris")),
+    _o("eval-every", "int", "iterations between evaluations (0: only after the last)", 0, minimum=0,
+       problems=("env", "tetris")),
+    _o("eval-greedy", "bool", "evaluate the policy's mode instead of sampling", {"env": False, "tetris": True},
+       problems=("env", "tetris")),
+    _o("target-return", "float", "stop once an evaluation's mean return reaches this", problems=("env", "tetris")),
+    # Tetris
+    _o("board", "str", "board WIDTHxHEIGHT", "10x20", problems=("tetris",)),
+    _o("max-pieces", "int", "cut each training game after this many pieces (0: play to the end)", 0, minimum=0,
+       problems=("tetris",)),
+    _o("eval-board", "str", "board of the evaluation games (default: --board)", problems=("tetris",)),
+    _o("eval-max-pieces", "int", "cut evaluation games after this many pieces (0: never)", 0, minimum=0,
+       problems=("tetris",)),
+)
+
+_BY_NAME = {o.name: o for o in OPTIONS}
+
+
+def options_for(problem: str) -> tuple[Option, ...]:
+    """The options that apply to ``problem``."""
+    return tuple(o for o in OPTIONS if problem in o.problems)
+
+
+def parse_step(text: Any) -> tuple[str | None, float | None]:
+    """``RULE``, ``RULE:SIZE`` or a bare ``SIZE`` → (rule or None, size or None)."""
+    if isinstance(text, (int, float)) and not isinstance(text, bool):
+        return None, _finite_positive(float(text), "step")
+    if not isinstance(text, str):
+        raise ValueError(f"step: expected RULE[:SIZE] or a size, got {text!r}")
+    try:
+        return None, _finite_positive(float(text), "step")
+    except ValueError as exc:
+        if "step:" in str(exc):
+            raise
+    rule, _, size = text.partition(":")
+    rules = ("constant", "metric-length", "backtracking")
+    if rule not in rules:
+        raise ValueError(f"step: unknown rule '{rule}' (choose from {', '.join(rules)}, optionally with :SIZE, or "
+                         "give just a size)")
+    if not size:
+        return rule, None
+    try:
+        value = float(size)
+    except ValueError:
+        raise ValueError(f"step: size '{size}' is not a number") from None
+    return rule, _finite_positive(value, "step")
+
+
+def _finite_positive(value: float, field: str) -> float:
+    if not math.isfinite(value) or value <= 0:
+        raise ValueError(f"{field}: the size must be a finite number > 0, got {value:g}")
+    return value
+
+
+def _check(option: Option, value: Any, problem: str) -> Any:
+    """``value`` checked against the option's kind, range and choices; a ValueError naming the setting."""
+    name, kind = option.name, option.kind
+    if value is None:
+        return None
+    if kind == "bool":
+        if not isinstance(value, bool):
+            raise ValueError(f"{name}: expected true or false, got {value!r}")
+        return value
+    if kind == "int":
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise ValueError(f"{name}: expected an integer, got {value!r}")
+    elif kind == "float":
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise ValueError(f"{name}: expected a number, got {value!r}")
+        value = float(value)
+        if not math.isfinite(value):
+            raise ValueError(f"{name}: must be finite, got {value}")
+    elif kind == "str":
+        if not isinstance(value, str) or not value.strip():
+            raise ValueError(f"{name}: expected a non-empty string, got {value!r}")
+    elif kind == "step":
+        parse_step(value)
+        return value if isinstance(value, str) else float(value)
+    elif kind == "vector":
+        if isinstance(value, list):
+            if not all(isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v) for v in value):
+                raise ValueError(f"{name}: expected a list of finite numbers")
+            return [float(v) for v in value]
+        if not isinstance(value, str) or not value.strip():
+            raise ValueError(f"{name}: expected numbers v1,v2,… or a file, got {value!r}")
+    elif kind == "table":
+        if not isinstance(value, dict):
+            raise ValueError(f"{name}: expected a table of keyword arguments, got {type(value).__name__}")
+        return value
+    if kind in ("int", "float"):
+        low, high = option.minimum, option.maximum
+        if low is not None and (value < low or (option.exclusive and value == low)):
+            raise ValueError(f"{name}: must be {'>' if option.exclusive else '>='} {low:g}, got {value!r}")
+        if high is not None and value >= high and name in ("discount", "shrink"):
+            raise ValueError(f"{name}: must be < {high:g}, got {value!r}")
+        if high is not None and value > high:
+            raise ValueError(f"{name}: must be <= {high:g}, got {value!r}")
+    choices = option.choices_for(problem)
+    if choices is not None and value not in choices:
+        raise ValueError(f"{name}: unknown '{value}' (choose from {', '.join(choices)})")
+    return value
+
+
+def load_config_file(path: str | Path) -> dict[str, Any]:
+    """The settings of a TOML file, keys normalised to the option names; a ValueError naming the file."""
+    try:
+        raw = Path(path).read_bytes()
+    except OSError as exc:
+        raise ValueError(f"config: cannot read '{path}' ({exc.strerror or exc})") from None
+    try:
+        data = tomllib.loads(raw.decode("utf-8"))
+    except (UnicodeDecodeError, tomllib.TOMLDecodeError) as exc:
+        raise ValueError(f"config: '{path}' is not valid TOML ({exc})") from None
+    return {str(k).replace("_", "-"): v for k, v in data.items()}
+
+
+def resolve(problem: str, file_settings: dict[str, Any] | None, flags: dict[str, Any],
+            source: str = "config") -> dict[str, Any]:
+    """The settings of a run: defaults < the config file < the flags given (None means not given).
+
+    Keys are option names; an unknown key, or one that does not apply to ``problem``, is an error naming it."""
+    merged: dict[str, Any] = {}
+    for origin, values in ((source, file_settings or {}), ("flags", flags)):
+        for raw_key, value in values.items():
+            key = str(raw_key).replace("_", "-")
+            option = _BY_NAME.get(key)
+            if option is None:
+                known = ", ".join(sorted(o.name for o in options_for(problem)))
+                raise ValueError(f"{origin}: unknown setting '{raw_key}' (known: {known})")
+            if value is None:
+                continue
+            if problem not in option.problems:
+                raise ValueError(f"{key}: does not apply to {_PROBLEM_NAMES[problem]}")
+            merged[key] = value
+    out: dict[str, Any] = {"problem": problem}
+    for option in options_for(problem):
+        if option.name == "problem":
+            continue
+        value = merged.get(option.name, option.default_for(problem))
+        out[option.name] = _check(option, value, problem)
+    return out
+
+
+_PROBLEM_NAMES = {"model": "a finite model", "env": "a Gymnasium environment", "tetris": "Tetris"}
+
+
+def to_toml(settings: dict[str, Any]) -> str:
+    """The resolved settings as TOML (None values dropped: TOML has no null)."""
+    import tomli_w
+
+    return tomli_w.dumps({k: v for k, v in settings.items() if v is not None})

@@ -1,0 +1,315 @@
+"""The one training loop (docs/architecture.md): every problem, every method, every step rule, exact or sampled.
+
+Each iteration k:
+
+    source.evidence(policy, θ, k)   — a sampled batch's estimates (the batch keyed (seed, (k,))), or exact ones
+      → update(evidence)            — direction ∘ step rule (:mod:`covariant.updates`) → Δθ, or a refusal
+      → θ ← θ + Δθ, one record, callbacks (evaluation, progress, checkpoints; any may stop the run)
+
+The only randomness is the keyed streams, so the iteration number and θ are the whole state: a run resumed from
+a checkpoint after iteration k (:class:`~covariant.checkpoint.TrainState`) ends bit-identical to an unbroken one.
+
+Records (one per iteration, :func:`record_of`): ``iteration``; ``J`` and ``J_stderr`` (at θ before the step;
+the exact J when the source is exact); ``exact_J`` when an exact value is known; ``grad_norm``,
+``grad_stderr_norm``; ``natural_sq`` (gᵀG⁺g); ``step_metric_length``; ``kl`` and ``surrogate_improvement`` (of
+the accepted step, None where not measured); ``expected_improvement`` (gᵀΔθ); ``solver``, ``solver_residual``,
+``solver_iterations``, ``solver_converged``; ``accepted``, ``reason``, ``backtracks``; ``episodes``, ``steps``,
+``total_steps``, ``mean_length``; ``wall_time_iteration`` and ``wall_time_total`` (seconds, the total since the
+run began, resumed segments included); the sampler's own figures (e.g. Tetris' ``pieces``); and what callbacks
+add (evaluations: ``eval_return``…). A diverged iteration has ``diverged`` true and ends the run.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Iterable, Sequence
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from covariant.batch import PathSums, StepBatch
+from covariant.critics import CriticFit, enac_from_sums, lstdq_fit, lstdq_from_terms
+from covariant.estimators import Estimate, Reduction, estimate, step_trial
+from covariant.metric import Metric
+from covariant.policies.base import check_theta
+from covariant.samplers.streams import StreamKey
+from covariant.updates import Step, TrialOutcome, Update
+
+__all__ = ["GATHERS", "Diverged", "Evidence", "LoopState", "RunResult", "SampledSource", "Source", "TrainState",
+           "record_of", "run"]
+
+GATHERS: tuple[str, ...] = ("paths", "statistics")
+
+
+class Diverged(Exception):
+    """Raised by a source when θ leaves the region where J is finite (an unstable controller); ends the run."""
+
+
+@dataclass
+class Evidence:
+    """What one iteration knows at θ: J, ∇J, the metric, and how to check a step and fit a critic there.
+
+    ``trial(Δ)`` measures θ + Δ on the same paths (or exactly); it may have ``prefetch(deltas)``.
+    ``cheap_trial`` says whether measuring an accepted step afterwards is cheap (no re-sampling).
+    """
+
+    J: float
+    J_stderr: float | None
+    gradient: NDArray[np.float64]
+    gradient_stderr: NDArray[np.float64] | None
+    metric: Metric
+    n_paths: int
+    n_steps: int
+    trial: Callable[[NDArray[np.float64]], TrialOutcome]
+    critic: Callable[[str], CriticFit]
+    cheap_trial: bool = True
+    figures: dict[str, Any] = field(default_factory=dict)
+
+
+class Source(Protocol):
+    """Where evidence comes from: a sampler with estimators, or an exact oracle (:mod:`covariant.exact.oracles`)."""
+
+    def evidence(self, policy: Any, theta: NDArray[np.float64], iteration: int) -> Evidence:
+        ...
+
+
+class _ReplayTrial:
+    """The step check of per-path sums: the candidates are measured by replaying the batch's paths from their
+    streams (``sampler.trial_sums``), all at once when the rule prefetches them."""
+
+    def __init__(self, sampler: Any, policy: Any, theta: NDArray[np.float64], n_paths: int, key: StreamKey,
+                 reduction: Reduction, est: Estimate) -> None:
+        self._args = (sampler, policy, theta, n_paths, key, reduction)
+        self._est = est
+        self._cache: dict[bytes, TrialOutcome] = {}
+
+    def prefetch(self, deltas: Sequence[NDArray[np.float64]]) -> None:
+        sampler, policy, theta, n_paths, key, reduction = self._args
+        todo = [d for d in deltas if d.tobytes() not in self._cache]
+        if not todo:
+            return
+        sums = sampler.trial_sums(policy, theta, theta[None, :] + np.stack(todo), n_paths, key, reduction)
+        b = self._est.gradient.baseline_value
+        b = 0.0 if not math.isfinite(b) else b
+        kl = sums.kl.sum(axis=0) * self._est.metric_factor
+        surrogate = (sums.signal - b * sums.unit).sum(axis=0) / n_paths
+        for j, d in enumerate(todo):
+            self._cache[d.tobytes()] = TrialOutcome(float(kl[j]), float(surrogate[j]))
+
+    def __call__(self, delta: NDArray[np.float64]) -> TrialOutcome:
+        if delta.tobytes() not in self._cache:
+            self.prefetch([delta])
+        return self._cache[delta.tobytes()]
+
+
+@dataclass
+class SampledSource:
+    """Evidence from a sampler: ``episodes`` paths per iteration from the stream (seed, (k,)), every step gathered
+    (``paths``) or each path reduced where it was sampled (``statistics``)."""
+
+    sampler: Any
+    reduction: Reduction
+    episodes: int
+    seed: int
+    gather: str = "paths"
+
+    def __post_init__(self) -> None:
+        if self.gather not in GATHERS:
+            raise ValueError(f"gather: unknown '{self.gather}' (choose from {', '.join(GATHERS)})")
+        if self.gather == "statistics":
+            self.reduction.check_sums()
+
+    def evidence(self, policy: Any, theta: NDArray[np.float64], iteration: int) -> Evidence:
+        key = StreamKey.for_iteration(self.seed, iteration)
+        reduction = self.reduction
+        if self.gather == "paths":
+            batch: StepBatch | PathSums = self.sampler.sample(policy, theta, self.episodes, key)
+        else:
+            batch = self.sampler.sample_sums(policy, theta, self.episodes, key, reduction)
+        lengths = batch.lengths
+        figures: dict[str, Any] = {"mean_length": float(lengths.mean()), **batch.summary}
+        values = batch.rewards if isinstance(batch, StepBatch) else batch.values
+        if not np.all(np.isfinite(values)) or (isinstance(batch, StepBatch) and batch.observations.dtype.kind == "f"
+                                                and not np.all(np.isfinite(batch.observations))):
+            raise Diverged("sampled rewards or observations are not finite: the controller diverged")
+        est = estimate(policy, theta, batch, reduction)
+        g = est.gradient
+        if isinstance(batch, StepBatch):
+            step_batch = batch
+
+            def trial(delta: NDArray[np.float64]) -> TrialOutcome:
+                return TrialOutcome(*step_trial(policy, theta, theta + delta, step_batch, est))
+            cheap = True
+        else:
+            trial = _ReplayTrial(self.sampler, policy, theta, self.episodes, key, reduction, est)
+            cheap = False
+
+        def critic(kind: str) -> CriticFit:
+            if kind == "enac":
+                return enac_from_sums(est.sums, reduction.objective, reduction.start_features,
+                                      getattr(policy, "n_observations", None))
+            if isinstance(batch, StepBatch):
+                return lstdq_fit(policy, theta, batch, reduction.objective, reduction.critic_lambda)
+            sums = est.sums
+            return lstdq_from_terms(sums.require("lstdq_matrix", "nac").sum(axis=0),
+                                    sums.require("lstdq_vector", "nac").sum(axis=0),
+                                    int(sums.require("lstdq_rows", "nac").sum()), policy.n_params,
+                                    reduction.objective)
+
+        return Evidence(J=g.value, J_stderr=_finite(g.value_stderr), gradient=g.gradient, gradient_stderr=g.stderr,
+                        metric=est.metric, n_paths=batch.n_paths, n_steps=batch.n_steps, trial=trial, critic=critic,
+                        cheap_trial=cheap, figures=figures)
+
+
+@dataclass(frozen=True)
+class TrainState:
+    """Where a run stands after ``iteration`` iterations: everything a resume needs.
+
+    Attributes:
+        iteration: iterations completed (the next one to run).
+        theta: the current parameters.
+        history: one record per completed iteration.
+        total_steps: steps sampled so far.
+        stream_seed: the seed of the per-iteration random streams.
+        step_state: the step rule's state (JSON values; empty for the stateless rules of :mod:`covariant.updates`).
+    """
+
+    iteration: int
+    theta: NDArray[np.float64]
+    history: tuple[dict[str, Any], ...]
+    total_steps: int
+    stream_seed: int
+    step_state: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class LoopState:
+    """What callbacks see after iteration ``iteration``: its record (which they may add to), θ after the step, the
+    history so far (this record last), the steps so far, and whether the run ends here — ``last`` (the final
+    iteration, or a divergence) or ``stop`` (set by a callback, e.g. once a target return is reached; the
+    callbacks after it see it)."""
+
+    iteration: int
+    record: dict[str, Any]
+    theta: NDArray[np.float64]
+    history: list[dict[str, Any]]
+    total_steps: int
+    stream_seed: int
+    last: bool
+    stop: bool = False
+
+    @property
+    def finished(self) -> bool:
+        """Whether the run ends after this iteration."""
+        return self.last or self.stop
+
+    def train_state(self) -> TrainState:
+        """The state to checkpoint."""
+        return TrainState(self.iteration + 1, self.theta.copy(), tuple(self.history), self.total_steps,
+                          self.stream_seed)
+
+
+Callback = Callable[[LoopState], None]
+"""Called after each iteration, in order; may add to the record and set ``state.stop``."""
+
+
+@dataclass(frozen=True)
+class RunResult:
+    """The final parameters, one record per iteration, and the exact J at the final θ when known."""
+
+    theta: NDArray[np.float64]
+    history: tuple[dict[str, Any], ...]
+    final_exact_J: float | None = None
+    stopped_early: bool = False
+
+
+def _finite(x: float | None) -> float | None:
+    return float(x) if x is not None and math.isfinite(x) else None
+
+
+def record_of(iteration: int, evidence: Evidence, solved: Any, step: Step, kl: float, surrogate: float,
+              total_steps: int) -> dict[str, Any]:
+    """The per-iteration record (module docstring for the keys; wall times and extras are added by :func:`run`)."""
+    g = evidence.gradient
+    stderr = evidence.gradient_stderr
+    return {
+        "iteration": iteration,
+        "J": float(evidence.J),
+        "J_stderr": evidence.J_stderr,
+        "grad_norm": float(np.linalg.norm(g)),
+        "grad_stderr_norm": None if stderr is None else _finite(float(np.linalg.norm(stderr))),
+        "natural_sq": _finite(float(g @ solved.x)),
+        "step_metric_length": _finite(step.metric_length) if step.accepted else 0.0,
+        "kl": _finite(kl) if step.accepted else 0.0,
+        "surrogate_improvement": _finite(surrogate) if step.accepted else 0.0,
+        "expected_improvement": float(g @ step.delta),
+        "solver": solved.method,
+        "solver_residual": _finite(solved.residual),
+        "solver_iterations": solved.iterations,
+        "solver_converged": bool(solved.converged),
+        "accepted": bool(step.accepted),
+        "reason": step.reason,
+        "backtracks": step.backtracks,
+        "episodes": evidence.n_paths,
+        "steps": evidence.n_steps,
+        "total_steps": total_steps,
+        **{k: v for k, v in evidence.figures.items()},
+    }
+
+
+def run(source: Source, policy: Any, theta0: ArrayLike, update: Update, iterations: int, seed: int = 0,
+        callbacks: Iterable[Callback] = (), start: TrainState | None = None,
+        exact_value: Callable[[NDArray[np.float64]], float | None] | None = None) -> RunResult:
+    """Run ``iterations`` iterations of ``update`` on ``source``'s evidence from θ₀ (or from ``start``).
+
+    ``seed`` is the stream seed (ignored when resuming: the checkpoint's is used). ``exact_value(θ)``, when
+    given, adds ``exact_J`` (at θ before the step) to each record and gives the result's ``final_exact_J``; it
+    returns None where J is undefined. Tracking never stops a run.
+    """
+    if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
+        raise ValueError(f"iterations: must be an integer >= 0, got {iterations!r}")
+    theta = check_theta(theta0, policy.n_params).copy()
+    history: list[dict[str, Any]] = []
+    total_steps, first, stream_seed, offset = 0, 0, int(seed), 0.0
+    if start is not None:
+        theta = check_theta(start.theta, policy.n_params).copy()
+        history, total_steps, first, stream_seed = list(start.history), start.total_steps, start.iteration, \
+            start.stream_seed
+        if history:
+            offset = float(history[-1].get("wall_time_total") or 0.0)
+    callbacks = tuple(callbacks)
+    began = time.perf_counter()
+    stopped = False
+    for k in range(first, int(iterations)):
+        started = time.perf_counter()
+        exact_J = _finite(exact_value(theta)) if exact_value is not None else None
+        try:
+            evidence = source.evidence(policy, theta, k)
+        except Diverged as exc:
+            record: dict[str, Any] = {"iteration": k, "J": None, "accepted": False, "diverged": True,
+                                      "reason": str(exc), "total_steps": total_steps}
+            evidence = None
+        if evidence is not None:
+            total_steps += evidence.n_steps
+            step, solved, kl, surrogate = update(evidence)
+            record = record_of(k, evidence, solved, step, kl, surrogate, total_steps)
+            if step.accepted:
+                theta = theta + step.delta
+        if exact_value is not None:
+            record["exact_J"] = exact_J
+        now = time.perf_counter()
+        record["wall_time_iteration"] = now - started
+        record["wall_time_total"] = offset + (now - began)
+        history.append(record)
+        state = LoopState(k, record, theta, history, total_steps, stream_seed,
+                          last=k + 1 == iterations or evidence is None)
+        for callback in callbacks:
+            callback(state)
+        if state.finished:
+            stopped = k + 1 < iterations
+            break
+    final = _finite(exact_value(theta)) if exact_value is not None else None
+    return RunResult(theta=theta, history=tuple(history), final_exact_J=final, stopped_early=stopped)

@@ -1,0 +1,334 @@
+"""From resolved settings (:mod:`covariant.config`) to the parts of a run of the one loop (:func:`covariant.loop.run`).
+
+:func:`build_run` makes, for a finite model, a Gymnasium environment or Tetris, the same things: the policy and
+θ₀, the sampler (wrapped for Ray when asked), the estimators' :class:`~covariant.estimators.Reduction`, the update
+(direction ∘ step rule), the exact value of an iterate where one is known, the evaluation callback, and a
+fingerprint of the problem so that a checkpoint is resumed only on the problem it was made for. Problem-specific
+code stays in its package (models, :mod:`covariant.samplers.gym`, :mod:`covariant.samplers.tetris`); nothing here
+loops.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+from numpy.typing import NDArray
+
+from covariant.config import parse_step
+from covariant.estimators import EstimatorSettings, Reduction
+from covariant.loop import LoopState, SampledSource
+from covariant.objectives import Objective, make_objective
+from covariant.samplers.streams import EVALUATION, FEATURES, StreamKey
+from covariant.updates import Update, make_direction, make_step_rule
+
+__all__ = ["RunParts", "build_run", "parse_theta", "problem_label"]
+
+
+@dataclass
+class RunParts:
+    """What :func:`covariant.loop.run` needs, and what the outputs describe."""
+
+    problem: str
+    policy: Any
+    theta0: NDArray[np.float64]
+    source: SampledSource
+    update: Update
+    objective: Objective
+    iterations: int
+    seed: int
+    fingerprint: str
+    label: str
+    exact_value: Callable[[NDArray[np.float64]], float | None] | None = None
+    callbacks: list[Callable[[LoopState], None]] = field(default_factory=list)
+    evaluations: list[dict[str, Any]] = field(default_factory=list)
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    def close(self) -> None:
+        """Release the sampler's environments."""
+        self.source.sampler.close()
+
+
+def problem_label(settings: dict[str, Any]) -> str:
+    """A short name of what is trained (for titles and progress)."""
+    if settings["problem"] == "model":
+        return str(settings["model"])
+    if settings["problem"] == "env":
+        return str(settings["env"])
+    return f"tetris {settings['features']} {settings['board']}"
+
+
+def _fingerprint(*parts: Any) -> str:
+    h = hashlib.sha256()
+    for part in parts:
+        if isinstance(part, np.ndarray):
+            a = np.ascontiguousarray(part, dtype=np.float64)
+            h.update(str(a.shape).encode())
+            h.update(a.tobytes())
+        else:
+            h.update(json.dumps(part, sort_keys=True, default=repr).encode())
+    return h.hexdigest()
+
+
+def parse_theta(value: Any, n_params: int, what: str, names: dict[str, Path] | None = None) -> NDArray[np.float64]:
+    """θ₀ from settings: a list, ``v1,v2,…``, a JSON file with ``theta`` or ``weights``, or a committed name."""
+    if isinstance(value, list):
+        theta = np.asarray(value, dtype=np.float64)
+    else:
+        text = str(value)
+        path = Path(text)
+        if names is not None and not path.exists() and text in names:
+            path = names[text]
+        if path.suffix == ".json" or path.exists():
+            try:
+                doc = json.loads(path.read_text(encoding="utf-8"))
+            except OSError as exc:
+                raise ValueError(f"theta: cannot read '{text}' ({exc.strerror or exc})") from None
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"theta: '{text}' is not valid JSON ({exc})") from None
+            values = doc.get("theta", doc.get("weights")) if isinstance(doc, dict) else None
+            if not isinstance(values, list):
+                raise ValueError(f"theta: '{text}' has no 'theta' or 'weights' list")
+            theta = np.asarray(values, dtype=np.float64)
+        else:
+            parts = [p.strip() for p in text.split(",")]
+            try:
+                theta = np.array([float(p) for p in parts])
+            except ValueError:
+                raise ValueError(f"theta: expected comma-separated numbers like 0.5,-1,2 or a file, got '{text}'") \
+                    from None
+    if theta.shape != (n_params,) or not np.all(np.isfinite(theta)):
+        raise ValueError(f"theta: expected {n_params} finite values ({what}), got {theta.size}")
+    return theta
+
+
+def _objective(settings: dict[str, Any]) -> Objective:
+    problem = settings["problem"]
+    if problem == "tetris":
+        if settings["objective"] != "finite":
+            raise ValueError("objective: Tetris is episodic (rows cleared per game); use 'finite'")
+        return make_objective("finite", settings["max-pieces"] or None, episodic=True)
+    return make_objective(settings["objective"], settings.get("horizon"), settings["discount"],
+                          settings["termination"], episodic=problem == "env")
+
+
+def _update(settings: dict[str, Any], default_step: str) -> Update:
+    rule, size = parse_step(settings["step"])
+    default_rule, default_size = parse_step(default_step)
+    return Update(make_direction(settings["method"], settings["solver"], settings["damping"], settings["tol"],
+                                 settings["max-iter"]),
+                  make_step_rule(rule or default_rule, size or default_size, settings["max-kl"],  # type: ignore
+                                 settings["max-backtracks"], settings["shrink"]))
+
+
+def _wrap(sampler: Any, settings: dict[str, Any]) -> Any:
+    if settings["backend"] == "ray":
+        from covariant.samplers.distributed import RaySampler
+
+        return RaySampler(sampler, workers=settings["workers"], address=settings["ray-address"])
+    return sampler
+
+
+def _every(settings: dict[str, Any], state: LoopState) -> bool:
+    every = settings["eval-every"]
+    return bool(settings["eval-episodes"]) and ((every and (state.iteration + 1) % every == 0) or state.finished)
+
+
+def _evaluation(settings: dict[str, Any], parts_evaluations: list[dict[str, Any]],
+                play: Callable[[NDArray[np.float64], StreamKey], dict[str, Any]]) -> Callable[[LoopState], None]:
+    """A callback that evaluates θ after the step every ``eval-every`` iterations and after the last, from the
+    stream (seed, (k, EVALUATION)), records it, and stops the run once ``target-return`` is reached."""
+    target = settings["target-return"]
+
+    def evaluate(state: LoopState) -> None:
+        if not _every(settings, state):
+            return
+        t0 = time.perf_counter()
+        ev = play(state.theta, StreamKey(state.stream_seed, (state.iteration, EVALUATION)))
+        ev.update(iteration=state.iteration, train_steps=state.total_steps, seconds=time.perf_counter() - t0)
+        parts_evaluations.append(ev)
+        state.record.update(eval_return=ev["mean_return"], eval_stderr=ev["stderr"], eval_seconds=ev["seconds"])
+        if target is not None and ev["mean_return"] >= target:
+            state.stop = True
+            state.record["target_reached"] = True
+
+    return evaluate
+
+
+def _common(settings: dict[str, Any], objective: Objective, default_step: str) -> tuple[Reduction, Update]:
+    method = settings["method"]
+    estimator = EstimatorSettings(settings["estimator"], settings["baseline"], settings["metric"], settings["beta"],
+                                  settings["metric-scale"])
+    reduction = Reduction(objective, estimator, critic=method if method in ("enac", "nac") else None,
+                          start_features=settings["enac-start-features"], critic_lambda=settings["critic-lambda"])
+    if method == "nac":
+        objective.bellman_factor()  # refuses the finite horizon with the reason
+    return reduction, _update(settings, default_step)
+
+
+def _model_run(settings: dict[str, Any]) -> RunParts:
+    from covariant.exact.finite import objective_value
+    from covariant.models import load_model
+    from covariant.policies.softmax import TabularSoftmaxPolicy
+    from covariant.samplers.finite import FiniteModelSampler
+
+    model = load_model(settings["model"])
+    objective = _objective(settings)
+    reduction, update = _common(settings, objective, "backtracking:0.05")
+    horizon = settings["horizon"] or objective.sampling_horizon()
+    sampler = FiniteModelSampler(model, horizon, objective.continuation(), settings["kernel"])
+    policy = TabularSoftmaxPolicy(model.n_observations, model.n_actions, scale=settings["scale"])
+    theta0 = np.zeros(policy.n_params) if settings["theta"] is None else parse_theta(
+        settings["theta"], policy.n_params, f"observations {model.n_observations} × actions {model.n_actions}")
+
+    def exact(theta: NDArray[np.float64]) -> float | None:
+        try:
+            return objective_value(model, policy, theta, objective)
+        except ValueError:  # e.g. the average reward once the chain splits into several recurrent classes
+            return None
+
+    source = SampledSource(_wrap(sampler, settings), reduction, settings["episodes"], settings["seed"],
+                           settings["gather"])
+    return RunParts("model", policy, theta0, source, update, objective, settings["iterations"], settings["seed"],
+                    _fingerprint(model.transitions, model.rewards, model.start, model.observation_matrix),
+                    model.name, exact_value=None if settings["no-exact"] else exact)
+
+
+def _env_run(settings: dict[str, Any]) -> RunParts:
+    from covariant.gym.features import make_features
+    from covariant.policies.gaussian import LinearGaussianPolicy
+    from covariant.policies.softmax import LinearSoftmaxFeaturePolicy
+    from covariant.samplers.gym import VectorEnvSampler, make_vector_env
+
+    env_id, kwargs = settings["env"], dict(settings["env-kwargs"] or {})
+    if settings["method"] == "nac" or settings["enac-start-features"] != "constant":
+        raise ValueError("method: environments have no finite observations for a state-value critic; use 'enac' "
+                         "with constant start features")
+    if settings["objective"] == "average":
+        raise ValueError("objective: environments are episodic here; use 'finite' or 'discounted'")
+    if settings["objective"] == "discounted" and settings["termination"] == "geometric":
+        # the sampler runs each episode to its end; it cannot stop paths with probability 1 − γ
+        raise ValueError("termination: environments end episodes themselves; use 'horizon'")
+    if settings["target-return"] is not None and not settings["eval-episodes"]:
+        raise ValueError("target-return: needs evaluations; set eval-episodes >= 1")
+    probe = make_vector_env(env_id, 1, None, kwargs)
+    try:
+        space = probe.single_observation_space
+        if getattr(space, "shape", None) is None or len(space.shape) != 1:
+            raise ValueError(f"env: '{env_id}' has observation space {space}; a 1-D Box is needed")
+        obs_dim = int(space.shape[0])
+    finally:
+        probe.close()
+    feature_rng = np.random.Generator(StreamKey(settings["seed"], (FEATURES,)).bit_generator())
+    features = make_features(settings["features"], obs_dim, feature_rng, bias=settings["bias"])
+    sampler = VectorEnvSampler(env_id, features, settings["num-envs"], settings["horizon"], kwargs)
+    if settings["objective"] == "finite" and settings["horizon"] is None:
+        settings = {**settings, "horizon": sampler.horizon}
+    objective = _objective(settings)
+    reduction, update = _common(settings, objective, "backtracking:0.05")
+    k = features.n_features
+    if sampler.discrete:
+        policy: Any = LinearSoftmaxFeaturePolicy(k, sampler.n_actions, scale=settings["scale"])
+        theta0 = np.zeros(policy.n_params)
+    else:
+        learn = not settings["fixed-std"]
+        policy = LinearGaussianPolicy(k, sampler.n_actions, mean_scale=settings["mean-scale"],
+                                      log_std_scale=settings["log-std-scale"], learn_std=learn,
+                                      fixed_log_std=settings["init-log-std"])
+        theta0 = np.zeros(policy.n_params)
+        if learn:
+            theta0[policy.n_mean_params:] = settings["init-log-std"] / settings["log-std-scale"]
+    if settings["theta"] is not None:
+        theta0 = parse_theta(settings["theta"], policy.n_params, f"the {type(policy).__name__}")
+    evaluations: list[dict[str, Any]] = []
+
+    def play(theta: NDArray[np.float64], key: StreamKey) -> dict[str, Any]:
+        batch = sampler.sample(policy, theta, settings["eval-episodes"], key, greedy=settings["eval-greedy"])
+        returns = batch.returns()
+        return {"mean_return": float(returns.mean()),
+                "stderr": float(returns.std(ddof=1) / math.sqrt(returns.size)) if returns.size > 1 else None,
+                "min_return": float(returns.min()), "episodes": int(returns.size), "steps": batch.n_steps}
+
+    parts = RunParts("env", policy, theta0, SampledSource(_wrap(sampler, settings), reduction,
+                                                          settings["episodes"], settings["seed"],
+                                                          settings["gather"]),
+                     update, objective, settings["iterations"], settings["seed"],
+                     _fingerprint(env_id, kwargs, settings["features"], settings["bias"], settings["seed"]),
+                     env_id, exact_value=None if settings["no-exact"] else _lqr_value(env_id, kwargs, features,
+                                                                                      policy, objective),
+                     evaluations=evaluations)
+    parts.extra["features"] = features
+    parts.callbacks.append(_evaluation(settings, evaluations, play))
+    return parts
+
+
+def _lqr_value(env_id: str, kwargs: dict[str, Any], features: Any, policy: Any,
+               objective: Objective) -> Callable[[NDArray[np.float64]], float | None] | None:
+    """θ ↦ exact J when the environment is an LQR with a linear Gaussian over φ(x) = x, else None."""
+    from covariant.exact.lqr import kakade_lqr, lqr_value
+    from covariant.gym.features import IdentityFeatures
+    from covariant.policies.gaussian import LinearGaussianPolicy
+
+    if env_id != "covariant/LQR-v0" or not isinstance(policy, LinearGaussianPolicy) \
+            or not isinstance(features, IdentityFeatures) or features.bias:
+        return None
+    problem = kwargs.get("problem") or kakade_lqr()
+    if problem.objective() != objective:
+        return None
+
+    def value(theta: NDArray[np.float64]) -> float | None:
+        try:
+            return lqr_value(problem, policy, theta)
+        except ValueError:
+            return None
+
+    return value
+
+
+def _tetris_run(settings: dict[str, Any]) -> RunParts:
+    from covariant.samplers.tetris import TetrisSampler
+    from covariant.tetris.board import parse_board_size
+    from covariant.tetris.policy import GibbsPolicy
+    from covariant.tetris import committed_weights
+
+    if settings["method"] == "nac" or settings["enac-start-features"] != "constant":
+        raise ValueError("method: Tetris has no finite observations for a state-value critic; use 'enac' with "
+                         "constant start features")
+    objective = _objective(settings)
+    reduction, update = _common(settings, objective, "metric-length:0.2")
+    sampler = TetrisSampler(settings["features"], settings["board"], settings["max-pieces"])
+    policy = GibbsPolicy(sampler.n_params)
+    theta0 = np.zeros(policy.n_params) if settings["theta"] is None else parse_theta(
+        settings["theta"], policy.n_params, f"{settings['features']} on a {sampler.board[0]}-wide board",
+        committed_weights())
+    eval_board = parse_board_size(settings["eval-board"] or settings["board"], "eval-board")
+    evaluations: list[dict[str, Any]] = []
+
+    def play(theta: NDArray[np.float64], key: StreamKey) -> dict[str, Any]:
+        s = sampler.play(theta, settings["eval-episodes"], key, board=eval_board, greedy=settings["eval-greedy"],
+                         max_pieces=settings["eval-max-pieces"])
+        return {"mean_return": s["mean_lines"], "stderr": s["stderr_lines"] if s["games"] > 1 else None,
+                "median_return": s["median_lines"], "max_return": s["max_lines"], "episodes": s["games"],
+                "pieces": s["pieces"], "truncated_games": s["truncated_games"],
+                "board": f"{eval_board[0]}x{eval_board[1]}"}
+
+    parts = RunParts("tetris", policy, theta0, SampledSource(_wrap(sampler, settings), reduction,
+                                                             settings["episodes"], settings["seed"],
+                                                             settings["gather"]),
+                     update, objective, settings["iterations"], settings["seed"],
+                     _fingerprint(settings["features"], settings["board"], settings["max-pieces"]),
+                     problem_label(settings), evaluations=evaluations)
+    parts.callbacks.append(_evaluation(settings, evaluations, play))
+    return parts
+
+
+def build_run(settings: dict[str, Any]) -> RunParts:
+    """The parts of a run from resolved settings (:func:`covariant.config.resolve`)."""
+    builders = {"model": _model_run, "env": _env_run, "tetris": _tetris_run}
+    return builders[settings["problem"]](settings)
