@@ -22,55 +22,17 @@ from covariant.objectives import AverageReward, Discounted, FiniteHorizon, Objec
 from covariant.batch import PathSums, StepBatch
 from covariant.samplers import FiniteModelSampler, StreamKey
 from covariant.solvers import SolveResult, solve
-from covariant.policies import (
-    FinitePolicy,
-    LinearGaussianPolicy,
-    LinearReparameterizedPolicy,
-    LinearSoftmaxFeaturePolicy,
-    LinearSoftmaxPolicy,
-    Policy,
-    ReparameterizedPolicy,
-    ScaledPolicy,
-    TabularSoftmaxPolicy,
-)
+from covariant.policies import (FinitePolicy, LinearGaussianPolicy, LinearReparameterizedPolicy,
+                                LinearSoftmaxFeaturePolicy, LinearSoftmaxPolicy, Policy, ReparameterizedPolicy,
+                                ScaledPolicy, TabularSoftmaxPolicy)
 
 __version__ = "0.1.0"
 
 register_envs()
 
-__all__ = [
-    "AverageReward",
-    "BlockDiagonalMetric",
-    "DenseMetric",
-    "Discounted",
-    "EstimatorSettings",
-    "ExactAnalysis",
-    "FiniteHorizon",
-    "FiniteModel",
-    "FiniteModelSampler",
-    "FinitePolicy",
-    "LinearGaussianPolicy",
-    "LinearReparameterizedPolicy",
-    "LinearSoftmaxFeaturePolicy",
-    "LinearSoftmaxPolicy",
-    "Metric",
-    "Objective",
-    "PathSums",
-    "Policy",
-    "Reduction",
-    "ReparameterizedPolicy",
-    "ScaledPolicy",
-    "SolveResult",
-    "StepBatch",
-    "StreamKey",
-    "TabularSoftmaxPolicy",
-    "__version__",
-    "analyze",
-    "estimate",
-    "load_model",
-    "natural_gradient",
-    "objective_value",
-    "random_model",
-    "solve",
-    "two_state_mdp",
-]
+__all__ = ["AverageReward", "BlockDiagonalMetric", "DenseMetric", "Discounted", "EstimatorSettings", "ExactAnalysis",
+           "FiniteHorizon", "FiniteModel", "FiniteModelSampler", "FinitePolicy", "LinearGaussianPolicy",
+           "LinearReparameterizedPolicy", "LinearSoftmaxFeaturePolicy", "LinearSoftmaxPolicy", "Metric", "Objective",
+           "PathSums", "Policy", "Reduction", "ReparameterizedPolicy", "ScaledPolicy", "SolveResult", "StepBatch",
+           "StreamKey", "TabularSoftmaxPolicy", "__version__", "analyze", "estimate", "load_model", "natural_gradient",
+           "objective_value", "random_model", "solve", "two_state_mdp"]

@@ -23,8 +23,18 @@ def discounted_suffix_sums(values: NDArray[np.float64], factor: float) -> NDArra
     """c[i, t] = Σ_{u ≥ t} factor^{u − t} values[i, u] along axis 1 (a reversed first-order IIR filter)."""
     if factor == 0.0:
         return np.array(values, dtype=np.float64)
-    reversed_values = values[:, ::-1]
-    return scipy.signal.lfilter([1.0], [1.0, -factor], reversed_values, axis=1)[:, ::-1]
+    return scipy.signal.lfilter([1.0], [1.0, -factor], values[:, ::-1], axis=1)[:, ::-1]
+
+
+def _added_summaries(parts: list[Any]) -> dict[str, Any]:
+    """The parts' summary figures added up key by key (a ValueError when there are no parts)."""
+    if not parts:
+        raise ValueError("parts: need at least one range")
+    summary: dict[str, Any] = {}
+    for p in parts:
+        for key, value in p.summary.items():
+            summary[key] = summary.get(key, 0) + value
+    return summary
 
 
 def _pad_concatenate(arrays: list[NDArray[Any]], width: int) -> NDArray[Any]:
@@ -98,15 +108,12 @@ class StepBatch:
 
     def returns(self, discount: float | None = None) -> NDArray[np.float64]:
         """Σ_t γᵗ r_t per path (γ = 1 when ``discount`` is None)."""
-        if discount is None:
-            return self.rewards.sum(axis=1)
-        return self.rewards @ (discount ** np.arange(self.horizon))
+        return self.rewards.sum(axis=1) if discount is None else self.rewards @ (discount ** np.arange(self.horizon))
 
     @staticmethod
     def concatenate(parts: list[StepBatch]) -> StepBatch:
         """Consecutive ranges of one batch as one batch, padded to the longest path of all."""
-        if not parts:
-            raise ValueError("parts: need at least one range")
+        summary = _added_summaries(parts)
         lengths = np.concatenate([p.lengths for p in parts]).astype(np.int64)
         width = max(1, int(lengths.max()))
 
@@ -114,10 +121,6 @@ class StepBatch:
             arrays = [getattr(p, name) for p in parts]
             return None if arrays[0] is None else _pad_concatenate(arrays, width)
 
-        summary: dict[str, Any] = {}
-        for p in parts:
-            for key, value in p.summary.items():
-                summary[key] = summary.get(key, 0) + value
         return StepBatch(observations=join("observations"), actions=join("actions"), rewards=join("rewards"),
                          lengths=lengths, terminated=np.concatenate([p.terminated for p in parts]).astype(bool),
                          states=join("states"), summary=summary)
@@ -191,18 +194,10 @@ class PathSums:
     @staticmethod
     def concatenate(parts: list[PathSums]) -> PathSums:
         """The sums of consecutive ranges of one batch, as one (rows in order; figures added up)."""
-        if not parts:
-            raise ValueError("parts: need at least one range")
-        out: dict[str, Any] = {}
-        for f in fields(PathSums):
-            if f.name == "summary":
-                continue
-            arrays = [getattr(p, f.name) for p in parts]
-            out[f.name] = None if arrays[0] is None else np.concatenate(arrays)
-        summary: dict[str, Any] = {}
-        for p in parts:
-            for key, value in p.summary.items():
-                summary[key] = summary.get(key, 0) + value
+        summary = _added_summaries(parts)
+        names = [f.name for f in fields(PathSums) if f.name != "summary"]
+        out = {k: None if getattr(parts[0], k) is None else np.concatenate([getattr(q, k) for q in parts])
+               for k in names}
         return PathSums(**out, summary=summary)
 
 

@@ -30,7 +30,6 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
 
 from covariant.io import atomic_write, atomic_write_text, ensure_output_dir
 from covariant.loop import TrainState
@@ -61,34 +60,23 @@ def _manifest_digest(manifest: dict[str, Any]) -> str:
     return hashlib.sha256(json.dumps(body, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()).hexdigest()
 
 
-def _npz_bytes(arrays: dict[str, NDArray[Any]]) -> bytes:
-    buffer = io.BytesIO()
-    np.savez(buffer, **arrays)
-    return buffer.getvalue()
-
-
 def save_checkpoint(directory: str | Path, state: TrainState, settings: dict[str, Any], problem_sha256: str) -> Path:
-    """Write ``state`` into ``directory`` (created if needed) atomically; return the manifest's path.
-
-    ``settings`` (the run's resolved settings) and every history record must be JSON with finite numbers.
-    """
+    """Write ``state`` into ``directory`` (created if needed) atomically; return the manifest's path. ``settings``
+    (the run's resolved settings) and every history record must be JSON with finite numbers."""
     folder = ensure_output_dir(directory, "checkpoint")
     theta = np.ascontiguousarray(state.theta, dtype=np.float64)
-    blob = _npz_bytes({"theta": theta})
+    buffer = io.BytesIO()
+    np.savez(buffer, theta=theta)
+    blob = buffer.getvalue()
     digest = hashlib.sha256(blob).hexdigest()
     name = f"state-{state.iteration:08d}-{digest[:16]}.npz"  # by content: a referenced file is never rewritten
     manifest = {
-        "format": CHECKPOINT_FORMAT,
-        "version": CHECKPOINT_VERSION,
-        "iteration": int(state.iteration),
+        "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "iteration": int(state.iteration),
         "total_steps": int(state.total_steps),
         "rng": {"kind": "per-path streams", "stream_seed": int(state.stream_seed),
                 "next_iteration_key": [int(state.stream_seed), int(state.iteration)]},
-        "step_state": state.step_state,
-        "settings": settings,
-        "problem_sha256": problem_sha256,
-        "arrays": {"file": name, "sha256": digest, "theta_size": int(theta.size)},
-        "history": list(state.history),
+        "step_state": state.step_state, "settings": settings, "problem_sha256": problem_sha256,
+        "arrays": {"file": name, "sha256": digest, "theta_size": int(theta.size)}, "history": list(state.history),
     }
     try:
         manifest = json.loads(json.dumps(manifest, allow_nan=False))  # JSON's own types (tuples become lists)
@@ -156,22 +144,17 @@ def load_checkpoint(directory: str | Path) -> Checkpoint:
                          f"{CHECKPOINT_VERSION})")
     if data.get("manifest_sha256") != _manifest_digest(data):
         raise ValueError(f"{where}: the manifest's SHA-256 does not match its content (corrupted or edited)")
-    iteration = _require(data, "iteration", (int,), where)
-    total_steps = _require(data, "total_steps", (int,), where)
-    rng = _require(data, "rng", (dict,), where)
-    stream_seed = _require(rng, "stream_seed", (int,), where)
-    step_state = _require(data, "step_state", (dict,), where)
-    settings = _require(data, "settings", (dict,), where)
+    iteration, total_steps = _require(data, "iteration", (int,), where), _require(data, "total_steps", (int,), where)
+    stream_seed = _require(_require(data, "rng", (dict,), where), "stream_seed", (int,), where)
+    step_state, settings = _require(data, "step_state", (dict,), where), _require(data, "settings", (dict,), where)
     problem_sha = _require(data, "problem_sha256", (str,), where)
-    arrays = _require(data, "arrays", (dict,), where)
-    history = _require(data, "history", (list,), where)
+    arrays, history = _require(data, "arrays", (dict,), where), _require(data, "history", (list,), where)
     if iteration < 0 or total_steps < 0 or stream_seed < 0:
         raise ValueError(f"{where}: iteration, total_steps and stream_seed must be >= 0")
     if len(history) != iteration or not all(isinstance(h, dict) and h.get("iteration") == k
                                             for k, h in enumerate(history)):
         raise ValueError(f"{where}: the history does not have one record per iteration 0..{iteration - 1}")
-    name = _require(arrays, "file", (str,), where)
-    digest = _require(arrays, "sha256", (str,), where)
+    name, digest = _require(arrays, "file", (str,), where), _require(arrays, "sha256", (str,), where)
     size = _require(arrays, "theta_size", (int,), where)
     if Path(name).name != name or not name.endswith(".npz"):
         raise ValueError(f"{where}: array file name {name!r} is not a plain .npz name")

@@ -26,8 +26,6 @@ __all__ = ["OPTIONS", "PROBLEMS", "Option", "load_config_file", "options_for", "
 PROBLEMS: tuple[str, ...] = ("model", "env", "tetris")
 """What a run trains on: a finite model, a Gymnasium environment, or Tetris."""
 
-_ALL = PROBLEMS
-
 
 @dataclass(frozen=True)
 class Option:
@@ -40,7 +38,7 @@ class Option:
     help: str
     default: Any = None
     choices: tuple[str, ...] | dict[str, tuple[str, ...]] | None = None
-    problems: tuple[str, ...] = _ALL
+    problems: tuple[str, ...] = PROBLEMS
     minimum: float | None = None
     exclusive: bool = False
     maximum: float | None = None
@@ -53,19 +51,13 @@ class Option:
         return self.name.replace("-", "_")
 
     def default_for(self, problem: str) -> Any:
-        if isinstance(self.default, dict):
-            return self.default.get(problem)
-        return self.default
+        return self.default.get(problem) if isinstance(self.default, dict) else self.default
 
     def choices_for(self, problem: str) -> tuple[str, ...] | None:
-        if isinstance(self.choices, dict):
-            return self.choices.get(problem)
-        return self.choices
+        return self.choices.get(problem) if isinstance(self.choices, dict) else self.choices
 
 
-def _o(name: str, kind: str, help: str, default: Any = None, **kw: Any) -> Option:
-    return Option(name, kind, help, default, **kw)
-
+_o = Option
 
 _TETRIS_FEATURES = ("bt22", "dellacherie", "bcts")
 
@@ -269,13 +261,8 @@ def resolve(problem: str, file_settings: dict[str, Any] | None, flags: dict[str,
             if problem not in option.problems:
                 raise ValueError(f"{key}: does not apply to {_PROBLEM_NAMES[problem]}")
             merged[key] = value
-    out: dict[str, Any] = {"problem": problem}
-    for option in options_for(problem):
-        if option.name == "problem":
-            continue
-        value = merged.get(option.name, option.default_for(problem))
-        out[option.name] = _check(option, value, problem)
-    return out
+    return {"problem": problem, **{o.name: _check(o, merged.get(o.name, o.default_for(problem)), problem)
+                                   for o in options_for(problem) if o.name != "problem"}}
 
 
 _PROBLEM_NAMES = {"model": "a finite model", "env": "a Gymnasium environment", "tetris": "Tetris"}

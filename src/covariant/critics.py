@@ -66,22 +66,23 @@ class CriticFit:
     n_rows: int
 
 
-def _lstsq(matrix: NDArray[np.float64], rhs: NDArray[np.float64]) -> tuple[NDArray[np.float64], int]:
-    """Minimum-norm least-squares solution and numerical rank (LAPACK gelsd, default cutoff)."""
+def _lstsq(matrix: NDArray[np.float64], rhs: NDArray[np.float64], project: NDArray[np.float64] | None = None
+           ) -> tuple[NDArray[np.float64], int, float]:
+    """The minimum-norm least-squares solution c of M c = y (LAPACK gelsd, default cutoff), its numerical rank, and
+    the relative residual ‖P(Mc − y)‖ / ‖Py‖ (P = ``project``, or the identity)."""
     solution, _, rank, _ = np.linalg.lstsq(matrix, rhs, rcond=None)
-    return solution, int(rank)
-
-
-def _relative(num: float, den: float) -> float:
-    return float(num / den) if den > 0 else float(num)
+    r, y = matrix @ solution - rhs, rhs
+    if project is not None:
+        r, y = project @ r, project @ y
+    num, den = float(np.linalg.norm(r)), float(np.linalg.norm(y))
+    return solution, int(rank), float(num / den) if den > 0 else float(num)
 
 
 def enac_from_sums(sums: PathSums, objective: Objective, start_features: str = "constant",
                    n_observations: int | None = None) -> CriticFit:
     """eNAC's regression of Σ_t cᵗr_t on [Σ_t cᵗψ_t, c(o_0)] from per-path sums (see :func:`enac_fit`)."""
     if start_features not in ENAC_START_FEATURES:
-        raise ValueError(f"start_features: unknown '{start_features}' (choose from "
-                         f"{', '.join(ENAC_START_FEATURES)})")
+        raise ValueError(f"start_features: unknown '{start_features}' (choose from {', '.join(ENAC_START_FEATURES)})")
     scores = sums.require("critic_scores", "the episodic critic")
     returns = sums.require("critic_returns", "the episodic critic")
     N, n = scores.shape
@@ -93,9 +94,7 @@ def enac_from_sums(sums: PathSums, objective: Objective, start_features: str = "
         critic_columns = np.zeros((N, width))
         critic_columns[np.arange(N), first] = 1.0
     design = np.hstack([scores, critic_columns])
-    coef, rank = _lstsq(design, returns)
-    residual = _relative(float(np.linalg.norm(design.T @ (design @ coef - returns))),
-                         float(np.linalg.norm(design.T @ returns)))
+    coef, rank, residual = _lstsq(design, returns, project=design.T)
     w = coef[:n]
     return CriticFit(natural=w * objective.natural_scale(), advantage_weights=w, critic=coef[n:],
                      residual=residual, rank=rank, n_rows=N)
@@ -122,13 +121,6 @@ def enac_fit(policy: Policy, theta: ArrayLike, batch: StepBatch, objective: Obje
     return enac_from_sums(sums, objective, start_features, getattr(policy, "n_observations", None))
 
 
-def _trace(features: NDArray[np.float64], decay: float) -> NDArray[np.float64]:
-    """z_t = Σ_{k ≤ t} decay^{t − k} x_k along axis 1 of an (N, T, m) array (a first-order IIR filter)."""
-    if decay == 0.0:
-        return features
-    return scipy.signal.lfilter([1.0], [1.0, -decay], features, axis=1)
-
-
 def lstdq_terms(policy: Policy, theta: ArrayLike, batch: StepBatch, objective: Objective, lam: float = 0.0,
                 per_path: bool = False) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.int64]]:
     """LSTD-Q(λ)'s A = Σ z_t (x_t − c x̂_{t+1})ᵀ, b = Σ z_t r_t and the number of transitions used, summed over the
@@ -138,16 +130,14 @@ def lstdq_terms(policy: Policy, theta: ArrayLike, batch: StepBatch, objective: O
         raise ValueError(f"critic_lambda: must be in [0, 1], got {lam!r}")
     bellman = objective.bellman_factor()
     first_value = 1 if objective.differential else 0  # average reward: V(o = 0) = 0 fixes the gauge
-    n_obs, n = policy.n_observations, policy.n_params  # type: ignore[attr-defined]
-    n_value = n_obs - first_value
+    n, n_value = policy.n_params, policy.n_observations - first_value  # type: ignore[attr-defined]
     extra = first_value  # the average objective's constant column (its coefficient is ρ)
     m = n_value + n + extra
     N, T = batch.rewards.shape
     if per_path and N * m * m > _PER_PATH_LIMIT:
         raise ValueError(f"gather: per-path LSTD-Q matrices for {N} paths would need {N * m * m * 8 / 1e9:.1f} GB; "
                          "gather paths for 'nac'")
-    A = np.zeros((N, m, m) if per_path else (m, m))
-    b = np.zeros((N, m) if per_path else m)
+    A, b = np.zeros((N, m, m) if per_path else (m, m)), np.zeros((N, m) if per_path else m)
     rows_used = np.zeros(N, dtype=np.int64)
     chunk = max(1, _CHUNK_FLOATS // max(1, T * m))
     steps = np.arange(T)[None, :]
@@ -155,18 +145,17 @@ def lstdq_terms(policy: Policy, theta: ArrayLike, batch: StepBatch, objective: O
         rows = slice(start, start + chunk)
         obs, actions, rewards = batch.observations[rows], batch.actions[rows], batch.rewards[rows]
         lengths, terminated = batch.lengths[rows], batch.terminated[rows]
-        k = obs.shape[0]
         valid = steps < lengths[:, None]
-        value_part = np.zeros((k, T, n_value))
+        value_part = np.zeros((obs.shape[0], T, n_value))
         idx_paths, idx_steps = np.nonzero(valid & (obs >= first_value))
         value_part[idx_paths, idx_steps, obs[idx_paths, idx_steps] - first_value] = 1.0
         x = np.concatenate([value_part, policy.score(theta, obs, actions) * valid[..., None]]
                            + ([valid[..., None].astype(np.float64)] if extra else []), axis=2)
         successor = np.zeros_like(x)
         successor[:, :-1, :n_value] = value_part[:, 1:]
-        has_successor = steps < (lengths[:, None] - 1)
-        used = has_successor | ((steps == lengths[:, None] - 1) & terminated[:, None])
-        z = _trace(x, bellman * lam)
+        used = (steps < (lengths[:, None] - 1)) | ((steps == lengths[:, None] - 1) & terminated[:, None])
+        # the trace z_t = Σ_{k ≤ t} (cλ)^{t − k} x_k along the steps (a first-order IIR filter)
+        z = x if bellman * lam == 0.0 else scipy.signal.lfilter([1.0], [1.0, -bellman * lam], x, axis=1)
         diff = (x - bellman * successor) * used[..., None]
         if per_path:
             A[rows] = np.einsum("itm,itk->imk", z * used[..., None], diff)
@@ -185,16 +174,14 @@ def lstdq_from_terms(A: NDArray[np.float64], b: NDArray[np.float64], n_rows: int
         raise ValueError("batch: no transition with a sampled successor (paths of length 1); LSTD-Q needs some")
     extra = 1 if objective.differential else 0
     n_value = A.shape[0] - n_params - extra
-    coef, rank = _lstsq(A, b)
-    residual = _relative(float(np.linalg.norm(A @ coef - b)), float(np.linalg.norm(b)))
+    coef, rank, residual = _lstsq(A, b)
     w = coef[n_value:n_value + n_params]
     critic = np.concatenate([coef[:n_value], coef[n_value + n_params:]])
     return CriticFit(natural=w * objective.natural_scale(), advantage_weights=w, critic=critic,
                      residual=residual, rank=rank, n_rows=int(n_rows))
 
 
-def lstdq_fit(policy: Policy, theta: ArrayLike, batch: StepBatch, objective: Objective,
-              lam: float = 0.0) -> CriticFit:
+def lstdq_fit(policy: Policy, theta: ArrayLike, batch: StepBatch, objective: Objective, lam: float = 0.0) -> CriticFit:
     """Step-based natural actor-critic: LSTD-Q(λ) with compatible features (Peters, Vijayakumar & Schaal 2005).
 
     With x_t = [φ(o_t), ψ(o_t, a_t)] (plus a constant 1 for the average objective, whose coefficient is the

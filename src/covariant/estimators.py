@@ -62,24 +62,15 @@ _DENSE_SCORE_LIMIT = 2**27
 """The largest N·T·n for which the per-time, per-component optimal GPOMDP baseline builds its (N, T, n) array."""
 
 
-def _check_choice(value: Any, choices: tuple[str, ...], field: str) -> str:
+def _check_choice(value: Any, choices: tuple[str, ...], field: str) -> None:
     if value not in choices:
         raise ValueError(f"{field}: unknown '{value}' (choose from {', '.join(choices)})")
-    return str(value)
 
 
 @dataclass(frozen=True)
 class EstimatorSettings:
-    """Which estimators to use (module docstring).
-
-    Attributes:
-        estimator: ``reinforce`` or ``gpomdp``.
-        baseline: ``none``, ``mean``, ``constant`` or ``optimal``.
-        metric: ``per-step`` (closed-form F) or ``algorithm1`` (mean of z zᵀ).
-        beta: GPOMDP's trace factor in [0, 1]; None takes the objective's default (0.95 for the average reward,
-            1 otherwise).
-        metric_scale: ``path`` (the path metric) or ``step`` (normalised per unit of step weight).
-    """
+    """Which estimators to use, by the names of the module docstring; ``beta`` is GPOMDP's trace factor in [0, 1]
+    (None takes the objective's default: 0.95 for the average reward, 1 otherwise)."""
 
     estimator: str = "gpomdp"
     baseline: str = "mean"
@@ -120,9 +111,8 @@ class Reduction:
         """Whether the baseline is taken per time step over the whole batch (``mean`` for episodic GPOMDP, or
         ``optimal``)."""
         s = self.settings
-        if s.baseline == "optimal":
-            return s.estimator == "gpomdp"
-        return s.baseline == "mean" and s.estimator == "gpomdp" and self.objective.per_time_baseline()
+        return s.estimator == "gpomdp" and (s.baseline == "optimal"
+                                            or (s.baseline == "mean" and self.objective.per_time_baseline()))
 
     def check_sums(self) -> None:
         """A ValueError unless these estimates can come from per-path sums alone (the statistics gather)."""
@@ -151,9 +141,7 @@ class GradientEstimate:
 def standard_errors(samples: NDArray[np.float64]) -> NDArray[np.float64]:
     """The standard error of the mean of (N, …) per-path samples along axis 0 (NaN for N < 2)."""
     n = samples.shape[0]
-    if n < 2:
-        return np.full(samples.shape[1:], np.nan)
-    return samples.std(axis=0, ddof=1) / math.sqrt(n)
+    return np.full(samples.shape[1:], np.nan) if n < 2 else samples.std(axis=0, ddof=1) / math.sqrt(n)
 
 
 @dataclass(frozen=True)
@@ -175,18 +163,20 @@ class Estimate:
     metric_step_weights: NDArray[np.float64] | None = None
 
 
-def _whole_batch_weights(terms: GradientTerms, mask: NDArray[np.bool_], reduction: Reduction
-                         ) -> tuple[NDArray[np.float64], float]:
-    """GPOMDP's per-step weights with the batch baseline subtracted, and the constant b (NaN if per-time)."""
-    baseline = reduction.settings.baseline
-    if baseline == "none":
-        return terms.signal, 0.0
+def _constant_baseline(total: NDArray[np.float64], count: NDArray[np.float64]) -> float:
+    """b = Σ_i total_i / Σ_i count_i (see :class:`~covariant.objectives.GradientTerms`)."""
+    return float(total.sum() / max(count.sum(), np.finfo(np.float64).tiny))
+
+
+def _whole_batch_weights(terms: GradientTerms, mask: NDArray[np.bool_], reduction: Reduction) -> NDArray[np.float64]:
+    """GPOMDP's per-step weights with the batch baseline subtracted."""
+    if reduction.settings.baseline == "none":
+        return terms.signal
     if reduction.per_time_baseline:  # mean over the paths alive at each u (optimal's weights for the surrogate)
         alive = mask.sum(axis=0)
         b_u = np.divide(terms.signal.sum(axis=0), alive, out=np.zeros(mask.shape[1]), where=alive > 0)
-        return (terms.signal - b_u[None, :]) * mask, math.nan
-    b = float(terms.total.sum() / max(terms.count.sum(), np.finfo(np.float64).tiny))
-    return terms.signal - b * terms.unit, b
+        return (terms.signal - b_u[None, :]) * mask
+    return terms.signal - _constant_baseline(terms.total, terms.count) * terms.unit
 
 
 def _optimal_gpomdp(policy: Policy, theta: NDArray[np.float64], batch: StepBatch, to_go: NDArray[np.float64],
@@ -219,9 +209,7 @@ def reduce_steps(policy: Policy, theta: ArrayLike, batch: StepBatch, reduction: 
     objective, settings = reduction.objective, reduction.settings
     if not whole_batch:
         reduction.check_sums()
-    mask = batch.mask
-    rewards, lengths = batch.rewards, batch.lengths
-    obs, actions = batch.observations, batch.actions
+    mask, rewards, lengths, obs, actions = batch.mask, batch.rewards, batch.lengths, batch.observations, batch.actions
     out: dict[str, Any] = {"values": objective.path_values(rewards, mask, lengths), "lengths": lengths,
                            "terminated": batch.terminated}
     valid = mask.astype(np.float64)
@@ -229,21 +217,19 @@ def reduce_steps(policy: Policy, theta: ArrayLike, batch: StepBatch, reduction: 
     if settings.estimator == "reinforce":
         z = policy.path_score_sums(theta, obs, actions, valid)
         R = objective.path_values(rewards, mask, lengths)
-        out.update(scores=z, returns=R)
+        # the constant baseline is subtracted by estimate() from these sums (so that it is reported), whole or not
+        out.update(scores=z, returns=R, signal_scores=R[:, None] * z)
         if whole_batch:
             b = float(R.mean()) if settings.baseline in ("mean", "constant", "optimal") else 0.0
             weights = (R - b)[:, None] * valid
-        # the constant baseline is subtracted by estimate() from these sums (so that it is reported), whole or not
-        out["signal_scores"] = R[:, None] * z
         if settings.baseline != "none":
             out.update(unit_scores=z, baseline_total=R, baseline_count=np.ones_like(R))
     else:
         terms = objective.gradient_terms(rewards, mask, lengths, settings.trace(objective))
         if whole_batch:
-            weights, _ = _whole_batch_weights(terms, mask, reduction)
+            weights = _whole_batch_weights(terms, mask, reduction)
         if whole_batch and settings.baseline == "optimal":
-            out["signal_scores"] = _optimal_gpomdp(policy, theta, batch, terms.signal, mask,
-                                                   settings.trace(objective))
+            out["signal_scores"] = _optimal_gpomdp(policy, theta, batch, terms.signal, mask, settings.trace(objective))
         elif whole_batch and reduction.per_time_baseline:
             out["signal_scores"] = policy.path_score_sums(theta, obs, actions, weights)
         else:
@@ -288,9 +274,8 @@ def _gradient(sums: PathSums, reduction: Reduction) -> GradientEstimate:
         per_path = (R[:, None] - bk[None, :]) * z
         b = math.nan
     elif sums.unit_scores is not None and settings.baseline != "none":  # a constant baseline from per-path sums
-        total = sums.require("baseline_total", "the baseline")
-        count = sums.require("baseline_count", "the baseline")
-        b = float(total.sum() / max(count.sum(), np.finfo(np.float64).tiny))
+        b = _constant_baseline(sums.require("baseline_total", "the baseline"),
+                               sums.require("baseline_count", "the baseline"))
         per_path = per_path - b * sums.unit_scores
     elif reduction.per_time_baseline:
         b = math.nan
@@ -314,24 +299,23 @@ def estimate(policy: Policy, theta: ArrayLike, batch: StepBatch | PathSums, redu
     """J, ∇J and the metric from a whole batch of paths or from per-path sums."""
     theta = check_theta(theta, policy.n_params)
     settings = reduction.settings
-    weights = w_steps = None
+    weights = None
     if isinstance(batch, StepBatch):
         sums, weights = reduce_steps(policy, theta, batch, reduction, whole_batch=True)
     else:
         reduction.check_sums()
         sums = batch
     factor = metric_factor(sums, settings.metric_scale)
+    w_steps = (reduction.objective.metric_weights(batch.mask, batch.lengths) * factor
+               if isinstance(batch, StepBatch) else None)
     if settings.metric == "algorithm1":
         rows = sums.require("metric_scores", "Algorithm 1's metric")
         metric: Metric = ScoreMatrixMetric(rows, scale=factor * sums.n_paths)
     elif isinstance(batch, StepBatch):
-        w = reduction.objective.metric_weights(batch.mask, batch.lengths)
         flat = batch.observations.reshape((-1,) + batch.observations.shape[2:])
-        metric = policy.fisher_metric(theta, flat, (w * factor).reshape(-1))
+        metric = policy.fisher_metric(theta, flat, w_steps.reshape(-1))
     else:
         metric = policy.fisher_from_rows(theta, sums.require("fisher", "the per-step metric").sum(axis=0) * factor)
-    if isinstance(batch, StepBatch):
-        w_steps = reduction.objective.metric_weights(batch.mask, batch.lengths) * factor
     return Estimate(gradient=_gradient(sums, reduction), metric=metric, sums=sums, metric_factor=factor,
                     step_weights=weights, metric_step_weights=w_steps)
 
@@ -362,8 +346,7 @@ def trial_terms(policy: Policy, theta: ArrayLike, trials: ArrayLike, batch: Step
     paths: what a worker returns to check steps without sending its paths."""
     theta = check_theta(theta, policy.n_params)
     candidates = np.asarray(trials, dtype=np.float64)
-    objective, settings = reduction.objective, reduction.settings
-    mask, lengths = batch.mask, batch.lengths
+    objective, settings, mask, lengths = reduction.objective, reduction.settings, batch.mask, batch.lengths
     w = objective.metric_weights(mask, lengths)
     if settings.estimator == "reinforce":
         R = objective.path_values(batch.rewards, mask, lengths)

@@ -27,10 +27,8 @@ def ensure_output_dir(path: str | Path, field: str = "out") -> Path:
 
 
 def atomic_write(path: str | Path, writer: Callable[[IO[bytes]], Any]) -> Path:
-    """Call ``writer`` on a temporary file beside ``path``, then rename it over ``path``.
-
-    If ``writer`` raises, the temporary file is removed and ``path`` is left as it was.
-    """
+    """Call ``writer`` on a temporary file beside ``path``, then rename it over ``path``; if ``writer`` raises, the
+    temporary file is removed and ``path`` is left as it was."""
     path = Path(path)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:

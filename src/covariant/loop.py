@@ -52,9 +52,8 @@ class Diverged(Exception):
 class Evidence:
     """What one iteration knows at θ: J, ∇J, the metric, and how to check a step and fit a critic there.
 
-    ``trial(Δ)`` measures θ + Δ on the same paths (or exactly); it may have ``prefetch(deltas)``.
-    ``cheap_trial`` says whether measuring an accepted step afterwards is cheap (no re-sampling).
-    """
+    ``trial(Δ)`` measures θ + Δ on the same paths (or exactly); it may have ``prefetch(deltas)``. ``cheap_trial``
+    says whether measuring an accepted step afterwards is cheap (no re-sampling)."""
 
     J: float
     J_stderr: float | None
@@ -72,8 +71,7 @@ class Evidence:
 class Source(Protocol):
     """Where evidence comes from: a sampler with estimators, or an exact oracle (:mod:`covariant.exact.oracles`)."""
 
-    def evidence(self, policy: Any, theta: NDArray[np.float64], iteration: int) -> Evidence:
-        ...
+    def evidence(self, policy: Any, theta: NDArray[np.float64], iteration: int) -> Evidence: ...
 
 
 class _ReplayTrial:
@@ -82,14 +80,12 @@ class _ReplayTrial:
 
     def __init__(self, sampler: Any, policy: Any, theta: NDArray[np.float64], n_paths: int, key: StreamKey,
                  reduction: Reduction, est: Estimate) -> None:
-        self._args = (sampler, policy, theta, n_paths, key, reduction)
-        self._est = est
+        self._args, self._est = (sampler, policy, theta, n_paths, key, reduction), est
         self._cache: dict[bytes, TrialOutcome] = {}
 
     def prefetch(self, deltas: Sequence[NDArray[np.float64]]) -> None:
         sampler, policy, theta, n_paths, key, reduction = self._args
-        todo = [d for d in deltas if d.tobytes() not in self._cache]
-        if not todo:
+        if not (todo := [d for d in deltas if d.tobytes() not in self._cache]):
             return
         sums = sampler.trial_sums(policy, theta, theta[None, :] + np.stack(todo), n_paths, key, reduction)
         b = self._est.gradient.baseline_value
@@ -129,23 +125,20 @@ class SampledSource:
             batch: StepBatch | PathSums = self.sampler.sample(policy, theta, self.episodes, key)
         else:
             batch = self.sampler.sample_sums(policy, theta, self.episodes, key, reduction)
-        lengths = batch.lengths
-        figures: dict[str, Any] = {"mean_length": float(lengths.mean()), **batch.summary}
+        figures: dict[str, Any] = {"mean_length": float(batch.lengths.mean()), **batch.summary}
         values = batch.rewards if isinstance(batch, StepBatch) else batch.values
         if not np.all(np.isfinite(values)) or (isinstance(batch, StepBatch) and batch.observations.dtype.kind == "f"
                                                 and not np.all(np.isfinite(batch.observations))):
             raise Diverged("sampled rewards or observations are not finite: the controller diverged")
         est = estimate(policy, theta, batch, reduction)
-        g = est.gradient
+        g, cheap = est.gradient, isinstance(batch, StepBatch)
         if isinstance(batch, StepBatch):
             step_batch = batch
 
             def trial(delta: NDArray[np.float64]) -> TrialOutcome:
                 return TrialOutcome(*step_trial(policy, theta, theta + delta, step_batch, est))
-            cheap = True
         else:
             trial = _ReplayTrial(self.sampler, policy, theta, self.episodes, key, reduction, est)
-            cheap = False
 
         def critic(kind: str) -> CriticFit:
             if kind == "enac":
@@ -153,10 +146,8 @@ class SampledSource:
                                       getattr(policy, "n_observations", None))
             if isinstance(batch, StepBatch):
                 return lstdq_fit(policy, theta, batch, reduction.objective, reduction.critic_lambda)
-            sums = est.sums
-            return lstdq_from_terms(sums.require("lstdq_matrix", "nac").sum(axis=0),
-                                    sums.require("lstdq_vector", "nac").sum(axis=0),
-                                    int(sums.require("lstdq_rows", "nac").sum()), policy.n_params,
+            matrix, vector, rows = (est.sums.require(k, "nac") for k in ("lstdq_matrix", "lstdq_vector", "lstdq_rows"))
+            return lstdq_from_terms(matrix.sum(axis=0), vector.sum(axis=0), int(rows.sum()), policy.n_params,
                                     reduction.objective)
 
         return Evidence(J=g.value, J_stderr=_finite(g.value_stderr), gradient=g.gradient, gradient_stderr=g.stderr,
@@ -166,16 +157,9 @@ class SampledSource:
 
 @dataclass(frozen=True)
 class TrainState:
-    """Where a run stands after ``iteration`` iterations: everything a resume needs.
-
-    Attributes:
-        iteration: iterations completed (the next one to run).
-        theta: the current parameters.
-        history: one record per completed iteration.
-        total_steps: steps sampled so far.
-        stream_seed: the seed of the per-iteration random streams.
-        step_state: the step rule's state (JSON values; empty for the stateless rules of :mod:`covariant.updates`).
-    """
+    """Where a run stands after ``iteration`` iterations (completed; the next one to run): everything a resume
+    needs — θ, one record per completed iteration, the steps sampled so far, the seed of the per-iteration random
+    streams and the step rule's state (JSON values; empty for the stateless rules of :mod:`covariant.updates`)."""
 
     iteration: int
     theta: NDArray[np.float64]
@@ -233,31 +217,18 @@ def _finite(x: float | None) -> float | None:
 def record_of(iteration: int, evidence: Evidence, solved: Any, step: Step, kl: float, surrogate: float,
               total_steps: int) -> dict[str, Any]:
     """The per-iteration record (module docstring for the keys; wall times and extras are added by :func:`run`)."""
-    g = evidence.gradient
-    stderr = evidence.gradient_stderr
-    return {
-        "iteration": iteration,
-        "J": float(evidence.J),
-        "J_stderr": evidence.J_stderr,
-        "grad_norm": float(np.linalg.norm(g)),
-        "grad_stderr_norm": None if stderr is None else _finite(float(np.linalg.norm(stderr))),
-        "natural_sq": _finite(float(g @ solved.x)),
-        "step_metric_length": _finite(step.metric_length) if step.accepted else 0.0,
-        "kl": _finite(kl) if step.accepted else 0.0,
-        "surrogate_improvement": _finite(surrogate) if step.accepted else 0.0,
-        "expected_improvement": float(g @ step.delta),
-        "solver": solved.method,
-        "solver_residual": _finite(solved.residual),
-        "solver_iterations": solved.iterations,
-        "solver_converged": bool(solved.converged),
-        "accepted": bool(step.accepted),
-        "reason": step.reason,
-        "backtracks": step.backtracks,
-        "episodes": evidence.n_paths,
-        "steps": evidence.n_steps,
-        "total_steps": total_steps,
-        **{k: v for k, v in evidence.figures.items()},
-    }
+    g, stderr, accepted = evidence.gradient, evidence.gradient_stderr, step.accepted
+    return {"iteration": iteration, "J": float(evidence.J), "J_stderr": evidence.J_stderr,
+            "grad_norm": float(np.linalg.norm(g)),
+            "grad_stderr_norm": None if stderr is None else _finite(float(np.linalg.norm(stderr))),
+            "natural_sq": _finite(float(g @ solved.x)),
+            "step_metric_length": _finite(step.metric_length) if accepted else 0.0,
+            "kl": _finite(kl) if accepted else 0.0, "surrogate_improvement": _finite(surrogate) if accepted else 0.0,
+            "expected_improvement": float(g @ step.delta), "solver": solved.method,
+            "solver_residual": _finite(solved.residual), "solver_iterations": solved.iterations,
+            "solver_converged": bool(solved.converged), "accepted": bool(accepted), "reason": step.reason,
+            "backtracks": step.backtracks, "episodes": evidence.n_paths, "steps": evidence.n_steps,
+            "total_steps": total_steps, **evidence.figures}
 
 
 def run(source: Source, policy: Any, theta0: ArrayLike, update: Update, iterations: int, seed: int = 0,
@@ -267,8 +238,7 @@ def run(source: Source, policy: Any, theta0: ArrayLike, update: Update, iteratio
 
     ``seed`` is the stream seed (ignored when resuming: the checkpoint's is used). ``exact_value(θ)``, when
     given, adds ``exact_J`` (at θ before the step) to each record and gives the result's ``final_exact_J``; it
-    returns None where J is undefined. Tracking never stops a run.
-    """
+    returns None where J is undefined. Tracking never stops a run."""
     if isinstance(iterations, bool) or not isinstance(iterations, (int, np.integer)) or iterations < 0:
         raise ValueError(f"iterations: must be an integer >= 0, got {iterations!r}")
     theta = check_theta(theta0, policy.n_params).copy()
@@ -278,11 +248,8 @@ def run(source: Source, policy: Any, theta0: ArrayLike, update: Update, iteratio
         theta = check_theta(start.theta, policy.n_params).copy()
         history, total_steps, first, stream_seed = list(start.history), start.total_steps, start.iteration, \
             start.stream_seed
-        if history:
-            offset = float(history[-1].get("wall_time_total") or 0.0)
-    callbacks = tuple(callbacks)
-    began = time.perf_counter()
-    stopped = False
+        offset = float(history[-1].get("wall_time_total") or 0.0) if history else 0.0
+    callbacks, began, stopped = tuple(callbacks), time.perf_counter(), False
     for k in range(first, int(iterations)):
         started = time.perf_counter()
         exact_J = _finite(exact_value(theta)) if exact_value is not None else None
@@ -301,8 +268,7 @@ def run(source: Source, policy: Any, theta0: ArrayLike, update: Update, iteratio
         if exact_value is not None:
             record["exact_J"] = exact_J
         now = time.perf_counter()
-        record["wall_time_iteration"] = now - started
-        record["wall_time_total"] = offset + (now - began)
+        record.update(wall_time_iteration=now - started, wall_time_total=offset + (now - began))
         history.append(record)
         state = LoopState(k, record, theta, history, total_steps, stream_seed,
                           last=k + 1 == iterations or evidence is None)

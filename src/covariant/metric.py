@@ -5,7 +5,7 @@ G⁻¹∇J (§2.4, from the Lagrangian of max ∇Jᵀδ subject to δᵀGδ = ε
 tabular softmax is unchanged by adding a constant to one observation's logits), so the direction of record is the
 minimum-norm solution G⁺∇J; damping, (G + εI)⁻¹∇J, is used only when the caller asks for it.
 
-Two representations are provided here:
+Three representations are provided here:
 
 * :class:`DenseMetric` — an explicit n×n matrix;
 * :class:`BlockDiagonalMetric` — equal-size diagonal blocks over contiguous parameter ranges, as produced by a
@@ -22,19 +22,16 @@ from abc import ABC, abstractmethod
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = [
-    "DEFAULT_RTOL",
-    "BlockDiagonalMetric",
-    "DenseMetric",
-    "MAX_DENSE_DIM",
-    "Metric",
-    "ScoreMatrixMetric",
-    "natural_gradient",
-    "symmetric_pinv_solve",
-]
+__all__ = ["DEFAULT_RTOL", "BlockDiagonalMetric", "DenseMetric", "MAX_DENSE_DIM", "Metric", "ScoreMatrixMetric",
+           "natural_gradient", "symmetric_pinv_solve"]
 
 DEFAULT_RTOL = 1e-12
 """Eigenvalues at or below ``rtol`` times the largest are treated as zero by the pseudo-inverse."""
+
+
+def _check_damping(damping: float) -> None:
+    if damping < 0 or not np.isfinite(damping):
+        raise ValueError(f"damping: must be a finite number >= 0, got {damping}")
 
 
 def symmetric_pinv_solve(G: NDArray[np.float64], g: NDArray[np.float64], rtol: float = DEFAULT_RTOL,
@@ -44,8 +41,7 @@ def symmetric_pinv_solve(G: NDArray[np.float64], g: NDArray[np.float64], rtol: f
     ``G`` may be a stack of matrices (…, k, k) with ``g`` of shape (…, k); each is solved on its own, and the
     zero-eigenvalue threshold ``rtol``·λ_max is relative to each matrix's largest eigenvalue.
     """
-    if damping < 0 or not np.isfinite(damping):
-        raise ValueError(f"damping: must be a finite number >= 0, got {damping}")
+    _check_damping(damping)
     G = 0.5 * (G + np.swapaxes(G, -1, -2))
     evals, evecs = np.linalg.eigh(G)
     evals = evals + damping
@@ -162,8 +158,7 @@ class BlockDiagonalMetric(Metric):
         return v.reshape(self.n_blocks, self.block_size)
 
     def matvec(self, v: ArrayLike) -> NDArray[np.float64]:
-        v = self._check_vector(v, "v")
-        return np.einsum("bij,bj->bi", self.blocks, self._split(v)).reshape(-1)
+        return np.einsum("bij,bj->bi", self.blocks, self._split(self._check_vector(v, "v"))).reshape(-1)
 
     def to_dense(self) -> NDArray[np.float64]:
         k = self.block_size
@@ -202,8 +197,7 @@ class ScoreMatrixMetric(Metric):
             raise ValueError(f"scale: must be a finite number > 0, got {scale}")
         if not np.all(np.isfinite(S)):
             raise ValueError("scores: contain non-finite values")
-        self.scores = S
-        self.scale = float(scale)
+        self.scores, self.scale = S, float(scale)
 
     @property
     def n_samples(self) -> int:
@@ -220,19 +214,16 @@ class ScoreMatrixMetric(Metric):
         return self.scale / self.n_samples
 
     def matvec(self, v: ArrayLike) -> NDArray[np.float64]:
-        v = self._check_vector(v, "v")
-        return self.factor * (self.scores.T @ (self.scores @ v))
+        return self.factor * (self.scores.T @ (self.scores @ self._check_vector(v, "v")))
 
     def quadratic(self, v: ArrayLike) -> float:
-        v = self._check_vector(v, "v")
-        Sv = self.scores @ v
+        Sv = self.scores @ self._check_vector(v, "v")
         return float(self.factor * (Sv @ Sv))
 
     def to_dense(self) -> NDArray[np.float64]:
         if self.dim > MAX_DENSE_DIM:
-            gb = self.dim ** 2 * 8 / 1e9
             raise ValueError(f"metric: the dense form of this {self.dim}×{self.dim} matrix-free metric would need "
-                             f"{gb:.0f} GB; use a matrix-free solver")
+                             f"{self.dim ** 2 * 8 / 1e9:.0f} GB; use a matrix-free solver")
         return self.factor * (self.scores.T @ self.scores)
 
     def solve(self, g: ArrayLike, damping: float = 0.0, rtol: float = DEFAULT_RTOL) -> NDArray[np.float64]:
@@ -243,8 +234,7 @@ class ScoreMatrixMetric(Metric):
         (G + εI)⁻¹g = Σ_j v_j (v_jᵀg)/(λ_j + ε) + (g − Σ_j v_j v_jᵀg)/ε.
         """
         g = self._check_vector(g, "gradient")
-        if damping < 0 or not np.isfinite(damping):
-            raise ValueError(f"damping: must be a finite number >= 0, got {damping}")
+        _check_damping(damping)
         S = self.scores
         K = self.factor * (S @ S.T)
         evals, U = np.linalg.eigh(0.5 * (K + K.T))

@@ -29,16 +29,8 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover - exercised only on Python 3.10
     import tomli as tomllib
 
-__all__ = [
-    "BUILTIN_MODELS",
-    "FiniteModel",
-    "ROW_SUM_TOLERANCE",
-    "builtin_model",
-    "load_model",
-    "model_from_mapping",
-    "random_model",
-    "two_state_mdp",
-]
+__all__ = ["BUILTIN_MODELS", "FiniteModel", "ROW_SUM_TOLERANCE", "builtin_model", "load_model", "model_from_mapping",
+           "random_model", "two_state_mdp"]
 
 ROW_SUM_TOLERANCE = 1e-8
 """How far a probability row may stray from summing to one."""
@@ -65,12 +57,10 @@ def _as_float_array(value: ArrayLike, key: str, ndim: int) -> NDArray[np.float64
 
 def _check_distribution_rows(array: NDArray[np.float64], key: str) -> None:
     """Check that every row (last axis) of ``array`` is a probability distribution."""
-    if np.any(array < 0.0):
-        where = tuple(int(i) for i in np.argwhere(array < 0.0)[0])
-        raise ValueError(f"{key}: negative probability {array[where]:g} at index {list(where)}")
-    if np.any(array > 1.0):
-        where = tuple(int(i) for i in np.argwhere(array > 1.0)[0])
-        raise ValueError(f"{key}: probability {array[where]:g} greater than 1 at index {list(where)}")
+    for bad, message in ((array < 0.0, "negative probability {:g}"), (array > 1.0, "probability {:g} greater than 1")):
+        if np.any(bad):
+            where = tuple(int(i) for i in np.argwhere(bad)[0])
+            raise ValueError(f"{key}: {message.format(array[where])} at index {list(where)}")
     sums = array.sum(axis=-1)
     bad = np.abs(sums - 1.0) > ROW_SUM_TOLERANCE
     if np.any(bad):
@@ -82,21 +72,9 @@ def _check_distribution_rows(array: NDArray[np.float64], key: str) -> None:
 
 @dataclass(frozen=True, eq=False)
 class FiniteModel:
-    """A validated finite MDP or POMDP.
-
-    Parameters
-    ----------
-    transitions:
-        ``P[s, a, s']``, shape (S, A, S); each ``P[s, a, :]`` sums to one.
-    rewards:
-        ``R[s, a]``, shape (S, A), finite.
-    start:
-        ``mu0[s]``, shape (S,), a distribution.
-    observations:
-        ``O[s, o]``, shape (S, Ω), each row a distribution; ``None`` means the MDP case O = I.
-    name:
-        A label used in output.
-    """
+    """A validated finite MDP or POMDP: ``transitions`` P[s, a, s'] (S, A, S), each P[s, a, :] summing to one;
+    ``rewards`` R[s, a] (S, A), finite; ``start`` mu0[s] (S,), a distribution; ``observations`` O[s, o] (S, Ω), each
+    row a distribution, or ``None`` for the MDP case O = I; ``name``, a label used in output."""
 
     transitions: NDArray[np.float64]
     rewards: NDArray[np.float64]
@@ -111,8 +89,7 @@ class FiniteModel:
         mu0 = _as_float_array(self.start, "start", 1)
         S, A, S2 = P.shape
         if S2 != S:
-            raise ValueError(f"transitions: shape {P.shape} is not (S, A, S): "
-                             f"{S} source states but {S2} next states")
+            raise ValueError(f"transitions: shape {P.shape} is not (S, A, S): {S} source states but {S2} next states")
         if R.shape != (S, A):
             raise ValueError(f"rewards: shape {R.shape} does not match transitions, expected ({S}, {A})")
         if mu0.shape != (S,):
@@ -125,20 +102,13 @@ class FiniteModel:
                 raise ValueError(f"observations: shape {O.shape} has {O.shape[0]} rows, expected one per state "
                                  f"({S})")
             _check_distribution_rows(O, "observations")
-            O.setflags(write=False)
             object.__setattr__(self, "observations", O)
-            obs_matrix = O
-        else:
-            obs_matrix = np.eye(S)
-            obs_matrix.setflags(write=False)
+        obs_matrix = O if self.observations is not None else np.eye(S)
         if not isinstance(self.name, str):
             raise ValueError(f"name: expected a string, got {type(self.name).__name__}")
-        for array in (P, R, mu0):
+        for key, array in (("transitions", P), ("rewards", R), ("start", mu0), ("_obs_matrix", obs_matrix)):
             array.setflags(write=False)
-        object.__setattr__(self, "transitions", P)
-        object.__setattr__(self, "rewards", R)
-        object.__setattr__(self, "start", mu0)
-        object.__setattr__(self, "_obs_matrix", obs_matrix)
+            object.__setattr__(self, key, array)
 
     @property
     def n_states(self) -> int:
@@ -175,12 +145,8 @@ class FiniteModel:
 
     def to_mapping(self) -> dict[str, Any]:
         """The model as plain nested lists, in the file format that :func:`model_from_mapping` reads."""
-        out: dict[str, Any] = {
-            "name": self.name,
-            "transitions": self.transitions.tolist(),
-            "rewards": self.rewards.tolist(),
-            "start": self.start.tolist(),
-        }
+        out: dict[str, Any] = {"name": self.name, "transitions": self.transitions.tolist(),
+                               "rewards": self.rewards.tolist(), "start": self.start.tolist()}
         if self.observations is not None:
             out["observations"] = self.observations.tolist()
         return out
@@ -238,13 +204,9 @@ def two_state_mdp() -> FiniteModel:
     """Kakade's two-state MDP (paper §2.2, Figure 1).
 
     State 0: action 0 stays and earns 1; action 1 moves to state 1 and earns 0.
-    State 1: action 0 stays and earns 2; action 1 moves to state 0 and earns 0.
-    """
+    State 1: action 0 stays and earns 2; action 1 moves to state 0 and earns 0."""
     P = np.zeros((2, 2, 2))
-    P[0, 0, 0] = 1.0
-    P[0, 1, 1] = 1.0
-    P[1, 0, 1] = 1.0
-    P[1, 1, 0] = 1.0
+    P[0, 0, 0] = P[0, 1, 1] = P[1, 0, 1] = P[1, 1, 0] = 1.0
     R = np.array([[1.0, 0.0], [2.0, 0.0]])
     return FiniteModel(P, R, np.array([1.0, 0.0]), name="two-state")
 
@@ -267,8 +229,7 @@ def load_model(spec: str | Path) -> FiniteModel:
     """Load a model from a ``.json``/``.toml`` file, or by built-in name.
 
     A string that names an existing file, or ends in ``.json``/``.toml``, is read as a file; any other string is
-    looked up among the built-ins.
-    """
+    looked up among the built-ins."""
     path = Path(spec)
     if isinstance(spec, Path) or path.exists() or path.suffix.lower() in (".json", ".toml"):
         return _read_model_file(path)
@@ -280,15 +241,12 @@ def random_model(n_states: int, n_actions: int, rng: np.random.Generator, n_obse
     """A random model: Dirichlet(``concentration``) transition, start and observation rows, normal rewards.
 
     With Dirichlet rows every transition probability is positive, so the chain is ergodic (one recurrent class)
-    under any policy. ``n_observations`` gives a POMDP; ``None`` an MDP.
-    """
+    under any policy. ``n_observations`` gives a POMDP; ``None`` an MDP."""
     if n_states < 1 or n_actions < 1:
         raise ValueError(f"random_model: need at least one state and one action, got {n_states}, {n_actions}")
     alpha = np.full(n_states, concentration)
     P = rng.dirichlet(alpha, size=(n_states, n_actions))
     R = rng.standard_normal((n_states, n_actions))
     mu0 = rng.dirichlet(alpha)
-    O = None
-    if n_observations is not None:
-        O = rng.dirichlet(np.full(n_observations, concentration), size=n_states)
+    O = None if n_observations is None else rng.dirichlet(np.full(n_observations, concentration), size=n_states)
     return FiniteModel(P, R, mu0, O, name=name)

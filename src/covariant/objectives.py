@@ -63,21 +63,12 @@ class Objective(ABC):
     """The trace factor β of the gradient estimator when the user names none (1: the unbiased reward-to-go)."""
     differential: ClassVar[bool] = False
     """Whether values are differential (average reward: defined up to a constant, with the rate ρ beside them)."""
-
-    @property
-    def horizon(self) -> int | None:
-        """T for the finite horizon, else None."""
-        return None
-
-    @property
-    def discount(self) -> float | None:
-        """γ for the discounted objective, else None."""
-        return None
-
-    @property
-    def termination(self) -> str:
-        """How sampled paths of the discounted objective end (``horizon`` for the others)."""
-        return "horizon"
+    horizon: int | None = None
+    """T for the finite horizon, else None."""
+    discount: float | None = None
+    """γ for the discounted objective, else None."""
+    termination: str = "horizon"
+    """How sampled paths of the discounted objective end (``horizon`` for the others)."""
 
     @classmethod
     def finite(cls, horizon: int | None) -> FiniteHorizon:
@@ -100,9 +91,8 @@ class Objective(ABC):
 
     def to_settings(self) -> dict[str, Any]:
         """The objective as settings (``objective``, ``horizon``, ``discount``, ``termination``), Nones dropped."""
-        out: dict[str, Any] = {"objective": self.kind, "horizon": self.horizon, "discount": self.discount}
-        if self.discount is not None:
-            out["termination"] = self.termination
+        out = {"objective": self.kind, "horizon": self.horizon, "discount": self.discount,
+               "termination": self.termination if self.discount is not None else None}
         return {k: v for k, v in out.items() if v is not None}
 
     @abstractmethod
@@ -173,7 +163,7 @@ class FiniteHorizon(Objective):
             object.__setattr__(self, "T", _integer(self.T, "horizon", 1))
 
     @property
-    def horizon(self) -> int | None:
+    def horizon(self) -> int | None:  # type: ignore[override]
         return self.T
 
     def describe(self) -> str:
@@ -254,11 +244,11 @@ class Discounted(Objective):
         object.__setattr__(self, "gamma", g)
 
     @property
-    def discount(self) -> float:
+    def discount(self) -> float:  # type: ignore[override]
         return self.gamma
 
     @property
-    def termination(self) -> str:
+    def termination(self) -> str:  # type: ignore[override]
         return self.ending
 
     @property
@@ -270,9 +260,7 @@ class Discounted(Objective):
 
     def sampling_horizon(self) -> int | None:
         """The T with γᵀ ≤ 10⁻⁴ (truncation bias below 10⁻⁴ of the reward scale / (1 − γ)), at most 100 000."""
-        if self.gamma == 0.0:
-            return 1
-        return int(min(100_000, math.ceil(math.log(1e-4) / math.log(self.gamma))))
+        return 1 if self.gamma == 0.0 else int(min(100_000, math.ceil(math.log(1e-4) / math.log(self.gamma))))
 
     def continuation(self) -> float | None:
         return self.gamma if self._geometric else None
@@ -302,14 +290,11 @@ class Discounted(Objective):
         return 1.0 if self._geometric else self.gamma
 
 
-_KINDS: dict[str, type[Objective]] = {"finite": FiniteHorizon, "average": AverageReward, "discounted": Discounted}
-
-
 def make_objective(kind: str, horizon: int | None = None, discount: float | None = None,
                    termination: str = "horizon", episodic: bool = False) -> Objective:
     """The objective named by settings: ``finite`` needs a horizon (unless ``episodic``), ``discounted`` a
     discount. ValueErrors name the setting."""
-    if kind not in _KINDS:
+    if kind not in OBJECTIVE_KINDS:
         raise ValueError(f"objective: unknown '{kind}' (choose from {', '.join(OBJECTIVE_KINDS)})")
     if kind != "discounted" and termination != "horizon":
         raise ValueError("termination: 'geometric' applies to the discounted objective only")

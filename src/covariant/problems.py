@@ -57,10 +57,8 @@ class RunParts:
 
 def problem_label(settings: dict[str, Any]) -> str:
     """A short name of what is trained (for titles and progress)."""
-    if settings["problem"] == "model":
-        return str(settings["model"])
-    if settings["problem"] == "env":
-        return str(settings["env"])
+    if settings["problem"] in ("model", "env"):
+        return str(settings[settings["problem"]])
     return f"tetris {settings['features']} {settings['board']}"
 
 
@@ -69,8 +67,7 @@ def _fingerprint(*parts: Any) -> str:
     for part in parts:
         if isinstance(part, np.ndarray):
             a = np.ascontiguousarray(part, dtype=np.float64)
-            h.update(str(a.shape).encode())
-            h.update(a.tobytes())
+            h.update(str(a.shape).encode() + a.tobytes())
         else:
             h.update(json.dumps(part, sort_keys=True, default=repr).encode())
     return h.hexdigest()
@@ -81,8 +78,7 @@ def parse_theta(value: Any, n_params: int, what: str, names: dict[str, Path] | N
     if isinstance(value, list):
         theta = np.asarray(value, dtype=np.float64)
     else:
-        text = str(value)
-        path = Path(text)
+        text, path = str(value), Path(str(value))
         if names is not None and not path.exists() and text in names:
             path = names[text]
         if path.suffix == ".json" or path.exists():
@@ -97,9 +93,8 @@ def parse_theta(value: Any, n_params: int, what: str, names: dict[str, Path] | N
                 raise ValueError(f"theta: '{text}' has no 'theta' or 'weights' list")
             theta = np.asarray(values, dtype=np.float64)
         else:
-            parts = [p.strip() for p in text.split(",")]
             try:
-                theta = np.array([float(p) for p in parts])
+                theta = np.array([float(p.strip()) for p in text.split(",")])
             except ValueError:
                 raise ValueError(f"theta: expected comma-separated numbers like 0.5,-1,2 or a file, got '{text}'") \
                     from None
@@ -108,68 +103,70 @@ def parse_theta(value: Any, n_params: int, what: str, names: dict[str, Path] | N
     return theta
 
 
-def _objective(settings: dict[str, Any]) -> Objective:
-    problem = settings["problem"]
-    if problem == "tetris":
-        if settings["objective"] != "finite":
-            raise ValueError("objective: Tetris is episodic (rows cleared per game); use 'finite'")
-        return make_objective("finite", settings["max-pieces"] or None, episodic=True)
-    return make_objective(settings["objective"], settings.get("horizon"), settings["discount"],
-                          settings["termination"], episodic=problem == "env")
-
-
-def _update(settings: dict[str, Any], default_step: str) -> Update:
-    rule, size = parse_step(settings["step"])
-    default_rule, default_size = parse_step(default_step)
-    return Update(make_direction(settings["method"], settings["solver"], settings["damping"], settings["tol"],
-                                 settings["max-iter"]),
-                  make_step_rule(rule or default_rule, size or default_size, settings["max-kl"],  # type: ignore
-                                 settings["max-backtracks"], settings["shrink"]))
-
-
-def _wrap(sampler: Any, settings: dict[str, Any]) -> Any:
+def _source(sampler: Any, settings: dict[str, Any], reduction: Reduction) -> SampledSource:
+    """The loop's source: ``sampler``, wrapped for Ray when asked."""
     if settings["backend"] == "ray":
         from covariant.samplers.distributed import RaySampler
 
-        return RaySampler(sampler, workers=settings["workers"], address=settings["ray-address"])
-    return sampler
+        sampler = RaySampler(sampler, workers=settings["workers"], address=settings["ray-address"])
+    return SampledSource(sampler, reduction, settings["episodes"], settings["seed"], settings["gather"])
 
 
-def _every(settings: dict[str, Any], state: LoopState) -> bool:
-    every = settings["eval-every"]
-    return bool(settings["eval-episodes"]) and ((every and (state.iteration + 1) % every == 0) or state.finished)
+def _or_none(value: Callable[[NDArray[np.float64]], float]) -> Callable[[NDArray[np.float64]], float | None]:
+    """``value``, with None where it raises ValueError (where J is undefined)."""
+    def guarded(theta: NDArray[np.float64]) -> float | None:
+        try:
+            return value(theta)
+        except ValueError:
+            return None
+
+    return guarded
 
 
-def _evaluation(settings: dict[str, Any], parts_evaluations: list[dict[str, Any]],
-                play: Callable[[NDArray[np.float64], StreamKey], dict[str, Any]]) -> Callable[[LoopState], None]:
-    """A callback that evaluates θ after the step every ``eval-every`` iterations and after the last, from the
-    stream (seed, (k, EVALUATION)), records it, and stops the run once ``target-return`` is reached."""
-    target = settings["target-return"]
+def _evaluated(parts: RunParts, settings: dict[str, Any],
+               play: Callable[[NDArray[np.float64], StreamKey], dict[str, Any]]) -> RunParts:
+    """``parts`` with a callback that evaluates θ after the step every ``eval-every`` iterations and after the last,
+    from the stream (seed, (k, EVALUATION)), records it, and stops the run once ``target-return`` is reached."""
+    target, every = settings["target-return"], settings["eval-every"]
 
     def evaluate(state: LoopState) -> None:
-        if not _every(settings, state):
+        if not settings["eval-episodes"] or not ((every and (state.iteration + 1) % every == 0) or state.finished):
             return
         t0 = time.perf_counter()
         ev = play(state.theta, StreamKey(state.stream_seed, (state.iteration, EVALUATION)))
         ev.update(iteration=state.iteration, train_steps=state.total_steps, seconds=time.perf_counter() - t0)
-        parts_evaluations.append(ev)
+        parts.evaluations.append(ev)
         state.record.update(eval_return=ev["mean_return"], eval_stderr=ev["stderr"], eval_seconds=ev["seconds"])
         if target is not None and ev["mean_return"] >= target:
             state.stop = True
             state.record["target_reached"] = True
 
-    return evaluate
+    parts.callbacks.append(evaluate)
+    return parts
 
 
-def _common(settings: dict[str, Any], objective: Objective, default_step: str) -> tuple[Reduction, Update]:
-    method = settings["method"]
+def _common(settings: dict[str, Any]) -> tuple[Objective, Reduction, Update]:
+    """The objective, the estimators' reduction and the update (direction ∘ step rule) of any problem."""
+    problem, method = settings["problem"], settings["method"]
+    if problem == "tetris":
+        if settings["objective"] != "finite":
+            raise ValueError("objective: Tetris is episodic (rows cleared per game); use 'finite'")
+        objective = make_objective("finite", settings["max-pieces"] or None, episodic=True)
+    else:
+        objective = make_objective(settings["objective"], settings.get("horizon"), settings["discount"],
+                                   settings["termination"], episodic=problem == "env")
     estimator = EstimatorSettings(settings["estimator"], settings["baseline"], settings["metric"], settings["beta"],
                                   settings["metric-scale"])
     reduction = Reduction(objective, estimator, critic=method if method in ("enac", "nac") else None,
                           start_features=settings["enac-start-features"], critic_lambda=settings["critic-lambda"])
     if method == "nac":
         objective.bellman_factor()  # refuses the finite horizon with the reason
-    return reduction, _update(settings, default_step)
+    rule, size = parse_step(settings["step"])
+    default_rule, default_size = parse_step("metric-length:0.2" if problem == "tetris" else "backtracking:0.05")
+    return objective, reduction, Update(
+        make_direction(method, settings["solver"], settings["damping"], settings["tol"], settings["max-iter"]),
+        make_step_rule(rule or default_rule, size or default_size, settings["max-kl"],  # type: ignore
+                       settings["max-backtracks"], settings["shrink"]))
 
 
 def _model_run(settings: dict[str, Any]) -> RunParts:
@@ -179,23 +176,16 @@ def _model_run(settings: dict[str, Any]) -> RunParts:
     from covariant.samplers.finite import FiniteModelSampler
 
     model = load_model(settings["model"])
-    objective = _objective(settings)
-    reduction, update = _common(settings, objective, "backtracking:0.05")
+    objective, reduction, update = _common(settings)
     horizon = settings["horizon"] or objective.sampling_horizon()
     sampler = FiniteModelSampler(model, horizon, objective.continuation(), settings["kernel"])
     policy = TabularSoftmaxPolicy(model.n_observations, model.n_actions, scale=settings["scale"])
     theta0 = np.zeros(policy.n_params) if settings["theta"] is None else parse_theta(
         settings["theta"], policy.n_params, f"observations {model.n_observations} × actions {model.n_actions}")
-
-    def exact(theta: NDArray[np.float64]) -> float | None:
-        try:
-            return objective_value(model, policy, theta, objective)
-        except ValueError:  # e.g. the average reward once the chain splits into several recurrent classes
-            return None
-
-    source = SampledSource(_wrap(sampler, settings), reduction, settings["episodes"], settings["seed"],
-                           settings["gather"])
-    return RunParts("model", policy, theta0, source, update, objective, settings["iterations"], settings["seed"],
+    # None e.g. for the average reward once the chain splits into several recurrent classes
+    exact = _or_none(lambda theta: objective_value(model, policy, theta, objective))
+    return RunParts("model", policy, theta0, _source(sampler, settings, reduction), update, objective,
+                    settings["iterations"], settings["seed"],
                     _fingerprint(model.transitions, model.rewards, model.start, model.observation_matrix),
                     model.name, exact_value=None if settings["no-exact"] else exact)
 
@@ -230,23 +220,19 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
     sampler = VectorEnvSampler(env_id, features, settings["num-envs"], settings["horizon"], kwargs)
     if settings["objective"] == "finite" and settings["horizon"] is None:
         settings = {**settings, "horizon": sampler.horizon}
-    objective = _objective(settings)
-    reduction, update = _common(settings, objective, "backtracking:0.05")
-    k = features.n_features
+    objective, reduction, update = _common(settings)
+    k, learn = features.n_features, not settings["fixed-std"]
     if sampler.discrete:
         policy: Any = LinearSoftmaxFeaturePolicy(k, sampler.n_actions, scale=settings["scale"])
-        theta0 = np.zeros(policy.n_params)
     else:
-        learn = not settings["fixed-std"]
         policy = LinearGaussianPolicy(k, sampler.n_actions, mean_scale=settings["mean-scale"],
                                       log_std_scale=settings["log-std-scale"], learn_std=learn,
                                       fixed_log_std=settings["init-log-std"])
-        theta0 = np.zeros(policy.n_params)
-        if learn:
-            theta0[policy.n_mean_params:] = settings["init-log-std"] / settings["log-std-scale"]
+    theta0 = np.zeros(policy.n_params)
+    if learn and not sampler.discrete:
+        theta0[policy.n_mean_params:] = settings["init-log-std"] / settings["log-std-scale"]
     if settings["theta"] is not None:
         theta0 = parse_theta(settings["theta"], policy.n_params, f"the {type(policy).__name__}")
-    evaluations: list[dict[str, Any]] = []
 
     def play(theta: NDArray[np.float64], key: StreamKey) -> dict[str, Any]:
         batch = sampler.sample(policy, theta, settings["eval-episodes"], key, greedy=settings["eval-greedy"])
@@ -255,17 +241,12 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
                 "stderr": float(returns.std(ddof=1) / math.sqrt(returns.size)) if returns.size > 1 else None,
                 "min_return": float(returns.min()), "episodes": int(returns.size), "steps": batch.n_steps}
 
-    parts = RunParts("env", policy, theta0, SampledSource(_wrap(sampler, settings), reduction,
-                                                          settings["episodes"], settings["seed"],
-                                                          settings["gather"]),
-                     update, objective, settings["iterations"], settings["seed"],
-                     _fingerprint(env_id, kwargs, settings["features"], settings["bias"], settings["seed"]),
-                     env_id, exact_value=None if settings["no-exact"] else _lqr_value(env_id, kwargs, features,
-                                                                                      policy, objective),
-                     evaluations=evaluations)
-    parts.extra["features"] = features
-    parts.callbacks.append(_evaluation(settings, evaluations, play))
-    return parts
+    source = _source(sampler, settings, reduction)
+    exact = None if settings["no-exact"] else _lqr_value(env_id, kwargs, features, policy, objective)
+    parts = RunParts("env", policy, theta0, source, update, objective, settings["iterations"], settings["seed"],
+                     _fingerprint(env_id, kwargs, settings["features"], settings["bias"], settings["seed"]), env_id,
+                     exact_value=exact, extra={"features": features})
+    return _evaluated(parts, settings, play)
 
 
 def _lqr_value(env_id: str, kwargs: dict[str, Any], features: Any, policy: Any,
@@ -279,36 +260,25 @@ def _lqr_value(env_id: str, kwargs: dict[str, Any], features: Any, policy: Any,
             or not isinstance(features, IdentityFeatures) or features.bias:
         return None
     problem = kwargs.get("problem") or kakade_lqr()
-    if problem.objective() != objective:
-        return None
-
-    def value(theta: NDArray[np.float64]) -> float | None:
-        try:
-            return lqr_value(problem, policy, theta)
-        except ValueError:
-            return None
-
-    return value
+    return _or_none(lambda theta: lqr_value(problem, policy, theta)) if problem.objective() == objective else None
 
 
 def _tetris_run(settings: dict[str, Any]) -> RunParts:
     from covariant.samplers.tetris import TetrisSampler
+    from covariant.tetris import committed_weights
     from covariant.tetris.board import parse_board_size
     from covariant.tetris.policy import GibbsPolicy
-    from covariant.tetris import committed_weights
 
     if settings["method"] == "nac" or settings["enac-start-features"] != "constant":
         raise ValueError("method: Tetris has no finite observations for a state-value critic; use 'enac' with "
                          "constant start features")
-    objective = _objective(settings)
-    reduction, update = _common(settings, objective, "metric-length:0.2")
+    objective, reduction, update = _common(settings)
     sampler = TetrisSampler(settings["features"], settings["board"], settings["max-pieces"])
     policy = GibbsPolicy(sampler.n_params)
     theta0 = np.zeros(policy.n_params) if settings["theta"] is None else parse_theta(
         settings["theta"], policy.n_params, f"{settings['features']} on a {sampler.board[0]}-wide board",
         committed_weights())
     eval_board = parse_board_size(settings["eval-board"] or settings["board"], "eval-board")
-    evaluations: list[dict[str, Any]] = []
 
     def play(theta: NDArray[np.float64], key: StreamKey) -> dict[str, Any]:
         s = sampler.play(theta, settings["eval-episodes"], key, board=eval_board, greedy=settings["eval-greedy"],
@@ -318,14 +288,11 @@ def _tetris_run(settings: dict[str, Any]) -> RunParts:
                 "pieces": s["pieces"], "truncated_games": s["truncated_games"],
                 "board": f"{eval_board[0]}x{eval_board[1]}"}
 
-    parts = RunParts("tetris", policy, theta0, SampledSource(_wrap(sampler, settings), reduction,
-                                                             settings["episodes"], settings["seed"],
-                                                             settings["gather"]),
-                     update, objective, settings["iterations"], settings["seed"],
+    parts = RunParts("tetris", policy, theta0, _source(sampler, settings, reduction), update, objective,
+                     settings["iterations"], settings["seed"],
                      _fingerprint(settings["features"], settings["board"], settings["max-pieces"]),
-                     problem_label(settings), evaluations=evaluations)
-    parts.callbacks.append(_evaluation(settings, evaluations, play))
-    return parts
+                     problem_label(settings))
+    return _evaluated(parts, settings, play)
 
 
 def build_run(settings: dict[str, Any]) -> RunParts:

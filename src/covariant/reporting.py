@@ -1,9 +1,5 @@
 """Training outputs, the same for every problem: the per-iteration history, the final parameters, the resolved
-settings, the evaluations and a learning curve.
-
-Every file is written atomically (:mod:`covariant.io`), so an interrupted run never leaves a half-written file
-over an earlier one.
-"""
+settings, the evaluations and a learning curve, each file written atomically (:mod:`covariant.io`)."""
 
 from __future__ import annotations
 
@@ -42,8 +38,7 @@ def plot_learning_curve(history: list[dict[str, Any]] | tuple[dict[str, Any], ..
             ax.plot(*zip(*ev), "o", color="tab:orange", markersize=4, label="evaluation")
         if log and np.all(J > 0):
             ax.set_yscale("log")
-        ax.set_xlabel(label)
-        ax.set_ylabel("J")
+        ax.set(xlabel=label, ylabel="J")
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=8)
     fig.suptitle(title)

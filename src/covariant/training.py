@@ -12,7 +12,7 @@ files (:mod:`covariant.reporting`).
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterable
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -22,7 +22,7 @@ from numpy.typing import NDArray
 
 from covariant.checkpoint import Checkpoint, checkpoint_dir, load_checkpoint, save_checkpoint
 from covariant.config import resolve
-from covariant.loop import LoopState, TrainState, run
+from covariant.loop import Callback, LoopState, TrainState, run
 from covariant.problems import RunParts, build_run
 
 __all__ = ["TrainingResult", "resume", "settings_from", "train"]
@@ -43,10 +43,7 @@ class TrainingResult:
     @property
     def solved_at(self) -> int | None:
         """The iteration whose evaluation reached ``target-return``, if one did."""
-        for record in self.history:
-            if record.get("target_reached"):
-                return int(record["iteration"])
-        return None
+        return next((int(record["iteration"]) for record in self.history if record.get("target_reached")), None)
 
 
 def settings_from(options: dict[str, Any], file_settings: dict[str, Any] | None = None) -> dict[str, Any]:
@@ -61,20 +58,20 @@ def settings_from(options: dict[str, Any], file_settings: dict[str, Any] | None 
     return resolve(problem, file_only, {k: v for k, v in given.items() if k != "problem"})
 
 
-def _checkpointing(settings: dict[str, Any], parts: RunParts) -> Callable[[LoopState], None] | None:
+def _checkpointing(settings: dict[str, Any], parts: RunParts) -> list[Callback]:
     every = settings["checkpoint-every"]
     if not every or not settings.get("out"):
-        return None
+        return []
     folder = checkpoint_dir(settings["out"])
 
     def save(state: LoopState) -> None:
         if (state.iteration + 1) % every == 0 or state.finished:
             save_checkpoint(folder, state.train_state(), settings, parts.fingerprint)
 
-    return save
+    return [save]
 
 
-def train(settings: dict[str, Any] | None = None, *, callbacks: Iterable[Callable[[LoopState], None]] = (),
+def train(settings: dict[str, Any] | None = None, *, callbacks: Iterable[Callback] = (),
           start: TrainState | None = None, parts: RunParts | None = None, **options: Any) -> TrainingResult:
     """Train from resolved ``settings`` or from option values (module docstring); ``callbacks`` run after each
     iteration (after the evaluation and before the checkpoint); ``start`` continues from a state; ``parts``, if
@@ -88,10 +85,7 @@ def train(settings: dict[str, Any] | None = None, *, callbacks: Iterable[Callabl
         if start is not None and (start.theta.size != parts.policy.n_params or start.iteration > parts.iterations):
             raise ValueError(f"checkpoint: does not fit its settings ({parts.policy.n_params} parameters, "
                              f"{parts.iterations} iterations)")
-        hooks = [*parts.callbacks, *callbacks]
-        saver = _checkpointing(settings, parts)
-        if saver is not None:
-            hooks.append(saver)
+        hooks = [*parts.callbacks, *callbacks, *_checkpointing(settings, parts)]
         result = run(parts.source, parts.policy, parts.theta0, parts.update, parts.iterations, seed=parts.seed,
                      callbacks=hooks, start=start, exact_value=parts.exact_value)
     finally:
@@ -105,8 +99,7 @@ def train(settings: dict[str, Any] | None = None, *, callbacks: Iterable[Callabl
                           stopped_early=result.stopped_early, parts=parts)
 
 
-def resume(directory: str | Path, callbacks: Iterable[Callable[[LoopState], None]] = ()) -> tuple[TrainingResult,
-                                                                                                 Checkpoint]:
+def resume(directory: str | Path, callbacks: Iterable[Callback] = ()) -> tuple[TrainingResult, Checkpoint]:
     """Continue the run whose output (or checkpoint) folder is ``directory`` with its own settings; outputs go to
     the folder the checkpoint sits in."""
     checkpoint = load_checkpoint(directory)

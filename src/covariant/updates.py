@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from typing import Any, Protocol
 
 import numpy as np
@@ -40,11 +40,9 @@ STEP_RULES: tuple[str, ...] = ("constant", "metric-length", "backtracking")
 
 @dataclass(frozen=True)
 class Step:
-    """The outcome of a step rule.
-
-    ``delta`` is the parameter change (zeros when rejected), ``accepted`` whether it may be applied, ``reason``
-    why not (empty when accepted), and ``metric_length`` √(Δθᵀ G Δθ) when a metric was given (NaN otherwise).
-    """
+    """The outcome of a step rule: ``delta`` is the parameter change (zeros when rejected), ``accepted`` whether it
+    may be applied, ``reason`` why not (empty when accepted), and ``metric_length`` √(Δθᵀ G Δθ) when a metric was
+    given (NaN otherwise)."""
 
     delta: NDArray[np.float64]
     accepted: bool
@@ -62,6 +60,9 @@ class TrialOutcome:
 
     kl: float
     surrogate_improvement: float
+
+
+Evaluate = Callable[[NDArray[np.float64]], TrialOutcome]
 
 
 def _reject(n: int, reason: str) -> Step:
@@ -98,9 +99,8 @@ def metric_length_step(direction: ArrayLike, metric: Metric, length: float) -> S
     return Step(delta=delta, accepted=True, metric_length=length)
 
 
-def backtracking_step(direction: ArrayLike, metric: Metric, length: float,
-                      evaluate: Callable[[NDArray[np.float64]], TrialOutcome], max_kl: float | None = None,
-                      max_backtracks: int = 10, shrink: float = 0.5) -> Step:
+def backtracking_step(direction: ArrayLike, metric: Metric, length: float, evaluate: Evaluate,
+                      max_kl: float | None = None, max_backtracks: int = 10, shrink: float = 0.5) -> Step:
     """A fixed-metric-length step, shrunk until it is safe on the samples.
 
     The first trial is Δ = ε d/√(dᵀGd), whose second-order KL is ε²/2 (§3: the metric is the Hessian of the path
@@ -122,31 +122,21 @@ def backtracking_step(direction: ArrayLike, metric: Metric, length: float,
     if prefetch is not None:  # e.g. a replay that measures every candidate at once
         prefetch([shrink ** k * proposal.delta for k in range(max_backtracks + 1)])
     delta = proposal.delta
-    outcome = TrialOutcome(math.nan, math.nan)
-    for k in range(max_backtracks + 1):
+    for k in range(max_backtracks + 1):  # runs at least once: max_backtracks >= 0
         outcome = evaluate(delta)
-        kl_ok = math.isfinite(outcome.kl) and outcome.kl <= bound
-        improves = math.isfinite(outcome.surrogate_improvement) and outcome.surrogate_improvement > 0
-        if kl_ok and improves:
+        if (math.isfinite(outcome.kl) and outcome.kl <= bound and math.isfinite(outcome.surrogate_improvement)
+                and outcome.surrogate_improvement > 0):
             return Step(delta=delta, accepted=True, metric_length=length * shrink ** k, kl=outcome.kl,
                         surrogate_improvement=outcome.surrogate_improvement, backtracks=k)
-        if k < max_backtracks:
-            delta = shrink * delta
+        delta = shrink * delta
     why = (f"sampled KL {outcome.kl:.3g} > bound {bound:.3g}" if not (outcome.kl <= bound)
            else f"surrogate improvement {outcome.surrogate_improvement:.3g} is not positive")
-    rejected = Step(delta=np.zeros_like(delta), accepted=False,
-                    reason=f"{why} after {max_backtracks} backtracks", kl=outcome.kl,
-                    surrogate_improvement=outcome.surrogate_improvement, backtracks=max_backtracks)
-    return replace(rejected, metric_length=0.0)
+    return Step(delta=np.zeros_like(delta), accepted=False, reason=f"{why} after {max_backtracks} backtracks",
+                metric_length=0.0, kl=outcome.kl, surrogate_improvement=outcome.surrogate_improvement,
+                backtracks=max_backtracks)
 
 
-
-# ----------------------------------------------------------------------------------------------------------------
-# Step rules as values: one signature, rule(direction, metric, evaluate) -> Step
-# ----------------------------------------------------------------------------------------------------------------
-
-Evaluate = Callable[[NDArray[np.float64]], TrialOutcome]
-
+# --- Step rules as values: one signature, rule(direction, metric, evaluate) -> Step ----------------------------
 
 class StepRule(Protocol):
     """How far to move along a direction, measured in the metric."""
@@ -154,14 +144,12 @@ class StepRule(Protocol):
     name: str
     size: float
 
-    def __call__(self, direction: NDArray[np.float64], metric: Metric, evaluate: Evaluate) -> Step:
-        ...
+    def __call__(self, direction: NDArray[np.float64], metric: Metric, evaluate: Evaluate) -> Step: ...
 
 
-def _positive(value: Any, field: str) -> float:
+def _positive(value: Any, field: str) -> None:
     if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
         raise ValueError(f"{field}: must be a finite number > 0, got {value!r}")
-    return float(value)
 
 
 @dataclass(frozen=True)
@@ -226,9 +214,7 @@ def make_step_rule(rule: str, size: float, max_kl: float | None = None, max_back
     return Constant(size) if rule == "constant" else MetricLength(size)
 
 
-# ----------------------------------------------------------------------------------------------------------------
-# Directions
-# ----------------------------------------------------------------------------------------------------------------
+# --- Directions ----------------------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
 class Vanilla:
@@ -285,8 +271,7 @@ def make_direction(method: str, solver: str = "auto", damping: float = 0.0, tol:
         raise ValueError(f"method: unknown '{method}' (choose from {', '.join(DIRECTIONS)})")
     if method in ("enac", "nac"):
         return Critic(method)
-    kind = Natural if method == "natural" else Vanilla
-    return kind(solver=solver, damping=damping, tol=tol, max_iter=max_iter)
+    return (Natural if method == "natural" else Vanilla)(solver=solver, damping=damping, tol=tol, max_iter=max_iter)
 
 
 @dataclass(frozen=True)
@@ -303,8 +288,7 @@ class Update:
     def __call__(self, evidence: Any) -> tuple[Step, SolveResult, float, float]:
         d, solved = self.direction(evidence)
         if self.direction.name != "vanilla" and not solved.converged:
-            step = Step(delta=np.zeros_like(d), accepted=False,
-                        reason=f"solver {solved.method}: {solved.message or 'did not converge'}")
+            step = _reject(d.size, f"solver {solved.method}: {solved.message or 'did not converge'}")
         else:
             step = self.rule(d, evidence.metric, evidence.trial)
         kl, surrogate = step.kl, step.surrogate_improvement

@@ -42,15 +42,10 @@ class _Parser(argparse.ArgumentParser):
 def _join_negative_values(argv: Sequence[str]) -> list[str]:
     """Turn ``--theta -0.5,1`` into ``--theta=-0.5,1`` so argparse does not read the value as an option."""
     out: list[str] = []
-    i = 0
-    while i < len(argv):
-        arg = argv[i]
-        if arg in _VALUE_OPTIONS_MAY_BE_NEGATIVE and i + 1 < len(argv):
-            out.append(f"{arg}={argv[i + 1]}")
-            i += 2
-            continue
-        out.append(arg)
-        i += 1
+    rest = iter(argv)
+    for arg in rest:
+        value = next(rest, None) if arg in _VALUE_OPTIONS_MAY_BE_NEGATIVE else None
+        out.append(arg if value is None else f"{arg}={value}")
     return out
 
 
@@ -70,11 +65,9 @@ def _build_parser() -> _Parser:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the ``covariant`` command; returns the exit status."""
-    argv = list(sys.argv[1:] if argv is None else argv)
-    console = Console()
-    parser = _build_parser()
+    console, parser = Console(), _build_parser()
     try:
-        args = parser.parse_args(_join_negative_values(argv))
+        args = parser.parse_args(_join_negative_values(sys.argv[1:] if argv is None else argv))
         if args.command is None:
             parser.print_help()
             return EXIT_USAGE
@@ -82,8 +75,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "reproduce": run_reproduce, "tetris": run_tetris}
         return commands[args.command](args, console)
     except (_UsageError, ValueError) as exc:
-        message = " ".join(str(exc).split())
-        print(f"covariant: error: {message}", file=sys.stderr)
+        print(f"covariant: error: {' '.join(str(exc).split())}", file=sys.stderr)
         return EXIT_USAGE
     except MemoryError as exc:
         print(f"covariant: error: out of memory ({' '.join(str(exc).split())}); ask for less (fewer episodes, a "

@@ -11,7 +11,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from covariant.cli.options import add_named_options
+from covariant.cli.options import add_named_options, right_table
 from covariant.models import BUILTIN_MODELS, load_model
 
 __all__ = ["add_finite_parsers", "run_analyze", "run_estimate"]
@@ -26,19 +26,17 @@ def add_finite_parsers(sub: Any) -> None:
                        description="Exact analysis of a finite MDP/POMDP under a tabular softmax policy: J, ∇J, "
                        "the path-distribution metric (Algorithm 1 / Theorem 1 / Theorem 2) and the natural "
                        "gradient G⁺∇J.")
-    p.add_argument("model", metavar="MODEL",
-                   help=f"a .json/.toml model file or a built-in name ({', '.join(sorted(BUILTIN_MODELS))})")
     add_named_options(p, (*_OBJECTIVE, "damping"))
-    p.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
     e = sub.add_parser("estimate", help="sampled J, gradient (with standard errors), metric and natural gradient",
                        description="Estimate J, ∇J (with standard errors), the path metric and the natural gradient "
                        "from sampled paths of a finite model under a tabular softmax policy.")
-    e.add_argument("model", metavar="MODEL",
-                   help=f"a .json/.toml model file or a built-in name ({', '.join(sorted(BUILTIN_MODELS))})")
     add_named_options(e, (*_OBJECTIVE, "episodes", "seed", "estimator", "baseline", "metric", "metric-scale", "beta",
                           "damping", "solver", "kernel"), defaults={"episodes": 1000})
     e.add_argument("--exact", action="store_true", help="also report the exact values for comparison")
-    e.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
+    for parser in (p, e):
+        parser.add_argument("model", metavar="MODEL",
+                            help=f"a .json/.toml model file or a built-in name ({', '.join(sorted(BUILTIN_MODELS))})")
+        parser.add_argument("--json", action="store_true", help="print one JSON object instead of tables")
 
 
 def _fmt(x: float) -> str:
@@ -47,13 +45,12 @@ def _fmt(x: float) -> str:
 
 def _setup(args: argparse.Namespace) -> tuple[Any, Any, Any, np.ndarray]:
     from covariant.config import resolve
-    from covariant.problems import parse_theta
     from covariant.objectives import make_objective
     from covariant.policies.softmax import TabularSoftmaxPolicy
+    from covariant.problems import parse_theta
 
     model = load_model(args.model)
-    flags = {name: getattr(args, name.replace("-", "_")) for name in ("objective", "horizon", "discount",
-                                                                      "termination", "scale")}
+    flags = {name: getattr(args, name) for name in ("objective", "horizon", "discount", "termination", "scale")}
     checked = resolve("model", None, {"model": args.model, **flags})
     objective = make_objective(checked["objective"], checked["horizon"], checked["discount"], checked["termination"])
     policy = TabularSoftmaxPolicy(model.n_observations, model.n_actions, scale=checked["scale"])
@@ -70,17 +67,15 @@ def run_analyze(args: argparse.Namespace, console: Console) -> int:
         raise ValueError(f"damping: must be >= 0, got {args.damping}")
     result = analyze(model, policy, theta, objective, damping=args.damping)
     if args.json:
-        data: dict[str, Any] = {"model": model.name, "scale": policy.scale, "theta": theta.tolist(),
-                                **result.to_dict()}
-        console.file.write(json.dumps(data, allow_nan=False) + "\n")
+        console.file.write(json.dumps({"model": model.name, "scale": policy.scale, "theta": theta.tolist(),
+                                       **result.to_dict()}, allow_nan=False) + "\n")
         return 0
     console.print(f"[bold]{escape(model.name)}[/bold]: {objective.describe()} objective, tabular softmax λ = "
                   f"{policy.scale:g}" + (f", damping {result.damping:g}" if result.damping else ""))
     console.print(f"J = {_fmt(result.J)}   ‖∇J‖ = {_fmt(float(np.linalg.norm(result.gradient)))}   "
                   f"∇Jᵀ G⁺ ∇J = {_fmt(float(result.gradient @ result.natural_gradient))}")
-    table = Table(title="per parameter")
-    for col in ("θ index", "obs", "action", "θ", "π(a|o)", "∇J", "natural gradient", "metric weight w(o)"):
-        table.add_column(col, justify="right")
+    table = right_table("per parameter", ("θ index", "obs", "action", "θ", "π(a|o)", "∇J", "natural gradient",
+                                          "metric weight w(o)"))
     probs = policy.probs(theta)
     for i in range(policy.n_params):
         o, a = divmod(i, model.n_actions)
@@ -137,15 +132,11 @@ def run_estimate(args: argparse.Namespace, console: Console) -> int:
                   "metric")
     console.print(f"J = {_fmt(est.gradient.value)} ± {_fmt(est.gradient.value_stderr)}"
                   + (f"   (exact {_fmt(exact.J)})" if exact is not None else ""))
-    table = Table(title="per parameter")
-    cols = ["θ index", "∇J", "± s.e.", "natural gradient"] + (["exact ∇J", "exact natural"] if exact else [])
-    for col in cols:
-        table.add_column(col, justify="right")
+    table = right_table("per parameter", ["θ index", "∇J", "± s.e.", "natural gradient"]
+                        + (["exact ∇J", "exact natural"] if exact else []))
     for i in range(policy.n_params):
-        row = [str(i), _fmt(est.gradient.gradient[i]), _fmt(est.gradient.stderr[i]), _fmt(solved.x[i])]
-        if exact is not None:
-            row += [_fmt(exact.gradient[i]), _fmt(exact.natural_gradient[i])]
-        table.add_row(*row)
+        table.add_row(str(i), _fmt(est.gradient.gradient[i]), _fmt(est.gradient.stderr[i]), _fmt(solved.x[i]),
+                      *([_fmt(exact.gradient[i]), _fmt(exact.natural_gradient[i])] if exact is not None else []))
     console.print(table)
     console.print(f"solver {solved.method}: residual {solved.residual:.2e}"
                   + ("" if solved.converged else f" — NOT CONVERGED: {solved.message}"))

@@ -9,19 +9,19 @@ from typing import Any
 
 from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
 
 from covariant.cli.argtypes import finite_float, integer
 from covariant.config import OPTIONS, Option
 
-__all__ = ["add_named_options", "add_training_options", "flag_values", "progress"]
+__all__ = ["add_named_options", "add_training_options", "flag_values", "progress", "right_table"]
 
 _TYPES = {"int": integer, "float": finite_float}
 _PROBLEM_WORDS = {"model": "finite models", "env": "environments", "tetris": "Tetris"}
 
 
 def _default_text(option: Option, problems: tuple[str, ...]) -> str:
-    values = {p: option.default_for(p) for p in problems if p in option.problems}
-    shown = {p: v for p, v in values.items() if v is not None}
+    shown = {p: v for p in problems if p in option.problems and (v := option.default_for(p)) is not None}
     if not shown:
         return ""
     if len(set(map(str, shown.values()))) == 1:
@@ -39,26 +39,24 @@ def add_training_options(parser: argparse.ArgumentParser, problems: tuple[str, .
         if not applies or not option.cli:
             continue
         label = "training" if len(applies) == len(problems) or len(problems) == 1 else _PROBLEM_WORDS[applies[0]]
-        group = groups.setdefault(label, parser.add_argument_group(f"{label} options" if label != "training"
-                                                                   else "training options"))
-        help_text = option.help + _default_text(option, tuple(applies))
-        choices = None if isinstance(option.choices, dict) else option.choices
-        if option.kind == "bool":
-            group.add_argument(f"--{option.name}", action="store_true", default=None, help=help_text)
-        else:
-            group.add_argument(f"--{option.name}", type=_TYPES.get(option.kind, str), default=None, choices=choices,
-                               metavar=option.metavar or (None if choices else option.name.split("-")[-1].upper()),
-                               help=help_text)
+        group = groups.setdefault(label, parser.add_argument_group(f"{label} options"))
+        _add(group, option, option.help + _default_text(option, tuple(applies)), None,
+             None if isinstance(option.choices, dict) else option.choices)
+
+
+def _add(parser: argparse._ActionsContainer, option: Option, help_text: str, default: Any,
+         choices: tuple[str, ...] | None) -> None:
+    if option.kind == "bool":
+        parser.add_argument(f"--{option.name}", action="store_true", default=default, help=help_text)
+    else:
+        parser.add_argument(f"--{option.name}", type=_TYPES.get(option.kind, str), default=default, choices=choices,
+                            metavar=option.metavar or (None if choices else option.name.split("-")[-1].upper()),
+                            help=help_text)
 
 
 def flag_values(args: argparse.Namespace) -> dict[str, Any]:
     """The schema's options that were given on the command line, by option name."""
-    out: dict[str, Any] = {}
-    for option in OPTIONS:
-        value = getattr(args, option.key, None)
-        if value is not None:
-            out[option.name] = value
-    return out
+    return {o.name: getattr(args, o.key) for o in OPTIONS if getattr(args, o.key, None) is not None}
 
 
 def progress(json_mode: bool) -> Progress:
@@ -66,6 +64,14 @@ def progress(json_mode: bool) -> Progress:
     return Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                     TextColumn("{task.fields[status]}"), console=Console(stderr=True), transient=True,
                     disable=json_mode or not sys.stderr.isatty())
+
+
+def right_table(title: str, columns: tuple[str, ...] | list[str]) -> Table:
+    """A rich table titled ``title`` with right-justified ``columns``."""
+    table = Table(title=title)
+    for column in columns:
+        table.add_column(column, justify="right")
+    return table
 
 
 def add_named_options(parser: argparse.ArgumentParser, names: tuple[str, ...], problem: str = "model",
@@ -76,11 +82,5 @@ def add_named_options(parser: argparse.ArgumentParser, names: tuple[str, ...], p
     for name in names:
         option = by_name[name]
         default = (defaults or {}).get(name, option.default_for(problem))
-        choices = option.choices_for(problem)
-        help_text = option.help + ("" if default in (None, False) else f" (default {default})")
-        if option.kind == "bool":
-            parser.add_argument(f"--{name}", action="store_true", help=help_text)
-        else:
-            parser.add_argument(f"--{name}", type=_TYPES.get(option.kind, str), default=default, choices=choices,
-                                metavar=option.metavar or (None if choices else name.split("-")[-1].upper()),
-                                help=help_text)
+        _add(parser, option, option.help + ("" if default in (None, False) else f" (default {default})"),
+             False if option.kind == "bool" else default, option.choices_for(problem))

@@ -8,10 +8,9 @@ import json
 from typing import Any
 
 from rich.console import Console
-from rich.table import Table
 
 from covariant.cli.argtypes import integer
-from covariant.cli.options import progress
+from covariant.cli.options import progress, right_table
 from covariant.config import parse_step
 
 __all__ = ["add_reproduce_parser", "run_reproduce"]
@@ -39,19 +38,15 @@ def add_reproduce_parser(sub: Any) -> None:
     t = rsub.add_parser("two-state", help="Kakade's two-state MDP, vanilla vs natural, exact (§2.2, §6)",
                         description="Exact vanilla and natural ascent on Kakade's two-state MDP for λ ∈ "
                         f"{{{', '.join(f'{s:g}' for s in two.scales)}}}, with a constant and a metric-length step.")
-    t.add_argument("--iterations", type=integer, default=two.iterations,
-                   help=f"steps per run (default {two.iterations})")
-    t.add_argument("--step", type=_step_list, action="append", default=None, metavar="RULE:SIZE",
-                   help=f"the size of a rule, repeatable (default constant:{two.constant_step:g} and "
-                   f"metric-length:{two.metric_length:g})")
     q = rsub.add_parser("lqr", help="Kakade's LQR under rescaled parameters, exact and sampled",
                         description="Kakade's 1-D LQR: vanilla vs natural under the rescalings (s₁, s₂), exact "
                         "(constant and metric-length steps) and sampled (metric-length step).")
-    q.add_argument("--iterations", type=integer, default=lqr.iterations,
-                   help=f"steps of each exact run (default {lqr.iterations})")
-    q.add_argument("--step", type=_step_list, action="append", default=None, metavar="RULE:SIZE",
-                   help=f"the size of a rule, repeatable (default constant:{lqr.constant_step:g} and "
-                   f"metric-length:{lqr.metric_length:g}; the sampled runs use the metric length)")
+    for p, c, of, note in ((t, two, "per run", ""),
+                           (q, lqr, "of each exact run", "; the sampled runs use the metric length")):
+        p.add_argument("--iterations", type=integer, default=c.iterations, help=f"steps {of} (default {c.iterations})")
+        p.add_argument("--step", type=_step_list, action="append", default=None, metavar="RULE:SIZE",
+                       help=f"the size of a rule, repeatable (default constant:{c.constant_step:g} and "
+                       f"metric-length:{c.metric_length:g}{note})")
     q.add_argument("--sampled-iterations", type=integer, default=lqr.sampled_iterations,
                    help=f"steps of each sampled run (default {lqr.sampled_iterations}; 0 skips them)")
     q.add_argument("--episodes", type=integer, default=lqr.episodes,
@@ -76,14 +71,12 @@ def _run_two_state(args: argparse.Namespace, console: Console) -> int:
     with progress(args.json) as bar:
         task = bar.add_task("two-state runs", total=n_runs, status="")
         result = run_two_state(config, on_run=lambda done: bar.update(task, completed=done))
-    paths = write_two_state(result, args.out)
-    summary = result.summary()
+    paths, summary = write_two_state(result, args.out), result.summary()
     if args.json:
         console.file.write(json.dumps(summary) + "\n")
         return 0
-    table = Table(title=f"two-state MDP, average reward, {config.iterations} iterations")
-    for col in ("method", "λ", "rule", "size", "→1.9", "→1.99", "J@1000", "final J", "gap", "rejected"):
-        table.add_column(col, justify="right")
+    table = right_table(f"two-state MDP, average reward, {config.iterations} iterations",
+                        ("method", "λ", "rule", "size", "→1.9", "→1.99", "J@1000", "final J", "gap", "rejected"))
     for row in summary["runs"]:
         def it(v: int | None) -> str:
             return "never" if v is None else str(v)
@@ -106,16 +99,14 @@ def _run_lqr(args: argparse.Namespace, console: Console) -> int:
     with progress(args.json) as bar:
         task = bar.add_task("LQR runs", total=n_runs(config), status="")
         result = run_lqr_experiment(config, on_run=lambda done: bar.update(task, completed=done))
-    paths = write_lqr_experiment(result, args.out)
-    summary = result.summary()
+    paths, summary = write_lqr_experiment(result, args.out), result.summary()
     if args.json:
         console.file.write(json.dumps(summary) + "\n")
         return 0
     level = f"{100 * config.level:g} %"
-    table = Table(title=f"Kakade's LQR (T = {config.horizon}, optimal cost {result.optimal_cost:g}): iterations "
-                  f"to within {level} of the optimum")
-    for col in ("method", "mode", "rule", "size", "(s₁, s₂)", f"→{level}", "→22", "final cost", "gap"):
-        table.add_column(col, justify="right")
+    table = right_table(f"Kakade's LQR (T = {config.horizon}, optimal cost {result.optimal_cost:g}): iterations "
+                        f"to within {level} of the optimum",
+                        ("method", "mode", "rule", "size", "(s₁, s₂)", f"→{level}", "→22", "final cost", "gap"))
     key = f"iterations_to_{config.level:g}"
 
     def it(row: dict[str, Any], name: str) -> str:

@@ -1,9 +1,6 @@
 """The ``covariant tetris {train,play,afterstates,bench}`` commands (``train`` is the shared training command,
-:mod:`covariant.cli.train`).
-
-:func:`add_tetris_parser` adds the sub-command group to the main parser; :func:`run_tetris` runs a parsed
-command. Bad input raises ValueError (the main command turns it into one line on stderr and exit status 2).
-"""
+:mod:`covariant.cli.train`). Bad input raises ValueError (the main command turns it into one line on stderr and
+exit status 2)."""
 
 from __future__ import annotations
 
@@ -17,9 +14,9 @@ from typing import Any
 import numba
 import numpy as np
 from rich.console import Console
-from rich.table import Table
 
 from covariant.cli.argtypes import integer as _int
+from covariant.cli.options import right_table
 from covariant.cli.train import add_train_parser, run_train
 from covariant.tetris import WEIGHTS_DIR
 from covariant.tetris.features import FEATURE_SETS, n_features
@@ -35,14 +32,11 @@ def add_tetris_parser(sub: Any) -> None:
                         "uniform, placement actions, reward = rows cleared) with the BT-22, Dellacherie and "
                         "BCTS feature sets and a Gibbs policy over afterstates.")
     tsub = tp.add_subparsers(dest="tetris_command", metavar="TETRIS_COMMAND", parser_class=type(tp))
-
     add_train_parser(tsub, "train", ("tetris",), "vanilla or natural policy gradient (any method and step rule) "
                      "from θ = 0 or given weights")
-
     p = tsub.add_parser("play", help="play games with learned weights",
                         description="Play games with the weights of a weights file (greedy argmax with --greedy, "
-                        "otherwise the Gibbs policy) and report mean, median, max rows cleared and the standard "
-                        "error.")
+                        "otherwise the Gibbs policy) and report mean, median, max rows cleared and the standard error.")
     p.add_argument("--weights", required=True, help="a weights JSON file, or the name of a committed one "
                    f"({', '.join(sorted(x.stem for x in WEIGHTS_DIR.glob('*.json'))) or 'none yet'})")
     p.add_argument("--episodes", type=_int, required=True, help="number of games")
@@ -51,23 +45,20 @@ def add_tetris_parser(sub: Any) -> None:
     p.add_argument("--seed", type=_int, default=0, help="seed (default 0)")
     p.add_argument("--max-pieces", type=_int, default=0, help="cut games after this many pieces (0: no limit)")
     p.add_argument("--threads", type=_int, default=None, help="numba threads (default: all cores)")
-    p.add_argument("--json", action="store_true", help="print one JSON object")
-
     a = tsub.add_parser("afterstates", help="every placement of a piece on a board, with its features",
                         description="List every placement of PIECE on the board in FILE (one text line per row, "
                         "top first, '#' filled, '.' empty) with its rows cleared and feature vector.")
     a.add_argument("--board", required=True, metavar="FILE", help="board file")
     a.add_argument("--piece", required=True, choices=PIECE_NAMES, help="the current piece")
     a.add_argument("--features", choices=FEATURE_SETS, default="bcts", help="feature set (default bcts)")
-    a.add_argument("--json", action="store_true", help="print one JSON object")
-
     b = tsub.add_parser("bench", help="placements and afterstates per second, one core and all cores",
                         description="Greedy play on 10×20 with BT-22 features (all features computed for every "
                         "afterstate); placements/s and afterstates/s on one thread and on all.")
     b.add_argument("--features", choices=FEATURE_SETS, default="bt22", help="feature set (default bt22)")
     b.add_argument("--pieces", type=_int, default=2_000_000, help="pieces placed per measurement")
     b.add_argument("--repeats", type=_int, default=3, help="best of this many runs (default 3)")
-    b.add_argument("--json", action="store_true", help="print one JSON object")
+    for parser in (p, a, b):
+        parser.add_argument("--json", action="store_true", help="print one JSON object")
 
 
 def load_weights(path_or_name: str) -> dict[str, Any]:
@@ -116,9 +107,8 @@ def _cmd_play(args: argparse.Namespace, console: Console) -> int:
     if args.json:
         console.file.write(json.dumps(summary) + "\n")
         return 0
-    table = Table(title=f"{args.episodes} games, {summary['policy']} policy, {doc['features']}, {width}x{height}")
-    for col in ("mean lines", "± s.e.", "median", "max", "pieces", "time [s]"):
-        table.add_column(col, justify="right")
+    table = right_table(f"{args.episodes} games, {summary['policy']} policy, {doc['features']}, {width}x{height}",
+                        ("mean lines", "± s.e.", "median", "max", "pieces", "time [s]"))
     table.add_row(f"{summary['mean_lines']:.1f}", f"{summary['stderr_lines']:.1f}",
                   f"{summary['median_lines']:.0f}", str(summary["max_lines"]), str(summary["pieces"]), f"{wall:.2f}")
     console.print(table)
@@ -136,9 +126,8 @@ def _cmd_afterstates(args: argparse.Namespace, console: Console) -> int:
     if args.json:
         console.file.write(json.dumps(after.to_dict()) + "\n")
         return 0
-    table = Table(title=f"{len(after)} placements of {args.piece} ({args.features} features)")
-    for col in ("orientation", "column", "rows cleared", "game over", *after.feature_names):
-        table.add_column(col, justify="right")
+    table = right_table(f"{len(after)} placements of {args.piece} ({args.features} features)",
+                        ("orientation", "column", "rows cleared", "game over", *after.feature_names))
     for j in range(len(after)):
         table.add_row(str(after.orientation[j]), str(after.column[j]), str(after.rows_cleared[j]),
                       "yes" if after.game_over[j] else "", *(f"{v:g}" for v in after.features[j]))
@@ -157,8 +146,7 @@ def bench_weights(features: str, width: int = 10) -> np.ndarray:
         w = np.zeros(2 * width + 2)
         w[:width], w[width:2 * width - 1], w[2 * width - 1], w[2 * width] = -1.0, -1.0, -1.0, -10.0
         return w
-    w = np.array([-1.0, 1, -1, -1, -4, -1] + ([0.0, 0.0] if features == "bcts" else []))
-    return w
+    return np.array([-1.0, 1, -1, -1, -4, -1] + ([0.0, 0.0] if features == "bcts" else []))
 
 
 def run_bench(features: str = "bt22", pieces: int = 2_000_000, repeats: int = 3,
@@ -188,9 +176,8 @@ def run_bench(features: str = "bt22", pieces: int = 2_000_000, repeats: int = 3,
                 best[n] = rec
     for n in threads:
         suffix = "" if n == 1 else "_all_cores"
-        out[f"placements_per_second{suffix}"] = float(best[n][0])
-        out[f"afterstates_per_second{suffix}"] = float(best[n][1])
-        out[f"lines_per_second{suffix}"] = float(best[n][2])
+        for j, what in enumerate(("placements", "afterstates", "lines")):
+            out[f"{what}_per_second{suffix}"] = float(best[n][j])
         out[f"threads{suffix}"] = used[n]
     set_threads(before)
     return out
@@ -201,9 +188,8 @@ def _cmd_bench(args: argparse.Namespace, console: Console) -> int:
     if args.json:
         console.file.write(json.dumps(data) + "\n")
         return 0
-    table = Table(title=f"greedy play on 10×20, {args.features} features (best of {args.repeats})")
-    for col in ("threads", "placements/s", "afterstates/s", "lines/s"):
-        table.add_column(col, justify="right")
+    table = right_table(f"greedy play on 10×20, {args.features} features (best of {args.repeats})",
+                        ("threads", "placements/s", "afterstates/s", "lines/s"))
     for suffix in ("", "_all_cores"):
         table.add_row(str(data[f"threads{suffix}"]), f"{data[f'placements_per_second{suffix}']:,.0f}",
                       f"{data[f'afterstates_per_second{suffix}']:,.0f}", f"{data[f'lines_per_second{suffix}']:,.0f}")

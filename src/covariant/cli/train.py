@@ -57,26 +57,25 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _weights_document(result: TrainingResult) -> dict[str, Any]:
-    s = result.settings
-    last = result.history[-1] if result.history else {}
-    from covariant.tetris.features import feature_names
     from covariant.tetris.board import parse_board_size
+    from covariant.tetris.features import feature_names
 
-    width = parse_board_size(s["board"])[0]
-    return {"features": s["features"], "train_board": s["board"], "feature_names": list(feature_names(
-        s["features"], width)), "weights": result.theta.tolist(), "method": s["method"],
-        "iterations": len(result.history), "games_per_iteration": s["episodes"],
-        "total_games": sum(h.get("episodes", 0) for h in result.history),
-        "total_pieces": sum(h.get("pieces", 0) for h in result.history),
-        "wall_time_s": round(float(last.get("wall_time_total") or 0.0), 3), "seed": s["seed"], "config": s}
+    s, history = result.settings, result.history
+    return {"features": s["features"], "train_board": s["board"],
+            "feature_names": list(feature_names(s["features"], parse_board_size(s["board"])[0])),
+            "weights": result.theta.tolist(), "method": s["method"], "iterations": len(history),
+            "games_per_iteration": s["episodes"], "total_games": sum(h.get("episodes", 0) for h in history),
+            "total_pieces": sum(h.get("pieces", 0) for h in history),
+            "wall_time_s": round(float((history[-1] if history else {}).get("wall_time_total") or 0.0), 3),
+            "seed": s["seed"], "config": s}
 
 
 def run_train(args: argparse.Namespace, console: Console) -> int:
     """Train, with a progress bar, write the outputs and print a summary (or the last record with ``--json``)."""
     if args.resume is not None:
-        given = sorted(k for k, v in flag_values(args).items())
-        if given or args.config is not None or getattr(args, "model", None) is not None:
-            first = given[0] if given else ("config" if args.config is not None else "MODEL")
+        given = sorted(flag_values(args))
+        if given or args.config is not None:  # a MODEL given is among the flags (``model``)
+            first = given[0] if given else "config"
             raise ValueError(f"resume: the settings come from the checkpoint; drop --{first}")
         from covariant.checkpoint import load_checkpoint
 
@@ -87,11 +86,9 @@ def run_train(args: argparse.Namespace, console: Console) -> int:
         if settings.get("out") is None:
             raise ValueError(f"out: checkpoint '{checkpoint.path}' names no output folder; resume it from a run's "
                              "folder or with covariant.training.resume")
-        done = checkpoint.state.iteration
-        parts = None
+        done, parts = checkpoint.state.iteration, None
     else:
-        settings = _settings(args)
-        done = 0
+        settings, done = _settings(args), 0
         parts = build_run(settings)  # every setting checked, the model loaded, before anything is written
     out = settings["out"]
     try:
@@ -126,13 +123,11 @@ def run_train(args: argparse.Namespace, console: Console) -> int:
                                        "files": {k: str(v) for k, v in paths.items()}}, allow_nan=False) + "\n")
         return 0
     accepted = sum(bool(h.get("accepted")) for h in result.history)
-    total = last.get("total_steps", 0)
     console.print(f"[bold]{escape(label)}[/bold]: {settings['method']} gradient, step {settings['step']}, "
-                  f"{len(result.history)} iterations × {settings['episodes']} episodes ({total} steps), "
-                  f"{accepted} steps accepted")
+                  f"{len(result.history)} iterations × {settings['episodes']} episodes "
+                  f"({last.get('total_steps', 0)} steps), {accepted} steps accepted")
     if last.get("J") is not None:
-        se = last.get("J_stderr")
-        exact = result.final_exact_J
+        se, exact = last.get("J_stderr"), result.final_exact_J
         console.print(f"last estimate J = {last['J']:.6g} ± {'n/a' if se is None else f'{se:.3g}'}"
                       + (f"; exact J at the final θ = {exact:.6g}" if exact is not None else ""))
     if result.evaluations:

@@ -12,10 +12,8 @@ import gymnasium
 __all__ = ["ENVIRONMENTS", "register_envs"]
 
 #: Environment id → entry point ("module:class").
-ENVIRONMENTS: dict[str, str] = {
-    "covariant/Tetris-v0": "covariant.tetris.env:TetrisEnv",
-    "covariant/LQR-v0": "covariant.lqr.env:LQREnv",
-}
+ENVIRONMENTS: dict[str, str] = {"covariant/Tetris-v0": "covariant.tetris.env:TetrisEnv",
+                                "covariant/LQR-v0": "covariant.lqr.env:LQREnv"}
 
 
 def register_envs() -> None:

@@ -33,30 +33,16 @@ from covariant.objectives import AverageReward, Discounted, FiniteHorizon, Objec
 from covariant.policies.base import FinitePolicy as Policy
 from covariant.policies.base import check_theta
 
-__all__ = [
-    "ExactAnalysis",
-    "ObjectiveSolution",
-    "analyze",
-    "closed_classes",
-    "compatible_critic_weights",
-    "compatible_regression_problem",
-    "discounted_occupancy",
-    "finite_horizon_state_distributions",
-    "objective_value",
-    "policy_reward",
-    "policy_transition",
-    "solve_objective",
-    "state_policy",
-    "stationary_distribution",
-]
+__all__ = ["ExactAnalysis", "ObjectiveSolution", "analyze", "closed_classes", "compatible_critic_weights",
+           "compatible_regression_problem", "discounted_occupancy", "finite_horizon_state_distributions",
+           "objective_value", "policy_reward", "policy_transition", "solve_objective", "state_policy",
+           "stationary_distribution"]
 
 
 def state_policy(model: FiniteModel, obs_probs: NDArray[np.float64]) -> NDArray[np.float64]:
     """π_s(a|s) = Σ_o O[s, o] π(a|o): the memoryless observation policy acting on hidden states (§4.3)."""
     model.check_policy_shape(*obs_probs.shape)
-    if model.is_pomdp:
-        return model.observation_matrix @ obs_probs
-    return obs_probs
+    return model.observation_matrix @ obs_probs if model.is_pomdp else obs_probs
 
 
 def policy_transition(model: FiniteModel, pi_s: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -83,11 +69,9 @@ _UNICHAIN_RCOND = 1e-10
 
 
 def stationary_distribution(P_pi: NDArray[np.float64]) -> NDArray[np.float64]:
-    """The unique stationary distribution d = d P_π of a unichain (Theorem 1's d).
-
-    Raises a ValueError when the chain has more than one recurrent class, since then the average reward depends
-    on the start state and Theorem 1's limit is not unique.
-    """
+    """The unique stationary distribution d = d P_π of a unichain (Theorem 1's d); a ValueError when the chain has
+    more than one recurrent class, since then the average reward depends on the start state and Theorem 1's limit
+    is not unique."""
     S = P_pi.shape[0]
     # For a unichain, (I − P_π)ᵀ with its last row replaced by ones is nonsingular; with several recurrent
     # classes it is singular. A well-conditioned factorisation therefore certifies a unichain, and only an
@@ -104,18 +88,13 @@ def stationary_distribution(P_pi: NDArray[np.float64]) -> NDArray[np.float64]:
         raise ValueError(f"objective 'average': the chain under this policy is not unichain — it has "
                          f"{len(classes)} recurrent classes ({shown}{'; …' if len(classes) > 3 else ''}); "
                          "use the finite or discounted objective")
-    rhs = np.zeros(S)
-    rhs[-1] = 1.0
-    d = scipy.linalg.lu_solve((lu, piv), rhs, check_finite=False)
-    d = np.clip(d, 0.0, None)
+    d = np.clip(scipy.linalg.lu_solve((lu, piv), np.eye(S)[-1], check_finite=False), 0.0, None)
     return d / d.sum()
 
 
-def discounted_occupancy(mu0: NDArray[np.float64], P_pi: NDArray[np.float64],
-                         discount: float) -> NDArray[np.float64]:
+def discounted_occupancy(mu0: NDArray[np.float64], P_pi: NDArray[np.float64], discount: float) -> NDArray[np.float64]:
     """ρ_γ(s) = Σ_t γᵗ P(s_t = s), the unnormalised discounted state occupancy (Theorem 2 before normalising)."""
-    S = P_pi.shape[0]
-    rho = scipy.linalg.solve((np.eye(S) - discount * P_pi).T, mu0, check_finite=False)
+    rho = scipy.linalg.solve((np.eye(P_pi.shape[0]) - discount * P_pi).T, mu0, check_finite=False)
     return np.clip(rho, 0.0, None)
 
 
@@ -131,11 +110,9 @@ def finite_horizon_state_distributions(mu0: NDArray[np.float64], P_pi: NDArray[n
 
 @dataclass(frozen=True)
 class ObjectiveSolution:
-    """The model-side quantities of one objective under one policy.
-
-    ``state_weights[s, a]`` is Σ_s-occupancy × Q: the policy gradient is
-    Σ_{o,a} π(a|o) (Oᵀ state_weights)[o, a] ∇log π(a|o). ``obs_weights`` are the w(o) of the metric.
-    """
+    """The model-side quantities of one objective under one policy. ``state_weights[s, a]`` is Σ_s-occupancy × Q:
+    the policy gradient is Σ_{o,a} π(a|o) (Oᵀ state_weights)[o, a] ∇log π(a|o). ``obs_weights`` are the w(o) of
+    the metric."""
 
     value: float
     state_weights: NDArray[np.float64]
@@ -203,8 +180,7 @@ def _(objective: FiniteHorizon, model, pi_s, P_pi, r_pi):  # type: ignore[no-unt
 def solve_objective(model: FiniteModel, obs_probs: NDArray[np.float64], objective: Objective) -> ObjectiveSolution:
     """Solve the model under a policy for one objective (§4.1–4.3)."""
     pi_s = state_policy(model, obs_probs)
-    P_pi = policy_transition(model, pi_s)
-    r_pi = policy_reward(model, pi_s)
+    P_pi, r_pi = policy_transition(model, pi_s), policy_reward(model, pi_s)
     J, weights, occupancy, metric_state_weights, Q, V = _solution(objective, model, pi_s, P_pi, r_pi)
     obs_weights = metric_state_weights @ model.observation_matrix if model.is_pomdp else metric_state_weights
     return ObjectiveSolution(value=J, state_weights=weights, state_occupancy=occupancy,
@@ -213,20 +189,11 @@ def solve_objective(model: FiniteModel, obs_probs: NDArray[np.float64], objectiv
 
 @dataclass(frozen=True)
 class ExactAnalysis:
-    """Exact paper quantities at one θ.
-
-    Attributes
-    ----------
-    objective: the objective analysed.
-    J: its value.
-    gradient: ∇θ J.
-    metric: the path-distribution metric (Algorithm 1 / Theorem 1 / Theorem 2, over observations for a POMDP).
-    natural_gradient: G⁺∇J (or (G + damping·I)⁻¹∇J).
-    obs_weights: w(o) with metric = Σ_o w(o) F(o).
-    q_values, state_values: Q(s, a) and V(s) (differential for the average objective; for the finite horizon
-        those of time 0 with T steps to go).
-    damping: the damping used.
-    """
+    """Exact paper quantities at one θ: the ``objective`` analysed, its value ``J``, the ``gradient`` ∇θ J, the
+    path-distribution ``metric`` (Algorithm 1 / Theorem 1 / Theorem 2, over observations for a POMDP), the
+    ``natural_gradient`` G⁺∇J (or (G + damping·I)⁻¹∇J), ``obs_weights`` w(o) with metric = Σ_o w(o) F(o),
+    ``q_values`` and ``state_values`` Q(s, a) and V(s) (differential for the average objective; for the finite
+    horizon those of time 0 with T steps to go), and the ``damping`` used."""
 
     objective: Objective
     J: float
@@ -247,33 +214,26 @@ class ExactAnalysis:
 
     def to_dict(self) -> dict[str, object]:
         """A JSON-ready summary (the ``covariant analyze --json`` object)."""
-        return {
-            **self.objective.to_settings(),
-            "damping": self.damping,
-            "J": self.J,
-            "gradient": self.gradient.tolist(),
-            "metric": self.metric.to_dense().tolist(),
-            "natural_gradient": self.natural_gradient.tolist(),
-            "observation_weights": self.obs_weights.tolist(),
-        }
+        return {**self.objective.to_settings(), "damping": self.damping, "J": self.J,
+                "gradient": self.gradient.tolist(), "metric": self.metric.to_dense().tolist(),
+                "natural_gradient": self.natural_gradient.tolist(), "observation_weights": self.obs_weights.tolist()}
 
 
-def _check_compatible(model: FiniteModel, policy: Policy) -> None:
+def _checked_theta(model: FiniteModel, policy: Policy, theta: ArrayLike) -> NDArray[np.float64]:
     model.check_policy_shape(policy.n_observations, policy.n_actions)
+    return check_theta(theta, policy.n_params)
 
 
 def objective_value(model: FiniteModel, policy: Policy, theta: ArrayLike, objective: Objective) -> float:
     """J(θ) alone."""
-    _check_compatible(model, policy)
-    theta = check_theta(theta, policy.n_params)
+    theta = _checked_theta(model, policy, theta)
     return solve_objective(model, policy.probs(theta), objective).value
 
 
 def analyze(model: FiniteModel, policy: Policy, theta: ArrayLike, objective: Objective, damping: float = 0.0,
             rtol: float = DEFAULT_RTOL) -> ExactAnalysis:
     """J, ∇J, the path metric and the natural gradient at θ, exactly (§2.4, §4)."""
-    _check_compatible(model, policy)
-    theta = check_theta(theta, policy.n_params)
+    theta = _checked_theta(model, policy, theta)
     obs_probs = policy.probs(theta)
     solution = solve_objective(model, obs_probs, objective)
     obs_state_weights = model.observation_matrix.T @ solution.state_weights if model.is_pomdp \
@@ -286,28 +246,23 @@ def analyze(model: FiniteModel, policy: Policy, theta: ArrayLike, objective: Obj
                          state_values=solution.state_values, damping=float(damping))
 
 
-def compatible_regression_problem(model: FiniteModel, policy: Policy, theta: ArrayLike,
-                                  objective: Objective) -> tuple[NDArray[np.float64], NDArray[np.float64],
-                                                                 NDArray[np.float64]]:
+def compatible_regression_problem(model: FiniteModel, policy: Policy, theta: ArrayLike, objective: Objective
+                                  ) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
     """The weighted least-squares problem of §5: rows (features ψ(o, a), targets A(s, a), weights) over every
     (s, o, a) — and, for the finite horizon, every time t, whose advantage A_t depends on t.
 
     The weights are the state-action distribution the objective's gradient is an expectation over:
     d(s) O[s, o] π(a|o) with d the stationary distribution (average), the unnormalised discounted occupancy
-    ρ_γ(s) = Σ_t γᵗ P(s_t = s) (discounted), or P(s_t = s) at each t < T (finite horizon).
-    """
-    _check_compatible(model, policy)
-    theta = check_theta(theta, policy.n_params)
+    ρ_γ(s) = Σ_t γᵗ P(s_t = s) (discounted), or P(s_t = s) at each t < T (finite horizon)."""
+    theta = _checked_theta(model, policy, theta)
     pi = policy.probs(theta)
     pi_s = state_policy(model, pi)
     P_pi = policy_transition(model, pi_s)
     S, Om, A = model.n_states, model.n_observations, model.n_actions
-    s_idx, o_idx, a_idx = (g.reshape(-1) for g in np.meshgrid(np.arange(S), np.arange(Om), np.arange(A),
-                                                                indexing="ij"))
+    s_idx, o_idx, a_idx = (g.reshape(-1) for g in np.meshgrid(np.arange(S), np.arange(Om), np.arange(A), indexing="ij"))
     features = policy.score(theta, o_idx, a_idx)
     sa_weight = model.observation_matrix[s_idx, o_idx] * pi[o_idx, a_idx]
-    return _regression_targets(objective, model, pi, pi_s, P_pi, features,
-                               (s_idx, a_idx, sa_weight))
+    return _regression_targets(objective, model, pi, pi_s, P_pi, features, (s_idx, a_idx, sa_weight))
 
 
 @singledispatch
@@ -350,8 +305,7 @@ def compatible_critic_weights(model: FiniteModel, policy: Policy, theta: ArrayLi
     finite-horizon objectives. For the discounted objective w = (1 − γ) G⁺∇J: J_γ sums γᵗ-discounted rewards
     (scale 1/(1 − γ)) while Theorem 2's metric averages over the *normalised* d_γ = (1 − γ) ρ_γ. The
     regression is dense, (S·Ω·A) × n rows (times T for the finite horizon); it is meant for small models and for
-    checking the identity, not for speed.
-    """
+    checking the identity, not for speed."""
     objective = Objective.average() if objective is None else objective
     features, targets, weights = compatible_regression_problem(model, policy, theta, objective)
     root = np.sqrt(weights)

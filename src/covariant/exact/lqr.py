@@ -41,22 +41,9 @@ from covariant.objectives import Objective
 from covariant.policies.base import check_theta
 from covariant.policies.gaussian import LinearGaussianPolicy
 
-__all__ = [
-    "METRIC_WEIGHTINGS",
-    "LQRAnalysis",
-    "LQRProblem",
-    "analyze_lqr",
-    "best_linear_gain",
-    "kakade_lqr",
-    "lqr_cost",
-    "lqr_gradient",
-    "lqr_kl",
-    "lqr_metric",
-    "lqr_value",
-    "mushroom_lqr",
-    "optimal_control",
-    "state_moments",
-]
+__all__ = ["METRIC_WEIGHTINGS", "LQRAnalysis", "LQRProblem", "analyze_lqr", "best_linear_gain", "kakade_lqr",
+           "lqr_cost", "lqr_gradient", "lqr_kl", "lqr_metric", "lqr_value", "mushroom_lqr", "optimal_control",
+           "state_moments"]
 
 METRIC_WEIGHTINGS: tuple[str, ...] = ("path", "discounted")
 
@@ -73,6 +60,13 @@ def _matrix(value: ArrayLike, name: str, shape: tuple[int, int] | None = None) -
     return M
 
 
+def _count(value: int, name: str, suffix: str = "") -> int:
+    """An integer >= 1 (bools refused), or a ValueError naming ``name``."""
+    if isinstance(value, bool) or int(value) != value or value < 1:
+        raise ValueError(f"{name}: must be an integer >= 1{suffix}, got {value!r}")
+    return int(value)
+
+
 def _psd(M: NDArray[np.float64], name: str) -> None:
     if not np.allclose(M, M.T, rtol=1e-10, atol=1e-12):
         raise ValueError(f"{name}: must be symmetric")
@@ -87,8 +81,7 @@ class LQRProblem:
 
     ``horizon`` T (None for an infinite horizon, which needs ``discount`` < 1); ``discount`` γ ∈ (0, 1].
     Scalars are accepted for 1-D problems. Matrices are validated (shapes, finiteness, Q, R, W, start_cov
-    symmetric positive semi-definite) with errors naming the field.
-    """
+    symmetric positive semi-definite) with errors naming the field."""
 
     A: NDArray[np.float64]
     B: NDArray[np.float64]
@@ -121,23 +114,17 @@ class LQRProblem:
         if m0.shape != (n,) or not np.all(np.isfinite(m0)):
             raise ValueError(f"start_mean: expected a finite vector of length {n}, got shape {m0.shape}")
         m0.setflags(write=False)
-        if self.horizon is not None and (isinstance(self.horizon, bool) or int(self.horizon) != self.horizon
-                                         or self.horizon < 1):
-            raise ValueError(f"horizon: must be an integer >= 1 or None (infinite), got {self.horizon!r}")
+        horizon = None if self.horizon is None else _count(self.horizon, "horizon", " or None (infinite)")
         gamma = float(self.discount)
         if not (math.isfinite(gamma) and 0.0 < gamma <= 1.0):
             raise ValueError(f"discount: must be in (0, 1], got {self.discount!r}")
         if self.horizon is None and gamma >= 1.0:
             raise ValueError("discount: an infinite horizon needs discount < 1")
-        for name, value in (("A", A), ("B", B), ("Q", Q), ("R", R), ("noise_cov", W), ("start_mean", m0),
-                            ("start_cov", S0)):
-            object.__setattr__(self, name, value)
-        object.__setattr__(self, "discount", gamma)
-        if self.horizon is not None:
-            object.__setattr__(self, "horizon", int(self.horizon))
         X0 = S0 + np.outer(m0, m0)
         X0.setflags(write=False)
-        object.__setattr__(self, "_second_moment0", X0)
+        for name, value in (("A", A), ("B", B), ("Q", Q), ("R", R), ("noise_cov", W), ("start_mean", m0),
+                            ("start_cov", S0), ("discount", gamma), ("horizon", horizon), ("_second_moment0", X0)):
+            object.__setattr__(self, name, value)
 
     @property
     def state_dim(self) -> int:
@@ -168,12 +155,11 @@ class LQRProblem:
     def check_policy(self, policy: LinearGaussianPolicy) -> None:
         """The exact analysis needs a linear Gaussian policy over φ(x) = x of matching sizes."""
         if not isinstance(policy, LinearGaussianPolicy):
-            raise ValueError(f"policy: the exact LQR analysis needs a LinearGaussianPolicy, got "
+            raise ValueError("policy: the exact LQR analysis needs a LinearGaussianPolicy, got "
                              f"{type(policy).__name__}")
         if policy.n_features != self.state_dim or policy.action_dim != self.action_dim:
-            raise ValueError(f"policy: expected features = state dimension {self.state_dim} and "
-                             f"{self.action_dim} action dimension(s), got {policy.n_features} and "
-                             f"{policy.action_dim}")
+            raise ValueError(f"policy: expected features = state dimension {self.state_dim} and {self.action_dim} "
+                             f"action dimension(s), got {policy.n_features} and {policy.action_dim}")
 
 
 def kakade_lqr(horizon: int = 20) -> LQRProblem:
@@ -186,47 +172,23 @@ def mushroom_lqr(dimensions: int = 2, horizon: int = 100, discount: float = 0.99
                  start: float = 10.0) -> LQRProblem:
     """MushroomRL 1.10's ``LQR.generate(dimensions, horizon, gamma)`` rebuilt: A = B = I, Q = diag(1 − ε, ε, …),
     R = diag(ε, 1 − ε, …) (the first state is the principal one), deterministic dynamics, x₀ = 10·1."""
-    if isinstance(dimensions, bool) or int(dimensions) != dimensions or dimensions < 1:
-        raise ValueError(f"dimensions: must be an integer >= 1, got {dimensions!r}")
-    d = int(dimensions)
-    Q = eps * np.eye(d)
-    R = (1.0 - eps) * np.eye(d)
-    Q[0, 0] = 1.0 - eps
-    R[0, 0] = eps
+    d = _count(dimensions, "dimensions")
+    Q, R = eps * np.eye(d), (1.0 - eps) * np.eye(d)
+    Q[0, 0], R[0, 0] = 1.0 - eps, eps
     return LQRProblem(A=np.eye(d), B=np.eye(d), Q=Q, R=R, noise_cov=np.zeros((d, d)), start_mean=np.full(d, start),
                       start_cov=np.zeros((d, d)), horizon=horizon, discount=discount, name=f"mushroom-lqr-{d}d")
-
-
-def _gain_and_variance(problem: LQRProblem, policy: LinearGaussianPolicy,
-                       theta: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-    problem.check_policy(policy)
-    theta = check_theta(theta, policy.n_params)
-    return policy.gain(theta), policy.std(theta) ** 2
-
-
-def _closed_loop(problem: LQRProblem, G: NDArray[np.float64]) -> NDArray[np.float64]:
-    return problem.A + problem.B @ G
-
-
-def _check_stable(problem: LQRProblem, AG: NDArray[np.float64]) -> None:
-    rho = float(np.max(np.abs(np.linalg.eigvals(AG))))
-    if math.sqrt(problem.discount) * rho >= 1.0:
-        raise ValueError(f"theta: the closed loop A + BG has spectral radius {rho:.4g} >= 1/√γ, so the "
-                         "infinite-horizon discounted cost is infinite")
 
 
 def state_moments(problem: LQRProblem, gain: ArrayLike, variances: ArrayLike) -> NDArray[np.float64]:
     """X_t = E[x_t x_tᵀ] for t < T under u ~ N(Gx, diag(variances)), shape (T, n, n) (finite horizon only)."""
     if problem.horizon is None:
         raise ValueError("horizon: state_moments needs a finite horizon; the discounted sum is in lqr_cost")
-    G = np.asarray(gain, dtype=np.float64)
-    AG = _closed_loop(problem, G)
+    AG = problem.A + problem.B @ np.asarray(gain, dtype=np.float64)
     E = problem.B @ np.diag(np.asarray(variances, dtype=np.float64)) @ problem.B.T + problem.noise_cov
     X = np.empty((problem.horizon, problem.state_dim, problem.state_dim))
     X[0] = problem.second_moment0
-    AGT = AG.T
     for t in range(1, problem.horizon):
-        X[t] = AG @ X[t - 1] @ AGT + E
+        X[t] = AG @ X[t - 1] @ AG.T + E
     return X
 
 
@@ -243,16 +205,18 @@ class _Solution:
 
 def _solve(problem: LQRProblem, G: NDArray[np.float64], var: NDArray[np.float64]) -> _Solution:
     """The recursions of the module docstring, finite or infinite horizon."""
-    A, B, Q, R = problem.A, problem.B, problem.Q, problem.R
-    gamma = problem.discount
-    AG = _closed_loop(problem, G)
+    A, B, Q, R, gamma = problem.A, problem.B, problem.Q, problem.R, problem.discount
+    AG = A + B @ G
     M = Q + G.T @ R @ G
     D = np.diag(var)
     E = B @ D @ B.T + problem.noise_cov
     trRD = float(np.trace(R @ D))
     if problem.horizon is None:
-        _check_stable(problem, AG)
         root = math.sqrt(gamma)
+        rho = float(np.max(np.abs(np.linalg.eigvals(AG))))
+        if root * rho >= 1.0:
+            raise ValueError(f"theta: the closed loop A + BG has spectral radius {rho:.4g} >= 1/√γ, so the "
+                             "infinite-horizon discounted cost is infinite")
         # Σ_t γᵗ X_t = X0 + γ A_G (Σ) A_Gᵀ + γ/(1−γ) E ;  P = M + γ A_Gᵀ P A_G
         S = scipy.linalg.solve_discrete_lyapunov(root * AG, problem.second_moment0 + gamma / (1 - gamma) * E)
         P = scipy.linalg.solve_discrete_lyapunov(root * AG.T, M)
@@ -279,8 +243,8 @@ def _solve(problem: LQRProblem, G: NDArray[np.float64], var: NDArray[np.float64]
 
 def lqr_cost(problem: LQRProblem, policy: LinearGaussianPolicy, theta: ArrayLike) -> float:
     """The expected discounted cost C(θ) = −J(θ)."""
-    G, var = _gain_and_variance(problem, policy, theta)
-    return _solve(problem, G, var).cost
+    problem.check_policy(policy)
+    return _prepared(problem, policy, theta)[1].cost
 
 
 def lqr_value(problem: LQRProblem, policy: LinearGaussianPolicy, theta: ArrayLike) -> float:
@@ -288,24 +252,30 @@ def lqr_value(problem: LQRProblem, policy: LinearGaussianPolicy, theta: ArrayLik
     return -lqr_cost(problem, policy, theta)
 
 
+def _prepared(problem: LQRProblem, policy: LinearGaussianPolicy,
+              theta: ArrayLike) -> tuple[NDArray[np.float64], _Solution]:
+    """θ checked, then the policy, and the recursions solved at θ."""
+    theta = check_theta(theta, policy.n_params)
+    problem.check_policy(policy)
+    return theta, _solve(problem, policy.gain(theta), policy.std(theta) ** 2)
+
+
 def _theta_gradient(policy: LinearGaussianPolicy, theta: NDArray[np.float64], sol: _Solution) -> NDArray[np.float64]:
     """∇θ J by the chain rule: G = s₁K, D_jj = exp(2 s₂ ψ_j)."""
     parts = [-policy.mean_scale * sol.grad_gain.reshape(-1)]
     if policy.learn_std:
-        var = policy.std(theta) ** 2
-        parts.append(-sol.grad_var * 2.0 * policy.log_std_scale * var)
+        parts.append(-sol.grad_var * 2.0 * policy.log_std_scale * policy.std(theta) ** 2)
     return np.concatenate(parts)
 
 
 def lqr_gradient(problem: LQRProblem, policy: LinearGaussianPolicy, theta: ArrayLike) -> NDArray[np.float64]:
     """∇θ J (module docstring for the formulas)."""
-    theta = check_theta(theta, policy.n_params)
-    G, var = _gain_and_variance(problem, policy, theta)
-    return _theta_gradient(policy, theta, _solve(problem, G, var))
+    return _theta_gradient(policy, *_prepared(problem, policy, theta))
 
 
-def _weighted_moment(problem: LQRProblem, sol: _Solution, weighting: str) -> tuple[NDArray[np.float64], float]:
-    """(Σ_t w_t X_t, Σ_t w_t) of a metric weighting: w_t = 1 (``path``) or (1 − γ)γᵗ (``discounted``)."""
+def _weighted_moment(problem: LQRProblem, sol: _Solution, weighting: str | None) -> tuple[NDArray[np.float64], float]:
+    """(Σ_t w_t X_t, Σ_t w_t) of a weighting: w_t = 1 (``path``), (1 − γ)γᵗ (``discounted``) or None (the default)."""
+    weighting = weighting or problem.default_weighting()
     if weighting not in METRIC_WEIGHTINGS:
         raise ValueError(f"weighting: unknown '{weighting}' (choose from {', '.join(METRIC_WEIGHTINGS)})")
     gamma = problem.discount
@@ -319,29 +289,20 @@ def _weighted_moment(problem: LQRProblem, sol: _Solution, weighting: str) -> tup
     return (1.0 - gamma) * sol.moment_sum, 1.0 - gamma ** steps  # Σ_{t<T} (1 − γ)γᵗ
 
 
-def _metric_from(problem: LQRProblem, policy: LinearGaussianPolicy, theta: NDArray[np.float64], sol: _Solution,
-                 weighting: str) -> DenseMetric:
-    C, total = _weighted_moment(problem, sol, weighting)
-    return DenseMetric(policy.fisher_from_moments(theta, C, total))
-
-
 def lqr_kl(problem: LQRProblem, policy: LinearGaussianPolicy, theta: ArrayLike, theta_new: ArrayLike,
            weighting: str | None = None) -> float:
     """The exact path KL Σ_t w_t E_{x_t ~ θ}[KL(π_θ(·|x_t) ‖ π_θ'(·|x_t))] under θ's state distribution, with the
     metric's weights (its second-order term is ½ΔᵀGΔ, §3)."""
-    theta = check_theta(theta, policy.n_params)
-    G, var = _gain_and_variance(problem, policy, theta)
-    C, total = _weighted_moment(problem, _solve(problem, G, var), weighting or problem.default_weighting())
-    return policy.kl_from_moments(theta, theta_new, C, total)
+    theta, sol = _prepared(problem, policy, theta)
+    return policy.kl_from_moments(theta, theta_new, *_weighted_moment(problem, sol, weighting))
 
 
 def lqr_metric(problem: LQRProblem, policy: LinearGaussianPolicy, theta: ArrayLike,
                weighting: str | None = None) -> DenseMetric:
     """The path-distribution metric Σ_t w_t E[F(x_t)]: ``path`` (w_t = 1, Algorithm 1's G_T) or ``discounted``
     (w_t = (1 − γ)γᵗ, Theorem 2); default :meth:`LQRProblem.default_weighting`."""
-    theta = check_theta(theta, policy.n_params)
-    G, var = _gain_and_variance(problem, policy, theta)
-    return _metric_from(problem, policy, theta, _solve(problem, G, var), weighting or problem.default_weighting())
+    theta, sol = _prepared(problem, policy, theta)
+    return DenseMetric(policy.fisher_from_moments(theta, *_weighted_moment(problem, sol, weighting)))
 
 
 @dataclass(frozen=True)
@@ -359,11 +320,9 @@ class LQRAnalysis:
 def analyze_lqr(problem: LQRProblem, policy: LinearGaussianPolicy, theta: ArrayLike, weighting: str | None = None,
                 damping: float = 0.0) -> LQRAnalysis:
     """Everything at θ from one pass of the recursions."""
-    theta = check_theta(theta, policy.n_params)
-    G, var = _gain_and_variance(problem, policy, theta)
-    sol = _solve(problem, G, var)
+    theta, sol = _prepared(problem, policy, theta)
     weighting = weighting or problem.default_weighting()
-    metric = _metric_from(problem, policy, theta, sol, weighting)
+    metric = DenseMetric(policy.fisher_from_moments(theta, *_weighted_moment(problem, sol, weighting)))
     grad = _theta_gradient(policy, theta, sol)
     return LQRAnalysis(J=-sol.cost, gradient=grad, metric=metric, natural_gradient=metric.solve(grad, damping=damping),
                        weighting=weighting, damping=damping)
@@ -376,10 +335,8 @@ def optimal_control(problem: LQRProblem) -> tuple[NDArray[np.float64], float]:
     P_T = 0 gives time-varying gains G_t = −γ(R + γBᵀP_{t+1}B)⁺BᵀP_{t+1}A, returned as (T, m, n), and
     J* = −[tr(P₀X₀) + Σ_{t≥1} γᵗ tr(P_t W)]. Infinite horizon: the discounted algebraic Riccati equation (DARE
     with √γA, √γB; needs R positive definite), one gain (m, n) and J* = −[tr(PX₀) + γ/(1−γ) tr(PW)].
-    A Gaussian policy with σ > 0 pays extra for its noise, so J* is the supremum over σ → 0.
-    """
-    A, B, Q, R, W = problem.A, problem.B, problem.Q, problem.R, problem.noise_cov
-    gamma = problem.discount
+    A Gaussian policy with σ > 0 pays extra for its noise, so J* is the supremum over σ → 0."""
+    A, B, Q, R, W, gamma = problem.A, problem.B, problem.Q, problem.R, problem.noise_cov, problem.discount
     if problem.horizon is None:
         root = math.sqrt(gamma)
         P = scipy.linalg.solve_discrete_are(root * A, root * B, Q, R)
@@ -404,9 +361,9 @@ def best_linear_gain(problem: LQRProblem, policy: LinearGaussianPolicy, log_std:
                      tol: float = 1e-10) -> tuple[NDArray[np.float64], float]:
     """The best *stationary* gain for a fixed σ (the policy's fixed σ, or ``log_std``) and its value J.
 
-    Minimises the exact cost over G with its exact gradient (BFGS, gradient tolerance ``tol`` × |C|), started from the Riccati gain; this is the
-    optimum a stationary linear Gaussian policy can reach, the reference of the LQR learning benchmark.
-    """
+    Minimises the exact cost over G with its exact gradient (BFGS, gradient tolerance ``tol`` × |C|), started from
+    the Riccati gain; this is the optimum a stationary linear Gaussian policy can reach, the reference of the LQR
+    learning benchmark."""
     problem.check_policy(policy)
     ls = policy.fixed_log_std if log_std is None else np.broadcast_to(np.asarray(log_std, float), (policy.action_dim,))
     var = np.exp(2.0 * np.asarray(ls, dtype=np.float64))

@@ -26,8 +26,7 @@ from covariant.updates import TrialOutcome
 
 __all__ = ["FiniteOracle", "LQROracle"]
 
-_COST_LIMIT = 1e12
-"""An LQR cost beyond this counts as divergence."""
+_COST_LIMIT = 1e12  # an LQR cost beyond this counts as divergence
 
 
 def _exact_fit(natural: NDArray[np.float64], weights: NDArray[np.float64]) -> CriticFit:
@@ -44,11 +43,10 @@ class FiniteOracle:
 
     def evidence(self, policy: Any, theta: NDArray[np.float64], iteration: int) -> Evidence:
         result = analyze(self.model, policy, theta, self.objective)
-        weights = result.obs_weights
 
         def trial(delta: NDArray[np.float64]) -> TrialOutcome:
             new = theta + delta
-            kl = float(policy.kl_table(theta, new) @ weights)
+            kl = float(policy.kl_table(theta, new) @ result.obs_weights)
             try:
                 gain = objective_value(self.model, policy, new, self.objective) - result.J
             except ValueError:  # e.g. the average reward of a chain that split

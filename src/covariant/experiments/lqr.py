@@ -41,21 +41,14 @@ __all__ = ["LQRExperimentConfig", "LQRExperimentResult", "LQRRun", "n_runs", "ru
 
 @dataclass(frozen=True)
 class LQRExperimentConfig:
-    """Settings of the experiment.
-
-    Attributes:
-        scalings: the (s₁, s₂) compared; the first is the reference for the covariance gap.
-        start: (θ₁s₁, θ₂s₂) at the start, the same controller for every scaling.
-        constant_step: α of the exact constant-step runs (shared by every run).
-        metric_length: ε of the metric-length runs, exact and sampled.
-        iterations: steps of each exact run.
-        sampled_iterations, episodes: steps of each sampled run and episodes per step (0 iterations: no sampled
-            runs).
-        seed: seeds the sampled runs; every sampled run starts from the same seed, so the natural runs see the
-            same noise and (being covariant sample by sample) follow the same controller path for every scaling.
-        level: the relative gap to the optimal cost that counts as reached (0.01 = within 1 %).
-        horizon: the problem's horizon T.
-    """
+    """Settings of the experiment: ``scalings``, the (s₁, s₂) compared (the first is the reference for the
+    covariance gap); ``start``, (θ₁s₁, θ₂s₂) at the start, the same controller for every scaling; ``constant_step``,
+    α of the exact constant-step runs (shared by every run); ``metric_length``, ε of the metric-length runs, exact
+    and sampled; ``iterations``, steps of each exact run; ``sampled_iterations`` and ``episodes``, steps of each
+    sampled run and episodes per step (0 iterations: no sampled runs); ``seed``, which seeds the sampled runs (every
+    sampled run starts from the same seed, so the natural runs see the same noise and, being covariant sample by
+    sample, follow the same controller path for every scaling); ``level``, the relative gap to the optimal cost that
+    counts as reached (0.01 = within 1 %); ``horizon``, the problem's horizon T."""
 
     scalings: tuple[tuple[float, float], ...] = ((1.0, 1.0), (0.1, 1.0), (10.0, 1.0))
     start: tuple[float, float] = (-0.8, -0.8)
@@ -128,16 +121,12 @@ class LQRExperimentResult:
             if reached is not None:  # beyond it σ is tiny and the cost flat: compare the paths up to there
                 n = min(n, reached + 1)
             gap = float(np.nanmax(np.abs(ref.controller[:n] - r.controller[:n]))) if n else math.nan
-            rows.append({
-                "method": r.method, "mode": r.mode, "step_rule": r.step_rule, "step_size": r.step_size,
-                "scaling": list(r.scaling),
-                f"iterations_to_{c.level:g}": r.first_reaching(target),
-                "iterations_to_22": r.first_reaching(1.1 * self.optimal_cost),
-                "final_cost": float(r.costs[-1]) if np.isfinite(r.costs[-1]) else None,
-                "diverged_at": r.diverged_at,
-                "env_steps": r.env_steps,
-                "controller_gap": gap if math.isfinite(gap) else None,
-            })
+            rows.append({"method": r.method, "mode": r.mode, "step_rule": r.step_rule, "step_size": r.step_size,
+                         "scaling": list(r.scaling), f"iterations_to_{c.level:g}": r.first_reaching(target),
+                         "iterations_to_22": r.first_reaching(1.1 * self.optimal_cost),
+                         "final_cost": float(r.costs[-1]) if np.isfinite(r.costs[-1]) else None,
+                         "diverged_at": r.diverged_at, "env_steps": r.env_steps,
+                         "controller_gap": gap if math.isfinite(gap) else None})
         return {"problem": "x' = 0.7x + u + e, e ~ N(0,1), cost x^2, x0 ~ N(0,1)", "horizon": c.horizon,
                 "optimal_cost": self.optimal_cost, "target_cost": target, "config": asdict(c), "runs": rows}
 
@@ -146,32 +135,19 @@ def _controller(policy: LinearGaussianPolicy, theta: NDArray[np.float64]) -> NDA
     return np.array([policy.gain(theta)[0, 0], policy.log_std(theta)[0]])
 
 
-def _record_path(policy: LinearGaussianPolicy, theta0: NDArray[np.float64], iterations: int
-                 ) -> tuple[list[NDArray[np.float64]], Callable[[LoopState], None]]:
-    thetas = [theta0]
-
-    def keep(state: LoopState) -> None:
-        thetas.append(state.theta.copy())
-
-    return thetas, keep
-
-
-def _costs(history: tuple[dict[str, Any], ...], final: float | None, length: int, key: str) -> NDArray[np.float64]:
-    costs = np.full(length, np.nan)
-    values = [h.get(key) for h in history] + [final]
-    for k, J in enumerate(values[:length]):
-        if J is not None:
-            costs[k] = -J
-    return costs
+def _start(scaling: tuple[float, float], config: LQRExperimentConfig) -> tuple[
+        LinearGaussianPolicy, NDArray[np.float64], list[NDArray[np.float64]], Callable[[LoopState], None]]:
+    """The policy of a scaling, its start θ₀, and the iterates θ₀, θ₁, … with the callback that keeps them."""
+    policy = LinearGaussianPolicy(1, 1, mean_scale=scaling[0], log_std_scale=scaling[1])
+    thetas = [policy.theta_from([[config.start[0]]], [config.start[1]])]
+    return policy, thetas[0], thetas, lambda state: thetas.append(state.theta.copy())
 
 
 def _exact_run(problem: LQRProblem, scaling: tuple[float, float], method: str, rule: str, size: float,
                config: LQRExperimentConfig) -> LQRRun:
     """Exact ascent on the one loop (:class:`~covariant.exact.oracles.LQROracle`): Δθ = α d or ε d/√(dᵀG_Td),
     d = ∇J or G_T⁺∇J; it ends where the cost stops being finite or a step is refused (θ would stay put)."""
-    policy = LinearGaussianPolicy(1, 1, mean_scale=scaling[0], log_std_scale=scaling[1])
-    theta0 = policy.theta_from([[config.start[0]]], [config.start[1]])
-    thetas, keep = _record_path(policy, theta0, config.iterations)
+    policy, theta0, thetas, keep = _start(scaling, config)
 
     def stop_on_refusal(state: LoopState) -> None:
         state.stop = state.stop or not state.record["accepted"]
@@ -196,23 +172,20 @@ def _exact_run(problem: LQRProblem, scaling: tuple[float, float], method: str, r
     return LQRRun(method, "exact", rule, size, tuple(scaling), costs, ctrl, diverged)
 
 
-def _sampled_run(problem: LQRProblem, scaling: tuple[float, float], method: str,
-                 config: LQRExperimentConfig) -> LQRRun:
+def _sampled_run(problem: LQRProblem, scaling: tuple[float, float], method: str, config: LQRExperimentConfig) -> LQRRun:
     """Sampled training on ``covariant/LQR-v0`` (the one loop, :func:`covariant.training.train`), each iterate
     scored by its exact cost."""
     from covariant.training import train
 
-    policy = LinearGaussianPolicy(1, 1, mean_scale=scaling[0], log_std_scale=scaling[1])
-    theta0 = policy.theta_from([[config.start[0]]], [config.start[1]])
-    thetas, keep = _record_path(policy, theta0, config.sampled_iterations)
+    policy, theta0, thetas, keep = _start(scaling, config)
     result = train(env="covariant/LQR-v0", env_kwargs={"problem": problem}, method=method, objective="finite",
                    horizon=config.horizon, iterations=config.sampled_iterations, episodes=config.episodes,
                    step=f"metric-length:{config.metric_length!r}", estimator="gpomdp", baseline="mean",
                    metric="per-step", num_envs=config.episodes, mean_scale=scaling[0], log_std_scale=scaling[1],
                    init_log_std=config.start[1], theta=theta0.tolist(), seed=config.seed, callbacks=[keep])
     history = result.history
-    n = len(history) + 1
-    costs = _costs(history, result.final_exact_J, n, "exact_J")
+    values = [h.get("exact_J") for h in history] + [result.final_exact_J]
+    costs = np.array([np.nan if J is None else -J for J in values], dtype=np.float64)
     costs[np.isnan(costs)] = np.inf
     controllers = np.array([_controller(policy, th) for th in thetas])
     diverged = next((h["iteration"] for h in history if h.get("diverged")), None)
@@ -273,16 +246,14 @@ def _plot(result: LQRExperimentResult) -> Figure:
                     ha="right", va="top")
         ax.axhline(result.config.level * result.optimal_cost, color="0.4", linewidth=0.8, linestyle="--",
                    label=f"{100 * result.config.level:g} % of the optimum")
-        ax.set_xscale("log")
-        ax.set_yscale("log")
+        ax.set(xscale="log", yscale="log")
         gaps = np.concatenate([result.run(m, mode, rule, sc).costs - result.optimal_cost
                                for m in ("vanilla", "natural") for sc in result.config.scalings])
         gaps = gaps[np.isfinite(gaps) & (gaps > 0)]
         if gaps.size:  # below 1e-6 the runs sit at the optimum to rounding
             level = result.config.level * result.optimal_cost
             ax.set_ylim(bottom=max(1e-6, 0.5 * min(float(gaps.min()), level)))
-        ax.set_xlabel("iteration + 1")
-        ax.set_ylabel("cost − optimal cost (20)")
+        ax.set(xlabel="iteration + 1", ylabel="cost − optimal cost (20)")
         ax.set_title(title, fontsize=10)
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=7)

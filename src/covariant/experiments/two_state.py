@@ -38,16 +38,10 @@ LEVELS = (1.9, 1.99)
 
 @dataclass(frozen=True)
 class TwoStateConfig:
-    """Settings of the demonstration.
-
-    Attributes:
-        scales: the λ values compared; the first is the reference for the covariance gap.
-        start_stay: π(stay | s) at the start for s = 0, 1 (paper §2.2: 0.8 and 0.1).
-        constant_step: α of the constant rule, shared by every run.
-        metric_length: ε of the fixed-metric-length rule, shared by every run.
-        iterations: steps per run.
-        methods, step_rules: which runs to make.
-    """
+    """Settings of the demonstration: ``scales``, the λ values compared (the first is the reference for the
+    covariance gap); ``start_stay``, π(stay | s) at the start for s = 0, 1 (paper §2.2: 0.8 and 0.1);
+    ``constant_step`` α of the constant rule and ``metric_length`` ε of the fixed-metric-length rule, each shared by
+    every run; ``iterations``, steps per run; ``methods`` and ``step_rules``, which runs to make."""
 
     scales: tuple[float, ...] = (1.0, 0.5, 2.0)
     start_stay: tuple[float, float] = (0.8, 0.1)
@@ -121,11 +115,10 @@ class TwoStateRun:
     def summary(self) -> dict[str, Any]:
         """The row of ``summary.json``."""
         hit = {f"iterations_to_{level}": self.trace.first_iteration_reaching(level) for level in LEVELS}
-        rejected = int((~self.trace.accepted).sum())
         return {"method": self.method, "scale": self.scale, "step_rule": self.step_rule,
                 "step_size": self.trace.step_size, **hit, "final_J": float(self.trace.values[-1]),
                 "J_at_1000": float(self.trace.values[min(1000, self.trace.values.size - 1)]),
-                "covariance_gap": self.covariance_gap, "rejected_steps": rejected}
+                "covariance_gap": self.covariance_gap, "rejected_steps": int((~self.trace.accepted).sum())}
 
 
 @dataclass(frozen=True)
@@ -144,8 +137,7 @@ class TwoStateResult:
 
     def summary(self) -> dict[str, Any]:
         """The content of ``summary.json``."""
-        config = asdict(self.config)
-        return {"experiment": "two-state", "objective": "average", "config": config,
+        return {"experiment": "two-state", "objective": "average", "config": asdict(self.config),
                 "runs": [r.summary() for r in self.runs]}
 
 
@@ -155,18 +147,13 @@ def log_odds(policy: TabularSoftmaxPolicy, theta: NDArray[np.float64]) -> NDArra
     return logp[:, 0] - logp[:, 1]
 
 
-def _start_logits(start_stay: tuple[float, float]) -> NDArray[np.float64]:
-    p = np.asarray(start_stay, dtype=np.float64)
-    return np.log(np.column_stack([p, 1.0 - p]))
-
-
-def run_two_state(config: TwoStateConfig | None = None,
-                  on_run: Callable[[int], None] | None = None) -> TwoStateResult:
+def run_two_state(config: TwoStateConfig | None = None, on_run: Callable[[int], None] | None = None) -> TwoStateResult:
     """Make every (method, λ, step rule) run of the demonstration; ``on_run(n_done)`` is called after each."""
     config = config or TwoStateConfig()
     model = two_state_mdp()
     objective = Objective.average()
-    logits0 = _start_logits(config.start_stay)
+    p = np.asarray(config.start_stay, dtype=np.float64)
+    logits0 = np.log(np.column_stack([p, 1.0 - p]))
     runs: list[TwoStateRun] = []
     for step_rule in config.step_rules:
         step_size = config.constant_step if step_rule == "constant" else config.metric_length
@@ -177,8 +164,7 @@ def run_two_state(config: TwoStateConfig | None = None,
                 trace = exact_ascent(model, policy, policy.theta_from_logits(logits0), objective, method=method,
                                      step_rule=step_rule, step_size=step_size, iterations=config.iterations)
                 path = np.array([log_odds(policy, th) for th in trace.thetas])
-                if reference is None:
-                    reference = path
+                reference = path if reference is None else reference
                 gap = float(np.max(np.abs(path - reference)))
                 runs.append(TwoStateRun(method, float(scale), step_rule, trace, path, gap))
                 if on_run is not None:
@@ -190,8 +176,7 @@ def _save_figure(fig: Figure, path: Path) -> None:
     atomic_write(path, lambda handle: fig.savefig(handle, format="png", dpi=120, bbox_inches="tight"))
 
 
-_STYLES = ("-", "--", ":", "-.")
-_MARKERS = ("o", "s", "^", "D")
+_STYLES, _MARKERS = ("-", "--", ":", "-."), ("o", "s", "^", "D")
 
 
 def _plot_paths(result: TwoStateResult, method: str, title: str, last: int | None = None,
@@ -208,9 +193,7 @@ def _plot_paths(result: TwoStateResult, method: str, title: str, last: int | Non
         ax.plot(reference.log_odds[:, 0], reference.log_odds[:, 1], color="0.5", linewidth=1.0,
                 label=f"{reference.method}, λ = {reference.scale:g} (all iterations)")
     ax.plot(*result.runs[0].log_odds[0], "k*", markersize=10, label="start")
-    ax.set_xlabel("log π(stay|0) / π(move|0)")
-    ax.set_ylabel("log π(stay|1) / π(move|1)")
-    ax.set_title(title)
+    ax.set(xlabel="log π(stay|0) / π(move|0)", ylabel="log π(stay|1) / π(move|1)", title=title)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     return fig
@@ -226,12 +209,9 @@ def _plot_values(result: TwoStateResult) -> Figure:
                 run = result.run(method, scale, rule)
                 k = np.arange(1, run.trace.values.size + 1)
                 ax.plot(k, run.trace.values, _STYLES[i % 4], color=color, label=f"{method}, λ = {scale:g}")
-        ax.set_xscale("log")
-        ax.set_xlabel("iteration + 1")
-        ax.set_ylabel("average reward J")
         size = result.config.constant_step if rule == "constant" else result.config.metric_length
-        ax.set_title(f"{rule} step ({'α' if rule == 'constant' else 'ε'} = {size:g})")
-        ax.set_ylim(0.5, 2.05)
+        ax.set(xscale="log", xlabel="iteration + 1", ylabel="average reward J", ylim=(0.5, 2.05),
+               title=f"{rule} step ({'α' if rule == 'constant' else 'ε'} = {size:g})")
         ax.grid(alpha=0.3, which="both")
         ax.legend(fontsize=8)
     return fig
@@ -244,8 +224,7 @@ def write_two_state(result: TwoStateResult, out_dir: str | Path) -> dict[str, Pa
              "summary": out / "summary.json"}
     alpha = result.config.constant_step
     _save_figure(_plot_paths(result, "vanilla", f"Vanilla gradient, constant step α = {alpha:g}, "
-                             f"{result.config.iterations} iterations (Fig. 2)"),
-                 paths["fig2"])
+                             f"{result.config.iterations} iterations (Fig. 2)"), paths["fig2"])
     _save_figure(_plot_values(result), paths["fig4"])
     natural = result.run("natural", result.config.scales[0], "constant")
     reached = natural.trace.first_iteration_reaching(LEVELS[-1])

@@ -31,16 +31,13 @@ class FeatureMap(Protocol):
     @property
     def obs_dim(self) -> int:
         """d."""
-        ...
 
     @property
     def n_features(self) -> int:
         """k."""
-        ...
 
     def __call__(self, obs: ArrayLike) -> NDArray[np.float64]:
         """φ(obs), shape (..., k)."""
-        ...
 
 
 class _Base:
@@ -61,9 +58,7 @@ class _Base:
         return x
 
     def _with_bias(self, phi: NDArray[np.float64]) -> NDArray[np.float64]:
-        if not self.bias:
-            return phi
-        return np.concatenate([phi, np.ones(phi.shape[:-1] + (1,))], axis=-1)
+        return np.concatenate([phi, np.ones(phi.shape[:-1] + (1,))], axis=-1) if self.bias else phi
 
 
 class IdentityFeatures(_Base):
@@ -98,8 +93,7 @@ class PolynomialFeatures(_Base):
 
     def __call__(self, obs: ArrayLike) -> NDArray[np.float64]:
         x = self._check(obs)
-        cols = [np.prod(x[..., list(m)], axis=-1) for m in self.monomials]
-        return self._with_bias(np.stack(cols, axis=-1))
+        return self._with_bias(np.stack([np.prod(x[..., list(m)], axis=-1) for m in self.monomials], axis=-1))
 
     def __repr__(self) -> str:
         return f"PolynomialFeatures(obs_dim={self._d}, degree={self.degree}, bias={self.bias})"
@@ -117,8 +111,7 @@ class RandomFourierFeatures(_Base):
         ell = np.broadcast_to(np.asarray(bandwidth, dtype=np.float64), (self._d,)).copy()
         if not np.all(np.isfinite(ell)) or np.any(ell <= 0):
             raise ValueError(f"bandwidth: must be finite and > 0, got {bandwidth!r}")
-        self.count = int(n_features)
-        self.bandwidth = ell
+        self.count, self.bandwidth = int(n_features), ell
         self.frequencies = rng.standard_normal((self.count, self._d)) / ell[None, :]
         self.phases = rng.uniform(0.0, 2.0 * math.pi, self.count)
 

@@ -20,7 +20,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
-from covariant.exact.lqr import LQRProblem, kakade_lqr
+from covariant.exact.lqr import LQRProblem, _count, kakade_lqr
 
 __all__ = ["LQREnv", "LQRVectorEnv"]
 
@@ -47,8 +47,7 @@ class LQREnv(gymnasium.Env):
         self.problem = kakade_lqr() if problem is None else problem
         self.horizon = self.problem.horizon if self.problem.horizon is not None else int(max_steps)
         self.observation_space, self.action_space = _spaces(self.problem)
-        self._noise_root = _psd_root(self.problem.noise_cov)
-        self._start_root = _psd_root(self.problem.start_cov)
+        self._noise_root, self._start_root = _psd_root(self.problem.noise_cov), _psd_root(self.problem.start_cov)
         self._state: NDArray[np.float64] | None = None
         self._t = 0
 
@@ -124,29 +123,23 @@ class LQRVectorEnv(VectorEnv):
     ignored and reward 0, as Gymnasium's own vector environments do by default) or ``DISABLED`` (the caller resets
     copies with ``reset(seed=[…], options={"reset_mask": mask})``). Each copy's start state and noise come from its
     own seed through a counter-based stream (:func:`_splitmix_normals`), so an episode depends on its seed alone;
-    ``reset(seed=s)`` with an int seeds copy e with s + e, as Gymnasium does.
-    """
+    ``reset(seed=s)`` with an int seeds copy e with s + e, as Gymnasium does."""
 
     def __init__(self, num_envs: int, problem: LQRProblem | None = None, max_steps: int = 1000,
                  autoreset_mode: AutoresetMode = AutoresetMode.NEXT_STEP, horizon: int | None = None) -> None:
-        if isinstance(num_envs, bool) or int(num_envs) != num_envs or num_envs < 1:
-            raise ValueError(f"num_envs: must be an integer >= 1, got {num_envs!r}")
-        self.problem = kakade_lqr() if problem is None else problem
-        self.num_envs = int(num_envs)
+        self.num_envs = _count(num_envs, "num_envs")
+        self.problem = p = kakade_lqr() if problem is None else problem
         self.metadata = {"autoreset_mode": AutoresetMode(autoreset_mode)}
-        self.horizon = int(horizon or (self.problem.horizon if self.problem.horizon is not None else max_steps))
-        self.single_observation_space, self.single_action_space = _spaces(self.problem)
+        self.horizon = int(horizon or (p.horizon if p.horizon is not None else max_steps))
+        self.single_observation_space, self.single_action_space = _spaces(p)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self._noise_root_T = _psd_root(self.problem.noise_cov).T
-        self._start_root_T = _psd_root(self.problem.start_cov).T
-        self._noisy = bool(np.any(self.problem.noise_cov != 0))  # deterministic dynamics draw no noise
-        p = self.problem
+        self._noisy = bool(np.any(p.noise_cov != 0))  # deterministic dynamics draw no noise
         self._by_A, self._by_B = _rows_times(p.A.T), _rows_times(p.B.T)
         self._by_Q, self._by_R = _rows_times(p.Q), _rows_times(p.R)
-        self._by_noise, self._by_start = _rows_times(self._noise_root_T), _rows_times(self._start_root_T)
+        self._by_noise, self._by_start = _rows_times(_psd_root(p.noise_cov).T), _rows_times(_psd_root(p.start_cov).T)
         self._seeds = np.arange(self.num_envs, dtype=np.uint64)
-        self._x = np.zeros((self.num_envs, self.problem.state_dim))
+        self._x = np.zeros((self.num_envs, p.state_dim))
         self._t = np.zeros(self.num_envs, dtype=np.int64)
         self._noise = np.zeros((self.num_envs, self.horizon, p.state_dim) if self._noisy else (0,))
         self._pending_reset = np.zeros(self.num_envs, dtype=bool)
@@ -172,8 +165,7 @@ class LQRVectorEnv(VectorEnv):
             if mask.shape != (self.num_envs,):
                 raise ValueError(f"reset_mask: expected shape ({self.num_envs},), got {mask.shape}")
         if seed is None:
-            fresh = np.random.SeedSequence().generate_state(self.num_envs, dtype=np.uint64)
-            self._seeds[mask] = fresh[mask]
+            self._seeds[mask] = np.random.SeedSequence().generate_state(self.num_envs, dtype=np.uint64)[mask]
         elif isinstance(seed, (int, np.integer)):
             self._seeds[mask] = (int(seed) + np.arange(self.num_envs, dtype=np.uint64))[mask]
         else:

@@ -5,14 +5,5 @@ from covariant.policies.gaussian import LinearGaussianPolicy
 from covariant.policies.reparam import LinearReparameterizedPolicy, ReparameterizedPolicy, ScaledPolicy
 from covariant.policies.softmax import LinearSoftmaxFeaturePolicy, LinearSoftmaxPolicy, TabularSoftmaxPolicy
 
-__all__ = [
-    "FinitePolicy",
-    "LinearGaussianPolicy",
-    "LinearReparameterizedPolicy",
-    "LinearSoftmaxFeaturePolicy",
-    "LinearSoftmaxPolicy",
-    "Policy",
-    "ReparameterizedPolicy",
-    "ScaledPolicy",
-    "TabularSoftmaxPolicy",
-]
+__all__ = ["FinitePolicy", "LinearGaussianPolicy", "LinearReparameterizedPolicy", "LinearSoftmaxFeaturePolicy",
+           "LinearSoftmaxPolicy", "Policy", "ReparameterizedPolicy", "ScaledPolicy", "TabularSoftmaxPolicy"]

@@ -1,35 +1,31 @@
 """Linear Gaussian policies u ~ N(s₁ K φ(x), diag σ²) with log σ = s₂ ψ, over continuous observations.
 
-These are the controllers of Kakade's LQR experiment (Kakade 2002, §5) and of Peters' robot-control work, the
-continuous counterpart of the softmax policies of paper §2.2. Their observation input is a *feature vector*
-φ(x) ∈ ℝᵏ (:class:`~covariant.policies.base.Policy` over feature rows).
+These are the controllers of Kakade's LQR experiment (Kakade 2002, §5) and of Peters' robot-control work, the continuous
+counterpart of the softmax policies of paper §2.2. Their observation input is a *feature vector* φ(x) ∈ ℝᵏ
+(:class:`~covariant.policies.base.Policy` over feature rows).
 
-Parameters are one flat vector θ = [vec(K), ψ]: K is m×k stored row by row (K[j, l] at index j·k + l) and ψ has
-one entry per action dimension (absent when the standard deviation is fixed). The scales s₁ (``mean_scale``) and
+Parameters are one flat vector θ = [vec(K), ψ]: K is m×k stored row by row (K[j, l] at index j·k + l) and ψ has one
+entry per action dimension (absent when the standard deviation is fixed). The scales s₁ (``mean_scale``) and
 s₂ (``log_std_scale``) are the reparameterization of the experiment — like the softmax scale λ they change the
-coordinates but not the family of controllers, so a covariant rule must move the policy the same way for every
-choice.
+coordinates but not the family of controllers, so a covariant rule must move the policy the same way for every choice.
 
 Closed forms (with μ = s₁ K φ, D = diag σ², r = u − μ):
 
 * log π(u|x) = −½ Σ_j (r_j/σ_j)² − Σ_j log σ_j − (m/2) log 2π;
 * ∂ log π/∂K[j, l] = s₁ r_j φ_l / σ_j²,  ∂ log π/∂ψ_j = s₂ (r_j²/σ_j² − 1);
 * F(x) = E[score scoreᵀ]: block j of K is s₁² φφᵀ/σ_j², the ψ block is 2 s₂² I, and the cross terms vanish
-  (odd moments of a centred Gaussian).
-"""
+  (odd moments of a centred Gaussian)."""
 
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
 
 import numpy as np
+import scipy.special
 from numpy.typing import ArrayLike, NDArray
 
-import scipy.special
-
 from covariant.metric import DenseMetric
-from covariant.policies.base import PolicyBase, check_path_weights, check_theta
+from covariant.policies.base import Draw, FeaturePolicyBase, check_path_weights, check_theta
 
 __all__ = ["LinearGaussianPolicy"]
 
@@ -43,44 +39,29 @@ def _mean_rows(phi: ArrayLike, gain: NDArray[np.float64]) -> NDArray[np.float64]
     return np.multiply(x[..., None, :], np.ascontiguousarray(gain), order="C").sum(axis=-1)
 
 
-class LinearGaussianPolicy(PolicyBase):
-    """u ~ N(s₁ K φ(x), diag σ²), log σ = s₂ ψ, with θ = [vec(K), ψ] (module docstring for the formulas).
+class LinearGaussianPolicy(FeaturePolicyBase):
+    """u ~ N(s₁ K φ(x), diag σ²), log σ = s₂ ψ, with θ = [vec(K), ψ] (module docstring for the formulas). ``n_features``
+    is k, the length of φ(x); ``n_actions`` m, the action dimension; ``mean_scale`` s₁ and ``log_std_scale`` s₂ are
+    non-zero. With ``learn_std`` False, σ is fixed to ``exp(fixed_log_std)`` (a scalar or one value per action
+    dimension) and θ = vec(K) only."""
 
-    Args:
-        n_features: k, the length of φ(x).
-        n_actions: m, the action dimension.
-        mean_scale: s₁ (non-zero).
-        log_std_scale: s₂ (non-zero).
-        learn_std: if False, σ is fixed to ``exp(fixed_log_std)`` and θ = vec(K) only.
-        fixed_log_std: log σ when ``learn_std`` is False (a scalar or one value per action dimension).
-    """
+    discrete = False  # actions are real vectors
 
     def __init__(self, n_features: int, n_actions: int, mean_scale: float = 1.0, log_std_scale: float = 1.0,
                  learn_std: bool = True, fixed_log_std: ArrayLike = 0.0) -> None:
-        if isinstance(n_features, bool) or int(n_features) != n_features or n_features < 1:
-            raise ValueError(f"n_features: must be an integer >= 1, got {n_features!r}")
-        if isinstance(n_actions, bool) or int(n_actions) != n_actions or n_actions < 1:
-            raise ValueError(f"n_actions: must be an integer >= 1, got {n_actions!r}")
+        for name, value in (("n_features", n_features), ("n_actions", n_actions)):
+            if isinstance(value, bool) or int(value) != value or value < 1:
+                raise ValueError(f"{name}: must be an integer >= 1, got {value!r}")
         for name, value in (("mean_scale", mean_scale), ("log_std_scale", log_std_scale)):
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value != 0):
                 raise ValueError(f"{name}: must be finite and non-zero, got {value!r}")
-        self._k = int(n_features)
-        self._m = int(n_actions)
-        self.mean_scale = float(mean_scale)
-        self.log_std_scale = float(log_std_scale)
-        self.learn_std = bool(learn_std)
+        self._k, self._m = int(n_features), int(n_actions)
+        self.mean_scale, self.log_std_scale, self.learn_std = float(mean_scale), float(log_std_scale), bool(learn_std)
         fixed = np.broadcast_to(np.asarray(fixed_log_std, dtype=np.float64), (self._m,)).copy()
         if not np.all(np.isfinite(fixed)):
             raise ValueError("fixed_log_std: must be finite")
         fixed.setflags(write=False)
         self.fixed_log_std = fixed
-
-    # ---------------------------------------------------------------------------------------------- shapes
-
-    @property
-    def n_features(self) -> int:
-        """k, the length of φ(x)."""
-        return self._k
 
     @property
     def action_dim(self) -> int:
@@ -98,31 +79,18 @@ class LinearGaussianPolicy(PolicyBase):
         return self.n_mean_params + (self._m if self.learn_std else 0)
 
     @property
-    def discrete(self) -> bool:
-        """False: actions are real vectors."""
-        return False
-
-    @property
     def uniforms_per_step(self) -> int:
         """m: one uniform per action dimension (u = μ + σΦ⁻¹(U))."""
         return self._m
 
-    def _obs_batch_shape(self, obs: ArrayLike) -> tuple[int, ...]:
-        return np.shape(obs)[:-1]
-
-    # ------------------------------------------------------------------------------------ parameterization
-
     def gain(self, theta: ArrayLike) -> NDArray[np.float64]:
         """The effective gain s₁K, shape (m, k): the mean is gain @ φ(x)."""
-        theta = check_theta(theta, self.n_params)
-        return self.mean_scale * theta[:self.n_mean_params].reshape(self._m, self._k)
+        return self.mean_scale * check_theta(theta, self.n_params)[:self.n_mean_params].reshape(self._m, self._k)
 
     def log_std(self, theta: ArrayLike) -> NDArray[np.float64]:
         """log σ = s₂ψ (or the fixed value), shape (m,)."""
         theta = check_theta(theta, self.n_params)
-        if not self.learn_std:
-            return self.fixed_log_std.copy()
-        return self.log_std_scale * theta[self.n_mean_params:]
+        return self.log_std_scale * theta[self.n_mean_params:] if self.learn_std else self.fixed_log_std.copy()
 
     def std(self, theta: ArrayLike) -> NDArray[np.float64]:
         """σ, shape (m,)."""
@@ -138,25 +106,16 @@ class LinearGaussianPolicy(PolicyBase):
         if self.learn_std:
             if log_std is None:
                 raise ValueError("log_std: this policy learns σ, so give log σ for each action dimension")
-            ls = np.broadcast_to(np.asarray(log_std, dtype=np.float64), (self._m,))
-            parts.append(ls / self.log_std_scale)
+            parts.append(np.broadcast_to(np.asarray(log_std, dtype=np.float64), (self._m,)) / self.log_std_scale)
         elif log_std is not None:
             raise ValueError("log_std: this policy's σ is fixed (learn_std=False)")
         return check_theta(np.concatenate(parts), self.n_params)
-
-    def _features(self, x: ArrayLike) -> NDArray[np.float64]:
-        phi = np.asarray(x, dtype=np.float64)
-        if phi.ndim < 1 or phi.shape[-1] != self._k:
-            raise ValueError(f"features: expected shape (..., {self._k}), got {phi.shape}")
-        return phi
 
     def _actions(self, u: ArrayLike, batch_shape: tuple[int, ...]) -> NDArray[np.float64]:
         a = np.asarray(u, dtype=np.float64)
         if a.shape != batch_shape + (self._m,):
             raise ValueError(f"actions: expected shape {batch_shape + (self._m,)}, got {a.shape}")
         return a
-
-    # -------------------------------------------------------------------------------------------- density
 
     def mean(self, theta: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
         """μ(x) = s₁ K φ(x), shape (..., m)."""
@@ -168,11 +127,9 @@ class LinearGaussianPolicy(PolicyBase):
 
     def actions_from_uniforms(self, theta: ArrayLike, x: ArrayLike, uniforms: ArrayLike) -> NDArray[np.float64]:
         """u = μ(x) + σ Φ⁻¹(U), U uniform of shape (..., m)."""
-        mu = self.mean(theta, x)
-        return mu + self.std(theta) * scipy.special.ndtri(np.asarray(uniforms, dtype=np.float64))
+        return self.mean(theta, x) + self.std(theta) * scipy.special.ndtri(np.asarray(uniforms, dtype=np.float64))
 
-    def bind_sampler(self, theta: ArrayLike, greedy: bool = False
-                     ) -> Callable[[NDArray[np.float64], NDArray[np.float64]], NDArray[np.float64]]:
+    def bind_sampler(self, theta: ArrayLike, greedy: bool = False) -> Draw:
         """``draw(x, uniforms)``: :meth:`actions_from_uniforms` (or :meth:`mode`) at a fixed θ, with θ checked and
         the gain and σ computed once — the same numbers, for samplers that draw at every time step."""
         gain, std = np.ascontiguousarray(self.gain(theta)), self.std(theta)
@@ -195,14 +152,10 @@ class LinearGaussianPolicy(PolicyBase):
     def kl(self, theta: ArrayLike, theta_new: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
         """KL(π_θ(·|x) ‖ π_θ'(·|x)) for each x, shape (...):
         Σ_j [log σ'_j − log σ_j + (σ_j² + (μ_j − μ'_j)²)/(2σ'_j²) − ½]."""
-        phi = self._features(x)
-        dmu = phi @ (self.gain(theta) - self.gain(theta_new)).T
+        dmu = self._features(x) @ (self.gain(theta) - self.gain(theta_new)).T
         ls, ls_new = self.log_std(theta), self.log_std(theta_new)
-        var_ratio = np.exp(2.0 * (ls - ls_new))
-        const = (ls_new - ls + 0.5 * var_ratio - 0.5).sum()
+        const = (ls_new - ls + 0.5 * np.exp(2.0 * (ls - ls_new)) - 0.5).sum()
         return const + 0.5 * (dmu * dmu * np.exp(-2.0 * ls_new)).sum(axis=-1)
-
-    # ------------------------------------------------------------------------------------------- scores
 
     def _score_factors(self, theta: ArrayLike, phi: NDArray[np.float64],
                        u: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
@@ -221,8 +174,7 @@ class LinearGaussianPolicy(PolicyBase):
             parts.append(std_factor)
         return np.concatenate(parts, axis=-1)
 
-    def path_score_sums(self, theta: ArrayLike, x: ArrayLike, u: ArrayLike,
-                        weights: ArrayLike) -> NDArray[np.float64]:
+    def path_score_sums(self, theta: ArrayLike, x: ArrayLike, u: ArrayLike, weights: ArrayLike) -> NDArray[np.float64]:
         """Σ_t w[i, t] ∇θ log π(u_{i,t} | x_{i,t}) for each path i, shape (N, n_params), without forming the
         per-step score array: the K block is Σ_t (w_t s₁ r_t/σ²) φ_tᵀ, one (m × T)·(T × k) product per path."""
         phi = self._features(x)
@@ -231,11 +183,7 @@ class LinearGaussianPolicy(PolicyBase):
             raise ValueError(f"weights: expected shape {phi.shape[:2]} like the paths (N, T), got {w.shape}")
         mean_factor, std_factor = self._score_factors(theta, phi, u)
         K_part = np.einsum("itj,itl->ijl", mean_factor * w[..., None], phi).reshape(phi.shape[0], -1)
-        if not self.learn_std:
-            return K_part
-        return np.concatenate([K_part, np.einsum("it,itj->ij", w, std_factor)], axis=1)
-
-    # ------------------------------------------------------------------------------------------- Fisher
+        return np.concatenate([K_part, np.einsum("it,itj->ij", w, std_factor)], axis=1) if self.learn_std else K_part
 
     def fisher(self, theta: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
         """F(x) = E_u[score scoreᵀ] at one feature vector x (k,), shape (n_params, n_params)."""
@@ -247,12 +195,7 @@ class LinearGaussianPolicy(PolicyBase):
     def fisher_metric(self, theta: ArrayLike, x: ArrayLike, weights: ArrayLike) -> DenseMetric:
         """Σ_i w_i F(x_i) for feature rows x (M, k) and weights (M,) (Theorems 1–2 over visited states):
         K block j = s₁² C/σ_j² with C = Σ_i w_i φ_i φ_iᵀ, ψ block = 2 s₂² (Σ_i w_i) I."""
-        phi = self._features(x)
-        w = np.asarray(weights, dtype=np.float64)
-        if phi.ndim != 2 or w.shape != (phi.shape[0],):
-            raise ValueError(f"weights: expected shape ({phi.shape[0]},) for features {phi.shape}, got {w.shape}")
-        if not np.all(np.isfinite(w)) or np.any(w < 0):
-            raise ValueError("weights: must be finite and non-negative")
+        phi, w = self._weighted_rows(x, weights)
         return DenseMetric(self.fisher_from_moments(theta, (phi * w[:, None]).T @ phi, float(w.sum())))
 
     def fisher_rows(self, theta: ArrayLike, x: ArrayLike, weights: ArrayLike) -> NDArray[np.float64]:
@@ -280,17 +223,14 @@ class LinearGaussianPolicy(PolicyBase):
 
     def fisher_from_moments(self, theta: ArrayLike, second_moment: ArrayLike, total_weight: float
                             ) -> NDArray[np.float64]:
-        """The metric E_w[F(x)] from the weighted second moment C = Σ w φφᵀ (k, k) and the total weight Σ w.
-
-        The Fisher matrix of a linear Gaussian depends on the states only through C, which is how the exact LQR
-        analysis (:mod:`covariant.lqr`) gets the path metric from the state covariances.
-        """
+        """The metric E_w[F(x)] from the weighted second moment C = Σ w φφᵀ (k, k) and the total weight Σ w. The Fisher
+        matrix of a linear Gaussian depends on the states only through C, which is how the exact LQR analysis
+        (:mod:`covariant.lqr`) gets the path metric from the state covariances."""
         C = np.asarray(second_moment, dtype=np.float64)
         if C.shape != (self._k, self._k):
             raise ValueError(f"second_moment: expected shape ({self._k}, {self._k}), got {C.shape}")
         inv_var = np.exp(-2.0 * self.log_std(theta))
-        G = np.zeros((self.n_params, self.n_params))
-        k = self._k
+        G, k = np.zeros((self.n_params, self.n_params)), self._k
         for j in range(self._m):
             G[j * k:(j + 1) * k, j * k:(j + 1) * k] = self.mean_scale ** 2 * inv_var[j] * C
         if self.learn_std:

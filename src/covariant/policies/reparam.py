@@ -1,9 +1,8 @@
 """Reparameterized policies θ = f(η): the same family of controllers under other coordinates (paper §2.1).
 
-A covariant rule moves the *policy* the same way whatever the coordinates; these wrappers are the tool for
-checking that. Scores follow the chain rule ∇η log π = Jᵀ ∇θ log π with J = ∂θ/∂η, and every Fisher matrix is
-pulled back as Jᵀ F J.
-"""
+A covariant rule moves the *policy* the same way whatever the coordinates; these wrappers are the tool for checking
+that. Scores follow the chain rule ∇η log π = Jᵀ ∇θ log π with J = ∂θ/∂η, and every Fisher matrix is pulled back as
+Jᵀ F J."""
 
 from __future__ import annotations
 
@@ -14,27 +13,21 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from covariant.metric import Metric
-from covariant.policies.base import Policy, check_theta
+from covariant.policies.base import Draw, Policy, check_theta
 
 __all__ = ["LinearReparameterizedPolicy", "ReparameterizedPolicy", "ScaledPolicy"]
 
 
 class ReparameterizedPolicy:
-    """The policy ``inner`` seen through θ = forward(η), with Jacobian ``jacobian(η)`` of shape (n_θ, n_η).
+    """The policy ``inner`` seen through θ = forward(η), with Jacobian ``jacobian(η)`` of shape (n_θ, n_η). Every part
+    of the protocol is the inner policy's at f(η): scores and score sums are multiplied by J, metrics pulled back as
+    Jᵀ G J; sampling, probabilities and KL are unchanged. A finite inner policy keeps its table."""
 
-    Every part of the protocol is the inner policy's at f(η): scores and score sums are multiplied by J, metrics
-    pulled back as Jᵀ G J; sampling, probabilities and KL are unchanged. A finite inner policy keeps its table.
-    """
-
-    def __init__(self, inner: Policy, n_params: int,
-                 forward: Callable[[NDArray[np.float64]], NDArray[np.float64]],
+    def __init__(self, inner: Policy, n_params: int, forward: Callable[[NDArray[np.float64]], NDArray[np.float64]],
                  jacobian: Callable[[NDArray[np.float64]], NDArray[np.float64]]) -> None:
         if isinstance(n_params, bool) or int(n_params) != n_params or int(n_params) < 1:
             raise ValueError(f"n_params: must be a positive integer, got {n_params!r}")
-        self.inner = inner
-        self._n_params = int(n_params)
-        self._forward = forward
-        self._jacobian = jacobian
+        self.inner, self._n_params, self._forward, self._jacobian = inner, int(n_params), forward, jacobian
 
     @property
     def n_params(self) -> int:
@@ -75,7 +68,7 @@ class ReparameterizedPolicy:
     def sample(self, theta: ArrayLike, obs: ArrayLike, rng: np.random.Generator) -> NDArray[Any]:
         return self.inner.sample(self.inner_theta(theta), obs, rng)
 
-    def bind_sampler(self, theta: ArrayLike, greedy: bool = False) -> Callable[[Any, Any], NDArray[Any]]:
+    def bind_sampler(self, theta: ArrayLike, greedy: bool = False) -> Draw:
         return self.inner.bind_sampler(self.inner_theta(theta), greedy)
 
     def mode(self, theta: ArrayLike, obs: ArrayLike) -> NDArray[Any]:
@@ -136,14 +129,12 @@ class LinearReparameterizedPolicy(ReparameterizedPolicy):
             raise ValueError(f"offset: expected a finite vector of length {inner.n_params}")
         M.setflags(write=False)
         b.setflags(write=False)
-        self.matrix = M
-        self.offset = b
+        self.matrix, self.offset = M, b
         super().__init__(inner, M.shape[1], forward=lambda eta: M @ eta + b, jacobian=lambda eta: M)
 
     def eta_from_theta(self, theta: ArrayLike) -> NDArray[np.float64]:
         """A least-squares η with M η + b = θ (exact when θ − b lies in the range of M)."""
-        theta = check_theta(theta, self.inner.n_params)
-        return np.linalg.lstsq(self.matrix, theta - self.offset, rcond=None)[0]
+        return np.linalg.lstsq(self.matrix, check_theta(theta, self.inner.n_params) - self.offset, rcond=None)[0]
 
 
 class ScaledPolicy(ReparameterizedPolicy):
@@ -154,8 +145,7 @@ class ScaledPolicy(ReparameterizedPolicy):
             raise ValueError(f"scale: must be finite and non-zero, got {scale}")
         self.scale = float(scale)
         n = inner.n_params
-        super().__init__(inner, n, forward=lambda eta: self.scale * eta,
-                         jacobian=lambda eta: self.scale * np.eye(n))
+        super().__init__(inner, n, forward=lambda eta: self.scale * eta, jacobian=lambda eta: self.scale * np.eye(n))
 
     def score(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
         return self.scale * self.inner.score(self.inner_theta(theta), obs, actions)

@@ -2,25 +2,24 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from covariant.metric import BlockDiagonalMetric, DenseMetric
-from covariant.policies.base import PolicyBase, check_obs_actions, check_path_weights, check_theta, sample_from_probs
+from covariant.policies.base import (FeaturePolicyBase, PolicyBase, check_indices, check_obs_actions,
+                                     check_path_weights, check_theta, sample_from_probs)
 
 __all__ = ["LinearSoftmaxPolicy", "TabularSoftmaxPolicy", "softmax_fisher_blocks"]
 
 
 def softmax_fisher_blocks(probs: NDArray[np.float64]) -> NDArray[np.float64]:
-    """diag(π(·|o)) − π(·|o)π(·|o)ᵀ for each row o of ``probs``: the Fisher matrix of a categorical
-    distribution in its logits, shape (Ω, A, A).
-
-    The diagonal π_a(1 − π_a) is formed as π_a Σ_{b≠a} π_b, with the sum for each row's most likely action taken
-    over the other entries directly, so every entry keeps full relative accuracy even for a nearly deterministic
-    policy (where 1 − π_a would cancel catastrophically).
-    """
-    rows = np.arange(probs.shape[0])
-    top = probs.argmax(axis=1)
+    """diag(π(·|o)) − π(·|o)π(·|o)ᵀ for each row o of ``probs``: the Fisher matrix of a categorical distribution in its
+    logits, shape (Ω, A, A). The diagonal π_a(1 − π_a) is formed as π_a Σ_{b≠a} π_b, with the sum for each row's most
+    likely action taken over the other entries directly, so every entry keeps full relative accuracy even for a nearly
+    deterministic policy (where 1 − π_a would cancel catastrophically)."""
+    rows, top = np.arange(probs.shape[0]), probs.argmax(axis=1)
     others = probs.sum(axis=1, keepdims=True) - probs
     without_top = probs.copy()
     without_top[rows, top] = 0.0
@@ -29,6 +28,12 @@ def softmax_fisher_blocks(probs: NDArray[np.float64]) -> NDArray[np.float64]:
     diag = np.arange(probs.shape[1])
     blocks[:, diag, diag] = probs * others
     return blocks
+
+
+def _log_softmax(logits: NDArray[np.float64]) -> NDArray[np.float64]:
+    """log π over the last axis by log-sum-exp (finite for any finite logits)."""
+    shifted = logits - logits.max(axis=-1, keepdims=True)
+    return shifted - np.log(np.exp(shifted).sum(axis=-1, keepdims=True))
 
 
 def _check_obs_weights(weights: ArrayLike, n_observations: int) -> NDArray[np.float64]:
@@ -48,43 +53,35 @@ def _check_action_weights(weights: ArrayLike, shape: tuple[int, int]) -> NDArray
 
 
 class _SoftmaxPolicyBase(PolicyBase):
-    """Shared machinery of softmax policies over finite observations: log-sum-exp normalisation, a one-entry cache
-    of π(·|·; θ), and the per-observation parts of the protocol read off the table.
-
-    The cache holds the read-only probabilities of the most recent θ, since exact analysis and the estimators ask
-    for π several times at the same θ (gradient, metric, value, KL).
-    """
+    """Shared machinery of softmax policies over finite observations: log-sum-exp normalisation, a one-entry cache of
+    π(·|·; θ), and the per-observation parts of the protocol read off the table. The cache holds the read-only
+    probabilities of the most recent θ, since exact analysis and the estimators ask for π several times at the same θ
+    (gradient, metric, value, KL)."""
 
     _cache_key: bytes | None = None
     _cache_log_probs: NDArray[np.float64] | None = None
     _cache_probs: NDArray[np.float64] | None = None
+    _dims: tuple[int, int, int]  # (Ω, A, n_params)
+    logits: Callable[[ArrayLike], NDArray[np.float64]]  # the (Ω, A) logits at θ
+    observation_metric: Callable[[ArrayLike, ArrayLike], BlockDiagonalMetric | DenseMetric]
 
     @property
     def n_params(self) -> int:
-        raise NotImplementedError
+        return self._dims[2]
 
     @property
     def n_observations(self) -> int:
-        raise NotImplementedError
+        return self._dims[0]
 
     @property
     def n_actions(self) -> int:
-        raise NotImplementedError
-
-    def logits(self, theta: ArrayLike) -> NDArray[np.float64]:
-        """The (Ω, A) logits at θ."""
-        raise NotImplementedError
-
-    def observation_metric(self, theta: ArrayLike, obs_weights: ArrayLike) -> BlockDiagonalMetric | DenseMetric:
-        raise NotImplementedError
+        return self._dims[1]
 
     def _log_and_probs(self, theta: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         theta = check_theta(theta, self.n_params)
         key = theta.tobytes()
         if key != self._cache_key or self._cache_probs is None or self._cache_log_probs is None:
-            logits = self.logits(theta)
-            shifted = logits - logits.max(axis=1, keepdims=True)
-            log_p = shifted - np.log(np.exp(shifted).sum(axis=1, keepdims=True))
+            log_p = _log_softmax(self.logits(theta))
             probs = np.exp(log_p)
             log_p.setflags(write=False)
             probs.setflags(write=False)
@@ -105,11 +102,7 @@ class _SoftmaxPolicyBase(PolicyBase):
         return int(obs)
 
     def _obs_index(self, obs: ArrayLike) -> NDArray[np.int64]:
-        obs = np.asarray(obs)
-        if obs.size and (not np.issubdtype(obs.dtype, np.integer) or obs.min() < 0
-                         or obs.max() >= self.n_observations):
-            raise ValueError(f"obs: expected integers in [0, {self.n_observations})")
-        return obs.astype(np.int64, copy=False)
+        return check_indices(obs, self.n_observations, "obs")
 
     def actions_from_uniforms(self, theta: ArrayLike, obs: ArrayLike, uniforms: ArrayLike) -> NDArray[np.int64]:
         """Inverse-CDF draws from π(·|o), one uniform per observation (shape obs.shape + (1,))."""
@@ -153,38 +146,22 @@ class _SoftmaxPolicyBase(PolicyBase):
 
 
 class TabularSoftmaxPolicy(_SoftmaxPolicyBase):
-    """π(a|o) = exp(λ θ[o·A + a]) / Σ_b exp(λ θ[o·A + b]) (paper §2.2, DESIGN.md indexing).
-
-    The score is ∇θ log π(a|o) = λ (e_{o,a} − π(·|o)) on the block of observation o and zero elsewhere, so every
-    metric Σ_o w(o) F(o) is block-diagonal with blocks λ² w(o) (diag π(·|o) − π(·|o)π(·|o)ᵀ).
-    """
+    """π(a|o) = exp(λ θ[o·A + a]) / Σ_b exp(λ θ[o·A + b]) (paper §2.2, DESIGN.md indexing). The score is
+    ∇θ log π(a|o) = λ (e_{o,a} − π(·|o)) on the block of observation o and zero elsewhere, so every metric
+    Σ_o w(o) F(o) is block-diagonal with blocks λ² w(o) (diag π(·|o) − π(·|o)π(·|o)ᵀ)."""
 
     def __init__(self, n_observations: int, n_actions: int, scale: float = 1.0) -> None:
         if int(n_observations) < 1 or int(n_actions) < 1:
-            raise ValueError(f"policy: need at least one observation and action, got {n_observations}, "
-                             f"{n_actions}")
+            raise ValueError(f"policy: need at least one observation and action, got {n_observations}, {n_actions}")
         if not np.isfinite(scale) or scale == 0:
             raise ValueError(f"scale: must be finite and non-zero, got {scale}")
-        self._n_obs = int(n_observations)
-        self._n_actions = int(n_actions)
-        self._scale = float(scale)
+        self._n_obs, self._n_actions, self._scale = int(n_observations), int(n_actions), float(scale)
+        self._dims = (self._n_obs, self._n_actions, self._n_obs * self._n_actions)
 
     @property
     def scale(self) -> float:
         """The scale λ of the logits (fixed at construction)."""
         return self._scale
-
-    @property
-    def n_params(self) -> int:
-        return self._n_obs * self._n_actions
-
-    @property
-    def n_observations(self) -> int:
-        return self._n_obs
-
-    @property
-    def n_actions(self) -> int:
-        return self._n_actions
 
     def logits(self, theta: ArrayLike) -> NDArray[np.float64]:
         """λ θ reshaped to (Ω, A)."""
@@ -199,27 +176,23 @@ class TabularSoftmaxPolicy(_SoftmaxPolicyBase):
 
     def score(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
         obs, actions = check_obs_actions(obs, actions, self._n_obs, self._n_actions)
-        pi = self.probs(theta)
         out = np.zeros(obs.shape + (self._n_obs, self._n_actions))
         flat = out.reshape(-1, self._n_obs, self._n_actions)
-        o, a = obs.reshape(-1), actions.reshape(-1)
-        rows = np.arange(o.size)
-        flat[rows, o, :] = -pi[o]
+        o, a, rows = obs.reshape(-1), actions.reshape(-1), np.arange(obs.size)
+        flat[rows, o, :] = -self.probs(theta)[o]
         flat[rows, o, a] += 1.0
         return self.scale * out.reshape(obs.shape + (self.n_params,))
 
     def weighted_score_sum(self, theta: ArrayLike, weights: ArrayLike) -> NDArray[np.float64]:
         W = _check_action_weights(weights, (self._n_obs, self._n_actions))
-        pi = self.probs(theta)
-        return (self.scale * (W - pi * W.sum(axis=1, keepdims=True))).reshape(-1)
+        return (self.scale * (W - self.probs(theta) * W.sum(axis=1, keepdims=True))).reshape(-1)
 
     def path_score_sums(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike,
                         weights: ArrayLike) -> NDArray[np.float64]:
         """Σ_t w_{i,t} λ (e_{o_t, a_t} − π(·|o_t)) per path, by scatter-adds: O(N·T + N·Ω·A), no (N, T, n)."""
         obs, actions = check_obs_actions(obs, actions, self._n_obs, self._n_actions)
         w = check_path_weights(obs.shape, weights)
-        N = obs.shape[0]
-        n_obs, n_act = self._n_obs, self._n_actions
+        N, n_obs, n_act = obs.shape[0], self._n_obs, self._n_actions
         rows = np.broadcast_to(np.arange(N)[:, None], obs.shape)
         chosen = np.bincount((rows * self.n_params + obs * n_act + actions).ravel(), weights=w.ravel(),
                              minlength=N * self.n_params).reshape(N, n_obs, n_act)
@@ -234,18 +207,15 @@ class TabularSoftmaxPolicy(_SoftmaxPolicyBase):
 
     def observation_metric(self, theta: ArrayLike, obs_weights: ArrayLike) -> BlockDiagonalMetric:
         w = _check_obs_weights(obs_weights, self._n_obs)
-        blocks = softmax_fisher_blocks(self.probs(theta))
-        return BlockDiagonalMetric((self.scale ** 2) * w[:, None, None] * blocks)
+        return BlockDiagonalMetric((self.scale ** 2) * w[:, None, None] * softmax_fisher_blocks(self.probs(theta)))
 
     def __repr__(self) -> str:
         return f"TabularSoftmaxPolicy(observations={self._n_obs}, actions={self._n_actions}, scale={self.scale:g})"
 
 
 class LinearSoftmaxPolicy(_SoftmaxPolicyBase):
-    """π(a|o) ∝ exp(φ(o, a)ᵀ θ) over given features ``features[o, a, :]`` (shape (Ω, A, n)).
-
-    The score is φ(o, a) − Σ_b π(b|o) φ(o, b), and F(o) = Σ_a π(a|o) (φ(o,a) − φ̄(o))(φ(o,a) − φ̄(o))ᵀ.
-    """
+    """π(a|o) ∝ exp(φ(o, a)ᵀ θ) over given features ``features[o, a, :]`` (shape (Ω, A, n)). The score is
+    φ(o, a) − Σ_b π(b|o) φ(o, b), and F(o) = Σ_a π(a|o) (φ(o,a) − φ̄(o))(φ(o,a) − φ̄(o))ᵀ."""
 
     def __init__(self, features: ArrayLike) -> None:
         phi = np.array(features, dtype=np.float64)
@@ -255,18 +225,7 @@ class LinearSoftmaxPolicy(_SoftmaxPolicyBase):
             raise ValueError("features: contain non-finite values")
         phi.setflags(write=False)
         self.features = phi
-
-    @property
-    def n_params(self) -> int:
-        return int(self.features.shape[2])
-
-    @property
-    def n_observations(self) -> int:
-        return int(self.features.shape[0])
-
-    @property
-    def n_actions(self) -> int:
-        return int(self.features.shape[1])
+        self._dims = (int(phi.shape[0]), int(phi.shape[1]), int(phi.shape[2]))
 
     def logits(self, theta: ArrayLike) -> NDArray[np.float64]:
         """φ(o, a)ᵀθ, shape (Ω, A)."""
@@ -274,18 +233,15 @@ class LinearSoftmaxPolicy(_SoftmaxPolicyBase):
 
     def _centred_features(self, theta: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         pi = self.probs(theta)
-        mean = np.einsum("oa,oan->on", pi, self.features)
-        return pi, self.features - mean[:, None, :]
+        return pi, self.features - np.einsum("oa,oan->on", pi, self.features)[:, None, :]
 
     def score(self, theta: ArrayLike, obs: ArrayLike, actions: ArrayLike) -> NDArray[np.float64]:
         obs, actions = check_obs_actions(obs, actions, self.n_observations, self.n_actions)
-        _, centred = self._centred_features(theta)
-        return centred[obs, actions]
+        return self._centred_features(theta)[1][obs, actions]
 
     def weighted_score_sum(self, theta: ArrayLike, weights: ArrayLike) -> NDArray[np.float64]:
         W = _check_action_weights(weights, (self.n_observations, self.n_actions))
-        _, centred = self._centred_features(theta)
-        return np.einsum("oa,oan->n", W, centred)
+        return np.einsum("oa,oan->n", W, self._centred_features(theta)[1])
 
     def fisher(self, theta: ArrayLike, obs: int) -> NDArray[np.float64]:
         """F(o) at one observation."""
@@ -297,69 +253,42 @@ class LinearSoftmaxPolicy(_SoftmaxPolicyBase):
         w = _check_obs_weights(obs_weights, self.n_observations)
         pi, centred = self._centred_features(theta)
         weighted = (w[:, None] * pi)[:, :, None] * centred
-        n = self.n_params
-        return DenseMetric(weighted.reshape(-1, n).T @ centred.reshape(-1, n))
+        return DenseMetric(weighted.reshape(-1, self.n_params).T @ centred.reshape(-1, self.n_params))
 
     def __repr__(self) -> str:
         return (f"LinearSoftmaxPolicy(observations={self.n_observations}, actions={self.n_actions}, "
                 f"params={self.n_params})")
 
 
-class LinearSoftmaxFeaturePolicy(PolicyBase):
+class LinearSoftmaxFeaturePolicy(FeaturePolicyBase):
     """π(a|x) = exp(λ w_aᵀφ) / Σ_b exp(λ w_bᵀφ) over feature rows φ(x) (k,), with θ = vec(W), W (A, k) row by row.
-
     Score: λ (e_a − π(·|x)) ⊗ φ(x). Fisher: F(x) = λ² (diag π − ππᵀ) ⊗ φφᵀ (paper §2.2's softmax Fisher with state
-    features; Sutton et al. 1999's compatible form). At θ = 0 the policy is uniform.
-    """
+    features; Sutton et al. 1999's compatible form). At θ = 0 the policy is uniform."""
+
+    discrete = True  # actions are integers
 
     def __init__(self, n_features: int, n_actions: int, scale: float = 1.0) -> None:
-        if isinstance(n_features, bool) or int(n_features) != n_features or n_features < 1:
-            raise ValueError(f"n_features: must be an integer >= 1, got {n_features!r}")
-        if isinstance(n_actions, bool) or int(n_actions) != n_actions or n_actions < 2:
-            raise ValueError(f"n_actions: must be an integer >= 2, got {n_actions!r}")
+        for name, value, least in (("n_features", n_features, 1), ("n_actions", n_actions, 2)):
+            if isinstance(value, bool) or int(value) != value or value < least:
+                raise ValueError(f"{name}: must be an integer >= {least}, got {value!r}")
         if isinstance(scale, bool) or not (isinstance(scale, (int, float)) and np.isfinite(scale) and scale != 0):
             raise ValueError(f"scale: must be finite and non-zero, got {scale!r}")
-        self._k = int(n_features)
-        self.n_actions = int(n_actions)
-        self.scale = float(scale)
-
-    @property
-    def n_features(self) -> int:
-        """k."""
-        return self._k
+        self._k, self.n_actions, self.scale = int(n_features), int(n_actions), float(scale)
 
     @property
     def n_params(self) -> int:
         return self.n_actions * self._k
 
-    @property
-    def discrete(self) -> bool:
-        """True: actions are integers."""
-        return True
-
-    def _obs_batch_shape(self, obs: ArrayLike) -> tuple[int, ...]:
-        return np.shape(obs)[:-1]
-
-    def _features(self, x: ArrayLike) -> NDArray[np.float64]:
-        phi = np.asarray(x, dtype=np.float64)
-        if phi.ndim < 1 or phi.shape[-1] != self._k:
-            raise ValueError(f"features: expected shape (..., {self._k}), got {phi.shape}")
-        return phi
-
     def _actions(self, u: ArrayLike, shape: tuple[int, ...]) -> NDArray[np.int64]:
         a = np.asarray(u)
         if a.shape != shape:
             raise ValueError(f"actions: expected shape {shape}, got {a.shape}")
-        if a.size and (not np.issubdtype(a.dtype, np.integer) or a.min() < 0 or a.max() >= self.n_actions):
-            raise ValueError(f"actions: expected integers in [0, {self.n_actions})")
-        return a.astype(np.int64, copy=False)
+        return check_indices(a, self.n_actions, "actions")
 
     def log_probs(self, theta: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
         """log π(·|x) for every action, shape (…, A), by log-sum-exp."""
         W = check_theta(theta, self.n_params).reshape(self.n_actions, self._k)
-        logits = self.scale * (self._features(x) @ W.T)
-        shifted = logits - logits.max(axis=-1, keepdims=True)
-        return shifted - np.log(np.exp(shifted).sum(axis=-1, keepdims=True))
+        return _log_softmax(self.scale * (self._features(x) @ W.T))
 
     def probs(self, theta: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
         """π(·|x), shape (…, A)."""
@@ -367,8 +296,7 @@ class LinearSoftmaxFeaturePolicy(PolicyBase):
 
     def log_prob(self, theta: ArrayLike, x: ArrayLike, u: ArrayLike) -> NDArray[np.float64]:
         lp = self.log_probs(theta, x)
-        a = self._actions(u, lp.shape[:-1])
-        return np.take_along_axis(lp, a[..., None], axis=-1)[..., 0]
+        return np.take_along_axis(lp, self._actions(u, lp.shape[:-1])[..., None], axis=-1)[..., 0]
 
     def _centred(self, theta: ArrayLike, phi: NDArray[np.float64], u: ArrayLike) -> NDArray[np.float64]:
         """e_a − π(·|x), shape (…, A)."""
@@ -383,8 +311,7 @@ class LinearSoftmaxFeaturePolicy(PolicyBase):
         c = self._centred(theta, phi, u)
         return self.scale * (c[..., :, None] * phi[..., None, :]).reshape(phi.shape[:-1] + (self.n_params,))
 
-    def path_score_sums(self, theta: ArrayLike, x: ArrayLike, u: ArrayLike,
-                        weights: ArrayLike) -> NDArray[np.float64]:
+    def path_score_sums(self, theta: ArrayLike, x: ArrayLike, u: ArrayLike, weights: ArrayLike) -> NDArray[np.float64]:
         phi = self._features(x)
         w = check_path_weights(phi.shape, weights)
         c = self._centred(theta, phi, u) * w[..., None]
@@ -392,12 +319,7 @@ class LinearSoftmaxFeaturePolicy(PolicyBase):
 
     def fisher_metric(self, theta: ArrayLike, x: ArrayLike, weights: ArrayLike) -> DenseMetric:
         """Σ_i w_i λ² (diag π_i − π_iπ_iᵀ) ⊗ φ_iφ_iᵀ: block (a, b) is λ² Φᵀ diag(w F_i[a, b]) Φ."""
-        phi = self._features(x)
-        w = np.asarray(weights, dtype=np.float64)
-        if phi.ndim != 2 or w.shape != (phi.shape[0],):
-            raise ValueError(f"weights: expected shape ({phi.shape[0]},) for features {phi.shape}, got {w.shape}")
-        if not np.all(np.isfinite(w)) or np.any(w < 0):
-            raise ValueError("weights: must be finite and non-negative")
+        phi, w = self._weighted_rows(x, weights)
         keep = w > 0
         phi, w = phi[keep], w[keep]
         F = softmax_fisher_blocks(self.probs(theta, phi)) * w[:, None, None]  # (M, A, A)
@@ -406,8 +328,7 @@ class LinearSoftmaxFeaturePolicy(PolicyBase):
         for a in range(A):
             for b in range(a, A):
                 block = (phi * F[:, a, b][:, None]).T @ phi
-                G[a, :, b, :] = block
-                G[b, :, a, :] = block.T
+                G[a, :, b, :], G[b, :, a, :] = block, block.T
         return DenseMetric(self.scale ** 2 * G.reshape(A * k, A * k))
 
     def kl(self, theta: ArrayLike, theta_new: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:

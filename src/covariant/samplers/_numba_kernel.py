@@ -1,9 +1,8 @@
 """The compiled inner loop of the ``numba`` sampler backend (imported only when that backend is used).
 
-It follows the randomness layout of :mod:`covariant.samplers.finite` to the bit: the same uniforms, the same
-inverse-CDF lookups (``row + u`` searched in the shifted cumulative table, first entry greater than it), the same
-termination test — so both backends return identical paths for the same generator.
-"""
+It follows the randomness layout of :mod:`covariant.samplers.finite` to the bit: the same uniforms, the same inverse-CDF
+lookups (``row + u`` searched in the shifted cumulative table, first entry greater than it), the same termination test —
+so both backends return identical paths for the same generator."""
 
 from __future__ import annotations
 
@@ -21,20 +20,14 @@ def _lookup(table: np.ndarray, row: int, u: float, n_out: int) -> int:
             lo = mid + 1
         else:
             hi = mid
-    idx = lo - row * n_out
-    if idx < 0:
-        return 0
-    if idx > n_out - 1:
-        return n_out - 1
-    return idx
+    return min(max(lo - row * n_out, 0), n_out - 1)
 
 
 @numba.njit(cache=True)
 def advance_block(block, t0, s, alive, lengths, states, observations, actions, rewards, trans_table, n_states,
                   obs_table, has_obs, n_obs, act_table, n_actions, R, cont, use_cont):  # pragma: no cover
     """Advance every live path through one (steps, 4, N) block of uniforms, writing from time t0 on."""
-    n_steps = block.shape[0]
-    N = block.shape[2]
+    n_steps, N = block.shape[0], block.shape[2]
     for i in range(N):
         if not alive[i]:
             continue
@@ -43,10 +36,7 @@ def advance_block(block, t0, s, alive, lengths, states, observations, actions, r
             t = t0 + dt
             o = _lookup(obs_table, si, block[dt, 0, i], n_obs) if has_obs else si
             a = _lookup(act_table, o, block[dt, 1, i], n_actions)
-            states[i, t] = si
-            observations[i, t] = o
-            actions[i, t] = a
-            rewards[i, t] = R[si, a]
+            states[i, t], observations[i, t], actions[i, t], rewards[i, t] = si, o, a, R[si, a]
             if use_cont and block[dt, 3, i] >= cont:
                 lengths[i] = t + 1
                 alive[i] = False

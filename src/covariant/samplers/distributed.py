@@ -1,9 +1,8 @@
 """Sampling on a Ray cluster: any sampler's batch split over tasks, the same numbers however it is split.
 
-:class:`RaySampler` wraps any :class:`~covariant.samplers.base.Sampler` (finite model, Gymnasium environment,
-Tetris). A keyed batch (:class:`~covariant.samplers.streams.StreamKey`) gives path i its own block of the key's
-stream, so a task that samples paths [a, b) needs only (key, a, b), the sampler, the policy and θ. Per call the
-driver
+:class:`RaySampler` wraps any :class:`~covariant.samplers.base.Sampler` (finite model, Gymnasium environment, Tetris). A
+keyed batch (:class:`~covariant.samplers.streams.StreamKey`) gives path i its own block of the key's stream, so a task
+that samples paths [a, b) needs only (key, a, b), the sampler, the policy and θ. Per call the driver
 
 1. broadcasts the policy and θ once with ``ray.put`` (the wrapped sampler went once, when the wrapper was made);
 2. launches one task per contiguous range of paths; each runs the wrapped sampler on its range and returns its
@@ -12,9 +11,8 @@ driver
 3. joins the ranges in path order — bit-identical to the wrapped sampler's own batch for the same key, since
    every per-path quantity is computed from that path alone and joined in order.
 
-A task whose worker process dies is re-run by Ray (``max_retries``) on a fresh worker: it re-samples the same
-range from the same streams, so the iteration completes with exactly the same numbers.
-"""
+A task whose worker process dies is re-run by Ray (``max_retries``) on a fresh worker: it re-samples the same range from
+the same streams, so the iteration completes with exactly the same numbers."""
 
 from __future__ import annotations
 
@@ -46,20 +44,16 @@ def _run_range(sampler: Any, method: str, policy: Any, theta: NDArray[np.float64
     return getattr(sampler, method)(policy, theta, n_paths=count, rng=key, first_path=first, **options)
 
 
-_PROBE_TIMEOUT_S = 5.0
-
-
-def _probe(address: str) -> None:
+def _probe(address: str, timeout_s: float = 5.0) -> None:
     """Fail fast on a ``host:port`` (or ``ray://host:port``) nobody listens on — ``ray.init`` would retry for
     minutes. ``auto`` and other forms are left to Ray."""
-    target = address.removeprefix("ray://")
-    host, sep, port = target.rpartition(":")
+    host, sep, port = address.removeprefix("ray://").rpartition(":")
     if not sep or not port.isdigit() or not host:
         if address != "auto":
             raise ValueError(f"ray-address: expected 'auto', HOST:PORT or ray://HOST:PORT, got '{address}'")
         return
     try:
-        with socket.create_connection((host.strip("[]"), int(port)), timeout=_PROBE_TIMEOUT_S):
+        with socket.create_connection((host.strip("[]"), int(port)), timeout=timeout_s):
             pass
     except (OSError, ValueError) as exc:
         raise ValueError(f"ray-address: nothing answers at {host}:{port} ({exc})") from None
@@ -74,10 +68,9 @@ def connect_ray(address: str | None = None, num_cpus: int | None = None) -> Any:
     except ImportError as exc:
         raise ValueError(f"backend: 'ray' needs the ray package (pip install 'covariant[ray]'): {exc}") from None
     if not ray.is_initialized():
-        if address is not None:
-            _probe(address)
         kwargs: dict[str, Any] = {"include_dashboard": False, "logging_level": "WARNING", "log_to_driver": True}
         if address is not None:
+            _probe(address)
             kwargs["address"] = address
         elif num_cpus is not None:
             kwargs["num_cpus"] = num_cpus
@@ -90,12 +83,10 @@ def connect_ray(address: str | None = None, num_cpus: int | None = None) -> Any:
 
 
 class RaySampler:
-    """Samples a keyed batch with Ray tasks: the wrapped sampler's interface and exactly its numbers.
-
-    ``workers`` is the number of tasks a batch is split into (default: the cluster's CPU count); ``address`` an
-    existing cluster to join (default: the running Ray instance, or a new local one); ``max_retries`` how often a
-    task whose worker died is re-run.
-    """
+    """Samples a keyed batch with Ray tasks: the wrapped sampler's interface and exactly its numbers. ``workers`` is the
+    number of tasks a batch is split into (default: the cluster's CPU count); ``address`` an existing cluster to join
+    (default: the running Ray instance, or a new local one); ``max_retries`` how often a task whose worker died is
+    re-run."""
 
     def __init__(self, inner: Any, workers: int | None = None, address: str | None = None,
                  max_retries: int = 3) -> None:
@@ -113,14 +104,12 @@ class RaySampler:
     def check_policy(self, policy: Any) -> None:
         self.inner.check_policy(policy)
 
-    def _map(self, method: str, policy: Any, theta: ArrayLike, n_paths: int, rng: Any,
-             **options: Any) -> list[Any]:
+    def _map(self, method: str, policy: Any, theta: ArrayLike, n_paths: int, rng: Any, **options: Any) -> list[Any]:
         if not isinstance(rng, StreamKey):
             raise ValueError("rng: the ray backend needs a StreamKey (per-path streams), not a Generator")
         n = check_count(n_paths, "episodes")
         self.inner.check_policy(policy)
-        policy_ref = self._ray.put(policy)
-        theta_ref = self._ray.put(np.asarray(theta, dtype=np.float64))
+        policy_ref, theta_ref = self._ray.put(policy), self._ray.put(np.asarray(theta, dtype=np.float64))
         futures = [self._task.remote(self._inner_ref, method, policy_ref, theta_ref, b - a, rng, a, options)
                    for a, b in split_paths(n, self.workers)]
         try:

@@ -1,15 +1,14 @@
 """A vectorized sampler for finite MDPs and POMDPs: all paths advance together, one numpy step per time step.
 
-Randomness has a fixed, *per-path* layout (:mod:`covariant.samplers.streams`), so that every backend that follows
-it — numpy, numba, and Ray workers (:mod:`covariant.samplers.distributed`) — produces the same paths however the
-batch is split up. A batch of N paths with horizon T reads N·L uniforms, L = 1 + 4T, path-major: path i reads
-positions [i·L, (i+1)·L) — first one uniform for its start state, then for each time step t four, driving the
-observation, the action, the next state and the 1 − γ termination test (§4.2), in that order. The whole block of
-a path is reserved even when it terminates early. Each categorical draw is an inverse-CDF lookup with one uniform.
+Randomness has a fixed, *per-path* layout (:mod:`covariant.samplers.streams`), so that every backend that follows it —
+numpy, numba, and Ray workers (:mod:`covariant.samplers.distributed`) — produces the same paths however the batch is
+split up. A batch of N paths with horizon T reads N·L uniforms, L = 1 + 4T, path-major: path i reads positions
+[i·L, (i+1)·L) — first one uniform for its start state, then for each time step t four, driving the observation, the
+action, the next state and the 1 − γ termination test (§4.2), in that order. The whole block of a path is reserved even
+when it terminates early. Each categorical draw is an inverse-CDF lookup with one uniform.
 
-The stream is a :class:`~covariant.samplers.streams.StreamKey`, or a caller's ``numpy.random.Generator`` read from
-its current position (afterwards it has advanced by exactly N·L uniforms, :func:`uniforms_needed`).
-"""
+The stream is a :class:`~covariant.samplers.streams.StreamKey`, or a caller's ``numpy.random.Generator`` read from its
+current position (afterwards it has advanced by exactly N·L uniforms, :func:`uniforms_needed`)."""
 
 from __future__ import annotations
 
@@ -29,6 +28,7 @@ __all__ = ["KERNELS", "CumulativeTable", "FiniteModelSampler", "uniforms_needed"
 _TIME_CHUNK_ELEMENTS = 2**22
 """Uniforms are held about this many at a time (32 MB): all of a batch when it fits, else a block of steps."""
 
+
 def uniforms_per_path(horizon: int) -> int:
     """L = 1 + 4T: the uniforms one path reserves (its start state, then four per time step)."""
     return 1 + 4 * horizon
@@ -40,11 +40,9 @@ def uniforms_needed(n_paths: int, horizon: int) -> int:
 
 
 class CumulativeTable:
-    """Inverse-CDF sampling from many categorical rows at once.
-
-    The rows' cumulative sums, each shifted by its row index, form one ascending array, so a draw from row k with
-    uniform u is ``searchsorted(table, k + u, side="right") − k·M``: one binary search per draw, whatever M.
-    """
+    """Inverse-CDF sampling from many categorical rows at once. The rows' cumulative sums, each shifted by its row
+    index, form one ascending array, so a draw from row k with uniform u is
+    ``searchsorted(table, k + u, side="right") − k·M``: one binary search per draw, whatever M."""
 
     def __init__(self, probs: NDArray[np.float64]) -> None:
         if probs.ndim != 2:
@@ -76,14 +74,11 @@ def check_action_probs(probs: ArrayLike, n_observations: int, n_actions: int) ->
 
 class FiniteModelSampler(SamplerBase):
     """Samples paths of a :class:`FiniteModel` under any :class:`~covariant.policies.base.FinitePolicy` over its
-    observations.
-
-    ``horizon`` is the longest path; ``continuation`` = γ ends each path after each step with probability 1 − γ
-    (the discounted problem as an undiscounted one with termination, §4.2), None runs every path for the full
-    horizon. ``kernel`` is ``numpy`` (all paths advance together, one vectorized numpy step per time step) or
-    ``numba`` (a compiled loop per path — much faster for few, long paths such as the average objective's). Both
-    follow the same per-path randomness layout and return identical paths for the same stream.
-    """
+    observations. ``horizon`` is the longest path; ``continuation`` = γ ends each path after each step with
+    probability 1 − γ (the discounted problem as an undiscounted one with termination, §4.2), None runs every path for
+    the full horizon. ``kernel`` is ``numpy`` (all paths advance together, one vectorized numpy step per time step) or
+    ``numba`` (a compiled loop per path — much faster for few, long paths such as the average objective's); both
+    return identical paths for the same stream (module docstring)."""
 
     def __init__(self, model: FiniteModel, horizon: int, continuation: float | None = None,
                  kernel: str = "numpy") -> None:
@@ -92,16 +87,12 @@ class FiniteModelSampler(SamplerBase):
         if continuation is not None and not 0.0 <= continuation < 1.0:
             raise ValueError(f"discount: the continuation probability must be in [0, 1), got {continuation}")
         if kernel == "numba":
-            from covariant.samplers import _numba_kernel
-
-            self._kernel = _numba_kernel.advance_block
-        self.kernel = kernel
-        self.model = model
-        self.horizon = check_count(horizon, "horizon")
-        self.continuation = continuation
-        S, A = model.n_states, model.n_actions
+            from covariant.samplers._numba_kernel import advance_block
+            self._kernel = advance_block
+        self.kernel, self.model = kernel, model
+        self.horizon, self.continuation = check_count(horizon, "horizon"), continuation
         self._start = CumulativeTable(model.start[None, :])
-        self._transitions = CumulativeTable(model.transitions.reshape(S * A, S))
+        self._transitions = CumulativeTable(model.transitions.reshape(-1, model.n_states))
         self._observations = CumulativeTable(model.observation_matrix) if model.is_pomdp else None
 
     def check_policy(self, policy: Any) -> None:
@@ -113,12 +104,10 @@ class FiniteModelSampler(SamplerBase):
 
     def sample(self, policy: Any, theta: ArrayLike, n_paths: int, rng: np.random.Generator | StreamKey,
                first_path: int = 0) -> StepBatch:
-        """Draw ``n_paths`` paths; ``rng`` is the batch's stream (module docstring). ``first_path`` (only with a
-        :class:`StreamKey`) samples paths first_path, …, first_path + n_paths − 1 of the keyed batch — exactly
-        those rows of the whole batch."""
+        """Paths first_path … first_path + n_paths − 1 of the batch whose stream is ``rng`` (module docstring);
+        ``first_path`` > 0 needs a :class:`StreamKey`."""
         self.check_policy(policy)
-        theta = check_theta(theta, policy.n_params)
-        return self.sample_with_probs(policy.probs(theta), n_paths, rng, first_path)
+        return self.sample_with_probs(policy.probs(check_theta(theta, policy.n_params)), n_paths, rng, first_path)
 
     def sample_with_probs(self, probs: ArrayLike, n_paths: int, rng: np.random.Generator | StreamKey,
                           first_path: int = 0) -> StepBatch:
@@ -140,7 +129,7 @@ class FiniteModelSampler(SamplerBase):
         for name, x, bound in (("states", states, self.model.n_states),
                                ("observations", observations, self.model.n_observations),
                                ("actions", actions, self.model.n_actions)):
-            narrow = _smallest_int(x, bound)
+            narrow = x.astype(next((t for t in (np.int8, np.int16, np.int32) if bound <= np.iinfo(t).max), np.int64))
             out[name] = np.where(mask, narrow, narrow.dtype.type(0))
         return out
 
@@ -163,34 +152,22 @@ class FiniteModelSampler(SamplerBase):
     def sample_arrays(self, probs: ArrayLike, n_paths: int, rng: np.random.Generator | StreamKey,
                       first_path: int = 0) -> tuple[NDArray[Any], ...]:
         """The kernel's raw (N, T_used) states, observations, actions and rewards, the lengths and the alive flags.
-
-        Entries at or after a path's length are unspecified (callers mask them, :meth:`pack`).
-        """
-        model = self.model
-        continue_prob = self.continuation
+        Entries at or after a path's length are unspecified (callers mask them, :meth:`pack`)."""
+        model, continue_prob, T = self.model, self.continuation, self.horizon
         N = check_count(n_paths, "episodes")
-        T = self.horizon
         first = check_count(first_path, "first_path", 0)
         if not isinstance(rng, (np.random.Generator, StreamKey)):
             raise ValueError("rng: expected a numpy.random.Generator or a covariant StreamKey")
         if first and not isinstance(rng, StreamKey):
             raise ValueError("first_path: sampling part of a batch needs a StreamKey stream")
         actions_table = CumulativeTable(check_action_probs(probs, model.n_observations, model.n_actions))
-        A = model.n_actions
-        R = model.rewards
         L = uniforms_per_path(T)
         uniforms = UniformStream(rng)
         uniforms.preload(N * L)
-
-        states = np.zeros((N, T), dtype=np.int64)
-        observations = np.zeros((N, T), dtype=np.int64)
-        actions = np.zeros((N, T), dtype=np.int64)
-        rewards = np.zeros((N, T))
-        lengths = np.full(N, T, dtype=np.int64)
-        alive = np.ones(N, dtype=bool)
+        states, observations, actions = (np.zeros((N, T), dtype=np.int64) for _ in range(3))
+        rewards, lengths, alive = np.zeros((N, T)), np.full(N, T, dtype=np.int64), np.ones(N, dtype=bool)
         obs_table = self._observations.table if self._observations is not None else np.zeros(1)
         chunk = T if N * L <= _TIME_CHUNK_ELEMENTS else max(1, _TIME_CHUNK_ELEMENTS // (4 * N))
-        s = np.zeros(N, dtype=np.int64)
         for t0 in range(0, T, chunk):
             steps = min(chunk, T - t0)
             if chunk == T:  # the whole batch at once: one contiguous read
@@ -207,7 +184,8 @@ class FiniteModelSampler(SamplerBase):
             if self.kernel == "numba":
                 self._kernel(path_major.transpose(1, 2, 0), t0, s, alive, lengths, states, observations, actions,
                              rewards, self._transitions.table, model.n_states, obs_table,
-                             self._observations is not None, model.n_observations, actions_table.table, A, R,
+                             self._observations is not None, model.n_observations, actions_table.table,
+                             model.n_actions, model.rewards,
                              0.0 if continue_prob is None else float(continue_prob), continue_prob is not None)
             else:
                 self._numpy_block(np.ascontiguousarray(path_major.transpose(1, 2, 0)), t0, s, alive, lengths,
@@ -216,16 +194,14 @@ class FiniteModelSampler(SamplerBase):
                 break
         uniforms.finish(N * L)
         T_used = int(lengths.max())
-        return (states[:, :T_used], observations[:, :T_used], actions[:, :T_used], rewards[:, :T_used], lengths,
-                alive)
+        return tuple(x[:, :T_used] for x in (states, observations, actions, rewards)) + (lengths, alive)
 
     def _numpy_block(self, block: NDArray[np.float64], t0: int, s: NDArray[np.int64], alive: NDArray[np.bool_],
                      lengths: NDArray[np.int64], states: NDArray[np.int64], observations: NDArray[np.int64],
                      actions: NDArray[np.int64], rewards: NDArray[np.float64], actions_table: CumulativeTable,
                      continue_prob: float | None) -> None:
         """Advance all paths through one (steps, 4, N) block of uniforms, in place (``s`` too)."""
-        A = self.model.n_actions
-        R = self.model.rewards
+        A, R = self.model.n_actions, self.model.rewards
         for dt in range(block.shape[0]):
             t = t0 + dt
             u = block[dt]
@@ -240,10 +216,3 @@ class FiniteModelSampler(SamplerBase):
                 if not alive.any():
                     return
             s[:] = self._transitions.draw(s * A + a, u[2])
-
-
-def _smallest_int(values: NDArray[np.int64], bound: int) -> NDArray[np.integer]:
-    for dtype in (np.int8, np.int16, np.int32):
-        if bound <= np.iinfo(dtype).max:
-            return values.astype(dtype)
-    return values

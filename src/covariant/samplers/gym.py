@@ -1,15 +1,14 @@
 """Sampling episodes from any Gymnasium environment through its vector environment (paper §1.1's ξ ~ p(ξ; θ)).
 
-:class:`VectorEnvSampler` runs ``num_envs`` copies side by side (``gymnasium.vector.SyncVectorEnv``, or a native
-vector env such as :class:`~covariant.lqr.env.LQRVectorEnv`) and returns exactly N complete episodes: the first N
-episodes *started*, each run to its end. (Keeping the first N to *finish* would favour short episodes.)
+:class:`VectorEnvSampler` runs ``num_envs`` copies side by side (``gymnasium.vector.SyncVectorEnv``, or a native vector
+env such as :class:`~covariant.lqr.env.LQRVectorEnv`) and returns exactly N complete episodes: the first N episodes
+*started*, each run to its end. (Keeping the first N to *finish* would favour short episodes.)
 
 Every episode has its own block of the batch's keyed stream (:mod:`covariant.samplers.streams`): episode i reads
 L = 1 + T·m uniforms at positions [i·L, (i+1)·L) — one that seeds its copy's ``reset`` (so the environment's own
 randomness is the episode's), then m per step for the policy's action draw (:meth:`Policy.actions_from_uniforms`).
-Copies are reset explicitly per episode (autoreset disabled), so episode i is a function of the seed, the key and
-i alone: the same for any number of copies, any split over workers, and after a resume.
-"""
+Copies are reset explicitly per episode (autoreset disabled), so episode i is a function of the seed, the key and i
+alone: the same for any number of copies, any split over workers, and after a resume."""
 
 from __future__ import annotations
 
@@ -37,7 +36,6 @@ _READ_AT_ONCE = 2**22
 def check_registered(env_id: str) -> None:
     """A ValueError naming ``env`` unless Gymnasium knows ``env_id`` (covariant's own ids are registered first)."""
     import covariant.envs
-
     covariant.envs.register_envs()
     try:
         gymnasium.spec(env_id)
@@ -50,7 +48,6 @@ def episode_limit(env_id: str, env_kwargs: dict[str, Any] | None = None) -> int 
     check_registered(env_id)
     if env_id in _NATIVE_VECTOR_ENVS:
         from covariant.lqr.env import LQRVectorEnv
-
         return int(LQRVectorEnv(1, **(env_kwargs or {})).horizon)
     return gymnasium.spec(env_id).max_episode_steps
 
@@ -58,20 +55,15 @@ def episode_limit(env_id: str, env_kwargs: dict[str, Any] | None = None) -> int 
 def make_vector_env(env_id: str, num_envs: int, horizon: int | None = None,
                     env_kwargs: dict[str, Any] | None = None) -> VectorEnv:
     """``num_envs`` copies of ``env_id`` with autoreset disabled, truncated after ``horizon`` steps when given.
-
-    ``covariant/LQR-v0`` gets the native :class:`~covariant.lqr.env.LQRVectorEnv`; every other id a
-    ``SyncVectorEnv`` of ``gymnasium.make(env_id, max_episode_steps=horizon, **env_kwargs)``.
-    """
+    ``covariant/LQR-v0`` gets the native :class:`~covariant.lqr.env.LQRVectorEnv`; every other id a ``SyncVectorEnv`` of
+    ``gymnasium.make(env_id, max_episode_steps=horizon, **env_kwargs)``."""
     check_count(num_envs, "num_envs")
     kwargs = dict(env_kwargs or {})
     check_registered(env_id)
     if env_id in _NATIVE_VECTOR_ENVS:
         from covariant.lqr.env import LQRVectorEnv
-
         return LQRVectorEnv(int(num_envs), autoreset_mode=AutoresetMode.DISABLED, horizon=horizon, **kwargs)
-    make_kwargs: dict[str, Any] = dict(kwargs)
-    if horizon is not None:
-        make_kwargs["max_episode_steps"] = int(horizon)
+    make_kwargs = kwargs if horizon is None else {**kwargs, "max_episode_steps": int(horizon)}
     try:
         return SyncVectorEnv([lambda: gymnasium.make(env_id, **make_kwargs) for _ in range(int(num_envs))],
                              autoreset_mode=AutoresetMode.DISABLED)
@@ -79,26 +71,12 @@ def make_vector_env(env_id: str, num_envs: int, horizon: int | None = None,
         raise ValueError(f"env_kwargs: '{env_id}' rejected {sorted(kwargs)} ({exc})") from None
 
 
-def _check_spaces(env_id: str, obs_space: spaces.Space, act_space: spaces.Space) -> None:
-    if not (isinstance(obs_space, spaces.Box) and len(obs_space.shape) == 1):
-        raise ValueError(f"env: '{env_id}' has observation space {obs_space}; a 1-D Box is needed")
-    if isinstance(act_space, spaces.Discrete):
-        if int(act_space.start) != 0:
-            raise ValueError(f"env: '{env_id}' has a Discrete action space starting at {act_space.start}; "
-                             "actions must start at 0")
-        return
-    if not (isinstance(act_space, spaces.Box) and len(act_space.shape) == 1):
-        raise ValueError(f"env: '{env_id}' has action space {act_space}; Discrete or a 1-D Box is needed")
-
-
 class VectorEnvSampler(SamplerBase):
-    """Episodes of ``env_id`` under a policy over feature rows φ(x), through ``num_envs`` vectorized copies.
-
-    ``horizon`` caps each episode (default: the environment's own time limit; one is required). Box actions are
-    clipped to finite bounds of the action space before they reach the environment, while the paths keep the
-    sampled (unclipped) actions, whose scores the estimators need. The vector environment is made on first use
-    (and again in each worker process a sampler is sent to); :meth:`close` releases it.
-    """
+    """Episodes of ``env_id`` under a policy over feature rows φ(x), through ``num_envs`` vectorized copies. ``horizon``
+    caps each episode (default: the environment's own time limit; one is required). Box actions are clipped to finite
+    bounds of the action space before they reach the environment, while the paths keep the sampled (unclipped) actions,
+    whose scores the estimators need. The vector environment is made on first use (and again in each worker process a
+    sampler is sent to); :meth:`close` releases it."""
 
     def __init__(self, env_id: str, features: FeatureMap, num_envs: int = 8, horizon: int | None = None,
                  env_kwargs: dict[str, Any] | None = None) -> None:
@@ -106,16 +84,21 @@ class VectorEnvSampler(SamplerBase):
         horizon = limit if horizon is None else horizon
         if horizon is None:
             raise ValueError(f"horizon: '{env_id}' has no time limit; give a horizon")
-        self.env_id = env_id
+        self.env_id, self.features = env_id, features
         self.horizon = check_count(horizon, "horizon")
-        self.features = features
         self.num_envs = check_count(num_envs, "num_envs")
         self.env_kwargs = dict(env_kwargs or {})
         self._envs: VectorEnv | None = None
-        envs = self.envs
-        obs_space, act_space = envs.single_observation_space, envs.single_action_space
+        obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
         try:
-            _check_spaces(env_id, obs_space, act_space)
+            if not (isinstance(obs_space, spaces.Box) and len(obs_space.shape) == 1):
+                raise ValueError(f"env: '{env_id}' has observation space {obs_space}; a 1-D Box is needed")
+            if isinstance(act_space, spaces.Discrete):
+                if int(act_space.start) != 0:
+                    raise ValueError(f"env: '{env_id}' has a Discrete action space starting at {act_space.start}; "
+                                     "actions must start at 0")
+            elif not (isinstance(act_space, spaces.Box) and len(act_space.shape) == 1):
+                raise ValueError(f"env: '{env_id}' has action space {act_space}; Discrete or a 1-D Box is needed")
             if obs_space.shape[0] != features.obs_dim:
                 raise ValueError(f"features: built for {features.obs_dim}-dimensional observations, but "
                                  f"'{env_id}' has {obs_space.shape[0]}")
@@ -138,9 +121,7 @@ class VectorEnvSampler(SamplerBase):
         return self._envs
 
     def __getstate__(self) -> dict[str, Any]:
-        state = dict(self.__dict__)
-        state["_envs"] = None  # environments do not travel; a worker makes its own
-        return state
+        return {**self.__dict__, "_envs": None}  # environments do not travel; a worker makes its own
 
     def close(self) -> None:
         if self._envs is not None:
@@ -173,56 +154,45 @@ class VectorEnvSampler(SamplerBase):
         if first and not isinstance(rng, StreamKey):
             raise ValueError("first_path: sampling part of a batch needs a StreamKey stream")
         self.check_policy(policy)
-        theta = check_theta(theta, policy.n_params)
-        draw = policy.bind_sampler(theta, greedy)
+        draw = policy.bind_sampler(check_theta(theta, policy.n_params), greedy)
         T, E, m = self.horizon, self.num_envs, self.uniforms_per_step
         L = 1 + T * m
         stream = UniformStream(rng)
         stream.preload(N * L)
         block = stream.read(first * L, N * L).reshape(N, L) if N * L <= _READ_AT_ONCE else None
-
-        def episode_uniforms(i: int) -> NDArray[np.float64]:
-            return block[i] if block is not None else stream.read((first + i) * L, L)
-
-        k = self.features.n_features
-        feat_buf = np.zeros((N, T, k))
+        feat_buf, rew_buf = np.zeros((N, T, self.features.n_features)), np.zeros((N, T))
         act_buf = np.zeros((N, T), dtype=np.int64) if self.discrete else np.zeros((N, T, m))
-        rew_buf = np.zeros((N, T))
-        lengths = np.zeros(N, dtype=np.int64)
-        terminated = np.zeros(N, dtype=bool)
+        lengths, terminated = np.zeros(N, dtype=np.int64), np.zeros(N, dtype=bool)
         # The action uniforms of each copy's current episode; 0.5 (the median draw) for copies with no episode yet,
         # which are stepped too and must get finite actions (a Gaussian's Φ⁻¹(0) would be −∞).
         noise = np.full((E, T, m), 0.5)
         envs = self.envs
         # Per copy: the episode it runs (-1: none) and its step.
-        episode = np.full(E, -1, dtype=np.int64)
-        step = np.zeros(E, dtype=np.int64)
-        seeds: list[int | None] = [None] * E
+        episode, step = np.full(E, -1, dtype=np.int64), np.zeros(E, dtype=np.int64)
         started = 0
-        for e in range(min(E, N)):
-            u = episode_uniforms(started)
-            seeds[e] = int(u[0] * 2.0**53)
-            noise[e] = u[1:].reshape(T, m)
-            episode[e] = started
+
+        def start(e: int) -> int:
+            """Copy e takes the next episode: its action uniforms, and the seed of its reset."""
+            nonlocal started
+            u = block[started] if block is not None else stream.read((first + started) * L, L)
+            noise[e], episode[e] = u[1:].reshape(T, m), started
             started += 1
-        obs, _ = envs.reset(seed=[s if s is not None else 0 for s in seeds])
+            return int(u[0] * 2.0**53)
+
+        obs, _ = envs.reset(seed=[start(e) if e < N else 0 for e in range(E)])
         rows = np.arange(E)
         while (episode >= 0).any():
-            obs = np.asarray(obs, dtype=np.float64)
-            phi = self.features(obs)
+            phi = self.features(np.asarray(obs, dtype=np.float64))
             active = episode >= 0
-            t = np.minimum(step, T - 1)
-            actions = draw(phi, noise[rows, t])
+            actions = draw(phi, noise[rows, np.minimum(step, T - 1)])
             lockstep = bool(active.all()) and episode[-1] - episode[0] == E - 1 and bool((step == step[0]).all())
             if lockstep:  # every copy runs episode e0 + e at the same step: plain slices, no gathers
                 ep, ts = slice(int(episode[0]), int(episode[0]) + E), int(step[0])
                 feat_buf[ep, ts], act_buf[ep, ts] = phi, actions
             else:
                 ep, ts = episode[active], step[active]
-                feat_buf[ep, ts] = phi[active]
-                act_buf[ep, ts] = actions[active]
-            env_actions = actions if self._clip is None else np.clip(actions, *self._clip)
-            obs, reward, term, trunc, _ = envs.step(env_actions)
+                feat_buf[ep, ts], act_buf[ep, ts] = phi[active], actions[active]
+            obs, reward, term, trunc, _ = envs.step(actions if self._clip is None else np.clip(actions, *self._clip))
             reward = np.asarray(reward, dtype=np.float64)
             term, trunc = np.asarray(term, dtype=bool), np.asarray(trunc, dtype=bool)
             rew_buf[ep, ts] = reward if lockstep else reward[active]
@@ -230,23 +200,16 @@ class VectorEnvSampler(SamplerBase):
             ended = term | trunc | (step >= T)
             if not ended.any():
                 continue
-            reset_seeds: list[int | None] = [None] * E
+            reset_seeds = [0] * E
             for e in rows[ended]:
                 if episode[e] >= 0:
-                    i = episode[e]
-                    lengths[i] = step[e]
-                    terminated[i] = bool(term[e])
+                    lengths[episode[e]], terminated[episode[e]] = step[e], bool(term[e])
                 if started < N:
-                    u = episode_uniforms(started)
-                    reset_seeds[e] = int(u[0] * 2.0**53)
-                    noise[e] = u[1:].reshape(T, m)
-                    episode[e] = started
-                    started += 1
+                    reset_seeds[e] = start(e)
                 else:
                     episode[e] = -1
                 step[e] = 0
-            obs, _ = envs.reset(seed=[s if s is not None else 0 for s in reset_seeds],
-                                options={"reset_mask": ended.copy()})
+            obs, _ = envs.reset(seed=reset_seeds, options={"reset_mask": ended.copy()})
         stream.finish(N * L)
         width = max(1, int(lengths.max()))
         return StepBatch(observations=feat_buf[:, :width], actions=act_buf[:, :width], rewards=rew_buf[:, :width],

@@ -1,15 +1,14 @@
 """Keyed random streams: every path of a batch reads its own block of one stream (docs/architecture.md).
 
-A :class:`StreamKey` (seed, key) names a PCG64 generator seeded by ``numpy.random.SeedSequence(seed,
-spawn_key=key)``. The training loop keys iteration k of a run with seed s as (s, (k,)); evaluations and feature
-maps have keys of their own (:data:`EVALUATION`, :data:`FEATURES`). A sampler that reserves L uniforms per path
-gives path i positions [i·L, (i+1)·L), so path i is a function of the seed, the key and i alone: any range of
-paths can be sampled without the others (``PCG64.advance`` jumps in O(log i·L)), which is what lets workers share
-a batch and a resumed run draw what an unbroken one would.
+A :class:`StreamKey` (seed, key) names a PCG64 generator seeded by ``numpy.random.SeedSequence(seed, spawn_key=key)``.
+The training loop keys iteration k of a run with seed s as (s, (k,)); evaluations and feature maps have keys of their
+own (:data:`EVALUATION`, :data:`FEATURES`). A sampler that reserves L uniforms per path gives path i positions
+[i·L, (i+1)·L), so path i is a function of the seed, the key and i alone: any range of paths can be sampled without the
+others (``PCG64.advance`` jumps in O(log i·L)), which is what lets workers share a batch and a resumed run draw what an
+unbroken one would.
 
-Why one keyed stream read at offsets rather than one ``SeedSequence`` per path: seeding a generator costs about
-20 µs, a hundred times the cost of sampling a short path; a jump costs about 1 µs and is needed once per range.
-"""
+Why one keyed stream read at offsets rather than one ``SeedSequence`` per path: seeding a generator costs about 20 µs, a
+hundred times the cost of sampling a short path; a jump costs about 1 µs and is needed once per range."""
 
 from __future__ import annotations
 
@@ -39,9 +38,7 @@ def check_count(value: int, field: str, minimum: int = 1) -> int:
 @dataclass(frozen=True)
 class StreamKey:
     """Names one batch's random stream: PCG64 seeded by ``SeedSequence(seed, spawn_key=key)``.
-
-    ``StreamKey.for_iteration(seed, k)`` is the stream of iteration k of a training run with the user's seed.
-    """
+    ``StreamKey.for_iteration(seed, k)`` is the stream of iteration k of a training run with the user's seed."""
 
     seed: int
     key: tuple[int, ...] = ()
@@ -72,18 +69,15 @@ class UniformStream:
     def __init__(self, source: np.random.Generator | StreamKey) -> None:
         self._caller: np.random.Generator | None = None
         self._preloaded: NDArray[np.float64] | None = None
+        bitgen = None
         if isinstance(source, StreamKey):
             bitgen = source.bit_generator()
         elif isinstance(source.bit_generator, _SEEKABLE):
             self._caller = source
             bitgen = type(source.bit_generator)()
             bitgen.state = source.bit_generator.state
-        else:
-            bitgen = None
-        self._bitgen = bitgen
+        self._bitgen, self._source, self._pos = bitgen, source, 0
         self._base_state = bitgen.state if bitgen is not None else None
-        self._pos = 0
-        self._source = source
 
     def preload(self, total: int) -> None:
         """For a caller's generator that cannot jump (e.g. MT19937): draw the whole batch now, in order."""
@@ -96,8 +90,7 @@ class UniformStream:
             return self._preloaded[start:start + count]
         assert self._bitgen is not None
         if start < self._pos:
-            self._bitgen.state = self._base_state
-            self._pos = 0
+            self._bitgen.state, self._pos = self._base_state, 0
         if start > self._pos:
             self._bitgen.advance(start - self._pos)
         out = np.random.Generator(self._bitgen).random(count)

@@ -2,11 +2,10 @@
 
 Game i of the batch keyed by (seed, key) is seeded by the i-th 64-bit word of the key's stream
 (:func:`~covariant.samplers.streams.path_words`) and runs its own SplitMix64 stream in compiled code
-(:mod:`covariant.tetris.simulator`), so any split of a batch over threads or workers plays the same games. The
-kernel keeps no steps: it returns per-game sums (:class:`~covariant.batch.PathSums`) — Σ_t ψ_t, Σ_t ψ_t R^β_t,
-Σ_t Cov_π[φ(s_t, ·)], Σ_t R^β_t, the lines and the decision steps — and checks candidate steps by replaying the
-same games (:meth:`TetrisSampler.trial_sums`). The objective is the episodic mean of rows cleared per game.
-"""
+(:mod:`covariant.tetris.simulator`), so any split of a batch over threads or workers plays the same games. The kernel
+keeps no steps: it returns per-game sums (:class:`~covariant.batch.PathSums`) — Σ_t ψ_t, Σ_t ψ_t R^β_t,
+Σ_t Cov_π[φ(s_t, ·)], Σ_t R^β_t, the lines and the decision steps — and checks candidate steps by replaying the same
+games (:meth:`TetrisSampler.trial_sums`). The objective is the episodic mean of rows cleared per game."""
 
 from __future__ import annotations
 
@@ -33,15 +32,13 @@ class TetrisSampler(SamplerBase):
     def __init__(self, features: str = "bcts", board: tuple[int, int] | str = (10, 20), max_pieces: int = 0) -> None:
         feature_code(features)
         self.features = features
-        self.board = parse_board_size(board, "board") if isinstance(board, str) else \
-            parse_board_size(f"{board[0]}x{board[1]}", "board")
+        self.board = parse_board_size(board if isinstance(board, str) else f"{board[0]}x{board[1]}", "board")
         self.max_pieces = check_count(max_pieces, "max_pieces", 0)
         self.n_params = n_features(features, self.board[0])
 
     def check_policy(self, policy: Any) -> None:
         """The policy must be a Gibbs policy over this feature set's vectors."""
         from covariant.tetris.policy import GibbsPolicy
-
         if not isinstance(policy, GibbsPolicy) or policy.n_params != self.n_params:
             raise ValueError(f"policy: Tetris with the {self.features} features on a {self.board[0]}-wide board needs "
                              f"a GibbsPolicy over {self.n_params} features, got {policy!r}")
@@ -51,12 +48,6 @@ class TetrisSampler(SamplerBase):
         raise ValueError("gather: Tetris games are reduced to per-game sums in compiled code; they keep no steps "
                          "(use gather 'statistics')")
 
-    @staticmethod
-    def _check_reduction(reduction: Reduction) -> None:
-        if reduction.critic == "nac" or reduction.start_features != "constant":
-            raise ValueError("method: Tetris has no finite observations for a state-value critic; use 'enac' with "
-                             "constant start features")
-
     def _seeds(self, n_paths: int, rng: Any, first_path: int) -> NDArray[np.uint64]:
         if not isinstance(rng, StreamKey):
             raise ValueError("rng: Tetris games are seeded from a StreamKey")
@@ -65,16 +56,15 @@ class TetrisSampler(SamplerBase):
     def sample_sums(self, policy: Any, theta: ArrayLike, n_paths: int, rng: StreamKey, reduction: Reduction,
                     first_path: int = 0) -> PathSums:
         from covariant.tetris.simulator import learning_sums
-
         self.check_policy(policy)
-        self._check_reduction(reduction)
+        if reduction.critic == "nac" or reduction.start_features != "constant":
+            raise ValueError("method: Tetris has no finite observations for a state-value critic; use 'enac' with "
+                             "constant start features")
         reduction.check_sums()
         theta = check_theta(theta, self.n_params)
         games = learning_sums(theta, self.features, self._seeds(n_paths, rng, first_path), board=self.board,
                               beta=reduction.settings.trace(reduction.objective), max_pieces=self.max_pieces)
-        lines = games.lines.astype(np.float64)
-        steps = games.steps.astype(np.int64)
-        z = games.score_sums
+        lines, steps, z = games.lines.astype(np.float64), games.steps.astype(np.int64), games.score_sums
         if reduction.settings.estimator == "reinforce":
             signal, unit, total, count = lines[:, None] * z, z, lines, np.ones_like(lines)
         else:
@@ -91,10 +81,8 @@ class TetrisSampler(SamplerBase):
     def trial_sums(self, policy: Any, theta: ArrayLike, trials: NDArray[np.float64], n_paths: int,
                    rng: StreamKey, reduction: Reduction, first_path: int = 0) -> TrialSums:
         from covariant.tetris.simulator import trial_sums
-
         self.check_policy(policy)
-        theta = check_theta(theta, self.n_params)
-        replay = trial_sums(theta, np.asarray(trials, dtype=np.float64), self.features,
+        replay = trial_sums(check_theta(theta, self.n_params), np.asarray(trials, dtype=np.float64), self.features,
                             self._seeds(n_paths, rng, first_path), board=self.board,
                             beta=reduction.settings.trace(reduction.objective), max_pieces=self.max_pieces)
         if reduction.settings.estimator == "reinforce":
@@ -106,9 +94,6 @@ class TetrisSampler(SamplerBase):
              greedy: bool = True, max_pieces: int | None = None) -> dict[str, Any]:
         """The summary of ``n_games`` games seeded from ``key`` (greedy by default), e.g. for evaluations."""
         from covariant.tetris.simulator import play_games
-
-        theta = check_theta(theta, self.n_params)
-        games = play_games(theta, self.features, None, None, board=board or self.board, greedy=greedy,
-                           max_pieces=self.max_pieces if max_pieces is None else max_pieces,
-                           seeds=path_words(key, 0, check_count(n_games, "games")))
-        return games.summary()
+        return play_games(check_theta(theta, self.n_params), self.features, None, None, board=board or self.board,
+                          greedy=greedy, max_pieces=self.max_pieces if max_pieces is None else max_pieces,
+                          seeds=path_words(key, 0, check_count(n_games, "games"))).summary()

@@ -20,16 +20,8 @@ from __future__ import annotations
 import numpy as np
 from numba import njit, prange
 
-from covariant.tetris.pieces import (
-    N_ORIENT,
-    OR_BOTTOM,
-    OR_HEIGHT,
-    OR_MASK,
-    OR_ROWCELLS,
-    OR_TOP,
-    OR_WIDTH,
-    ORIENT_OFFSET,
-)
+from covariant.tetris.pieces import (N_ORIENT, OR_BOTTOM, OR_HEIGHT, OR_MASK, OR_ROWCELLS, OR_TOP, OR_WIDTH,
+                                     ORIENT_OFFSET)
 
 FS_BT22 = 0
 FS_DELLACHERIE = 1

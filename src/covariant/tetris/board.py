@@ -14,7 +14,7 @@ from numpy.typing import NDArray
 
 from covariant.tetris import _kernels as K
 from covariant.tetris.features import feature_code, feature_names
-from covariant.tetris.pieces import N_ORIENT, PIECE_NAMES, piece_index
+from covariant.tetris.pieces import N_ORIENT, OR_WIDTH, ORIENT_OFFSET, PIECE_NAMES, piece_index
 
 __all__ = ["MAX_WIDTH", "MIN_SIZE", "Afterstates", "Board", "parse_board_size"]
 
@@ -46,8 +46,7 @@ class Afterstates:
 
     ``orientation`` (index among the piece's distinct orientations), ``column`` (leftmost column the piece
     occupies, 0-based), ``rows_cleared``, ``game_over`` (the piece sticks out above the top row) and
-    ``features`` (one row per placement, in the order of ``feature_names``).
-    """
+    ``features`` (one row per placement, in the order of ``feature_names``)."""
 
     piece: str
     orientation: NDArray[np.int64]
@@ -74,8 +73,7 @@ class Board:
 
     def __init__(self, width: int = 10, height: int = 20) -> None:
         _check_size(width, height)
-        self.width = int(width)
-        self.height = int(height)
+        self.width, self.height = int(width), int(height)
         self.rows = np.zeros(height + K.EXTRA_ROWS, dtype=np.int64)
         self.heights = np.zeros(width, dtype=np.int64)
         self.filled = 0
@@ -93,10 +91,9 @@ class Board:
         _check_size(width, height, source)
         board = cls(width, height)
         for i in range(height):
-            r = height - 1 - i
             if grid[i].all():
                 raise ValueError(f"{source}: line {i + 1} is a full row (full rows are always cleared)")
-            board.rows[r] = int(sum(1 << c for c in range(width) if grid[i, c]))
+            board.rows[height - 1 - i] = int(sum(1 << c for c in range(width) if grid[i, c]))
         board.filled = int(grid.sum())
         K.recompute_heights(board.rows, height, width, board.heights)
         return board
@@ -177,8 +174,6 @@ class Board:
         if not 0 <= orientation < int(N_ORIENT[p]):
             raise ValueError(f"orientation: piece {PIECE_NAMES[p]} has orientations 0–{int(N_ORIENT[p]) - 1}, "
                              f"got {orientation}")
-        from covariant.tetris.pieces import OR_WIDTH, ORIENT_OFFSET
-
         w = int(OR_WIDTH[int(ORIENT_OFFSET[p]) + orientation])
         if not 0 <= column <= self.width - w:
             raise ValueError(f"column: must be 0–{self.width - w} for this orientation, got {column}")

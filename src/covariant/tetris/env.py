@@ -44,13 +44,9 @@ class TetrisEnv(gym.Env):
         self.n_max = int(K.max_placements(width))
         self.n_features = n_features(features, width)
         self.action_space = spaces.Discrete(self.n_max)
-        self.observation_space = spaces.Dict({
-            "board": spaces.Box(0, 1, shape=(height, width), dtype=np.int8),
-            "piece": spaces.Discrete(len(PIECE_NAMES)),
-        })
-        self.piece = 0
-        self.pieces = 0
-        self.lines = 0
+        self.observation_space = spaces.Dict({"board": spaces.Box(0, 1, shape=(height, width), dtype=np.int8),
+                                              "piece": spaces.Discrete(len(PIECE_NAMES))})
+        self.piece = self.pieces = self.lines = 0
         self._after: Afterstates | None = None
 
     def _draw(self) -> None:
@@ -64,25 +60,22 @@ class TetrisEnv(gym.Env):
         a = self._after
         assert a is not None
         n = len(a)
-        mask = np.zeros(self.n_max, dtype=np.int8)
-        mask[:n] = 1
-        feats = np.zeros((self.n_max, self.n_features))
-        feats[:n] = a.features
-        placements = np.full((self.n_max, 2), -1, dtype=np.int64)
-        placements[:n, 0], placements[:n, 1] = a.orientation, a.column
-        cleared = np.zeros(self.n_max, dtype=np.int64)
-        cleared[:n] = a.rows_cleared
-        over = np.zeros(self.n_max, dtype=bool)
-        over[:n] = a.game_over
-        return {"action_mask": mask, "afterstate_features": feats, "placements": placements,
-                "rows_cleared": cleared, "game_over": over, "piece_name": PIECE_NAMES[self.piece],
-                "lines": self.lines, "pieces": self.pieces, "invalid_action": False}
+
+        def padded(values: Any, dtype: Any, fill: int = 0) -> np.ndarray:  # the n placements, then rows of ``fill``
+            out = np.full((self.n_max,) + np.shape(values)[1:], fill, dtype=dtype)
+            out[:n] = values
+            return out
+
+        return {"action_mask": padded(np.ones(n), np.int8), "afterstate_features": padded(a.features, np.float64),
+                "placements": padded(np.column_stack([a.orientation, a.column]), np.int64, -1),
+                "rows_cleared": padded(a.rows_cleared, np.int64), "game_over": padded(a.game_over, bool),
+                "piece_name": PIECE_NAMES[self.piece], "lines": self.lines, "pieces": self.pieces,
+                "invalid_action": False}
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         super().reset(seed=seed)
         self.board = Board(self.board.width, self.board.height)
-        self.pieces = 0
-        self.lines = 0
+        self.pieces = self.lines = 0
         self._draw()
         return self._obs(), self._info()
 
@@ -94,9 +87,7 @@ class TetrisEnv(gym.Env):
             raise RuntimeError("step: the game is over; call reset()")
         action = int(action)
         if not 0 <= action < len(a):
-            info = self._info()
-            info["invalid_action"] = True
-            return self._obs(), 0.0, True, False, info
+            return self._obs(), 0.0, True, False, {**self._info(), "invalid_action": True}
         lines, over = self.board.place(self.piece, int(a.orientation[action]), int(a.column[action]))
         self.pieces += 1
         self.lines += lines
@@ -107,6 +98,4 @@ class TetrisEnv(gym.Env):
         return self._obs(), float(lines), False, bool(truncated), self._info()
 
     def render(self) -> str | None:
-        if self.render_mode == "ansi":
-            return self.board.to_text()
-        return None
+        return self.board.to_text() if self.render_mode == "ansi" else None

@@ -36,8 +36,7 @@ def feature_names(name: str, width: int = 10) -> tuple[str, ...]:
     """The names of the features of a set, in the order of the feature vectors."""
     feature_code(name)
     if name == "bt22":
-        return (tuple(f"height_{c}" for c in range(width))
-                + tuple(f"height_diff_{c}_{c + 1}" for c in range(width - 1))
+        return (tuple(f"height_{c}" for c in range(width)) + tuple(f"height_diff_{c}_{c + 1}" for c in range(width - 1))
                 + ("max_height", "holes", "constant"))
     if name == "dellacherie":
         return _DELLACHERIE

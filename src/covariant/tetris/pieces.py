@@ -10,20 +10,8 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = [
-    "N_ORIENT",
-    "N_PIECES",
-    "ORIENT_OFFSET",
-    "OR_BOTTOM",
-    "OR_HEIGHT",
-    "OR_MASK",
-    "OR_ROWCELLS",
-    "OR_TOP",
-    "OR_WIDTH",
-    "PIECE_NAMES",
-    "orientation_cells",
-    "piece_index",
-]
+__all__ = ["N_ORIENT", "N_PIECES", "ORIENT_OFFSET", "OR_BOTTOM", "OR_HEIGHT", "OR_MASK", "OR_ROWCELLS", "OR_TOP",
+           "OR_WIDTH", "PIECE_NAMES", "orientation_cells", "piece_index"]
 
 PIECE_NAMES: tuple[str, ...] = ("I", "O", "T", "S", "Z", "L", "J")
 N_PIECES = len(PIECE_NAMES)
@@ -41,8 +29,7 @@ _BASE: dict[str, tuple[tuple[int, int], ...]] = {
 
 
 def _normalize(cells: list[tuple[int, int]]) -> tuple[tuple[int, int], ...]:
-    mx = min(c for c, _ in cells)
-    my = min(r for _, r in cells)
+    mx, my = min(c for c, _ in cells), min(r for _, r in cells)
     return tuple(sorted((c - mx, r - my) for c, r in cells))
 
 

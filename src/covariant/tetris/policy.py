@@ -37,8 +37,7 @@ def gibbs_log_probs(theta: ArrayLike, features: ArrayLike, game_over: ArrayLike 
     """log π(a|s) for every placement (−inf for excluded losing placements), computed stably."""
     phi = np.asarray(features, dtype=np.float64)
     s = phi @ np.asarray(theta, dtype=np.float64)
-    allowed = _allowed(s.shape[0], game_over)
-    s = np.where(allowed, s, -np.inf)
+    s = np.where(_allowed(s.shape[0], game_over), s, -np.inf)
     top = np.max(s)
     return s - (top + np.log(np.sum(np.exp(s - top))))
 

@@ -114,8 +114,11 @@ def _check_seeds(seeds: ArrayLike) -> NDArray[np.uint64]:
     return np.ascontiguousarray(arr, dtype=np.uint64)
 
 
-def _check_common(theta: ArrayLike, features: str, n_games: int, width: int, height: int,
-                  max_pieces: int) -> tuple[NDArray[np.float64], int]:
+def _checked(theta: ArrayLike, features: str, seeds: ArrayLike, board: str | tuple[int, int], max_pieces: int,
+             beta: float = 1.0) -> tuple[NDArray[np.float64], int, NDArray[np.uint64], int, int, float]:
+    """(θ, feature code, seeds, width, height, β), checked in the order board, seeds, features, θ, max_pieces, β."""
+    width, height = _board(board)
+    sd = _check_seeds(seeds)
     code = feature_code(features)
     _check_size(width, height)
     d = n_features(features, width)
@@ -125,10 +128,9 @@ def _check_common(theta: ArrayLike, features: str, n_games: int, width: int, hei
                          f"got shape {th.shape}")
     if not np.all(np.isfinite(th)):
         raise ValueError("weights: contain non-finite values")
-    _check_games(n_games)
     if isinstance(max_pieces, bool) or int(max_pieces) != max_pieces or max_pieces < 0:
         raise ValueError(f"max_pieces: must be an integer >= 0 (0: no limit), got {max_pieces!r}")
-    return th, code
+    return th, code, sd, width, height, _check_beta(beta)
 
 
 def _check_beta(beta: float) -> float:
@@ -142,14 +144,10 @@ def _board(board: str | tuple[int, int]) -> tuple[int, int]:
 
 
 def _run(theta, code, width, height, seeds, greedy, max_pieces, learn, beta, parallel, trials=None):
-    d = theta.shape[0]
-    n = seeds.shape[0]
+    d, n = theta.shape[0], seeds.shape[0]
     dz = d if learn else 1
-    z = np.zeros((n, dz))
-    y = np.zeros((n, dz))
-    f = np.zeros((n, dz, dz))
-    if trials is None:
-        trials = np.zeros((0, d))
+    z, y, f = np.zeros((n, dz)), np.zeros((n, dz)), np.zeros((n, dz, dz))
+    trials = np.zeros((0, d)) if trials is None else trials
     tr = np.zeros((n, trials.shape[0], K.N_TRIAL))
     stats = np.zeros((n, K.N_STATS))
     threads = numba.get_num_threads()
@@ -158,8 +156,7 @@ def _run(theta, code, width, height, seeds, greedy, max_pieces, learn, beta, par
     try:
         # Game lengths vary by orders of magnitude: hand out games one at a time instead of in equal blocks.
         with numba.parallel_chunksize(1):
-            K.play_games(theta, code, width, height, seeds, greedy, max_pieces, learn, beta, trials, z, y, f, tr,
-                         stats)
+            K.play_games(theta, code, width, height, seeds, greedy, max_pieces, learn, beta, trials, z, y, f, tr, stats)
     finally:
         numba.set_num_threads(threads)
     return z, y, f, tr, stats
@@ -187,9 +184,8 @@ def play_games(theta: ArrayLike, features: str, n_games: int | None = None, rng:
         sd = _check_seeds(seeds)
         if n_games is not None and n_games != sd.shape[0]:
             raise ValueError(f"games: {n_games!r} games but {sd.shape[0]} seeds")
-    th, code = _check_common(theta, features, sd.shape[0], width, height, max_pieces)
-    _, _, _, _, stats = _run(th, code, width, height, sd, bool(greedy), int(max_pieces), False, 1.0,
-                             parallel)
+    th, code, sd, width, height, _ = _checked(theta, features, sd, (width, height), max_pieces)
+    stats = _run(th, code, width, height, sd, bool(greedy), int(max_pieces), False, 1.0, parallel)[-1]
     return GameBatch(lines=stats[:, K.ST_LINES].astype(np.int64), pieces=stats[:, K.ST_PIECES].astype(np.int64),
                      afterstates=stats[:, K.ST_AFTERSTATES].astype(np.int64),
                      truncated=stats[:, K.ST_TRUNCATED] > 0)
@@ -198,10 +194,7 @@ def play_games(theta: ArrayLike, features: str, n_games: int | None = None, rng:
 def learning_sums(theta: ArrayLike, features: str, seeds: ArrayLike, board: str | tuple[int, int] = (10, 20),
                   beta: float = 1.0, max_pieces: int = 0, parallel: bool = True) -> LearningBatch:
     """One game per seed under the Gibbs policy with the per-game score, return-weighted score and Fisher sums."""
-    width, height = _board(board)
-    sd = _check_seeds(seeds)
-    th, code = _check_common(theta, features, sd.shape[0], width, height, max_pieces)
-    b = _check_beta(beta)
+    th, code, sd, width, height, b = _checked(theta, features, seeds, board, max_pieces, beta)
     z, y, f, _, stats = _run(th, code, width, height, sd, False, int(max_pieces), True, b, parallel)
     return LearningBatch(lines=stats[:, K.ST_LINES].astype(np.int64), pieces=stats[:, K.ST_PIECES].astype(np.int64),
                          afterstates=stats[:, K.ST_AFTERSTATES].astype(np.int64),
@@ -231,10 +224,7 @@ def trial_sums(theta: ArrayLike, trials: ArrayLike, features: str, seeds: ArrayL
     O(K d) per afterstate. For a line search over steps Δ_k of a batch with constant baseline b (e.g.
     Σ return_sums / Σ steps), ``surrogate(b)`` is the importance-sampled objective change and ``mean_kl()`` the
     sampled KL per decision step, ≈ Δ_kᵀg and ½Δ_kᵀGΔ_k for small steps."""
-    width, height = _board(board)
-    sd = _check_seeds(seeds)
-    th, code = _check_common(theta, features, sd.shape[0], width, height, max_pieces)
-    b = _check_beta(beta)
+    th, code, sd, width, height, b = _checked(theta, features, seeds, board, max_pieces, beta)
     d = th.shape[0]
     tk = np.asarray(trials, dtype=np.float64)
     if tk.ndim != 2 or tk.shape[0] < 1 or tk.shape[1] != d:
@@ -244,11 +234,8 @@ def trial_sums(theta: ArrayLike, trials: ArrayLike, features: str, seeds: ArrayL
         raise ValueError("trials: contain non-finite values")
     tk = np.ascontiguousarray(tk)
     _, _, _, tr, stats = _run(th, code, width, height, sd, False, int(max_pieces), False, b, parallel, trials=tk)
-    return TrialSums(kl=np.ascontiguousarray(tr[:, :, K.TR_KL]),
-                     ratio_trace=np.ascontiguousarray(tr[:, :, K.TR_RATIO_TRACE]),
-                     ratio_sum=np.ascontiguousarray(tr[:, :, K.TR_RATIO_SUM]),
-                     steps=stats[:, K.ST_LEARN_STEPS].astype(np.int64),
-                     lines=stats[:, K.ST_LINES].astype(np.int64))
+    return TrialSums(*(np.ascontiguousarray(tr[:, :, c]) for c in (K.TR_KL, K.TR_RATIO_TRACE, K.TR_RATIO_SUM)),
+                     steps=stats[:, K.ST_LEARN_STEPS].astype(np.int64), lines=stats[:, K.ST_LINES].astype(np.int64))
 
 
 def set_threads(n: int | None) -> int:
