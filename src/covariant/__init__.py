@@ -1,16 +1,8 @@
 """covariant — covariant (natural) policy search after Bagnell & Schneider, *Covariant Policy Search* (IJCAI 2003).
 
-One pipeline for every problem (docs/architecture.md):
-
-* :mod:`covariant.objectives` — the finite-horizon, average-reward and discounted objectives as values;
-* :mod:`covariant.policies` — the one policy protocol: softmax, linear Gaussian, reparameterizations;
-* :mod:`covariant.samplers` — keyed batches from finite models, Gymnasium environments and Tetris, on Ray too;
-* :mod:`covariant.batch`, :mod:`covariant.estimators`, :mod:`covariant.critics` — per-step paths and per-path
-  sums; J, ∇J and the path metric (Algorithm 1, Theorems 1–2); compatible critics (§5);
-* :mod:`covariant.metric`, :mod:`covariant.solvers`, :mod:`covariant.updates` — the natural direction G⁺∇J and
-  the step rules;
-* :mod:`covariant.loop` — the one training loop; :mod:`covariant.exact` — exact analysis and exact oracles;
-* :mod:`covariant.training` — training from settings, as the ``covariant`` command does.
+One pipeline for every problem: objectives, policies, samplers, batches, estimators, updates and the one loop
+(:mod:`covariant.loop`); exact analysis (:mod:`covariant.exact`); training from settings (:mod:`covariant.training`).
+The flow and the protocols are in docs/architecture.md.
 """
 
 from covariant.envs import register_envs

@@ -9,7 +9,7 @@ is the batch sampled in one piece.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields, replace
+from dataclasses import dataclass, field, fields
 from typing import Any
 
 import numpy as np
@@ -50,8 +50,24 @@ def _pad_concatenate(arrays: list[NDArray[Any]], width: int) -> NDArray[Any]:
     return out
 
 
+class _Counts:
+    """The two counts every batch has."""
+
+    lengths: NDArray[np.int64]
+
+    @property
+    def n_paths(self) -> int:
+        """N."""
+        return int(self.lengths.shape[0])
+
+    @property
+    def n_steps(self) -> int:
+        """Σ_i lengths[i], the steps these paths cost."""
+        return int(self.lengths.sum())
+
+
 @dataclass(frozen=True, eq=False)
-class StepBatch:
+class StepBatch(_Counts):
     """N sampled paths padded to the longest one.
 
     Attributes:
@@ -87,19 +103,9 @@ class StepBatch:
             raise ValueError(f"lengths: must lie in [0, {shape[1]}]")
 
     @property
-    def n_paths(self) -> int:
-        """N."""
-        return int(self.rewards.shape[0])
-
-    @property
     def horizon(self) -> int:
         """The padded length T."""
         return int(self.rewards.shape[1])
-
-    @property
-    def n_steps(self) -> int:
-        """Σ_i lengths[i], the steps these paths cost."""
-        return int(self.lengths.sum())
 
     @property
     def mask(self) -> NDArray[np.bool_]:
@@ -127,7 +133,7 @@ class StepBatch:
 
 
 @dataclass(frozen=True, eq=False)
-class PathSums:
+class PathSums(_Counts):
     """Per-path sums of a batch: everything the estimators and critics read, n + a few numbers a path.
 
     ``values``, ``lengths`` and ``terminated`` are always present; the others only when the estimate asked for
@@ -170,26 +176,12 @@ class PathSums:
     lstdq_rows: NDArray[np.int64] | None = None
     summary: dict[str, Any] = field(default_factory=dict)
 
-    @property
-    def n_paths(self) -> int:
-        """N."""
-        return int(self.values.shape[0])
-
-    @property
-    def n_steps(self) -> int:
-        """Σ_i lengths[i]."""
-        return int(self.lengths.sum())
-
     def require(self, name: str, purpose: str) -> NDArray[Any]:
         """The array ``name``, or a ValueError saying that ``purpose`` needs it."""
         value = getattr(self, name)
         if value is None:
             raise ValueError(f"gather: {purpose} needs per-path '{name}', which this batch does not carry")
         return value
-
-    def with_summary(self, **figures: Any) -> PathSums:
-        """The same sums with more figures for the record."""
-        return replace(self, summary={**self.summary, **figures})
 
     @staticmethod
     def concatenate(parts: list[PathSums]) -> PathSums:

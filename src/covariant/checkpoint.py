@@ -70,14 +70,12 @@ def save_checkpoint(directory: str | Path, state: TrainState, settings: dict[str
     blob = buffer.getvalue()
     digest = hashlib.sha256(blob).hexdigest()
     name = f"state-{state.iteration:08d}-{digest[:16]}.npz"  # by content: a referenced file is never rewritten
-    manifest = {
-        "format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "iteration": int(state.iteration),
+    manifest = {"format": CHECKPOINT_FORMAT, "version": CHECKPOINT_VERSION, "iteration": int(state.iteration),
         "total_steps": int(state.total_steps),
         "rng": {"kind": "per-path streams", "stream_seed": int(state.stream_seed),
                 "next_iteration_key": [int(state.stream_seed), int(state.iteration)]},
         "step_state": state.step_state, "settings": settings, "problem_sha256": problem_sha256,
-        "arrays": {"file": name, "sha256": digest, "theta_size": int(theta.size)}, "history": list(state.history),
-    }
+        "arrays": {"file": name, "sha256": digest, "theta_size": int(theta.size)}, "history": list(state.history), }
     try:
         manifest = json.loads(json.dumps(manifest, allow_nan=False))  # JSON's own types (tuples become lists)
     except (TypeError, ValueError) as exc:  # a non-finite number or a non-JSON value: refuse before writing

@@ -64,8 +64,7 @@ _TETRIS_FEATURES = ("bt22", "dellacherie", "bcts")
 OPTIONS: tuple[Option, ...] = (
     _o("model", "str", "a .json/.toml model file or a built-in name", problems=("model",), cli=False),
     _o("env", "str", "a registered Gymnasium environment id (e.g. CartPole-v1, covariant/LQR-v0)", problems=("env",),
-       metavar="ID"),
-    _o("problem", "str", "what is trained", choices=PROBLEMS, cli=False),
+       metavar="ID"), _o("problem", "str", "what is trained", choices=PROBLEMS, cli=False),
     _o("method", "str", "direction: natural (G⁺g), vanilla (g), enac (episodic natural actor-critic) or nac "
        "(LSTD-Q(λ) natural actor-critic)", "natural", choices=("vanilla", "natural", "enac", "nac")),
     _o("objective", "str", "objective", {"model": "average", "env": "finite", "tetris": "finite"},
@@ -98,15 +97,12 @@ OPTIONS: tuple[Option, ...] = (
     _o("max-iter", "int", "CG iteration limit (default min(10n, 1000))", minimum=1),
     _o("critic-lambda", "float", "nac: the critic's trace λ in [0, 1]", 0.0, minimum=0.0, maximum=1.0),
     _o("enac-start-features", "str", "enac: critic of the start, constant or start-state", "constant",
-       choices=("constant", "start-state")),
-    _o("scale", "float", "softmax scale λ", 1.0, problems=("model", "env")),
+       choices=("constant", "start-state")), _o("scale", "float", "softmax scale λ", 1.0, problems=("model", "env")),
     _o("theta", "vector", "start parameters: v1,v2,…, or a theta.json / weights file (Tetris: or a committed "
-       "weights name)", metavar="THETA"),
-    _o("seed", "int", "seed of the run's random streams", 0, minimum=0),
+       "weights name)", metavar="THETA"), _o("seed", "int", "seed of the run's random streams", 0, minimum=0),
     _o("backend", "str", "where paths are sampled: local or ray", "local", choices=("local", "ray")),
     _o("kernel", "str", "finite model: the path kernel (identical paths)", "numpy", choices=("numpy", "numba"),
-       problems=("model",)),
-    _o("workers", "int", "ray: tasks per batch (default: the cluster's CPUs)", minimum=1),
+       problems=("model",)), _o("workers", "int", "ray: tasks per batch (default: the cluster's CPUs)", minimum=1),
     _o("ray-address", "str", "ray: join this cluster (auto, or ray://HEAD:10001) instead of starting one"),
     _o("gather", "str", "what the sampler returns: paths, or per-path statistics (sums only; Tetris always)",
        {"model": "paths", "env": "paths", "tetris": "statistics"},
@@ -114,8 +110,7 @@ OPTIONS: tuple[Option, ...] = (
     _o("checkpoint-every", "int", "write a checkpoint into OUT/checkpoint every K iterations (and after the last; "
        "0: never)", 0, minimum=0, metavar="K"),
     _o("no-exact", "bool", "do not record the exact J of each iterate", False, problems=("model", "env")),
-    _o("out", "str", "output folder", metavar="DIR"),
-    # Gymnasium environments
+    _o("out", "str", "output folder", metavar="DIR"), # Gymnasium environments
     _o("env-kwargs", "table", "keyword arguments of the environment (TOML table)", problems=("env",), cli=False),
     _o("features", "str", "environment: observation features identity, polynomial:DEGREE or "
        "fourier:COUNT[:BANDWIDTH]; Tetris: the afterstate feature set",
@@ -139,8 +134,7 @@ OPTIONS: tuple[Option, ...] = (
        problems=("tetris",)),
     _o("eval-board", "str", "board of the evaluation games (default: --board)", problems=("tetris",)),
     _o("eval-max-pieces", "int", "cut evaluation games after this many pieces (0: never)", 0, minimum=0,
-       problems=("tetris",)),
-)
+       problems=("tetris",)), )
 
 _BY_NAME = {o.name: o for o in OPTIONS}
 
@@ -271,5 +265,4 @@ _PROBLEM_NAMES = {"model": "a finite model", "env": "a Gymnasium environment", "
 def to_toml(settings: dict[str, Any]) -> str:
     """The resolved settings as TOML (None values dropped: TOML has no null)."""
     import tomli_w
-
     return tomli_w.dumps({k: v for k, v in settings.items() if v is not None})

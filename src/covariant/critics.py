@@ -114,7 +114,6 @@ def enac_fit(policy: Policy, theta: ArrayLike, batch: StepBatch, objective: Obje
     a constant null direction per observation; fewer paths than parameters) gives the minimum-norm w.
     """
     from covariant.estimators import EstimatorSettings, Reduction, reduce_steps
-
     reduction = Reduction(objective, EstimatorSettings(baseline="none", metric="algorithm1"), critic="enac",
                           start_features=start_features)
     sums, _ = reduce_steps(policy, check_theta(theta, policy.n_params), batch, reduction)

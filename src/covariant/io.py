@@ -9,7 +9,18 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import IO, Any
 
-__all__ = ["atomic_write", "atomic_write_json", "atomic_write_text", "ensure_output_dir"]
+__all__ = ["atomic_write", "atomic_write_json", "atomic_write_text", "ensure_output_dir", "read_json"]
+
+
+def read_json(path: str | Path, field: str, name: str | None = None) -> Any:
+    """The JSON document in ``path``; a ValueError naming ``field`` (and ``name``, default the path) if it cannot
+    be read or parsed."""
+    try:
+        return json.loads(Path(path).read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ValueError(f"{field}: cannot read '{name or path}' ({exc.strerror or exc})") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"{field}: '{path}' is not valid JSON ({exc})") from None
 
 
 def ensure_output_dir(path: str | Path, field: str = "out") -> Path:

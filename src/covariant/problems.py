@@ -23,6 +23,7 @@ from numpy.typing import NDArray
 
 from covariant.config import parse_step
 from covariant.estimators import EstimatorSettings, Reduction
+from covariant.io import read_json
 from covariant.loop import LoopState, SampledSource
 from covariant.objectives import Objective, make_objective
 from covariant.samplers.streams import EVALUATION, FEATURES, StreamKey
@@ -82,12 +83,7 @@ def parse_theta(value: Any, n_params: int, what: str, names: dict[str, Path] | N
         if names is not None and not path.exists() and text in names:
             path = names[text]
         if path.suffix == ".json" or path.exists():
-            try:
-                doc = json.loads(path.read_text(encoding="utf-8"))
-            except OSError as exc:
-                raise ValueError(f"theta: cannot read '{text}' ({exc.strerror or exc})") from None
-            except json.JSONDecodeError as exc:
-                raise ValueError(f"theta: '{text}' is not valid JSON ({exc})") from None
+            doc = read_json(path, "theta", text)
             values = doc.get("theta", doc.get("weights")) if isinstance(doc, dict) else None
             if not isinstance(values, list):
                 raise ValueError(f"theta: '{text}' has no 'theta' or 'weights' list")
@@ -148,6 +144,11 @@ def _evaluated(parts: RunParts, settings: dict[str, Any],
 def _common(settings: dict[str, Any]) -> tuple[Objective, Reduction, Update]:
     """The objective, the estimators' reduction and the update (direction ∘ step rule) of any problem."""
     problem, method = settings["problem"], settings["method"]
+    if problem != "model" and (method == "nac" or settings["enac-start-features"] != "constant"):
+        raise ValueError(f"method: {'environments have' if problem == 'env' else 'Tetris has'} no finite observations "
+                         "for a state-value critic; use 'enac' with constant start features")
+    if problem != "model" and settings["target-return"] is not None and not settings["eval-episodes"]:
+        raise ValueError("target-return: needs evaluations; set eval-episodes >= 1")
     if problem == "tetris":
         if settings["objective"] != "finite":
             raise ValueError("objective: Tetris is episodic (rows cleared per game); use 'finite'")
@@ -174,7 +175,6 @@ def _model_run(settings: dict[str, Any]) -> RunParts:
     from covariant.models import load_model
     from covariant.policies.softmax import TabularSoftmaxPolicy
     from covariant.samplers.finite import FiniteModelSampler
-
     model = load_model(settings["model"])
     objective, reduction, update = _common(settings)
     horizon = settings["horizon"] or objective.sampling_horizon()
@@ -195,18 +195,12 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
     from covariant.policies.gaussian import LinearGaussianPolicy
     from covariant.policies.softmax import LinearSoftmaxFeaturePolicy
     from covariant.samplers.gym import VectorEnvSampler, make_vector_env
-
     env_id, kwargs = settings["env"], dict(settings["env-kwargs"] or {})
-    if settings["method"] == "nac" or settings["enac-start-features"] != "constant":
-        raise ValueError("method: environments have no finite observations for a state-value critic; use 'enac' "
-                         "with constant start features")
     if settings["objective"] == "average":
         raise ValueError("objective: environments are episodic here; use 'finite' or 'discounted'")
     if settings["objective"] == "discounted" and settings["termination"] == "geometric":
         # the sampler runs each episode to its end; it cannot stop paths with probability 1 − γ
         raise ValueError("termination: environments end episodes themselves; use 'horizon'")
-    if settings["target-return"] is not None and not settings["eval-episodes"]:
-        raise ValueError("target-return: needs evaluations; set eval-episodes >= 1")
     probe = make_vector_env(env_id, 1, None, kwargs)
     try:
         space = probe.single_observation_space
@@ -255,7 +249,6 @@ def _lqr_value(env_id: str, kwargs: dict[str, Any], features: Any, policy: Any,
     from covariant.exact.lqr import kakade_lqr, lqr_value
     from covariant.gym.features import IdentityFeatures
     from covariant.policies.gaussian import LinearGaussianPolicy
-
     if env_id != "covariant/LQR-v0" or not isinstance(policy, LinearGaussianPolicy) \
             or not isinstance(features, IdentityFeatures) or features.bias:
         return None
@@ -268,10 +261,6 @@ def _tetris_run(settings: dict[str, Any]) -> RunParts:
     from covariant.tetris import committed_weights
     from covariant.tetris.board import parse_board_size
     from covariant.tetris.policy import GibbsPolicy
-
-    if settings["method"] == "nac" or settings["enac-start-features"] != "constant":
-        raise ValueError("method: Tetris has no finite observations for a state-value critic; use 'enac' with "
-                         "constant start features")
     objective, reduction, update = _common(settings)
     sampler = TetrisSampler(settings["features"], settings["board"], settings["max-pieces"])
     policy = GibbsPolicy(sampler.n_params)

@@ -1,9 +1,8 @@
 """Training from settings: what ``covariant train`` and ``covariant tetris train`` run, callable from Python too.
 
-:func:`train` resolves the settings (:mod:`covariant.config`), builds the run (:mod:`covariant.problems`), runs
-the one loop (:func:`covariant.loop.run`) with checkpoints when asked, and returns the result. :func:`resume`
-continues a run from its checkpoint; it ends bit-identical to an unbroken run. :func:`write_outputs` writes a run's
-files (:mod:`covariant.reporting`).
+:func:`train` resolves the settings (:mod:`covariant.config`), builds the run (:mod:`covariant.problems`) and
+runs the one loop (:func:`covariant.loop.run`), with checkpoints when asked; :func:`resume` continues a run from
+its checkpoint, bit-identical to an unbroken run.
 
     from covariant.training import train
     result = train(model="two-state", objective="finite", horizon=20, iterations=10, episodes=20, seed=0)

@@ -99,6 +99,15 @@ def metric_length_step(direction: ArrayLike, metric: Metric, length: float) -> S
     return Step(delta=delta, accepted=True, metric_length=length)
 
 
+def _check_backtracking(max_kl: float | None, max_backtracks: int, shrink: float) -> None:
+    if isinstance(max_backtracks, bool) or not isinstance(max_backtracks, int) or max_backtracks < 0:
+        raise ValueError(f"max_backtracks: must be an integer >= 0, got {max_backtracks!r}")
+    if isinstance(shrink, bool) or not isinstance(shrink, (int, float)) or not 0.0 < shrink < 1.0:
+        raise ValueError(f"shrink: must be in (0, 1), got {shrink!r}")
+    if max_kl is not None and not (isinstance(max_kl, (int, float)) and math.isfinite(max_kl) and max_kl > 0):
+        raise ValueError(f"max_kl: must be a finite number > 0, got {max_kl!r}")
+
+
 def backtracking_step(direction: ArrayLike, metric: Metric, length: float, evaluate: Evaluate,
                       max_kl: float | None = None, max_backtracks: int = 10, shrink: float = 0.5) -> Step:
     """A fixed-metric-length step, shrunk until it is safe on the samples.
@@ -108,13 +117,8 @@ def backtracking_step(direction: ArrayLike, metric: Metric, length: float, evalu
     quadratic prediction) and a positive surrogate improvement; otherwise Δ ← shrink·Δ, up to ``max_backtracks``
     times. If every trial fails the step is rejected with the reason, and θ must be left unchanged.
     """
-    if not (isinstance(max_backtracks, int) and max_backtracks >= 0):
-        raise ValueError(f"max_backtracks: must be an integer >= 0, got {max_backtracks}")
-    if not (0.0 < shrink < 1.0):
-        raise ValueError(f"shrink: must be in (0, 1), got {shrink}")
+    _check_backtracking(max_kl, max_backtracks, shrink)
     bound = length ** 2 if max_kl is None else float(max_kl)
-    if not (math.isfinite(bound) and bound > 0):
-        raise ValueError(f"max_kl: must be a finite number > 0, got {max_kl}")
     proposal = metric_length_step(direction, metric, length)
     if not proposal.accepted:
         return proposal
@@ -192,12 +196,7 @@ class Backtracking:
 
     def __post_init__(self) -> None:
         _positive(self.size, "step")
-        if self.max_kl is not None:
-            _positive(self.max_kl, "max_kl")
-        if isinstance(self.max_backtracks, bool) or not isinstance(self.max_backtracks, int) or self.max_backtracks < 0:
-            raise ValueError(f"max_backtracks: must be an integer >= 0, got {self.max_backtracks!r}")
-        if isinstance(self.shrink, bool) or not isinstance(self.shrink, (int, float)) or not 0.0 < self.shrink < 1.0:
-            raise ValueError(f"shrink: must be in (0, 1), got {self.shrink!r}")
+        _check_backtracking(self.max_kl, self.max_backtracks, self.shrink)
 
     def __call__(self, direction: NDArray[np.float64], metric: Metric, evaluate: Evaluate) -> Step:
         return backtracking_step(direction, metric, self.size, evaluate, max_kl=self.max_kl,

@@ -82,6 +82,3 @@ def main(argv: Sequence[str] | None = None) -> int:
               "shorter horizon, a smaller model)", file=sys.stderr)
         return EXIT_USAGE
 
-
-if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())

@@ -48,7 +48,6 @@ def _setup(args: argparse.Namespace) -> tuple[Any, Any, Any, np.ndarray]:
     from covariant.objectives import make_objective
     from covariant.policies.softmax import TabularSoftmaxPolicy
     from covariant.problems import parse_theta
-
     model = load_model(args.model)
     flags = {name: getattr(args, name) for name in ("objective", "horizon", "discount", "termination", "scale")}
     checked = resolve("model", None, {"model": args.model, **flags})
@@ -61,7 +60,6 @@ def _setup(args: argparse.Namespace) -> tuple[Any, Any, Any, np.ndarray]:
 
 def run_analyze(args: argparse.Namespace, console: Console) -> int:
     from covariant.exact.finite import analyze
-
     model, objective, policy, theta = _setup(args)
     if args.damping < 0:
         raise ValueError(f"damping: must be >= 0, got {args.damping}")
@@ -97,7 +95,6 @@ def run_estimate(args: argparse.Namespace, console: Console) -> int:
     from covariant.exact.finite import analyze
     from covariant.samplers.finite import FiniteModelSampler
     from covariant.solvers import solve
-
     model, objective, policy, theta = _setup(args)
     if args.episodes < 2:
         raise ValueError(f"episodes: must be an integer >= 2 (standard errors need two paths), got {args.episodes}")
@@ -110,16 +107,14 @@ def run_estimate(args: argparse.Namespace, console: Console) -> int:
     batch = sampler.sample(policy, theta, args.episodes, np.random.default_rng(args.seed))
     est = estimate(policy, theta, batch, reduction)
     solved = solve(est.metric, est.gradient.gradient, method=args.solver, damping=args.damping)
-    data: dict[str, Any] = {
-        "model": model.name, **objective.to_settings(), "horizon": horizon, "scale": policy.scale,
+    data: dict[str, Any] = {"model": model.name, **objective.to_settings(), "horizon": horizon, "scale": policy.scale,
         "theta": theta.tolist(), "episodes": batch.n_paths, "steps": batch.n_steps, "seed": args.seed,
         "estimator": settings.estimator, "baseline": settings.baseline, "metric_estimator": settings.metric,
         "J": est.gradient.value, "J_stderr": est.gradient.value_stderr, "gradient": est.gradient.gradient.tolist(),
         "gradient_stderr": est.gradient.stderr.tolist(), "metric": est.metric.to_dense().tolist(),
         "natural_gradient": solved.x.tolist(),
         "solver": {"method": solved.method, "residual": solved.residual, "iterations": solved.iterations,
-                   "converged": solved.converged, "message": solved.message},
-    }
+                   "converged": solved.converged, "message": solved.message}, }
     exact = analyze(model, policy, theta, objective, damping=args.damping) if args.exact else None
     if exact is not None:
         data["exact"] = {"J": exact.J, "gradient": exact.gradient.tolist(),

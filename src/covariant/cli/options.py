@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from typing import Any
 
@@ -11,10 +12,29 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from covariant.cli.argtypes import finite_float, integer
 from covariant.config import OPTIONS, Option
 
-__all__ = ["add_named_options", "add_training_options", "flag_values", "progress", "right_table"]
+__all__ = ["add_named_options", "add_training_options", "finite_float", "flag_values", "integer", "progress",
+           "right_table"]
+
+
+def finite_float(text: str) -> float:
+    """A finite float, or an ``ArgumentTypeError`` naming the text (argparse's one-line usage error, exit 2)."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a number") from None
+    if not math.isfinite(value):
+        raise argparse.ArgumentTypeError(f"must be finite, got {text}")
+    return value
+
+
+def integer(text: str) -> int:
+    """An integer, or an ``ArgumentTypeError`` naming the text."""
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not an integer") from None
 
 _TYPES = {"int": integer, "float": finite_float}
 _PROBLEM_WORDS = {"model": "finite models", "env": "environments", "tetris": "Tetris"}

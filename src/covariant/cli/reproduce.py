@@ -9,8 +9,7 @@ from typing import Any
 
 from rich.console import Console
 
-from covariant.cli.argtypes import integer
-from covariant.cli.options import progress, right_table
+from covariant.cli.options import integer, progress, right_table
 from covariant.config import parse_step
 
 __all__ = ["add_reproduce_parser", "run_reproduce"]
@@ -30,7 +29,6 @@ def add_reproduce_parser(sub: Any) -> None:
     """``reproduce`` with one sub-command per experiment."""
     from covariant.experiments.lqr import LQRExperimentConfig
     from covariant.experiments.two_state import TwoStateConfig
-
     r = sub.add_parser("reproduce", help="reproduce one of the paper's experiments",
                        description="Reproduce an experiment of the paper into a folder of figures and a summary.")
     rsub = r.add_subparsers(dest="experiment", metavar="EXPERIMENT", parser_class=type(r))
@@ -63,7 +61,6 @@ def _sizes(steps: list[tuple[str, float]] | None) -> dict[str, float]:
 
 def _run_two_state(args: argparse.Namespace, console: Console) -> int:
     from covariant.experiments.two_state import TwoStateConfig, run_two_state, write_two_state
-
     if args.iterations < 1:
         raise ValueError(f"iterations: must be an integer >= 1, got {args.iterations}")
     config = TwoStateConfig(iterations=args.iterations, **_sizes(args.step))
@@ -93,7 +90,6 @@ def _run_two_state(args: argparse.Namespace, console: Console) -> int:
 
 def _run_lqr(args: argparse.Namespace, console: Console) -> int:
     from covariant.experiments.lqr import LQRExperimentConfig, n_runs, run_lqr_experiment, write_lqr_experiment
-
     config = LQRExperimentConfig(iterations=args.iterations, sampled_iterations=args.sampled_iterations,
                                  episodes=args.episodes, seed=args.seed, **_sizes(args.step))
     with progress(args.json) as bar:

@@ -15,9 +15,9 @@ import numba
 import numpy as np
 from rich.console import Console
 
-from covariant.cli.argtypes import integer as _int
-from covariant.cli.options import right_table
+from covariant.cli.options import integer as _int, right_table
 from covariant.cli.train import add_train_parser, run_train
+from covariant.io import read_json
 from covariant.tetris import WEIGHTS_DIR
 from covariant.tetris.features import FEATURE_SETS, n_features
 from covariant.tetris.pieces import PIECE_NAMES
@@ -66,12 +66,7 @@ def load_weights(path_or_name: str) -> dict[str, Any]:
     path = Path(path_or_name)
     if not path.exists() and (WEIGHTS_DIR / f"{path_or_name}.json").exists():
         path = WEIGHTS_DIR / f"{path_or_name}.json"
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise ValueError(f"weights: cannot read '{path_or_name}' ({exc.strerror or exc})") from None
-    except json.JSONDecodeError as exc:
-        raise ValueError(f"weights: '{path}' is not valid JSON ({exc})") from None
+    doc = read_json(path, "weights", path_or_name)
     if not isinstance(doc, dict) or "features" not in doc or "weights" not in doc:
         raise ValueError(f"weights: '{path}' needs the keys 'features' and 'weights'")
     if doc["features"] not in FEATURE_SETS:
@@ -85,7 +80,6 @@ def load_weights(path_or_name: str) -> dict[str, Any]:
 def _cmd_play(args: argparse.Namespace, console: Console) -> int:
     from covariant.tetris.board import parse_board_size
     from covariant.tetris.simulator import play_games, set_threads
-
     doc = load_weights(args.weights)
     width, height = parse_board_size(args.board)
     need = n_features(doc["features"], width)
@@ -120,7 +114,6 @@ def _cmd_play(args: argparse.Namespace, console: Console) -> int:
 
 def _cmd_afterstates(args: argparse.Namespace, console: Console) -> int:
     from covariant.tetris.board import Board
-
     board = Board.from_file(args.board)
     after = board.afterstates(args.piece, args.features)
     if args.json:
@@ -153,7 +146,6 @@ def run_bench(features: str = "bt22", pieces: int = 2_000_000, repeats: int = 3,
               threads: tuple[int | None, ...] = (1, None)) -> dict[str, Any]:
     """Placements/s and afterstates/s of greedy play on 10×20 (best of ``repeats``), one thread and all."""
     from covariant.tetris.simulator import play_games, set_threads
-
     if pieces < 1000 or repeats < 1:
         raise ValueError("pieces: must be >= 1000 and repeats >= 1")
     w = bench_weights(features)

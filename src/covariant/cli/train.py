@@ -19,10 +19,9 @@ from covariant.training import TrainingResult, resume, settings_from, train
 
 __all__ = ["add_train_parser", "run_train"]
 
-_DESCRIPTION = ("Sampled policy search — vanilla or natural gradient, eNAC or NAC, any step rule — with the history, "
-                "final θ, resolved settings and a learning curve written to --out. Every option can come from a TOML "
-                "file given with --config (keys are the option names); flags override it, and the config.toml a run "
-                "writes is accepted back.")
+_DESCRIPTION = ("Sampled policy search — vanilla or natural gradient, eNAC or NAC, any step rule — writing the "
+                "history, final θ, resolved settings and a learning curve to --out. Every option can come from a TOML "
+                "file (--config; keys are the option names); flags override it; a run's config.toml is accepted back.")
 
 
 def add_train_parser(sub: Any, name: str, problems: tuple[str, ...], help_text: str) -> argparse.ArgumentParser:
@@ -59,7 +58,6 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
 def _weights_document(result: TrainingResult) -> dict[str, Any]:
     from covariant.tetris.board import parse_board_size
     from covariant.tetris.features import feature_names
-
     s, history = result.settings, result.history
     return {"features": s["features"], "train_board": s["board"],
             "feature_names": list(feature_names(s["features"], parse_board_size(s["board"])[0])),

@@ -176,7 +176,6 @@ def _sampled_run(problem: LQRProblem, scaling: tuple[float, float], method: str,
     """Sampled training on ``covariant/LQR-v0`` (the one loop, :func:`covariant.training.train`), each iterate
     scored by its exact cost."""
     from covariant.training import train
-
     policy, theta0, thetas, keep = _start(scaling, config)
     result = train(env="covariant/LQR-v0", env_kwargs={"problem": problem}, method=method, objective="finite",
                    horizon=config.horizon, iterations=config.sampled_iterations, episodes=config.episodes,

@@ -83,8 +83,7 @@ class PolynomialFeatures(_Base):
         if isinstance(degree, bool) or int(degree) != degree or degree < 1:
             raise ValueError(f"degree: must be an integer >= 1, got {degree!r}")
         self.degree = int(degree)
-        self.monomials: tuple[tuple[int, ...], ...] = tuple(
-            combo for p in range(1, self.degree + 1)
+        self.monomials: tuple[tuple[int, ...], ...] = tuple(combo for p in range(1, self.degree + 1)
             for combo in itertools.combinations_with_replacement(range(self._d), p))
 
     @property

@@ -54,10 +54,6 @@ class StreamKey:
         """The stream of one iteration of a run."""
         return cls(int(seed), (int(iteration),))
 
-    def child(self, *entries: int) -> StreamKey:
-        """The stream keyed by this key followed by ``entries`` (e.g. an iteration's evaluation stream)."""
-        return StreamKey(self.seed, self.key + tuple(int(e) for e in entries))
-
     def bit_generator(self) -> np.random.PCG64:
         """A fresh PCG64 at position 0 of the stream."""
         return np.random.PCG64(np.random.SeedSequence(self.seed, spawn_key=self.key))

@@ -191,8 +191,7 @@ def landing_row(heights, k, x):
 
 
 @njit(cache=True)
-def placement_afterstate(fset, rows, heights, nfilled, width, height, k, x, board_top,
-                         srows, sheights, scols, out, j):
+def placement_afterstate(fset, rows, heights, nfilled, width, height, k, x, board_top, srows, sheights, scols, out, j):
     """Features of placing orientation k at column x into out[j]; returns (rows cleared, game over).
 
     The board is left unchanged; ``srows``/``sheights`` are scratch space. A placement that sticks out above the
@@ -238,8 +237,7 @@ def placement_afterstate(fset, rows, heights, nfilled, width, height, k, x, boar
             srows[dst] = v
             dst += 1
     recompute_heights(srows, dst, width, sheights)
-    write_features(fset, srows, sheights, nfilled + 4 - width * lines, width, height, landing, eroded, scols,
-                   out, j)
+    write_features(fset, srows, sheights, nfilled + 4 - width * lines, width, height, landing, eroded, scols, out, j)
     return lines, over
 
 

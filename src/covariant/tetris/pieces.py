@@ -17,8 +17,7 @@ PIECE_NAMES: tuple[str, ...] = ("I", "O", "T", "S", "Z", "L", "J")
 N_PIECES = len(PIECE_NAMES)
 
 # Base shapes, (column, row), row 0 at the bottom.
-_BASE: dict[str, tuple[tuple[int, int], ...]] = {
-    "I": ((0, 0), (1, 0), (2, 0), (3, 0)),   # ####
+_BASE: dict[str, tuple[tuple[int, int], ...]] = {"I": ((0, 0), (1, 0), (2, 0), (3, 0)),   # ####
     "O": ((0, 0), (1, 0), (0, 1), (1, 1)),   # ## / ##
     "T": ((0, 1), (1, 1), (2, 1), (1, 0)),   # ### / .#.
     "S": ((0, 0), (1, 0), (1, 1), (2, 1)),   # .## / ##.

@@ -187,8 +187,7 @@ def play_games(theta: ArrayLike, features: str, n_games: int | None = None, rng:
     th, code, sd, width, height, _ = _checked(theta, features, sd, (width, height), max_pieces)
     stats = _run(th, code, width, height, sd, bool(greedy), int(max_pieces), False, 1.0, parallel)[-1]
     return GameBatch(lines=stats[:, K.ST_LINES].astype(np.int64), pieces=stats[:, K.ST_PIECES].astype(np.int64),
-                     afterstates=stats[:, K.ST_AFTERSTATES].astype(np.int64),
-                     truncated=stats[:, K.ST_TRUNCATED] > 0)
+                     afterstates=stats[:, K.ST_AFTERSTATES].astype(np.int64), truncated=stats[:, K.ST_TRUNCATED] > 0)
 
 
 def learning_sums(theta: ArrayLike, features: str, seeds: ArrayLike, board: str | tuple[int, int] = (10, 20),
