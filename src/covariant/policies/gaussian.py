@@ -34,9 +34,15 @@ _LOG_2PI = math.log(2.0 * math.pi)
 
 def _mean_rows(phi: ArrayLike, gain: NDArray[np.float64]) -> NDArray[np.float64]:
     """φ @ gainᵀ with each row summed in one fixed order (BLAS rounds one row differently from several, and an
-    episode's actions must not depend on how many copies a sampler steps together)."""
+    episode's actions must not depend on how many copies a sampler steps together): column by column for a few
+    features, by einsum's loop otherwise."""
     x = np.asarray(phi, dtype=np.float64)
-    return np.multiply(x[..., None, :], np.ascontiguousarray(gain), order="C").sum(axis=-1)
+    if x.shape[-1] > 16:
+        return np.einsum("...k,mk->...m", x, gain)
+    out = x[..., 0, None] * gain[:, 0]
+    for j in range(1, x.shape[-1]):
+        out = out + x[..., j, None] * gain[:, j]
+    return out
 
 
 class LinearGaussianPolicy(FeaturePolicyBase):

@@ -59,17 +59,15 @@ class TetrisEnv(gym.Env):
     def _info(self) -> dict[str, Any]:
         a = self._after
         assert a is not None
-        n = len(a)
-
-        def padded(values: Any, dtype: Any, fill: int = 0) -> np.ndarray:  # the n placements, then rows of ``fill``
-            out = np.full((self.n_max,) + np.shape(values)[1:], fill, dtype=dtype)
-            out[:n] = values
-            return out
-
-        return {"action_mask": padded(np.ones(n), np.int8), "afterstate_features": padded(a.features, np.float64),
-                "placements": padded(np.column_stack([a.orientation, a.column]), np.int64, -1),
-                "rows_cleared": padded(a.rows_cleared, np.int64), "game_over": padded(a.game_over, bool),
-                "piece_name": PIECE_NAMES[self.piece], "lines": self.lines, "pieces": self.pieces,
+        n, size = len(a), self.n_max
+        mask, feats = np.zeros(size, dtype=np.int8), np.zeros((size, self.n_features))
+        mask[:n], feats[:n] = 1, a.features
+        placements = np.full((size, 2), -1, dtype=np.int64)
+        placements[:n, 0], placements[:n, 1] = a.orientation, a.column
+        cleared, over = np.zeros(size, dtype=np.int64), np.zeros(size, dtype=bool)
+        cleared[:n], over[:n] = a.rows_cleared, a.game_over
+        return {"action_mask": mask, "afterstate_features": feats, "placements": placements, "rows_cleared": cleared,
+                "game_over": over, "piece_name": PIECE_NAMES[self.piece], "lines": self.lines, "pieces": self.pieces,
                 "invalid_action": False}
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
