@@ -21,6 +21,7 @@ from gymnasium.vector.utils import batch_space
 from numpy.typing import NDArray
 
 from covariant.exact.lqr import LQRProblem, _count, kakade_lqr
+from covariant.policies.gaussian import row_products
 
 __all__ = ["LQREnv", "LQRVectorEnv"]
 
@@ -91,20 +92,13 @@ def _splitmix_normals(seeds: NDArray[np.uint64], counters: NDArray[np.uint64], n
 def _rows_times(MT: NDArray[np.float64]) -> Callable[[NDArray[np.float64]], NDArray[np.float64]]:
     """x ↦ x @ MT with each row summed in one fixed order whatever the number of rows (BLAS takes other paths for
     other row counts, which would make a copy's trajectory depend on how many copies are stepped with it): an
-    elementwise product for a diagonal MT, else a sum over its rows in order."""
+    elementwise product for a diagonal MT, else :func:`~covariant.policies.gaussian.row_products`."""
     M = np.array(MT, dtype=np.float64)
     if M.shape[0] == M.shape[1] and np.array_equal(M, np.diag(np.diagonal(M))):
         d = np.diagonal(M).copy()
         return lambda x: x * d
-    rows = [M[j].copy() for j in range(M.shape[0])]
-
-    def product(x: NDArray[np.float64]) -> NDArray[np.float64]:
-        out = x[:, 0:1] * rows[0]
-        for j in range(1, len(rows)):
-            out = out + x[:, j:j + 1] * rows[j]
-        return out
-
-    return product
+    gain = np.ascontiguousarray(M.T)
+    return lambda x: row_products(x, gain)
 
 
 def _row_dot(a: NDArray[np.float64], b: NDArray[np.float64]) -> NDArray[np.float64]:

@@ -27,21 +27,20 @@ from numpy.typing import ArrayLike, NDArray
 from covariant.metric import DenseMetric
 from covariant.policies.base import Draw, FeaturePolicyBase, check_path_weights, check_theta
 
-__all__ = ["LinearGaussianPolicy"]
+__all__ = ["LinearGaussianPolicy", "row_products"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
 
 
-def _mean_rows(phi: ArrayLike, gain: NDArray[np.float64]) -> NDArray[np.float64]:
-    """φ @ gainᵀ with each row summed in one fixed order (BLAS rounds one row differently from several, and an
-    episode's actions must not depend on how many copies a sampler steps together): column by column for a few
-    features, by einsum's loop otherwise."""
+def row_products(phi: ArrayLike, gain: NDArray[np.float64]) -> NDArray[np.float64]:
+    """φ @ gainᵀ summed in a fixed order per row, column by column for a few features (BLAS rounds one row unlike
+    several, and an episode's actions must not depend on how many copies are stepped with it)."""
     x = np.asarray(phi, dtype=np.float64)
     if x.shape[-1] > 16:
         return np.einsum("...k,mk->...m", x, gain)
     out = x[..., 0, None] * gain[:, 0]
     for j in range(1, x.shape[-1]):
-        out = out + x[..., j, None] * gain[:, j]
+        out += x[..., j, None] * gain[:, j]
     return out
 
 
@@ -125,7 +124,7 @@ class LinearGaussianPolicy(FeaturePolicyBase):
 
     def mean(self, theta: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
         """μ(x) = s₁ K φ(x), shape (..., m)."""
-        return _mean_rows(self._features(x), self.gain(theta))
+        return row_products(self._features(x), self.gain(theta))
 
     def mode(self, theta: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
         """The most likely action, μ(x) (for greedy evaluation)."""
@@ -141,7 +140,7 @@ class LinearGaussianPolicy(FeaturePolicyBase):
         gain, std = np.ascontiguousarray(self.gain(theta)), self.std(theta)
 
         def draw(x: NDArray[np.float64], uniforms: NDArray[np.float64]) -> NDArray[np.float64]:
-            mu = _mean_rows(x, gain)
+            mu = row_products(x, gain)
             return mu if greedy else mu + std * scipy.special.ndtri(uniforms)
 
         return draw
