@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
-from functools import singledispatch
+from functools import cached_property, singledispatch
 
 import numpy as np
 import scipy.linalg
@@ -199,11 +199,15 @@ class ExactAnalysis:
     J: float
     gradient: NDArray[np.float64]
     metric: Metric
-    natural_gradient: NDArray[np.float64]
     obs_weights: NDArray[np.float64]
     q_values: NDArray[np.float64] | None
     state_values: NDArray[np.float64] | None
     damping: float = 0.0
+    rtol: float = DEFAULT_RTOL
+
+    @cached_property
+    def natural_gradient(self) -> NDArray[np.float64]:  # solved when first read: the loop's direction solves its own
+        return self.metric.solve(self.gradient, damping=self.damping, rtol=self.rtol)
 
     @property
     def advantages(self) -> NDArray[np.float64] | None:
@@ -240,9 +244,8 @@ def analyze(model: FiniteModel, policy: Policy, theta: ArrayLike, objective: Obj
         else solution.state_weights
     gradient = policy.weighted_score_sum(theta, obs_probs * obs_state_weights)
     metric = policy.observation_metric(theta, solution.obs_weights)
-    natural = metric.solve(gradient, damping=damping, rtol=rtol)
-    return ExactAnalysis(objective=objective, J=solution.value, gradient=gradient, metric=metric,
-                         natural_gradient=natural, obs_weights=solution.obs_weights, q_values=solution.q_values,
+    return ExactAnalysis(objective=objective, J=solution.value, gradient=gradient, metric=metric, rtol=rtol,
+                         obs_weights=solution.obs_weights, q_values=solution.q_values,
                          state_values=solution.state_values, damping=float(damping))
 
 
