@@ -53,7 +53,7 @@ def main() -> None:
         model = random_model(S, args.actions, rng)
         policy = TabularSoftmaxPolicy(S, args.actions)
         theta = rng.standard_normal(policy.n_params)
-        fast = best_time(lambda: analyze(model, policy, theta, objective), args.repeats)
+        fast = best_time(lambda: analyze(model, policy, theta, objective).natural_gradient, args.repeats)
         row = {"S": S, "A": args.actions, "n": policy.n_params, "covariant_s": fast}
         if S <= args.dense_max:
             def dense_route():
