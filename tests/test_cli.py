@@ -107,6 +107,39 @@ def test_reproduce_small(capsys, tmp_path):
     assert (out_dir / "fig4.png").stat().st_size > 1000
 
 
+def test_reproduce_config_is_accepted_back_and_flags_override_it(capsys, tmp_path):
+    code, first, _ = run_cli(capsys, "reproduce", "two-state", "--out", str(tmp_path / "a"), "--iterations", "40",
+                             "--step", "constant:0.2", "--json")
+    saved = tmp_path / "a" / "config.toml"
+    assert code == 0 and 'step = [' in saved.read_text()
+    code, again, _ = run_cli(capsys, "reproduce", "two-state", "--out", str(tmp_path / "b"), "--config", str(saved),
+                             "--json")
+    assert code == 0 and json.loads(again) == json.loads(first)
+    code, other, _ = run_cli(capsys, "reproduce", "two-state", "--out", str(tmp_path / "c"), "--config", str(saved),
+                             "--iterations", "30", "--step", "metric-length:0.1", "--json")
+    config = json.loads(other)["config"]
+    assert code == 0 and (config["iterations"], config["constant_step"], config["metric_length"]) == (30, 0.2, 0.1)
+    (tmp_path / "l.toml").write_text('episodes = 5\nsampled-iterations = 2\niterations = 10\nseed = 3\n')
+    code, out, _ = run_cli(capsys, "reproduce", "lqr", "--out", str(tmp_path / "l"), "--config",
+                           str(tmp_path / "l.toml"), "--seed", "4", "--json")
+    config = json.loads(out)["config"]
+    assert code == 0 and (config["episodes"], config["sampled_iterations"], config["seed"]) == (5, 2, 4)
+
+
+@pytest.mark.parametrize("text, message", [
+    ("iterations = 10\nfoo = 1\n", "config: unknown setting 'foo' for reproduce lqr"),
+    ('step = "0.1"\n', "step: expected constant:SIZE or metric-length:SIZE"),
+    ("episodes = 0\n", "episodes: must be an integer >= 2"),
+    ("iterations = [\n", "is not valid TOML"),
+])
+def test_reproduce_bad_config_is_one_line_exit_2(capsys, tmp_path, text, message):
+    (tmp_path / "c.toml").write_text(text)
+    code, _, err = run_cli(capsys, "reproduce", "lqr", "--out", str(tmp_path / "out"), "--config",
+                           str(tmp_path / "c.toml"))
+    assert code == 2 and err.count("\n") == 1 and message in err, err
+    assert not (tmp_path / "out").exists()
+
+
 def test_reproduce_refuses_a_file_as_out_dir(capsys, tmp_path):
     target = tmp_path / "taken"
     target.write_text("keep me")

@@ -99,8 +99,7 @@ class FiniteModel:
         if self.observations is not None:
             O = _as_float_array(self.observations, "observations", 2)
             if O.shape[0] != S:
-                raise ValueError(f"observations: shape {O.shape} has {O.shape[0]} rows, expected one per state "
-                                 f"({S})")
+                raise ValueError(f"observations: shape {O.shape} has {O.shape[0]} rows, expected one per state ({S})")
             _check_distribution_rows(O, "observations")
             object.__setattr__(self, "observations", O)
         obs_matrix = O if self.observations is not None else np.eye(S)

@@ -10,18 +10,16 @@ from typing import Any
 from rich.console import Console
 
 from covariant.cli.options import integer, progress, right_table
-from covariant.config import parse_step
+from covariant.config import load_config_file, parse_step, to_toml
+from covariant.io import atomic_write_text, ensure_output_dir
 
 __all__ = ["add_reproduce_parser", "run_reproduce"]
 
 
-def _step_list(text: str) -> tuple[str, float]:
-    try:
-        rule, size = parse_step(text)
-    except ValueError as exc:
-        raise argparse.ArgumentTypeError(str(exc)) from None
+def _step_list(text: Any) -> tuple[str, float]:
+    rule, size = parse_step(text)
     if rule not in ("constant", "metric-length") or size is None:
-        raise argparse.ArgumentTypeError(f"expected constant:SIZE or metric-length:SIZE, got '{text}'")
+        raise ValueError(f"step: expected constant:SIZE or metric-length:SIZE, got '{text}'")
     return rule, size
 
 
@@ -41,29 +39,41 @@ def add_reproduce_parser(sub: Any) -> None:
                         "(constant and metric-length steps) and sampled (metric-length step).")
     for p, c, of, note in ((t, two, "per run", ""),
                            (q, lqr, "of each exact run", "; the sampled runs use the metric length")):
-        p.add_argument("--iterations", type=integer, default=c.iterations, help=f"steps {of} (default {c.iterations})")
-        p.add_argument("--step", type=_step_list, action="append", default=None, metavar="RULE:SIZE",
+        p.add_argument("--iterations", type=integer, help=f"steps {of} (default {c.iterations})")
+        p.add_argument("--step", action="append", default=None, metavar="RULE:SIZE",
                        help=f"the size of a rule, repeatable (default constant:{c.constant_step:g} and "
                        f"metric-length:{c.metric_length:g}{note})")
-    q.add_argument("--sampled-iterations", type=integer, default=lqr.sampled_iterations,
+    q.add_argument("--sampled-iterations", type=integer,
                    help=f"steps of each sampled run (default {lqr.sampled_iterations}; 0 skips them)")
-    q.add_argument("--episodes", type=integer, default=lqr.episodes,
-                   help=f"episodes per sampled step (default {lqr.episodes})")
-    q.add_argument("--seed", type=integer, default=lqr.seed, help=f"seed of the sampled runs (default {lqr.seed})")
+    q.add_argument("--episodes", type=integer, help=f"episodes per sampled step (default {lqr.episodes})")
+    q.add_argument("--seed", type=integer, help=f"seed of the sampled runs (default {lqr.seed})")
     for p in (t, q):
+        p.add_argument("--config", metavar="FILE", help="TOML settings keyed by option name (a run's config.toml)")
         p.add_argument("--out", required=True, metavar="DIR", help="output folder (created if missing)")
         p.add_argument("--json", action="store_true", help="print the summary as JSON instead of a table")
 
 
-def _sizes(steps: list[tuple[str, float]] | None) -> dict[str, float]:
-    return {"constant_step" if rule == "constant" else "metric_length": size for rule, size in (steps or [])}
+def _config(args: argparse.Namespace, cls: type) -> Any:
+    """The experiment's settings: its defaults < ``--config`` < the flags given; saved as ``config.toml``."""
+    keys = ("iterations", "step") + (("sampled-iterations", "episodes", "seed") if args.experiment == "lqr" else ())
+    given = load_config_file(args.config) if args.config else {}
+    if unknown := sorted(set(given) - set(keys)):
+        raise ValueError(f"config: unknown setting '{unknown[0]}' for reproduce {args.experiment} (known: "
+                         f"{', '.join(keys)})")
+    steps = given.pop("step", [])
+    steps = [_step_list(x) for x in (steps if isinstance(steps, list) else [steps]) + (args.step or [])]
+    given.update({k: v for k in keys if k != "step" and (v := getattr(args, k.replace("-", "_"))) is not None})
+    config = cls(**{k.replace("-", "_"): v for k, v in given.items()},
+                 **{"constant_step" if rule == "constant" else "metric_length": size for rule, size in steps})
+    saved = {k: getattr(config, k.replace("-", "_")) for k in keys if k != "step"}
+    saved["step"] = [f"constant:{config.constant_step!r}", f"metric-length:{config.metric_length!r}"]
+    atomic_write_text(ensure_output_dir(args.out) / "config.toml", to_toml(saved))
+    return config
 
 
 def _run_two_state(args: argparse.Namespace, console: Console) -> int:
     from covariant.experiments.two_state import TwoStateConfig, run_two_state, write_two_state
-    if args.iterations < 1:
-        raise ValueError(f"iterations: must be an integer >= 1, got {args.iterations}")
-    config = TwoStateConfig(iterations=args.iterations, **_sizes(args.step))
+    config = _config(args, TwoStateConfig)
     n_runs = len(config.scales) * len(config.methods) * len(config.step_rules)
     with progress(args.json) as bar:
         task = bar.add_task("two-state runs", total=n_runs, status="")
@@ -75,12 +85,11 @@ def _run_two_state(args: argparse.Namespace, console: Console) -> int:
     table = right_table(f"two-state MDP, average reward, {config.iterations} iterations",
                         ("method", "λ", "rule", "size", "→1.9", "→1.99", "J@1000", "final J", "gap", "rejected"))
     for row in summary["runs"]:
-        def it(v: int | None) -> str:
-            return "never" if v is None else str(v)
+        hit = ["never" if row[k] is None else str(row[k]) for k in ("iterations_to_1.9", "iterations_to_1.99")]
         rule = {"constant": "const α", "metric-length": "metric ε"}.get(row["step_rule"], row["step_rule"])
-        table.add_row(row["method"], f"{row['scale']:g}", rule, f"{row['step_size']:g}",
-                      it(row["iterations_to_1.9"]), it(row["iterations_to_1.99"]), f"{row['J_at_1000']:.4f}",
-                      f"{row['final_J']:.4f}", f"{row['covariance_gap']:.1e}", str(row["rejected_steps"]))
+        table.add_row(row["method"], f"{row['scale']:g}", rule, f"{row['step_size']:g}", *hit,
+                      f"{row['J_at_1000']:.4f}", f"{row['final_J']:.4f}", f"{row['covariance_gap']:.1e}",
+                      str(row["rejected_steps"]))
     console.print(table)
     console.print("→L: first iteration with J ≥ L.  gap: largest log-odds difference from the λ = "
                   f"{config.scales[0]:g} run of the same method and rule, at matched iterations.")
@@ -90,8 +99,7 @@ def _run_two_state(args: argparse.Namespace, console: Console) -> int:
 
 def _run_lqr(args: argparse.Namespace, console: Console) -> int:
     from covariant.experiments.lqr import LQRExperimentConfig, n_runs, run_lqr_experiment, write_lqr_experiment
-    config = LQRExperimentConfig(iterations=args.iterations, sampled_iterations=args.sampled_iterations,
-                                 episodes=args.episodes, seed=args.seed, **_sizes(args.step))
+    config = _config(args, LQRExperimentConfig)
     with progress(args.json) as bar:
         task = bar.add_task("LQR runs", total=n_runs(config), status="")
         result = run_lqr_experiment(config, on_run=lambda done: bar.update(task, completed=done))
@@ -103,19 +111,16 @@ def _run_lqr(args: argparse.Namespace, console: Console) -> int:
     table = right_table(f"Kakade's LQR (T = {config.horizon}, optimal cost {result.optimal_cost:g}): iterations "
                         f"to within {level} of the optimum",
                         ("method", "mode", "rule", "size", "(s₁, s₂)", f"→{level}", "→22", "final cost", "gap"))
-    key = f"iterations_to_{config.level:g}"
 
     def it(row: dict[str, Any], name: str) -> str:
-        if row[name] is not None:
-            return str(row[name])
-        return f"diverged@{row['diverged_at']}" if row["diverged_at"] is not None else "never"
+        d = row["diverged_at"]
+        return str(row[name]) if row[name] is not None else "never" if d is None else f"diverged@{d}"
 
     for row in summary["runs"]:
-        cost = "—" if row["final_cost"] is None else f"{row['final_cost']:.4f}"
-        gap = "—" if row["controller_gap"] is None else f"{row['controller_gap']:.1e}"
         table.add_row(row["method"], row["mode"], row["step_rule"], f"{row['step_size']:g}",
-                      f"({row['scaling'][0]:g}, {row['scaling'][1]:g})", it(row, key), it(row, "iterations_to_22"),
-                      cost, gap)
+                      f"({row['scaling'][0]:g}, {row['scaling'][1]:g})", it(row, f"iterations_to_{config.level:g}"),
+                      it(row, "iterations_to_22"), "—" if row["final_cost"] is None else f"{row['final_cost']:.4f}",
+                      "—" if row["controller_gap"] is None else f"{row['controller_gap']:.1e}")
     console.print(table)
     console.print("gap: largest difference of (θ₁s₁, θ₂s₂) from the (1, 1) run of the same kind, up to the "
                   "iteration where that run reaches the target.")

@@ -155,8 +155,7 @@ class LQRProblem:
     def check_policy(self, policy: LinearGaussianPolicy) -> None:
         """The exact analysis needs a linear Gaussian policy over φ(x) = x of matching sizes."""
         if not isinstance(policy, LinearGaussianPolicy):
-            raise ValueError("policy: the exact LQR analysis needs a LinearGaussianPolicy, got "
-                             f"{type(policy).__name__}")
+            raise ValueError(f"policy: exact LQR analysis needs a LinearGaussianPolicy, got {type(policy).__name__}")
         if policy.n_features != self.state_dim or policy.action_dim != self.action_dim:
             raise ValueError(f"policy: expected features = state dimension {self.state_dim} and {self.action_dim} "
                              f"action dimension(s), got {policy.n_features} and {policy.action_dim}")

@@ -88,8 +88,7 @@ class Placements:
 class GibbsPolicy(PolicyBase):
     """π(a|s) ∝ exp(θᵀφ(s, a)) over the allowed placements of a state (Kakade 2002, §4), as a policy of the
     protocol over :class:`Placements`. The simulator's compiled loop computes the same quantities in place
-    (:mod:`covariant.samplers.tetris`); this class is their reference and serves users of ``covariant/Tetris-v0``.
-    """
+    (:mod:`covariant.samplers.tetris`); this class is their reference and serves users of ``covariant/Tetris-v0``."""
 
     def __init__(self, n_features: int) -> None:
         if isinstance(n_features, bool) or int(n_features) != n_features or n_features < 1:
