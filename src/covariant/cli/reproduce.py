@@ -93,7 +93,7 @@ def _run_two_state(args: argparse.Namespace, console: Console) -> int:
     console.print(table)
     console.print("→L: first iteration with J ≥ L.  gap: largest log-odds difference from the λ = "
                   f"{config.scales[0]:g} run of the same method and rule, at matched iterations.")
-    console.print("wrote " + ", ".join(str(p) for p in paths.values()))
+    console.print("wrote " + ", ".join(str(p) for p in [*paths.values(), paths["summary"].parent / "config.toml"]))
     return 0
 
 
@@ -124,7 +124,7 @@ def _run_lqr(args: argparse.Namespace, console: Console) -> int:
     console.print(table)
     console.print("gap: largest difference of (θ₁s₁, θ₂s₂) from the (1, 1) run of the same kind, up to the "
                   "iteration where that run reaches the target.")
-    console.print("wrote " + ", ".join(str(p) for p in paths.values()))
+    console.print("wrote " + ", ".join(str(p) for p in [*paths.values(), paths["summary"].parent / "config.toml"]))
     return 0
 
 
