@@ -128,6 +128,9 @@ OPTIONS: tuple[Option, ...] = (
        minimum=1, problems=("env",)),
     _o("bias", "bool", "append a constant feature 1", False, problems=("env",)),
     _o("num-envs", "int", "environment copies run side by side", 8, minimum=1, problems=("env",)),
+    _o("rollout", "str", "environment: auto (a compiled rollout where covariant has one for the env and policy, the "
+       "same episodes) or gymnasium (always step the Gymnasium vector env)", "auto", choices=("auto", "gymnasium"),
+       problems=("env",)),
     _o("init-log-std", "float", "Box actions: log σ at the start", 0.0, problems=("env",)),
     _o("fixed-std", "bool", "Box actions: keep σ fixed", False, problems=("env",)),
     _o("mean-scale", "float", "Box actions: scale s₁ of the gain", 1.0, problems=("env",)),

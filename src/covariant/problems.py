@@ -196,7 +196,7 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
     from covariant.gym.features import make_features
     from covariant.policies.gaussian import LinearGaussianPolicy
     from covariant.policies.softmax import LinearSoftmaxFeaturePolicy
-    from covariant.samplers.gym import VectorEnvSampler, make_vector_env
+    from covariant.samplers.gym import make_env_sampler, make_vector_env
     env_id, kwargs = settings["env"], dict(settings["env-kwargs"] or {})
     if settings["objective"] == "average":
         raise ValueError("objective: environments are episodic here; use 'finite' or 'discounted'")
@@ -213,7 +213,8 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
         probe.close()
     feature_rng = np.random.Generator(StreamKey(settings["seed"], (FEATURES,)).bit_generator())
     features = make_features(settings["features"], obs_dim, feature_rng, bias=settings["bias"])
-    sampler = VectorEnvSampler(env_id, features, settings["num-envs"], settings["horizon"], kwargs)
+    sampler = make_env_sampler(env_id, features, settings["num-envs"], settings["horizon"], kwargs,
+                               rollout=settings["rollout"])
     if settings["objective"] == "finite" and settings["horizon"] is None:
         settings = {**settings, "horizon": sampler.horizon}
     objective, reduction, update = _common(settings)

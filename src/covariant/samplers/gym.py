@@ -26,9 +26,13 @@ from covariant.policies.base import check_theta
 from covariant.samplers.base import SamplerBase
 from covariant.samplers.streams import StreamKey, UniformStream, check_count
 
-__all__ = ["VectorEnvSampler", "check_registered", "episode_limit", "make_vector_env"]
+__all__ = ["COMPILED_ROLLOUTS", "VectorEnvSampler", "check_registered", "episode_limit", "make_env_sampler",
+           "make_vector_env"]
 
 _NATIVE_VECTOR_ENVS = {"covariant/LQR-v0"}
+COMPILED_ROLLOUTS: dict[str, str] = {}
+"""Env id → ``module:Class`` of a :class:`VectorEnvSampler` subclass that runs that environment's episodes in a
+compiled loop (the same episodes as stepping its Gymnasium vector env); :func:`make_env_sampler` picks it."""
 _READ_AT_ONCE = 2**22
 """Uniforms read in one piece for a whole batch; beyond, each episode reads its block when it starts."""
 
@@ -237,3 +241,18 @@ class VectorEnvSampler(SamplerBase):
         return StepBatch(observations=feat_buf[:, :width], actions=act_buf[:, :width], rewards=rew_buf[:, :width],
                          lengths=lengths, terminated=terminated,
                          summary={"truncated_episodes": int((~terminated & (lengths < T)).sum())})
+
+
+def make_env_sampler(env_id: str, features: FeatureMap, num_envs: int = 8, horizon: int | None = None,
+                     env_kwargs: dict[str, Any] | None = None, rollout: str = "auto") -> VectorEnvSampler:
+    """The sampler for ``env_id``: with ``rollout="auto"`` the compiled one of :data:`COMPILED_ROLLOUTS` when the env
+    has one, else (and always with ``rollout="gymnasium"``) a :class:`VectorEnvSampler` over its vector env."""
+    if rollout not in ("auto", "gymnasium"):
+        raise ValueError(f"rollout: unknown '{rollout}' (choose from auto, gymnasium)")
+    target = COMPILED_ROLLOUTS.get(env_id) if rollout == "auto" else None
+    if target is None:
+        return VectorEnvSampler(env_id, features, num_envs, horizon, env_kwargs)
+    import importlib
+    module, _, name = target.partition(":")
+    cls = getattr(importlib.import_module(module), name)
+    return cls(env_id, features, num_envs, horizon, env_kwargs)  # type: ignore[no-any-return]
