@@ -7,7 +7,7 @@ CREATED := $(VENV)/.created
 RUN_STAMP := $(VENV)/.installed-run
 TEST_STAMP := $(VENV)/.installed-test
 
-.PHONY: run test bench clean
+.PHONY: run test bench figures peers clean
 
 $(CREATED):
 	$(PYTHON) -m venv $(VENV)
@@ -28,17 +28,37 @@ run: $(RUN_STAMP)
 test: $(TEST_STAMP)
 	$(BIN)/python -m pytest -q
 
-bench: $(TEST_STAMP)
-	$(BIN)/python benchmarks/bench_startup.py
-	$(BIN)/python benchmarks/bench_exact.py
+# Every figure of benchmarks/RESULTS.md, rerun (about an hour on 2 cores) and its tables regenerated from the
+# records the scripts write into benchmarks/results/. MDPTETRIS: a hand-built mdptetris_play_games (docs/tetris.md);
+# without it the C comparison is skipped and its old record stays.
+MDPTETRIS ?=
+peers:
+	bash benchmarks/peers/setup_mushroom.sh
+	bash benchmarks/peers/setup_sb3.sh
+	bash benchmarks/peers/setup_tetris_gymnasium.sh
+
+figures: $(TEST_STAMP) peers
+	$(BIN)/python benchmarks/bench_exact.py --dense-max 1000
+	$(BIN)/python benchmarks/bench_reproduce.py two-state --repeats 3
+	$(BIN)/python benchmarks/bench_sampler.py --episodes 100,1000 --repeats 3 --peer-repeats 1
 	$(BIN)/python benchmarks/bench_solvers.py
-	$(BIN)/python benchmarks/bench_sampler.py
 	$(BIN)/python benchmarks/bench_two_state_sampled.py
 	$(BIN)/python benchmarks/bench_actor_critic.py
 	$(BIN)/python benchmarks/bench_ray.py
 	$(BIN)/python benchmarks/bench_tetris.py
+	$(if $(MDPTETRIS),$(BIN)/python benchmarks/bench_tetris_vs_c.py --mdptetris $(MDPTETRIS),@echo "MDPTETRIS not given: the C comparison is skipped")
+	$(BIN)/python benchmarks/bench_tetris_learning.py --eval-games 20 --eval-max-pieces 5000000
+	$(BIN)/python benchmarks/bench_reproduce.py lqr
 	$(BIN)/python benchmarks/bench_lqr.py
 	$(BIN)/python benchmarks/bench_cartpole.py
+	$(BIN)/python benchmarks/bench_cartpole_mlp.py
+	$(BIN)/python benchmarks/bench_fvp.py --repeats 9 --products 15
+	$(BIN)/python benchmarks/bench_reproduce.py memory -- --starts 6
+	$(BIN)/python benchmarks/bench_startup.py --repeats 10
+	$(BIN)/python benchmarks/bench_defaults.py --sizes 0.02,0.05,0.1 --kl-multiples 1,4 --seeds 3
+	$(BIN)/python benchmarks/results_tables.py
+
+bench: figures
 
 clean:
 	rm -rf $(VENV) results build src/*.egg-info .pytest_cache

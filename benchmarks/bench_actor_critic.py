@@ -178,7 +178,7 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--horizon", type=int, default=100)
     parser.add_argument("--repeats", type=int, default=200)
-    parser.add_argument("--out", default="benchmarks/out/actor_critic.json")
+    parser.add_argument("--out", default="benchmarks/results/actor_critic.json")
     args = parser.parse_args()
     started = time.perf_counter()
     rows = learning(args) + direction_spread(args)

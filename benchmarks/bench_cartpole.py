@@ -88,7 +88,7 @@ def main() -> None:
     parser.add_argument("--eval-every", type=int, default=5)
     parser.add_argument("--peer-max-steps", type=int, default=300_000)
     parser.add_argument("--no-peer", action="store_true")
-    parser.add_argument("--out", default="benchmarks/out/cartpole.json")
+    parser.add_argument("--out", default="benchmarks/results/cartpole.json")
     args = parser.parse_args()
     learners = [("covariant", "natural", float(s)) for s in args.natural.split(",") if s] + \
         [("covariant", "vanilla", float(s)) for s in args.vanilla.split(",") if s]

@@ -82,7 +82,7 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--eval-every", type=int, default=5)
     ap.add_argument("--no-peer", action="store_true")
     ap.add_argument("--peer-python", default=str(PEER_PYTHON), help="the sb3-contrib venv's python")
-    ap.add_argument("--out", default="benchmarks/out/cartpole_mlp.json")
+    ap.add_argument("--out", default="benchmarks/results/cartpole_mlp.json")
     args = ap.parse_args(argv)
     rows = []
     for seed in args.seed_list if args.seed_list else range(args.seeds):

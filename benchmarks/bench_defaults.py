@@ -30,7 +30,7 @@ def main() -> None:
     parser.add_argument("--model", default="two-state")
     parser.add_argument("--iterations", type=int, default=100)
     parser.add_argument("--level", type=float, default=1.9, help="J level whose first iteration is reported")
-    parser.add_argument("--out", default="benchmarks/out/defaults.json")
+    parser.add_argument("--out", default="benchmarks/results/defaults.json")
     args = parser.parse_args()
     sizes = [float(x) for x in args.sizes.split(",")]
     multiples = [float(x) for x in args.kl_multiples.split(",")]

@@ -42,7 +42,7 @@ def main() -> None:
     parser.add_argument("--actions", type=int, default=4)
     parser.add_argument("--dense-max", type=int, default=500, help="largest S for the dense-pinv comparison")
     parser.add_argument("--repeats", type=int, default=3)
-    parser.add_argument("--out", default="benchmarks/out/exact.json")
+    parser.add_argument("--out", default="benchmarks/results/exact.json")
     args = parser.parse_args()
     sizes = [int(s) for s in args.sizes.split(",")]
     objective = Objective.average()

@@ -17,7 +17,7 @@ The products are tensors in and out (numpy conversion left out for both sides). 
 products of each method in alternation (ours, then the reference, on the same v), and reports the median per product;
 the ratio ours / reference is taken per repetition and its range over --repeats repetitions is printed. The one-off
 setup of each (our forward pass with its stored activations; the reference's first gradient with its graph) is timed
-too. Writes benchmarks/out/fvp.json.
+too. Writes benchmarks/results/fvp.json.
 
     python benchmarks/bench_fvp.py [--threads 1] [--steps 2048 8192] [--repeats 7] [--products 20]
 """
@@ -48,7 +48,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--products", type=int, default=20, help="products per method per repetition")
     p.add_argument("--dtypes", nargs="+", default=["float64", "float32"])
-    p.add_argument("--out", default="benchmarks/out/fvp.json")
+    p.add_argument("--out", default="benchmarks/results/fvp.json")
     return p.parse_args(argv)
 
 

@@ -101,7 +101,7 @@ def main() -> None:
     parser.add_argument("--no-peer", action="store_true")
     parser.add_argument("--speed-only", action="store_true", help="skip the learning comparison")
     parser.add_argument("--speed-repeats", type=int, default=3)
-    parser.add_argument("--out", default="benchmarks/out/lqr.json")
+    parser.add_argument("--out", default="benchmarks/results/lqr.json")
     args = parser.parse_args()
 
     policy = LinearGaussianPolicy(2, 2, learn_std=False, fixed_log_std=math.log(args.sigma))

@@ -126,7 +126,7 @@ def main() -> None:
     parser.add_argument("--kernel", choices=("numpy", "numba"), default="numba")
     parser.add_argument("--train-iterations", type=int, default=3,
                         help="iterations of each end-to-end eNAC training timing (0: skip)")
-    parser.add_argument("--out", default=str(HERE / "out" / "ray.json"))
+    parser.add_argument("--out", default=str(HERE / "results" / "ray.json"))
     args = parser.parse_args()
 
     model = random_model(args.states, args.actions, np.random.default_rng(0))

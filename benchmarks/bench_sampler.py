@@ -100,7 +100,7 @@ def main() -> None:
     parser.add_argument("--peer-repeats", type=int, default=None,
                         help="repeats for the peer (default --repeats; its GPOMDP fit is O(N²), so 1 helps at N=1000)")
     parser.add_argument("--no-peer", action="store_true")
-    parser.add_argument("--out", default=str(HERE / "out" / "sampler.json"))
+    parser.add_argument("--out", default=str(HERE / "results" / "sampler.json"))
     args = parser.parse_args()
 
     model = random_model(args.states, args.actions, np.random.default_rng(0))

@@ -5,7 +5,7 @@ Goal: the natural direction for a score-matrix metric with n = 100 000 parameter
 Times `covariant.solvers.solve` on a ScoreMatrixMetric G = SᵀS/N (S random normal, N × n) with "woodbury"
 (damping 1e-3 and damping 0) and "cg" (damping 1e-3, tol 1e-8), and for comparison a dense n = 2000 metric with
 numpy's `np.linalg.pinv(..., hermitian=True)` and the project's "pinv" and "cholesky". Fast cases report the best of
-3 wall-clock times; a case whose first run takes over --slow seconds is run once. Writes benchmarks/out/solvers.json.
+3 wall-clock times; a case whose first run takes over --slow seconds is run once. Writes benchmarks/results/solvers.json.
 
 BLAS threads are left at the machine's default unless --threads K is given (then pinned before numpy loads).
 
@@ -31,7 +31,7 @@ def parse_args(argv: list[str]) -> argparse.Namespace:
     parser.add_argument("--cg-tol", type=float, default=1e-8)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--slow", type=float, default=5.0, help="a first run longer than this is not repeated")
-    parser.add_argument("--out", default="benchmarks/out/solvers.json")
+    parser.add_argument("--out", default="benchmarks/results/solvers.json")
     return parser.parse_args(argv)
 
 
@@ -43,16 +43,16 @@ if ARGS.threads is not None:
         os.environ[_var] = str(ARGS.threads)
 
 import ctypes  # noqa: E402
-import json  # noqa: E402
 import platform  # noqa: E402
 import subprocess  # noqa: E402
 import time  # noqa: E402
 from datetime import datetime, timezone  # noqa: E402
-from pathlib import Path  # noqa: E402
 from typing import Any, Callable  # noqa: E402
 
 import numpy as np  # noqa: E402
 import scipy  # noqa: E402
+
+from _common import machine_meta, write_results  # noqa: E402
 
 from covariant.metric import DenseMetric, ScoreMatrixMetric  # noqa: E402
 from covariant.solvers import solve  # noqa: E402
@@ -128,7 +128,7 @@ def main() -> None:
     record("score woodbury", n, N, 0.0, lambda: solve(metric, g, method="woodbury", damping=0.0))
     record("score cg", n, N, d, lambda: solve(metric, g, method="cg", damping=d, tol=args.cg_tol))
     record("score auto", n, N, d, lambda: solve(metric, g, method="auto", damping=d))
-    del metric
+    metric = None  # free the score matrix before the dense cases
 
     m = args.dense_n
     A = rng.standard_normal((m, m))
@@ -145,9 +145,8 @@ def main() -> None:
     record("dense pinv", m, None, d, lambda: solve(dense, gd, method="pinv", damping=d))
     record("dense cholesky", m, None, d, lambda: solve(dense, gd, method="cholesky", damping=d))
 
-    meta = {
-        "date": datetime.now(timezone.utc).strftime("%Y-%m-%d %H:%M UTC"),
-        "cpu": cpu_model(),
+    meta = machine_meta(**{
+        "time": datetime.now(timezone.utc).strftime("%H:%M UTC"),
         "nproc": os.cpu_count(),
         "threads_requested": args.threads,
         "threads_env": {v: os.environ.get(v) for v in _THREAD_VARS},
@@ -157,7 +156,7 @@ def main() -> None:
         "scipy": scipy.__version__,
         "score_setup_s": setup_s,
         "goal": "natural direction at n=1e5, N=1e3 under 2 s",
-    }
+    })
     threads = meta["blas_threads_reported"] or args.threads or "default"
     print(f"# {meta['date']}  cpu: {meta['cpu']}  nproc: {meta['nproc']}  BLAS threads: {threads}  "
           f"numpy {np.__version__}  scipy {scipy.__version__}")
@@ -176,9 +175,7 @@ def main() -> None:
         verdict = "met" if best["seconds"] < 2.0 else "NOT met"
         print(f"goal (< 2 s at n={n}, N={N}): {verdict} — fastest {best['case']} (damping {best['damping']:g}) "
               f"{best['seconds']:.3f} s")
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
+    write_results(args.out, meta, rows)
 
 
 if __name__ == "__main__":

@@ -66,7 +66,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--reference", default="388a24d", help="commit to compare against")
     parser.add_argument("--repeats", type=int, default=10, help="runs per tree and command, alternating")
-    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "out" / "startup.json"))
+    parser.add_argument("--out", default=str(ROOT / "benchmarks" / "results" / "startup.json"))
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         trees = {"reference": export(args.reference, Path(tmp)), "this tree": ROOT / "src"}

@@ -93,7 +93,7 @@ def main() -> None:
     parser.add_argument("--peer-seconds", type=float, default=20.0)
     parser.add_argument("--env-seconds", type=float, default=10.0)
     parser.add_argument("--no-peer", action="store_true")
-    parser.add_argument("--out", default=str(HERE / "out" / "tetris.json"))
+    parser.add_argument("--out", default=str(HERE / "results" / "tetris.json"))
     args = parser.parse_args()
 
     load_before = os.getloadavg()[0]  # the machine is shared: record how busy it was

@@ -20,7 +20,7 @@ When run for real, each learned vector is written to ``src/covariant/tetris/weig
 ``covariant tetris train`` writes (``weights.json``: features, board, names, θ, iterations, games, pieces, wall
 time, the resolved settings as ``config``) plus ``evaluation_10x20`` and a ``note``, and for the two-stage BCTS
 run ``stages`` (both stages' settings) with the totals of both — and the evaluation is recorded in
-``benchmarks/out/tetris_learning.json``. Evaluation games (seed 1000, the same games for every weight vector) can
+``benchmarks/results/tetris_learning.json``. Evaluation games (seed 1000, the same games for every weight vector) can
 be cut at ``--eval-max-pieces`` (0: never); the number of cut games is reported, and with cuts the mean is a lower
 bound. ``--smoke`` runs every stage for a few iterations of a few games and writes the weights next to ``--out``
 (never into the committed folder); ``--weights-dir`` sends them elsewhere.
@@ -100,7 +100,7 @@ def main() -> None:
     parser.add_argument("--eval-max-pieces", type=int, default=2_500_000)
     parser.add_argument("--only", choices=("bt22", "bcts"), default=None)
     parser.add_argument("--vanilla-long", type=int, default=180)
-    parser.add_argument("--out", default=None, help="default benchmarks/out/tetris_learning[_ONLY].json")
+    parser.add_argument("--out", default=None, help="default benchmarks/results/tetris_learning[_ONLY].json (smoke runs: benchmarks/out/)")
     parser.add_argument("--weights-dir", default=None,
                         help="where the weights documents go (default: the committed src/covariant/tetris/weights; "
                         "with --smoke: a weights folder beside --out)")
@@ -108,7 +108,7 @@ def main() -> None:
                         help="a quick check that everything runs: 2 iterations × 10 games per stage (vanilla-long 3), "
                         "at most 2 evaluation games of at most 10 000 pieces; never writes the committed weights")
     args = parser.parse_args()
-    out = args.out or str(HERE / "out" / f"tetris_learning{'_' + args.only if args.only else ''}"
+    out = args.out or str(HERE / ("out" if args.smoke else "results") / f"tetris_learning{'_' + args.only if args.only else ''}"
                                          f"{'_smoke' if args.smoke else ''}.json")
     if args.smoke:
         stage1, stage2 = {"iterations": 2, "episodes": 10}, {"iterations": 2, "episodes": 10}

@@ -100,7 +100,7 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--games-20", type=int, default=1, help="full games per repeat on 10x20")
     parser.add_argument("--games-14", type=int, default=30, help="full games per repeat on 10x14")
-    parser.add_argument("--out", default=str(HERE / "out" / "tetris_vs_c.json"))
+    parser.add_argument("--out", default=str(HERE / "results" / "tetris_vs_c.json"))
     parser.add_argument("--worker", nargs=3, type=int, help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:

@@ -30,7 +30,7 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=400)
     parser.add_argument("--episodes", type=int, default=10)
     parser.add_argument("--horizon", type=int, default=100)
-    parser.add_argument("--out", default="benchmarks/out/two_state_sampled.json")
+    parser.add_argument("--out", default="benchmarks/results/two_state_sampled.json")
     args = parser.parse_args()
     theta0 = TabularSoftmaxPolicy(2, 2).theta_from_logits(START).tolist()
     rules = [("constant", 0.05), ("backtracking", 0.1)]

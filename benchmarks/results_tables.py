@@ -32,6 +32,20 @@ def _num(fmt: str, missing: str = "–") -> Callable[[Any], str]:
     return lambda v: missing if v is None else format(v, fmt)
 
 
+def _times(fmt: str = ".2f") -> Callable[[Any], str]:
+    return lambda v: "–" if v is None else f"{v:{fmt}}×"
+
+
+def _seq(fmt: str = "", missing: str = "never") -> Callable[[Any], str]:
+    """A list of values, comma-separated (None as ``missing``)."""
+    return lambda vs: "–" if vs is None else ", ".join(missing if v is None else format(v, fmt) for v in vs)
+
+
+def _range(fmt: str = ".2f", suffix: str = "×") -> Callable[[Any], str]:
+    """[low, high] as 'low–high'."""
+    return lambda v: "–" if not v else f"{v[0]:{fmt}}–{v[1]:{fmt}}{suffix}"
+
+
 @dataclass(frozen=True)
 class Column:
     header: str
@@ -40,10 +54,47 @@ class Column:
     align: str = "right"
 
 
+def _all_rows(data: dict[str, Any]) -> list[dict[str, Any]]:
+    return list(data["rows"])
+
+
 @dataclass(frozen=True)
 class TableSpec:
     record: str  # file name under benchmarks/results/
     columns: tuple[Column, ...]
+    rows: Callable[[dict[str, Any]], list[dict[str, Any]]] = _all_rows  # the table's rows from the whole record
+
+
+def _where(**match: Any) -> Callable[[dict[str, Any]], list[dict[str, Any]]]:
+    """The record's rows whose keys equal ``match`` (a key given as a tuple: any of its values)."""
+    def pick(data: dict[str, Any]) -> list[dict[str, Any]]:
+        return [r for r in data["rows"] if all(r.get(k) in (v if isinstance(v, tuple) else (v,))
+                                               for k, v in match.items())]
+    return pick
+
+
+def _has(key: str) -> Callable[[dict[str, Any]], list[dict[str, Any]]]:
+    return lambda data: [r for r in data["rows"] if key in r]
+
+
+def _spread(values: list[float]) -> str:
+    """'median (min–max)' of a list of ratios, '–' for none."""
+    if not values:
+        return "–"
+    v, n = sorted(values), len(values)
+    median = v[n // 2] if n % 2 else (v[n // 2 - 1] + v[n // 2]) / 2
+    return f"{median:.2f} ({v[0]:.2f}–{v[-1]:.2f})"
+
+
+def _text(header: str, key: str) -> Column:
+    return Column(header, lambda r: r.get(key), lambda v: "–" if v is None else str(v), "left")
+
+
+def _tetris_eval(r: dict[str, Any]) -> str:
+    ev = r["eval"]
+    bound = "≥ " if ev.get("truncated_games") else ""
+    se = "" if ev.get("stderr_lines") is None else f" ± {ev['stderr_lines']:,.0f}"
+    return f"{bound}{ev['mean_lines']:,.0f}{se}"
 
 
 TABLES: dict[str, TableSpec] = {
@@ -54,6 +105,175 @@ TABLES: dict[str, TableSpec] = {
         Column("dense pinv [s]", lambda r: r.get("dense_pinv_s"), _num(".3f")),
         Column("dense / covariant", lambda r: r.get("ratio"), lambda v: "–" if v is None else f"{v:.0f}×"),
         Column("max \\|difference\\|", lambda r: r.get("max_abs_diff"), _num(".1e")),
+    )),
+    "solvers": TableSpec("solvers.json", (
+        _text("case", "case"),
+        Column("n", lambda r: r["n"], _num(",")),
+        Column("N", lambda r: r.get("N"), _num(",")),
+        Column("damping", lambda r: r["damping"], _num("g")),
+        _text("method", "method"),
+        Column("time [s]", lambda r: r["seconds"], _num(".3f")),
+        Column("CG iterations", lambda r: r.get("iterations"), _num("d")),
+        Column("relative residual", lambda r: r.get("residual"), _num(".1e")),
+    )),
+    "sampler": TableSpec("sampler.json", (
+        Column("N", lambda r: r["episodes"], _num(",")),
+        Column("numpy sample", lambda r: r["numpy_sample_sps"], _num(",.0f")),
+        Column("numba sample", lambda r: r["numba_sample_sps"], _num(",.0f")),
+        Column("numpy +GPOMDP", lambda r: r["numpy_gpomdp_sps"], _num(",.0f")),
+        Column("numba +GPOMDP", lambda r: r["numba_gpomdp_sps"], _num(",.0f")),
+        Column("numba +estim.", lambda r: r.get("numba_estimate_sps"), _num(",.0f")),
+        Column("MushroomRL learn", lambda r: r.get("peer_learn_sps"), _num(",.0f")),
+        Column("MushroomRL eval", lambda r: r.get("peer_eval_sps"), _num(",.0f")),
+        Column("GPOMDP ratio", lambda r: r.get("ratio_gpomdp"), _times(".0f")),
+        Column("sampling ratio", lambda r: r.get("ratio_sample"), _times(".0f")),
+    )),
+    "two-state-sampled": TableSpec("two_state_sampled.json", (
+        Column("step rule", lambda r: f"{r['rule']} {r['step_size']:g}", align="left"),
+        _text("method", "method"),
+        Column("iterations to J ≥ 1.9, seeds 0–4", lambda r: r["iterations_to_1.9"], _seq("d"), "left"),
+        Column("median", lambda r: r.get("median"), _num("g", "never")),
+    )),
+    "actor-critic": TableSpec("actor_critic.json", (
+        _text("problem", "problem"),
+        _text("method", "method"),
+        Column("step rule", lambda r: f"{r['rule']} {r['step_size']:g}", align="left"),
+        Column("env-steps to target, per seed", lambda r: r["steps_to_target"], _seq(",d"), "left"),
+        Column("median", lambda r: r.get("median"), _num(",.0f", "never")),
+    ), _has("steps_to_target")),
+    "actor-critic-spread": TableSpec("actor_critic.json", (
+        _text("problem", "problem"),
+        Column("N", lambda r: r["episodes"], _num(",")),
+        _text("direction", "estimator"),
+        Column("relative MSE", lambda r: r["relative_mse"], _num(".2g")),
+        Column("bias²", lambda r: r["relative_bias2"], _num(".2g")),
+        Column("variance", lambda r: r["relative_variance"], _num(".2g")),
+    ), _has("relative_mse")),
+    "ray-sampler": TableSpec("ray.json", (
+        _text("backend", "backend"),
+        Column("paths/s", lambda r: r["paths_per_s"], _num(",.0f")),
+        Column("M steps/s", lambda r: r["steps_per_s"] / 1e6, _num(".1f")),
+        _text("against", "baseline"),
+        Column("× (best of repeats)", lambda r: r["speedup_vs_local"], _times()),
+        Column("× (median)", lambda r: r["median_speedup_vs_local"], _times()),
+    ), _has("paths_per_s")),
+    "tetris-speed": TableSpec("tetris.json", (
+        _text("what", "what"),
+        Column("placements/s, 1 thread", lambda r: r.get("placements_per_second"), _num(",.0f")),
+        Column("afterstates/s, 1 thread", lambda r: r.get("afterstates_per_second"), _num(",.0f")),
+        Column("lines/s, 1 thread", lambda r: r.get("lines_per_second"), _num(",.0f")),
+        Column("afterstates/s, all cores", lambda r: r.get("afterstates_per_second_all_cores"), _num(",.0f")),
+    )),
+    "tetris-ratios": TableSpec("tetris.json", (
+        _text("ratio", "name"),
+        Column("value", lambda r: r["value"], _times(",.0f")),
+    ), lambda data: [{"name": k.removeprefix("ratio_").replace("_", " "), "value": v}
+                     for k, v in data["meta"].items() if k.startswith("ratio_")]),
+    "tetris-vs-c": TableSpec("tetris_vs_c.json", (
+        _text("board", "board"),
+        Column("repeat", lambda r: r["repeat"]),
+        _text("ran first", "first"),
+        Column("covariant lines/CPU-s", lambda r: r["covariant"]["lines_per_cpu_second"], _num(",.0f")),
+        Column("MDPtetris lines/CPU-s", lambda r: r["mdptetris"]["lines_per_cpu_second"], _num(",.0f")),
+        Column("covariant / MDPtetris", lambda r: r["ratio_lines_per_cpu_second"], _times()),
+    )),
+    "tetris-learning": TableSpec("tetris_learning.json", (
+        _text("run", "name"),
+        Column("iterations", lambda r: r.get("iterations"), lambda v: "–" if v is None else str(v), "left"),
+        Column("games", lambda r: r.get("games"), _num(",")),
+        Column("pieces sampled", lambda r: r.get("pieces"), _num(",")),
+        Column("train wall [s]", lambda r: r.get("train_wall_time_s"), _num(".1f")),
+        Column("last Gibbs mean (10×10)", lambda r: r.get("final_train_mean_lines"), _num(",.1f")),
+        Column("greedy 10×20: mean ± s.e.", _tetris_eval),
+        Column("median", lambda r: r["eval"]["median_lines"], _num(",.0f")),
+        Column("min–max", lambda r: f"{r['eval']['min_lines']:,}–{r['eval']['max_lines']:,}", align="left"),
+        Column("games cut", lambda r: r["eval"].get("truncated_games"), _num("d")),
+    )),
+    "lqr-learning": TableSpec("lqr.json", (
+        _text("library", "library"),
+        _text("method", "method"),
+        Column("step size", lambda r: r["step_size"], _num("g")),
+        Column("episodes to 1 %, per seed", lambda r: r["episodes_to_1pct"], _seq(",d", "not within budget"),
+               "left"),
+        Column("median", lambda r: r.get("median_episodes"), _num(",.0f", "–")),
+    ), _has("library")),
+    "cartpole": TableSpec("cartpole.json", (
+        _text("library", "library"),
+        _text("method", "method"),
+        Column("step size", lambda r: r.get("step_size"), _num("g")),
+        Column("solved", lambda r: f"{r['solved']}/{len(r['runs'])}"),
+        Column("episodes per seed", lambda r: [x["train_episodes"] for x in r["runs"]], _seq(",d", "unsolved"),
+               "left"),
+        Column("median episodes", lambda r: r.get("median_episodes"), _num(",.0f")),
+        Column("median env-steps", lambda r: r.get("median_steps"), _num(",.0f")),
+        Column("median wall [s]", lambda r: r.get("median_seconds"), _num(".1f")),
+        Column("without evaluations [s]", lambda r: r.get("median_train_seconds"), _num(".1f")),
+    )),
+    "cartpole-mlp": TableSpec("cartpole_mlp.json", (
+        _text("learner", "learner"),
+        Column("seed", lambda r: r["seed"]),
+        Column("solved", lambda r: "yes" if r["solved"] else "no"),
+        Column("env-steps", lambda r: r["train_steps"], _num(",")),
+        Column("wall [s]", lambda r: r["seconds"], _num(".1f")),
+        Column("of which evaluation [s]", lambda r: r.get("eval_seconds"), _num(".1f")),
+        Column("last evaluation", lambda r: r.get("final_eval"), _num(".1f")),
+    )),
+    "two-state": TableSpec("reproduce_two_state.json", (
+        _text("method", "method"),
+        Column("scale", lambda r: r["scale"], _num("g")),
+        Column("step rule", lambda r: f"{r['step_rule']} {r['step_size']:g}", align="left"),
+        Column("iterations to J ≥ 1.9", lambda r: r.get("iterations_to_1.9"), _num("d", "never")),
+        Column("to J ≥ 1.99", lambda r: r.get("iterations_to_1.99"), _num("d", "never")),
+        Column("J at 1000", lambda r: r["J_at_1000"], _num(".4f")),
+        Column("final J", lambda r: r["final_J"], _num(".4f")),
+        Column("covariance gap", lambda r: r["covariance_gap"], _num(".1e")),
+        Column("rejected steps", lambda r: r["rejected_steps"], _num("d")),
+    )),
+    "reproduce-lqr": TableSpec("reproduce_lqr.json", (
+        _text("method", "method"),
+        _text("mode", "mode"),
+        Column("step rule", lambda r: f"{r['step_rule']} {r['step_size']:g}", align="left"),
+        Column("scaling s", lambda r: "(" + ", ".join(f"{x:g}" for x in r["scaling"]) + ")"),
+        Column("iterations to within 1 %", lambda r: r.get("iterations_to_0.01"), _num("d", "never")),
+        Column("to cost ≤ 22", lambda r: r.get("iterations_to_22"), _num("d", "never")),
+        Column("final cost", lambda r: r.get("final_cost"), _num(".3f")),
+        Column("diverged at", lambda r: r.get("diverged_at"), _num("d")),
+        Column("gap to s = (1, 1)", lambda r: r.get("controller_gap"), _num(".2g")),
+    )),
+    "memory": TableSpec("reproduce_memory.json", (
+        _text("benchmark", "benchmark"),
+        _text("policy", "policy"),
+        _text("mode", "mode"),
+        Column("starts reaching 95 %: vanilla / natural",
+               lambda r: f"{r['reached_vanilla']}/{r['starts']} / {r['reached_natural']}/{r['starts']}"),
+        Column("vanilla / natural iterations (median; range)", lambda r: r["vanilla_over_natural"], _spread),
+    )),
+    "startup": TableSpec("startup.json", (
+        _text("tree", "tree"),
+        _text("command", "command"),
+        Column("median [s]", lambda r: r["median_s"], _num(".3f")),
+        Column("min–max [s]", lambda r: [r["min_s"], r["max_s"]], _range(".3f", "")),
+        Column("import covariant.cli [s]", lambda r: r.get("import_covariant_cli_s"), _num(".3f")),
+        Column("heavy modules imported", lambda r: ", ".join(r.get("heavy_modules") or []) or "none", align="left"),
+    )),
+    "defaults": TableSpec("defaults.json", (
+        Column("ε", lambda r: r["step_size"], _num("g")),
+        Column("max-kl / ε²", lambda r: r["kl_multiple"], _num("g")),
+        Column("seed", lambda r: r["seed"]),
+        Column("steps accepted", lambda r: r["accepted_fraction"], _num(".0%")),
+        Column("iterations to level", lambda r: r.get("iterations_to_level"), _num("d", "never")),
+        Column("final exact J", lambda r: r["final_exact_J"], _num(".4f")),
+    )),
+    "fvp": TableSpec("fvp.json", (
+        _text("head", "head"),
+        _text("dtype", "dtype"),
+        Column("rows", lambda r: r["steps"], _num(",")),
+        Column("parameters", lambda r: r["n_params"], _num(",")),
+        Column("double backprop [ms]", lambda r: r["median_ms"]["double backprop"], _num(".2f")),
+        Column("products / double backprop (median; range)", lambda r: "; ".join(
+            f"{k} {v:.2f}× ({r['ratio_range'][k][0]:.2f}–{r['ratio_range'][k][1]:.2f})"
+            for k, v in r["ratio_median"].items()), align="left"),
+        Column("max relative difference", lambda r: r.get("relative_difference_gn_vs_double_backprop"), _num(".1e")),
     )),
 }
 
@@ -71,14 +291,18 @@ def load_record(name: str, results_dir: Path = RESULTS_DIR) -> dict[str, Any]:
 def render(name: str, results_dir: Path = RESULTS_DIR) -> str:
     """The block of table ``name``: the markdown table and its provenance line."""
     spec, data = TABLES[name], load_record(name, results_dir)
+    rows = spec.rows(data)
     lines = ["| " + " | ".join(c.header for c in spec.columns) + " |",
              "|" + "|".join("---:" if c.align == "right" else "---" for c in spec.columns) + "|"]
-    lines += ["| " + " | ".join(c.fmt(c.value(row)) for c in spec.columns) + " |" for row in data["rows"]]
+    lines += ["| " + " | ".join(c.fmt(c.value(row)) for c in spec.columns) + " |" for row in rows]
     meta = data["meta"]
     dirty = " (with uncommitted changes)" if meta.get("dirty") else ""
+    walls = meta.get("wall_s")
+    wall = (" Wall time per run: " + ", ".join(f"{w:.1f} s" for w in walls) + "."
+            if isinstance(walls, list) and walls else "")
     lines += ["", f"Generated from `benchmarks/results/{spec.record}`: `{meta['command']}`, {meta['date']}, "
                   f"{meta['cpu']} ({meta.get('cpus_visible', '?')} CPUs visible), commit "
-                  f"{meta['commit'][:10]}{dirty}."]
+                  f"{meta['commit'][:10]}{dirty}.{wall}"]
     return "\n".join(lines) + "\n"
 
 

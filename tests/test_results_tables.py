@@ -13,6 +13,23 @@ sys.path.insert(0, str(ROOT / "benchmarks"))
 import results_tables  # noqa: E402
 
 
+def _doubled(value):
+    """``value`` with every float doubled, however deeply nested."""
+    if isinstance(value, float):
+        return value * 2 + 1
+    if isinstance(value, dict):
+        return {k: _doubled(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_doubled(v) for v in value]
+    return value
+
+
+def test_every_table_appears_once_and_every_block_names_a_table():
+    text = results_tables.RESULTS_MD.read_text(encoding="utf-8")
+    names = [m["name"] for m in results_tables.BLOCK.finditer(text)]
+    assert sorted(names) == sorted(results_tables.TABLES), "RESULTS.md's blocks and TABLES differ"
+
+
 def test_every_generated_table_matches_its_record():
     text = results_tables.RESULTS_MD.read_text(encoding="utf-8")
     names = [m["name"] for m in results_tables.BLOCK.finditer(text)]
@@ -34,7 +51,8 @@ def test_every_record_names_its_command_date_machine_and_an_ancestor_commit():
 def test_a_changed_record_makes_its_table_stale(tmp_path):
     for name, spec in results_tables.TABLES.items():
         data = json.loads((results_tables.RESULTS_DIR / spec.record).read_text())
-        data["rows"][0] = {k: (v * 2 if isinstance(v, float) else v) for k, v in data["rows"][0].items()}
+        data["rows"] = [_doubled(row) for row in data["rows"]]
+        data["meta"] = _doubled(data["meta"])
         (tmp_path / spec.record).write_text(json.dumps(data))
     text = results_tables.RESULTS_MD.read_text(encoding="utf-8")
     assert sorted(results_tables.stale_blocks(text, tmp_path)) == sorted(
