@@ -10,13 +10,22 @@ from covariant.exact.finite import solve_objective
 from covariant.models import load_model
 from covariant.objectives import Objective
 from covariant.policies.memory import controller_model, controller_table
-from covariant.pomdps import CONTROLLERS, POMDPS
+from covariant.pomdps import CONTROLLERS, POMDPS, STATED_VALUES
 
 
 def stated(name, what):
-    """The number after ``what`` in the benchmark's docstring."""
+    """The value of ``what`` stated for the benchmark."""
+    return STATED_VALUES[name][what]
+
+
+@pytest.mark.parametrize("name", sorted(POMDPS))
+def test_the_docstrings_state_the_tabled_values(name):
     doc = " ".join(POMDPS[name].__doc__.split())
-    return float(re.search(rf"{what} (−?[\d.]+)", doc).group(1).replace("−", "-"))
+    for what, value in STATED_VALUES[name].items():
+        found = re.search(rf"{what} (−?[\d.]+)", doc)
+        assert found is not None, (name, what)
+        assert float(found.group(1).replace("−", "-")) == value, (name, what)
+    assert sorted(STATED_VALUES) == sorted(POMDPS)
 
 
 def _discounted(model):

@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from covariant.pomdp import POMDP
 
-__all__ = ["CONTROLLERS", "POMDPS", "four_by_three", "heaven_hell", "load_unload", "t_maze", "tiger"]
+__all__ = ["CONTROLLERS", "POMDPS", "STATED_VALUES", "four_by_three", "heaven_hell", "load_unload", "t_maze", "tiger"]
 
 
 def _observe(obs_of_state: list[int], n_actions: int, n_obs: int) -> NDArray[np.float64]:
@@ -207,3 +207,15 @@ CONTROLLERS: dict[str, tuple[tuple[tuple[int, ...], ...], tuple[tuple[int, ...],
 }
 """A deterministic controller with memory for each benchmark whose docstring value it attains
 (:func:`covariant.policies.memory.controller_table`)."""
+
+
+STATED_VALUES: dict[str, dict[str, float]] = {
+    "tiger": {"deterministic memoryless": -20.0, "memoryless found": -20.0, "with memory": 19.371},
+    "t-maze": {"deterministic memoryless": 5.1307, "memoryless found": 5.1307, "with memory": 13.682},
+    "load-unload": {"deterministic memoryless": 0.8574, "memoryless found": 0.8574, "with memory": 2.5473},
+    "heaven-hell": {"deterministic memoryless": 0.4073, "memoryless found": 0.5238, "with memory": 3.0747},
+    "4x3": {"deterministic memoryless": 1.1715, "memoryless found": 1.4560, "with memory": 2.4254},
+}
+"""The values each benchmark's docstring states (γ = 0.95): the best deterministic memoryless policy, the best
+memoryless policy found, and the value with memory (J_mem) — values reached, not proven optima (module docstring).
+``tests/test_pomdps.py`` recomputes each and checks that the docstrings say the same."""

@@ -31,7 +31,6 @@ benchmark's best memoryless value is below; samples are the episodes drawn until
 
 from __future__ import annotations
 
-import re
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -43,7 +42,7 @@ from covariant.io import atomic_write, atomic_write_json, ensure_output_dir
 from covariant.models import load_model
 from covariant.objectives import Objective
 from covariant.policies.memory import FiniteStateController, controller_start, finite_policy
-from covariant.pomdps import POMDPS
+from covariant.pomdps import STATED_VALUES
 from covariant.samplers.streams import StreamKey
 
 __all__ = ["MEMORY_NODES", "MemoryConfig", "MemoryResult", "memory_value", "run_memory", "write_memory"]
@@ -53,12 +52,10 @@ MEMORY_NODES = {"tiger": 4, "t-maze": 2, "load-unload": 2, "heaven-hell": 3, "4x
 
 
 def memory_value(name: str) -> float:
-    """J_mem: the value with memory that the benchmark's docstring states (and ``tests/test_pomdps.py`` checks)."""
-    doc = " ".join((POMDPS[name].__doc__ or "").split())
-    found = re.search(r"with memory (−?[\d.]+)", doc)
-    if found is None or float(found.group(1).replace("−", "-")) <= 0:
+    """J_mem: the value with memory stated for the benchmark (:data:`covariant.pomdps.STATED_VALUES`)."""
+    if name not in STATED_VALUES or STATED_VALUES[name]["with memory"] <= 0:
         raise ValueError(f"benchmarks: '{name}' states no positive value with memory")
-    return float(found.group(1).replace("−", "-"))
+    return STATED_VALUES[name]["with memory"]
 
 
 @dataclass(frozen=True)
