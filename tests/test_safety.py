@@ -121,3 +121,23 @@ def test_ctrl_c_in_library_code_reaches_the_cli_as_one_line(monkeypatch, capsys)
     assert main(["analyze", "two-state"]) == 130
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith("covariant: interrupted"), err
+
+
+def test_board_place_names_a_piece_out_of_range():
+    from covariant.tetris.board import Board
+    board = Board()
+    with pytest.raises(ValueError, match="^piece: must be 0–6"):
+        board.place(7, 0, 0)
+    with pytest.raises(ValueError, match="^piece: "):
+        board.place(-1, 0, 0)
+
+
+@pytest.mark.parametrize("kwargs, field", [({"n_states": 0}, "n_states"), ({"n_actions": 2.5}, "n_actions"),
+                                           ({"n_observations": 0}, "n_observations"),
+                                           ({"concentration": 0.0}, "concentration"),
+                                           ({"concentration": float("nan")}, "concentration")])
+def test_random_model_checks_its_arguments(kwargs, field):
+    from covariant.models import random_model
+    args = {"n_states": 3, "n_actions": 2, **kwargs}
+    with pytest.raises(ValueError, match=f"^{field}: "):
+        random_model(args.pop("n_states"), args.pop("n_actions"), np.random.default_rng(0), **args)

@@ -283,8 +283,12 @@ def random_model(n_states: int, n_actions: int, rng: np.random.Generator, n_obse
 
     With Dirichlet rows every transition probability is positive, so the chain is ergodic (one recurrent class)
     under any policy. ``n_observations`` gives a POMDP; ``None`` an MDP."""
-    if n_states < 1 or n_actions < 1:
-        raise ValueError(f"random_model: need at least one state and one action, got {n_states}, {n_actions}")
+    for name_, value in (("n_states", n_states), ("n_actions", n_actions), ("n_observations", n_observations)):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 1):
+            raise ValueError(f"{name_}: must be an integer >= 1, got {value!r}")
+    if isinstance(concentration, bool) or not isinstance(concentration, (int, float, np.floating)) \
+            or not np.isfinite(concentration) or concentration <= 0:
+        raise ValueError(f"concentration: must be a finite number > 0, got {concentration!r}")
     alpha = np.full(n_states, concentration)
     P = rng.dirichlet(alpha, size=(n_states, n_actions))
     R = rng.standard_normal((n_states, n_actions))

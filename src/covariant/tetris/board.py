@@ -172,6 +172,8 @@ class Board:
         """Drop a piece (in place); returns (rows cleared, game over). The placement must exist."""
         self._check_live()
         p = piece if isinstance(piece, (int, np.integer)) else piece_index(piece)
+        if not 0 <= p < len(PIECE_NAMES):
+            raise ValueError(f"piece: must be 0–{len(PIECE_NAMES) - 1} or one of {', '.join(PIECE_NAMES)}, got {piece}")
         if not 0 <= orientation < int(N_ORIENT[p]):
             raise ValueError(f"orientation: piece {PIECE_NAMES[p]} has orientations 0–{int(N_ORIENT[p]) - 1}, "
                              f"got {orientation}")
