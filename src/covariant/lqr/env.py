@@ -89,15 +89,23 @@ def _splitmix_normals(seeds: NDArray[np.uint64], counters: NDArray[np.uint64], n
     return scipy.special.ndtri(u)
 
 
+def _rows_times_parts(MT: NDArray[np.float64]) -> tuple[NDArray[np.float64] | None, NDArray[np.float64]]:
+    """How :func:`_rows_times` multiplies by MT: (its diagonal, MTᵀ) for a diagonal MT, else (None, MTᵀ) — the
+    compiled rollout (:mod:`covariant.samplers.lqr`) follows the same two branches."""
+    M = np.array(MT, dtype=np.float64)
+    gain = np.ascontiguousarray(M.T)
+    if M.shape[0] == M.shape[1] and np.array_equal(M, np.diag(np.diagonal(M))):
+        return np.diagonal(M).copy(), gain
+    return None, gain
+
+
 def _rows_times(MT: NDArray[np.float64]) -> Callable[[NDArray[np.float64]], NDArray[np.float64]]:
     """x ↦ x @ MT with each row summed in one fixed order whatever the number of rows (BLAS takes other paths for
     other row counts, which would make a copy's trajectory depend on how many copies are stepped with it): an
     elementwise product for a diagonal MT, else :func:`~covariant.policies.gaussian.row_products`."""
-    M = np.array(MT, dtype=np.float64)
-    if M.shape[0] == M.shape[1] and np.array_equal(M, np.diag(np.diagonal(M))):
-        d = np.diagonal(M).copy()
+    d, gain = _rows_times_parts(MT)
+    if d is not None:
         return lambda x: x * d
-    gain = np.ascontiguousarray(M.T)
     return lambda x: row_products(x, gain)
 
 
