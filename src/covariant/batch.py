@@ -10,6 +10,7 @@ is the batch sampled in one piece.
 from __future__ import annotations
 
 from dataclasses import dataclass, field, fields
+from functools import cached_property
 from typing import Any
 
 import numpy as np
@@ -107,10 +108,12 @@ class StepBatch(_Counts):
         """The padded length T."""
         return int(self.rewards.shape[1])
 
-    @property
+    @cached_property
     def mask(self) -> NDArray[np.bool_]:
-        """(N, T): True where a step is valid."""
-        return np.arange(self.horizon)[None, :] < self.lengths[:, None]
+        """(N, T): True where a step is valid (made once per batch, read-only: an iteration reads it a dozen times)."""
+        mask = np.arange(self.horizon)[None, :] < self.lengths[:, None]
+        mask.setflags(write=False)
+        return mask
 
     def returns(self, discount: float | None = None) -> NDArray[np.float64]:
         """Σ_t γᵗ r_t per path (γ = 1 when ``discount`` is None)."""
