@@ -14,11 +14,16 @@ objective="discounted", discount=0.99, horizon=100, num_envs=episodes, fixed_std
 step="metric-length:ε", method=natural|vanilla)`` — the same loop as ``covariant train --env covariant/LQR-v0``.
 
 Speed: env-steps per second of the whole learning loop (sampling + estimation + step; the sum of the records'
-``wall_time_iteration`` — the exact J of each iterate is not computed in these runs, ``no_exact``), ours through
-the native vector env ``covariant/LQR-v0`` at the same batch and at ``--big-batch`` episodes per update, the peer's
-through its Core, measured in the same run. Rows ``{"speed": NAME, "values": [per repeat], "median": …}``.
+``wall_time_iteration`` — the exact J of each iterate is not computed in these runs, ``no_exact``), ours at the same
+batch and at ``--big-batch`` episodes per update, each with the compiled rollout (``rollout="auto"``,
+:class:`covariant.samplers.lqr.LQRSampler`) and by stepping the native vector env ``covariant/LQR-v0``
+(``rollout="gymnasium"``, the same numbers), the peer's through its Core, all measured in each repeat, the order
+reversed every other repeat. Ratios are taken within a repeat. Rows ``{"speed": NAME, "unit": …, "values": [per
+repeat], "median": …, "min": …, "max": …}``; with ``--speed-only --out benchmarks/results/lqr_speed.json`` the record
+of RESULTS.md's table ``lqr-speed``.
 
     python benchmarks/bench_lqr.py [--seeds 2] [--episodes 20] [--budget 100] [--sigma 0.5] [--no-peer] [--out FILE]
+    python benchmarks/bench_lqr.py --speed-only --speed-repeats 3 --out benchmarks/results/lqr_speed.json
 """
 
 from __future__ import annotations
@@ -26,8 +31,10 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import subprocess
 import time
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -43,12 +50,13 @@ PEER_SCRIPT = HERE / "peers" / "mushroom_lqr.py"
 
 
 def ours(method: str, size: float, episodes: int, iterations: int, sigma: float, seed: int,
-         track_exact: bool = True) -> dict:
-    """One run of ``covariant.training.train`` on the native vector env (``episodes`` copies side by side)."""
+         track_exact: bool = True, rollout: str = "auto") -> dict:
+    """One run of ``covariant.training.train`` on ``covariant/LQR-v0`` (``episodes`` copies side by side), through
+    the compiled rollout (``auto``) or the vector env (``gymnasium``)."""
     result = train(env="covariant/LQR-v0", env_kwargs={"problem": mushroom_lqr()}, method=method,
                    objective="discounted", discount=0.99, horizon=100, iterations=iterations, episodes=episodes,
                    num_envs=episodes, fixed_std=True, init_log_std=math.log(sigma), step=f"metric-length:{size}",
-                   seed=seed, no_exact=not track_exact)
+                   seed=seed, no_exact=not track_exact, rollout=rollout)
     wall = sum(h["wall_time_iteration"] for h in result.history)
     steps = result.history[-1]["total_steps"]
     exact = [h.get("exact_J") for h in result.history] + [result.final_exact_J]
@@ -73,6 +81,10 @@ def peer(algorithm: str, eps: float, episodes: int, fits: int, sigma: float, see
             exact.append(None)
     data["exact_J"] = exact
     return data
+
+
+def _ours_name(episodes: int, rollout: str) -> str:
+    return f"covariant natural N={episodes}" + (" compiled" if rollout == "auto" else " gymnasium")
 
 
 def episodes_to(exact: list, target: float, episodes: int) -> int | None:
@@ -101,6 +113,8 @@ def main() -> None:
     parser.add_argument("--no-peer", action="store_true")
     parser.add_argument("--speed-only", action="store_true", help="skip the learning comparison")
     parser.add_argument("--speed-repeats", type=int, default=3)
+    parser.add_argument("--speed-iterations", type=int, default=200,
+                        help="our updates per speed run at --episodes (10 at --big-batch)")
     parser.add_argument("--out", default="benchmarks/out/lqr.json")
     args = parser.parse_args()
 
@@ -133,31 +147,47 @@ def main() -> None:
         print(f"{lib:>10} {method:>8} {size:>6g}  episodes {hits}  median {row['median_episodes']}  "
               f"({row['learning_steps_per_second']:,.0f} env-steps/s while learning)", flush=True)
 
-    # Throughput, interleaved so that both sides see the same machine load: per repeat, MushroomRL eNAC and GPOMDP
+    # Throughput, interleaved so that all sides see the same machine load: per repeat, MushroomRL eNAC and GPOMDP
     # (20 fits of --episodes episodes, eps = 0.01), then our natural loop without exact scoring at --episodes and at
-    # --big-batch episodes per update. Ratios are taken within a repeat, then the median over repeats.
+    # --big-batch episodes per update, compiled and through the vector env; every other repeat in reverse order.
+    # Ratios are taken within a repeat; the record keeps every repeat, the median and the range.
+    sides: list[tuple[str, Callable[[], float]]] = []
+    if not args.no_peer:
+        for algorithm in ("enac", "gpomdp"):
+            sides.append((f"mushroom {algorithm}", lambda a=algorithm: peer(a, 0.01, args.episodes, 20, args.sigma,
+                                                                             0)["steps_per_second"]))
+    for n in (args.episodes, args.big_batch):
+        for rollout in ("auto", "gymnasium"):
+            iterations = args.speed_iterations if n <= 100 else 10
+            sides.append((_ours_name(n, rollout), lambda n=n, r=rollout, k=iterations: ours(
+                "natural", 0.2, n, k, args.sigma, 0, track_exact=False, rollout=r)["steps_per_second"]))
+    for n in (args.episodes, args.big_batch):  # warm-up: imports, the compiled loop's cache, first allocations
+        for rollout in ("auto", "gymnasium"):
+            ours("natural", 0.2, n, 2, args.sigma, 0, track_exact=False, rollout=rollout)
+    load_before = os.getloadavg() if hasattr(os, "getloadavg") else None
     speed: dict[str, list[float]] = {}
-    for _ in range(args.speed_repeats):
-        now: dict[str, float] = {}
-        if not args.no_peer:
-            for algorithm in ("enac", "gpomdp"):
-                now[f"mushroom {algorithm}"] = peer(algorithm, 0.01, args.episodes, 20, args.sigma, 0)[
-                    "steps_per_second"]
+    for repeat in range(args.speed_repeats):
+        now = {name: measure() for name, measure in (sides if repeat % 2 == 0 else sides[::-1])}
         for n in (args.episodes, args.big_batch):
-            now[f"covariant natural N={n}"] = ours("natural", 0.2, n, 20 if n <= 100 else 10, args.sigma, 0,
-                                                   track_exact=False)["steps_per_second"]
-        if not args.no_peer:
-            for n in (args.episodes, args.big_batch):
-                for algorithm in ("enac", "gpomdp"):
-                    now[f"covariant N={n} / mushroom {algorithm}"] = \
-                        now[f"covariant natural N={n}"] / now[f"mushroom {algorithm}"]
+            compiled, stepped = _ours_name(n, "auto"), _ours_name(n, "gymnasium")
+            now[f"{compiled} / {stepped}"] = now[compiled] / now[stepped]
+            if not args.no_peer:
+                for name in (compiled, stepped):
+                    for algorithm in ("enac", "gpomdp"):
+                        now[f"{name} / mushroom {algorithm}"] = now[name] / now[f"mushroom {algorithm}"]
+        print(f"repeat {repeat + 1}: " + ", ".join(f"{k} {v:,.1f}" for k, v in now.items()), flush=True)
         for key, value in now.items():
             speed.setdefault(key, []).append(value)
     for key, values in speed.items():
-        rows.append({"speed": key, "values": values, "median": float(np.median(values))})
-        unit = "×" if "/" in key else " env-steps/s"
-        print(f"{key:>40}: median {np.median(values):,.1f}{unit}  ({', '.join(f'{v:,.1f}' for v in values)})")
-    meta = machine_meta(**vars(args), J_best=J_best, target=target, time=time.strftime("%H:%M:%S"))
+        unit = "ratio" if "/" in key else "env-steps/s"
+        rows.append({"speed": key, "unit": unit, "values": values, "median": float(np.median(values)),
+                     "min": float(min(values)), "max": float(max(values))})
+        shown = "×" if unit == "ratio" else " env-steps/s"
+        print(f"{key:>70}: median {np.median(values):,.1f}{shown}  ({', '.join(f'{v:,.1f}' for v in values)})")
+    load = os.getloadavg() if hasattr(os, "getloadavg") else None
+    meta = machine_meta(**vars(args), J_best=J_best, target=target, time=time.strftime("%H:%M:%S"),
+                        load_average_before=None if load_before is None else [round(x, 2) for x in load_before],
+                        load_average_after=None if load is None else [round(x, 2) for x in load])
     write_results(args.out, meta, rows)
 
 
