@@ -46,6 +46,19 @@ class TableSpec:
     columns: tuple[Column, ...]
 
 
+def _speed(unit: str | None, v: Any) -> str:
+    """An env-steps/s figure with spaces between thousands (12 448), a ratio as 145× (3.9× below 10)."""
+    if v is None:
+        return "–"
+    if unit == "ratio":
+        return f"{v:.1f}×" if v < 10 else f"{v:.0f}×"
+    return f"{v:,.0f}".replace(",", " ")
+
+
+def _speed_range(r: dict[str, Any]) -> str:
+    return f"{_speed(r.get('unit'), r.get('min'))} – {_speed(r.get('unit'), r.get('max'))}"
+
+
 TABLES: dict[str, TableSpec] = {
     "exact": TableSpec("exact.json", (
         Column("S", lambda r: r["S"]),
@@ -54,6 +67,12 @@ TABLES: dict[str, TableSpec] = {
         Column("dense pinv [s]", lambda r: r.get("dense_pinv_s"), _num(".3f")),
         Column("dense / covariant", lambda r: r.get("ratio"), lambda v: "–" if v is None else f"{v:.0f}×"),
         Column("max \\|difference\\|", lambda r: r.get("max_abs_diff"), _num(".1e")),
+    )),
+    "lqr-speed": TableSpec("lqr_speed.json", (
+        Column("measurement", lambda r: r.get("speed"), align="left"),
+        Column("median", lambda r: _speed(r.get("unit"), r.get("median"))),
+        Column("range over repeats", _speed_range),
+        Column("repeats", lambda r: len(r.get("values", []))),
     )),
 }
 
