@@ -41,7 +41,7 @@ def test_the_per_step_metric_is_solved_by_cg_and_recorded():
         assert h["solver"] == "cg" and h["solver_converged"] and h["solver_residual"] <= 1e-7
         assert h["solver_iterations"] >= 1
     short = train(**CARTPOLE, iterations=1, damping=1e-3, max_iter=1)
-    undamped = train(**CARTPOLE, iterations=1, solver="cg", max_iter=3)  # asked for: runs, and says it failed
+    undamped = train(**CARTPOLE, iterations=1, solver="cg", max_iter=3, relative_damping=0.0)  # runs, says it failed
     assert not undamped.history[0]["solver_converged"] and undamped.history[0]["solver_iterations"] == 3
     assert not short.history[0]["solver_converged"] and not short.history[0]["accepted"]
     assert "solver cg: CG did not converge in 1 iterations" in short.history[0]["reason"]
@@ -117,7 +117,6 @@ def test_cli_pendulum_gaussian_mlp(tmp_path, capsys):
     (["--policy", "mlp:8", "--scale", "2"], "scale: scales the linear policy's parameters"),
     (["--policy", "mlp:8", "--gather", "statistics"], "metric: the per-step metric of 'mlp:8' is matrix-free"),
     (["--policy", "mlp:8", "--theta", "1,2", "--damping", "0.1"], "theta: expected 58 finite values"),
-    (["--policy", "mlp:8"], "damping: the per-step metric of 'mlp:8' is solved by CG"),
     (["--policy", "mlp:8", "--activation", "swish"], "activation"),
 ])
 def test_cli_errors(tmp_path, capsys, extra, message):
@@ -126,3 +125,62 @@ def test_cli_errors(tmp_path, capsys, extra, message):
     err = capsys.readouterr().err
     assert rc == 2 and message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "x").exists()
+
+
+def test_undamped_cg_stalls_on_a_networks_per_step_metric_and_the_relative_damping_mends_it():
+    """Why the default is ρ = 1e-4 (covariant.problems.NETWORK_RELATIVE_DAMPING): g lies in the range of the
+    per-step metric (checked against a dense eigendecomposition), but the metric's spectrum spans many decades, so
+    undamped CG stops far from tol; with δ = ρ·λ_max it converges to tol 1e-10 in a few dozen products, and the
+    solved system is the dense (G + δI)⁻¹g."""
+    from covariant.solvers import largest_eigenvalue, solve
+    parts = train(env="CartPole-v1", policy="mlp:16,16", episodes=10, seed=0, iterations=0).parts
+    ev = parts.source.evidence(parts.policy, parts.theta0, 0)
+    G, g = ev.metric, ev.gradient
+    dense = G.to_dense()
+    w, V = np.linalg.eigh((dense + dense.T) / 2)
+    null = w <= 1e-9 * w[-1]
+    assert np.linalg.norm(V[:, null].T @ g) <= 1e-4 * np.linalg.norm(g)  # g (nearly) in the range of G
+    assert w[~null].min() / w[-1] < 1e-8  # ... whose nonzero spectrum spans more than eight decades
+    stalled = solve(G, g, method="cg", tol=1e-10)
+    assert not stalled.converged and stalled.iterations == 1000 and stalled.residual > 1e-5
+    lam = largest_eigenvalue(G, start=g)
+    assert lam == pytest.approx(w[-1], rel=1e-3)
+    damped = solve(G, g, method="cg", tol=1e-10, damping=1e-4 * lam)
+    assert damped.converged and damped.iterations <= 60 and damped.damping == 1e-4 * lam
+    exact = V @ ((V.T @ g) / (w + 1e-4 * lam))
+    assert np.allclose(damped.x, exact, rtol=1e-6, atol=1e-8 * np.linalg.norm(exact))
+
+
+def test_the_default_settings_train_an_mlp_on_cartpole_and_it_learns():
+    """Every default (per-step metric, CG at tol 1e-10, the default relative damping, the backtracking step), only
+    the budget cut to 8 iterations: each solve converges with δ = 1e-4·λ_max recorded, every step is accepted, and
+    the final policy's mean return over 100 evaluation episodes beats the uniform random policy's (the start: the
+    network's output layer starts at gain 0.01), estimated independently on Gymnasium's CartPole-v1, by over 4
+    standard errors."""
+    import gymnasium as gym
+    result = train(env="CartPole-v1", policy="mlp:64,64", iterations=8, eval_episodes=100, seed=0)
+    for h in result.history:
+        assert h["solver"] == "cg" and h["solver_converged"] and h["solver_residual"] <= 1e-9 and h["accepted"]
+        assert 0 < h["solver_damping"] < 1
+    env, rng, random_returns = gym.make("CartPole-v1"), np.random.default_rng(1), []
+    for episode in range(100):
+        env.reset(seed=episode)
+        total, done = 0.0, False
+        while not done:
+            _, r, terminated, truncated, _ = env.step(int(rng.integers(2)))
+            total, done = total + r, terminated or truncated
+        random_returns.append(total)
+    random_mean, random_se = np.mean(random_returns), np.std(random_returns, ddof=1) / 10
+    final = result.evaluations[-1]
+    assert final["mean_return"] > random_mean + 4 * np.hypot(random_se, final["stderr"]), (final, random_mean)
+
+
+def test_cli_default_mlp_run_needs_no_damping(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["train", "--env", "CartPole-v1", "--policy", "mlp:64,64", "--iterations", "1", "--episodes", "5",
+                 "--out", str(out), "--json"]) == 0
+    final = json.loads(capsys.readouterr().out)["final"]
+    assert final["solver"] == "cg" and final["solver_converged"] and final["solver_damping"] > 0
+    assert main(["train", "--env", "CartPole-v1", "--policy", "mlp:64,64", "--iterations", "1", "--episodes", "5",
+                 "--relative-damping", "0", "--damping", "0.5", "--out", str(tmp_path / "abs"), "--json"]) == 0
+    assert json.loads(capsys.readouterr().out)["final"]["solver_damping"] == 0.5

@@ -96,6 +96,8 @@ OPTIONS: tuple[Option, ...] = (
        minimum=0.0, maximum=1.0),
     _o("solver", "str", "linear solver for G⁺g", "auto", choices=("auto", "pinv", "cholesky", "cg", "woodbury")),
     _o("damping", "float", "metric damping δ: solve (G + δI)x = g", 0.0, minimum=0.0),
+    _o("relative-damping", "float", "add ρ·λ_max(G) to the damping (λ_max by Lanczos, each iteration) (default: "
+       "1e-4 for a network policy's per-step metric with --damping 0, else 0)", minimum=0.0, metavar="RHO"),
     _o("tol", "float", "CG relative tolerance", 1e-10, minimum=0.0, exclusive=True),
     _o("max-iter", "int", "CG iteration limit (default min(10n, 1000))", minimum=1),
     _o("critic-lambda", "float", "nac: the critic's trace λ in [0, 1]", 0.0, minimum=0.0, maximum=1.0),

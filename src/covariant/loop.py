@@ -13,8 +13,8 @@ Records (one per iteration, :func:`record_of`): ``iteration``; ``J`` and ``J_std
 the exact J when the source is exact); ``exact_J`` when an exact value is known; ``grad_norm``,
 ``grad_stderr_norm``; ``natural_sq`` (gᵀG⁺g); ``step_metric_length``; ``kl`` and ``surrogate_improvement`` (of
 the accepted step, None where not measured); ``expected_improvement`` (gᵀΔθ); ``solver``, ``solver_residual``,
-``solver_iterations``, ``solver_converged``; ``accepted``, ``reason``, ``backtracks``; ``episodes``, ``steps``,
-``total_steps``, ``mean_length``; ``wall_time_iteration`` and ``wall_time_total`` (seconds, the total since the
+``solver_iterations``, ``solver_converged``, ``solver_damping`` (the δ solved with); ``accepted``, ``reason``,
+``backtracks``; ``episodes``, ``steps``, ``total_steps``, ``mean_length``; ``wall_time_iteration`` and ``wall_time_total`` (seconds, the total since the
 run began, resumed segments included); the sampler's own figures (e.g. Tetris' ``pieces``); and what callbacks
 add (evaluations: ``eval_return``…). A diverged iteration has ``diverged`` true and ends the run.
 """
@@ -226,7 +226,8 @@ def record_of(iteration: int, evidence: Evidence, solved: Any, step: Step, kl: f
             "kl": _finite(kl) if accepted else 0.0, "surrogate_improvement": _finite(surrogate) if accepted else 0.0,
             "expected_improvement": float(g @ step.delta), "solver": solved.method,
             "solver_residual": _finite(solved.residual), "solver_iterations": solved.iterations,
-            "solver_converged": bool(solved.converged), "accepted": bool(accepted), "reason": step.reason,
+            "solver_converged": bool(solved.converged), "solver_damping": float(getattr(solved, "damping", 0.0)),
+            "accepted": bool(accepted), "reason": step.reason,
             "backtracks": step.backtracks, "episodes": evidence.n_paths, "steps": evidence.n_steps,
             "total_steps": total_steps, **evidence.figures}
 

@@ -167,7 +167,8 @@ def _common(settings: dict[str, Any]) -> tuple[Objective, Reduction, Update]:
     rule, size = parse_step(settings["step"])
     default_rule, default_size = parse_step(next(o for o in OPTIONS if o.name == "step").default_for(problem))
     return objective, reduction, Update(
-        make_direction(method, settings["solver"], settings["damping"], settings["tol"], settings["max-iter"]),
+        make_direction(method, settings["solver"], settings["damping"], settings["tol"], settings["max-iter"],
+                       relative_damping(settings)),
         make_step_rule(rule or default_rule, size or default_size, settings["max-kl"],  # type: ignore
                        settings["max-backtracks"], settings["shrink"]))
 
@@ -266,13 +267,26 @@ def _policy_kind(settings: dict[str, Any]) -> tuple[str, tuple[int, ...]]:
     if settings["gather"] == "statistics" and settings["metric"] == "per-step":
         raise ValueError(f"metric: the per-step metric of '{spec}' is matrix-free and needs every step; gather "
                          "'paths', or use metric 'algorithm1'")
-    if settings["metric"] == "per-step" and settings["method"] == "natural" and settings["solver"] == "auto" \
-            and settings["damping"] == 0:
-        # CG is the only solver of a matrix-free per-step metric, and a network's is too ill-conditioned for it
-        raise ValueError(f"damping: the per-step metric of '{spec}' is solved by CG, which does not converge on it "
-                         "undamped; give --damping (TRPO's is 0.1), --metric algorithm1 (exact minimum-norm solve), "
-                         "or --solver cg to try anyway")
     return kind, hidden
+
+
+NETWORK_RELATIVE_DAMPING = 1e-4
+"""The default ρ of a network policy's per-step metric (``relative-damping``): δ = ρ·λ_max(G) (README, "Neural-network
+policies"). That metric, Σ_t w_t J_tᵀ F_head J_t, has g in its range, but its nonzero spectrum spans more than twelve
+decades (a network's directions through the small output layer, near-collinear per-step Jacobians), so undamped CG
+stalls at a relative residual near 1e-3 however long it runs; ρ = 1e-4 caps the condition number of G + δI at about
+1e4, and CG then reaches tol 1e-10 in a few dozen products, whatever the metric's normalisation."""
+
+
+def relative_damping(settings: dict[str, Any]) -> float:
+    """The ``relative-damping`` setting, or its default: :data:`NETWORK_RELATIVE_DAMPING` for the natural direction on
+    a network policy's per-step metric with no absolute damping, else 0."""
+    given = settings.get("relative-damping")
+    if given is not None:
+        return float(given)
+    network = settings["problem"] == "env" and str(settings.get("policy") or "linear") != "linear"
+    return NETWORK_RELATIVE_DAMPING if (network and settings["metric"] == "per-step"
+                                        and settings["method"] == "natural" and settings["damping"] == 0) else 0.0
 
 
 def _mlp_policy(settings: dict[str, Any], sampler: Any, k: int, hidden: tuple[int, ...]) -> tuple[Any, Any]:

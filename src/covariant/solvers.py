@@ -30,7 +30,7 @@ from covariant.metric import DEFAULT_RTOL, MAX_DENSE_DIM, BlockDiagonalMetric, D
 
 __all__ = ["AUTO_DENSE_MAX_DIM", "AUTO_WOODBURY_MAX_SAMPLES", "CG_MAX_ITER_CAP", "DEFAULT_RTOL",
            "DIRECT_RESIDUAL_LIMIT", "SOLVER_METHODS", "SolveResult", "choose_method", "default_cg_max_iter",
-           "relative_residual", "solve", "solve_cg", "solve_cholesky", "solve_pinv", "solve_woodbury"]
+           "largest_eigenvalue", "relative_residual", "solve", "solve_cg", "solve_cholesky", "solve_pinv", "solve_woodbury"]
 
 SOLVER_METHODS: tuple[str, ...] = ("auto", "pinv", "cholesky", "cg", "woodbury")
 """The accepted values of ``method``."""
@@ -62,6 +62,7 @@ class SolveResult:
         iterations: CG iterations taken; ``None`` for direct methods.
         converged: whether the method succeeded (see the module docstring for direct methods).
         message: empty when fine, otherwise what went wrong.
+        damping: the δ of the system solved, (G + δI)x = g (0: the minimum-norm G⁺g).
     """
 
     x: NDArray[np.float64]
@@ -70,6 +71,7 @@ class SolveResult:
     iterations: int | None
     converged: bool
     message: str = ""
+    damping: float = 0.0
 
 
 def relative_residual(metric: Metric, x: NDArray[np.float64], g: NDArray[np.float64], damping: float) -> float:
@@ -274,4 +276,26 @@ def solve(metric: Metric, gradient: ArrayLike, method: str = "auto", damping: fl
         message = (f"{used}: relative residual {residual:.1e} exceeds {DIRECT_RESIDUAL_LIMIT:g}; precision was lost "
                    "(damping is tiny relative to the metric's scale); try method='pinv'")
     return SolveResult(x=x, method=used, residual=residual, iterations=iterations, converged=not message,
-                       message=message)
+                       message=message, damping=damping)
+
+
+def largest_eigenvalue(metric: Metric, start: ArrayLike | None = None, rtol: float = 1e-3) -> float:
+    """λ_max(G) of a symmetric positive semi-definite metric, from its ``matvec`` only: Lanczos (ARPACK's ``eigsh``)
+    started from ``start`` (default: a vector of ones), so deterministic; to relative accuracy about ``rtol``. It
+    sets the scale of a relative damping δ = ρ·λ_max (:class:`covariant.updates.Vanilla`), which bounds the
+    condition number of G + δI by 1 + 1/ρ whatever G's normalisation. Tiny metrics (n ≤ 3) are solved densely."""
+    n = metric.dim
+    if n <= 3:
+        dense = np.column_stack([metric.matvec(e) for e in np.eye(n)])
+        return float(max(np.linalg.eigvalsh((dense + dense.T) / 2).max(), 0.0))
+    v0 = np.ones(n) if start is None else np.asarray(start, dtype=np.float64).reshape(n)
+    if not np.any(v0) or not np.all(np.isfinite(v0)):
+        v0 = np.ones(n)
+    op = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v: metric.matvec(np.asarray(v).reshape(-1)),
+                                            dtype=np.float64)
+    try:
+        values = scipy.sparse.linalg.eigsh(op, k=1, which="LA", v0=v0, tol=rtol, ncv=min(n - 1, 20),
+                                           return_eigenvectors=False)
+    except scipy.sparse.linalg.ArpackNoConvergence as exc:  # keep the best Ritz value found
+        values = exc.eigenvalues
+    return float(max(np.max(values), 0.0)) if len(values) else 0.0

@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from covariant.metric import Metric
-from covariant.solvers import SOLVER_METHODS, SolveResult, solve
+from covariant.solvers import SOLVER_METHODS, SolveResult, largest_eigenvalue, solve
 
 __all__ = ["DIRECTIONS", "STEP_RULES", "Backtracking", "Constant", "Critic", "MetricLength", "Natural", "Step",
            "StepRule", "TrialOutcome", "Update", "Vanilla", "backtracking_step", "constant_step", "make_direction",
@@ -222,20 +222,30 @@ def make_step_rule(rule: str, size: float, max_kl: float | None = None, max_back
 
 @dataclass(frozen=True)
 class Vanilla:
-    """d = g. The solve of G x = g is still made, for the record's gᵀG⁺g and residual."""
+    """d = g. The solve of G x = g is still made, for the record's gᵀG⁺g and residual.
+
+    The system solved is (G + δI)x = g with δ = ``damping`` + ``relative_damping``·λ_max(G) (λ_max by Lanczos from
+    the metric's products, :func:`covariant.solvers.largest_eigenvalue`, started from g); δ is in the
+    :class:`SolveResult` (the record's ``solver_damping``)."""
 
     solver: str = "auto"
     damping: float = 0.0
     tol: float = 1e-10
     max_iter: int | None = None
+    relative_damping: float = 0.0
     name: str = "vanilla"
 
     def __post_init__(self) -> None:
         if self.solver not in SOLVER_METHODS:
             raise ValueError(f"solver: unknown '{self.solver}' (choose from {', '.join(SOLVER_METHODS)})")
+        if not (math.isfinite(self.relative_damping) and self.relative_damping >= 0):
+            raise ValueError(f"relative-damping: must be a finite number >= 0, got {self.relative_damping!r}")
 
     def _solve(self, evidence: Any) -> SolveResult:
-        return solve(evidence.metric, evidence.gradient, method=self.solver, damping=self.damping, tol=self.tol,
+        damping = self.damping
+        if self.relative_damping > 0:
+            damping += self.relative_damping * largest_eigenvalue(evidence.metric, start=evidence.gradient)
+        return solve(evidence.metric, evidence.gradient, method=self.solver, damping=damping, tol=self.tol,
                      max_iter=self.max_iter)
 
     def __call__(self, evidence: Any) -> tuple[NDArray[np.float64], SolveResult]:
@@ -269,13 +279,14 @@ class Critic:
 
 
 def make_direction(method: str, solver: str = "auto", damping: float = 0.0, tol: float = 1e-10,
-                   max_iter: int | None = None) -> Vanilla | Critic:
+                   max_iter: int | None = None, relative_damping: float = 0.0) -> Vanilla | Critic:
     """The direction named ``method`` (one of :data:`DIRECTIONS`)."""
     if method not in DIRECTIONS:
         raise ValueError(f"method: unknown '{method}' (choose from {', '.join(DIRECTIONS)})")
     if method in ("enac", "nac"):
         return Critic(method)
-    return (Natural if method == "natural" else Vanilla)(solver=solver, damping=damping, tol=tol, max_iter=max_iter)
+    return (Natural if method == "natural" else Vanilla)(solver=solver, damping=damping, tol=tol, max_iter=max_iter,
+                                                         relative_damping=relative_damping)
 
 
 @dataclass(frozen=True)
