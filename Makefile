@@ -1,5 +1,5 @@
 # `make run` and `make test` each work on a fresh clone with only Python present. `make run` installs only the
-# runtime dependencies; `make test` adds the test extras (pytest, hypothesis, Ray) to the same venv.
+# runtime dependencies; `make test` adds the test extras (pytest, hypothesis, Ray, torch, TensorBoard) to the same venv.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin

@@ -69,7 +69,9 @@ def test_overwrite_replaces_the_old_run_and_its_stale_checkpoint(tmp_path, capsy
     capsys.readouterr()
     manifest = json.loads((out / "run.json").read_text())
     assert manifest["run_id"] != old_id and not (out / "checkpoint").exists()
-    assert sorted(p.name for p in out.iterdir()) == sorted([*manifest["files"], "run.json"])
+    live = ["tensorboard"] if (out / "tensorboard").exists() else []  # the live log (when the package is there)
+    assert sorted(p.name for p in out.iterdir()) == sorted([*manifest["files"], "run.json", *live])
+    assert all(len(list((out / name).iterdir())) == 1 for name in live)  # the old run's log went with it
     assert main(["train", "--resume", str(out)]) == 2  # nothing of the old run can be resumed any more
     assert "no checkpoint.json" in one_line(capsys)
 

@@ -114,6 +114,8 @@ OPTIONS: tuple[Option, ...] = (
        choices={"model": ("paths", "statistics"), "env": ("paths", "statistics"), "tetris": ("statistics",)}),
     _o("checkpoint-every", "int", "write a checkpoint into OUT/checkpoint every K iterations (and after the last; "
        "0: never)", 0, minimum=0, metavar="K"),
+    _o("tensorboard", "bool", "write TensorBoard event files into OUT/tensorboard while the run goes on (default: "
+       "when the tensorboard package is installed)"),
     _o("no-exact", "bool", "do not record the exact J of each iterate", False, problems=("model", "env")),
     _o("out", "str", "output folder (no default: required, here or in the config file)", metavar="DIR"), # Gymnasium environments
     _o("env-kwargs", "table", "keyword arguments of the environment (TOML table)", problems=("env",), cli=False),

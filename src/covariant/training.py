@@ -77,6 +77,15 @@ def _checkpointing(settings: dict[str, Any], parts: RunParts, run_id: str | None
     return [save]
 
 
+def _tensorboard(settings: dict[str, Any], start: TrainState | None) -> list[Any]:
+    """The live TensorBoard log of a run with an output folder (:mod:`covariant.tensorboard`); resuming, it is
+    rebuilt from the checkpoint's history."""
+    from covariant.tensorboard import TENSORBOARD_DIR, TensorBoardLog, wants_tensorboard
+    if not wants_tensorboard(settings):
+        return []
+    return [TensorBoardLog(Path(settings["out"]) / TENSORBOARD_DIR, start.history if start is not None else ())]
+
+
 def train(settings: dict[str, Any] | None = None, *, callbacks: Iterable[Callback] = (),
           start: TrainState | None = None, parts: RunParts | None = None, run_id: str | None = None,
           **options: Any) -> TrainingResult:
@@ -89,15 +98,19 @@ def train(settings: dict[str, Any] | None = None, *, callbacks: Iterable[Callbac
     elif options:
         raise ValueError("train: give resolved settings or option values, not both")
     parts = build_run(settings) if parts is None else parts
+    logs: list[Any] = []
     try:
         if start is not None and (start.theta.size != parts.policy.n_params or start.iteration > parts.iterations):
             raise ValueError(f"checkpoint: does not fit its settings ({parts.policy.n_params} parameters, "
                              f"{parts.iterations} iterations)")
-        hooks = [*parts.callbacks, *callbacks, *_checkpointing(settings, parts, run_id)]
+        logs = _tensorboard(settings, start)
+        hooks = [*parts.callbacks, *logs, *callbacks, *_checkpointing(settings, parts, run_id)]
         result = run(parts.source, parts.policy, parts.theta0, parts.update, parts.iterations, seed=parts.seed,
                      callbacks=hooks, start=start, exact_value=parts.exact_value)
     finally:
         parts.close()
+        for log in logs:
+            log.close()
     evaluations = [dict(e) for e in parts.evaluations]
     if start is not None:  # evaluations before the resume live in the history only
         evaluations = [{"iteration": h["iteration"], "mean_return": h["eval_return"], "stderr": h.get("eval_stderr")}

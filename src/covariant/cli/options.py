@@ -77,7 +77,10 @@ def add_training_options(parser: argparse.ArgumentParser, problems: tuple[str, .
 
 def _add(parser: argparse._ActionsContainer, option: Option, help_text: str, default: Any,
          choices: tuple[str, ...] | None) -> None:
-    if option.kind == "bool":
+    if option.kind == "bool" and option.default is None:  # unset, true or false: --NAME / --no-NAME
+        parser.add_argument(f"--{option.name}", action=argparse.BooleanOptionalAction, default=default,
+                            help=help_text)
+    elif option.kind == "bool":
         parser.add_argument(f"--{option.name}", action="store_true", default=default, help=help_text)
     else:
         parser.add_argument(f"--{option.name}", type=_TYPES.get(option.kind, str), default=default, choices=choices,

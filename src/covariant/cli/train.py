@@ -93,6 +93,8 @@ def run_train(args: argparse.Namespace, console: Any) -> int:
         settings, done = _settings(args), 0
         parts = build_run(settings)  # every setting checked, the model loaded, before anything is written
         try:
+            from covariant.tensorboard import wants_tensorboard
+            wants_tensorboard(settings)  # --tensorboard without the package: refused before the folder is made
             folder = prepare_run_folder(settings["out"], overwrite=args.overwrite)  # before spending the compute
         except ValueError:
             parts.close()
