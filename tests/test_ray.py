@@ -373,3 +373,25 @@ def test_joins_an_existing_cluster_with_ray_address(tmp_path):
     assert ray_theta == local_theta
     history = [_history(tmp_path / run) for run in ("local", "ray")]
     assert history[0] == history[1] and len(history[0]) == 3
+
+
+def test_policy_and_theta_are_put_once_not_once_per_call(cluster, monkeypatch):
+    """An iteration calls the sampler several times (the batch, then the replayed step trials of backtracking): the
+    policy (here a network) goes to the object store once per sampler, θ once per distinct θ — counted on the real
+    ``ray.put`` — and the numbers are the local ones."""
+    pytest.importorskip("torch")
+    from covariant.policies.neural import TorchPolicy
+    options = dict(env="CartPole-v1", policy="mlp:8", horizon=30, episodes=6, num_envs=2, seed=5, iterations=3,
+                   metric="algorithm1", gather="statistics", baseline="constant", step="backtracking:0.1")
+    local = train(**options)
+    puts, calls, real_put, real_map = [], [], ray.put, RaySampler._map
+    monkeypatch.setattr(ray, "put", lambda value, **kw: puts.append(value) or real_put(value, **kw))
+    monkeypatch.setattr(RaySampler, "_map", lambda self, *a, **kw: calls.append(a[0]) or real_map(self, *a, **kw))
+    remote = train(**options, backend="ray", workers=2)
+    assert remote.theta.tobytes() == local.theta.tobytes()
+    assert comparable(remote.history) == comparable(local.history)
+    policies = [p for p in puts if isinstance(p, TorchPolicy)]
+    thetas = [p.tobytes() for p in puts if isinstance(p, np.ndarray)]
+    assert len(policies) == 1
+    assert calls.count("trial_sums") >= 3 and len(calls) == 3 + calls.count("trial_sums")
+    assert len(thetas) == len(set(thetas)) == 1 + sum(h["accepted"] for h in local.history[:-1])

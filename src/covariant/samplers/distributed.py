@@ -4,7 +4,9 @@
 keyed batch (:class:`~covariant.samplers.streams.StreamKey`) gives path i its own block of the key's stream, so a task
 that samples paths [a, b) needs only (key, a, b), the sampler, the policy and θ. Per call the driver
 
-1. broadcasts the policy and θ once with ``ray.put`` (the wrapped sampler went once, when the wrapper was made);
+1. broadcasts the policy and θ with ``ray.put`` — the policy (a network's modules) once while it is the same object,
+   θ once per distinct θ, so an iteration's batch and its backtracking trials share one copy of each (the wrapped
+   sampler went once, when the wrapper was made);
 2. launches one task per contiguous range of paths; each runs the wrapped sampler on its range and returns its
    paths (in the sampler's compact form, e.g. narrow integers without rewards for a finite model), its per-path
    sums (:class:`~covariant.batch.PathSums`) or its step-check sums (:class:`~covariant.batch.TrialSums`);
@@ -100,6 +102,19 @@ class RaySampler:
         self.workers = int(workers) if workers is not None else max(1, math.floor(cpus))
         self._inner_ref = self._ray.put(inner)
         self._task = self._ray.remote(num_cpus=1, max_retries=max_retries)(_run_range)
+        self._policy_ref: tuple[Any, Any] | None = None  # (policy, its object ref): put once while it is the same
+        self._theta_ref: tuple[bytes, Any] | None = None  # (θ's bytes, its object ref): put once per distinct θ
+
+    def _refs(self, policy: Any, theta: ArrayLike) -> tuple[Any, Any]:
+        """The object refs of the policy and θ, each ``ray.put`` once: the policy while it is the same object, θ
+        while its bytes are the same (an iteration's batch and all its step trials share one θ). Only the latest of
+        each is held, so the object store keeps one copy."""
+        if self._policy_ref is None or self._policy_ref[0] is not policy:
+            self._policy_ref = (policy, self._ray.put(policy))
+        theta = np.ascontiguousarray(theta, dtype=np.float64)
+        if self._theta_ref is None or self._theta_ref[0] != theta.tobytes():
+            self._theta_ref = (theta.tobytes(), self._ray.put(theta))
+        return self._policy_ref[1], self._theta_ref[1]
 
     def check_policy(self, policy: Any) -> None:
         self.inner.check_policy(policy)
@@ -109,7 +124,7 @@ class RaySampler:
             raise ValueError("rng: the ray backend needs a StreamKey (per-path streams), not a Generator")
         n = check_count(n_paths, "episodes")
         self.inner.check_policy(policy)
-        policy_ref, theta_ref = self._ray.put(policy), self._ray.put(np.asarray(theta, dtype=np.float64))
+        policy_ref, theta_ref = self._refs(policy, theta)
         futures = [self._task.remote(self._inner_ref, method, policy_ref, theta_ref, b - a, rng, a, options)
                    for a, b in split_paths(n, self.workers)]
         try:
