@@ -194,6 +194,40 @@ def test_bad_inputs_are_one_line_errors():
             parse_policy_spec(bad)
 
 
+def test_a_users_module_that_does_not_fit_is_one_line_error():
+    """A module whose input width, output shape or output type does not fit the head: a ValueError of one line naming
+    the module, at construction (before any sampling); one whose actions do not fit the environment: at the
+    sampler's check."""
+    from covariant.gym.features import make_features
+    from covariant.policies.neural import GaussianHead
+    from covariant.samplers.gym import make_env_sampler
+
+    class Pair(torch.nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.linear = torch.nn.Linear(4, 2)
+
+        def forward(self, x):
+            return self.linear(x), x
+
+    cases = [(torch.nn.Linear(5, 2), CategoricalHead(2), r"module: cannot map \(2, 4\) feature rows \(RuntimeError: "),
+             (torch.nn.Linear(4, 3), GaussianHead(2), r"module: maps \(2, 4\) features to shape \(2, 3\), but the "
+                                                      r"gaussian head needs \(2, 2\)"),
+             (torch.nn.Sequential(torch.nn.Linear(4, 6), torch.nn.Flatten(0)), CategoricalHead(3),
+              r"module: maps \(2, 4\) features to shape \(12,\)"),
+             (Pair(), CategoricalHead(2), "module: returns tuple, not a tensor")]
+    for module, head, message in cases:
+        with pytest.raises(ValueError, match=message) as caught:
+            TorchPolicy(module, head, n_features=4)
+        assert "\n" not in str(caught.value)
+    sampler = make_env_sampler("CartPole-v1", make_features("identity", 4, np.random.default_rng(0)), 1, 5)
+    try:
+        with pytest.raises(ValueError, match="policy: has 3 action"):
+            sampler.check_policy(TorchPolicy(torch.nn.Linear(4, 3), CategoricalHead(3), n_features=4))
+    finally:
+        sampler.close()
+
+
 def test_save_and_load_round_trip_without_pickle(tmp_path):
     policy, theta = make_mlp_policy(4, False, 2, (6, 5), activation="relu", seed=1, init_log_std=-0.5)
     theta = theta + 0.1

@@ -28,7 +28,44 @@ class _MissingDependency(gymnasium.Env):
         raise gymnasium.error.DependencyNotInstalled('needs pygame: run `pip install "gymnasium[classic-control]"`')
 
 
+class _NaNObservation(gymnasium.Env):
+    """Finite observations until step ``nan_at``, then NaN (after the first step, which Gymnasium's own checker
+    inspects)."""
+
+    observation_space = gymnasium.spaces.Box(-np.inf, np.inf, (3,))
+    action_space = gymnasium.spaces.Discrete(2)
+
+    def __init__(self, nan_at=3):
+        self.nan_at, self.t = nan_at, 0
+
+    def _obs(self):
+        return np.full(3, np.nan if self.t >= self.nan_at else 0.1 * self.t, dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.t = 0
+        return self._obs(), {}
+
+    def step(self, action):
+        self.t += 1
+        return self._obs(), 1.0, False, False, {}
+
+
+class _MultiDiscreteActions(_NaNObservation):
+    action_space = gymnasium.spaces.MultiDiscrete([2, 3])
+
+    def __init__(self):
+        super().__init__(nan_at=10**9)
+
+
+class _MatrixActions(_MultiDiscreteActions):
+    action_space = gymnasium.spaces.Box(-1.0, 1.0, (2, 2))
+
+
 gymnasium.register("test-covariant/BrokenStep-v0", entry_point=_BrokenStep, max_episode_steps=10)
+gymnasium.register("test-covariant/NaNObservation-v0", entry_point=_NaNObservation, max_episode_steps=10)
+gymnasium.register("test-covariant/MultiDiscrete-v0", entry_point=_MultiDiscreteActions, max_episode_steps=10)
+gymnasium.register("test-covariant/MatrixActions-v0", entry_point=_MatrixActions, max_episode_steps=10)
 gymnasium.register("test-covariant/MissingDependency-v0", entry_point=_MissingDependency)
 
 
@@ -44,6 +81,33 @@ def test_environment_failures_are_one_line_naming_the_env(tmp_path, env_id, mess
     err = assert_one_line_error(["train", "--env", env_id, "--iterations", "1", "--episodes", "2", "--out", str(out)],
                                 absent=[out])
     assert message in err, err
+
+
+@pytest.mark.parametrize("policy", ["linear", "mlp:8"])
+@pytest.mark.parametrize("env_id, message", [
+    ("test-covariant/MultiDiscrete-v0", "env: 'test-covariant/MultiDiscrete-v0' has action space MultiDiscrete([2 3]); "
+                                        "Discrete or a 1-D Box is needed"),
+    ("test-covariant/MatrixActions-v0", "env: 'test-covariant/MatrixActions-v0' has action space Box(-1.0, 1.0, (2, 2), "
+                                        "float32); Discrete or a 1-D Box is needed"),
+    ("test-covariant/NaNObservation-v0", "env: 'test-covariant/NaNObservation-v0' returned an observation with NaN "
+                                         "(episode 0, step 3); covariant needs finite observations"),
+])
+def test_unsupported_action_spaces_and_nan_observations_are_one_line_and_write_nothing(tmp_path, env_id, message,
+                                                                                        policy):
+    """For the linear and the network policy: exit status 2, one line, no traceback; a new --out folder is not
+    created, and an existing run's folder given with --overwrite is left exactly as it was."""
+    if policy != "linear":
+        pytest.importorskip("torch")
+    argv = ["train", "--env", env_id, "--policy", policy, "--iterations", "2", "--episodes", "3", "--num-envs", "2"]
+    out = tmp_path / "new"
+    assert message in assert_one_line_error([*argv, "--out", str(out)], absent=[out])
+    old = tmp_path / "old"
+    assert main(["train", "two-state", "--iterations", "2", "--episodes", "4", "--horizon", "5", "--no-tensorboard",
+                 "--out", str(old)]) == 0
+    before = sorted(p.name for p in old.iterdir())
+    files = [p for p in old.iterdir() if p.is_file()]
+    assert message in assert_one_line_error([*argv, "--out", str(old), "--overwrite"], files=files)
+    assert sorted(p.name for p in old.iterdir()) == before  # no staging or moved-aside folder left
 
 
 def test_json_output_is_standard_json_one_game_has_no_standard_error():

@@ -371,7 +371,15 @@ class TorchPolicy(FeaturePolicyBase):
         self.n_network_params = int(sum(self._sizes))
         self.discrete = head.discrete
         with torch.no_grad():
-            self._check_out(self.module(torch.zeros(2, self._k, dtype=self._torch_dtype)), 2)
+            try:
+                out = self.module(torch.zeros(2, self._k, dtype=self._torch_dtype))
+            except Exception as exc:  # noqa: BLE001 - the user's module failed on the rows it will be given
+                raise ValueError(f"module: cannot map (2, {self._k}) feature rows ({type(exc).__name__}: "
+                                 f"{' '.join(str(exc).split())[:200]}); it must take n_features = {self._k} "
+                                 "inputs") from None
+            if not isinstance(out, torch.Tensor):
+                raise ValueError(f"module: returns {type(out).__name__}, not a tensor of the head's parameters")
+            self._check_out(out, 2)
 
     # sizes and conversions
     @property

@@ -96,6 +96,18 @@ def _step(env_id: str, envs: VectorEnv, actions: NDArray[Any]) -> tuple[Any, ...
             from None
 
 
+def _check_observations(env_id: str, obs: NDArray[np.float64], active: NDArray[np.bool_], episode: NDArray[np.int64],
+                        step: NDArray[np.int64]) -> None:
+    """A NaN in an observation the environment returned is its fault, not a diverging controller's (an overflow to
+    ±inf is left to the loop, which ends the run as diverged): a ValueError naming the environment, the episode and
+    the step."""
+    bad = active & np.isnan(obs.reshape(obs.shape[0], -1)).any(axis=1)
+    if bad.any():
+        e = int(np.flatnonzero(bad)[0])
+        raise ValueError(f"env: '{env_id}' returned an observation with NaN (episode {int(episode[e])}, "
+                         f"{'reset' if step[e] == 0 else f'step {int(step[e])}'}); covariant needs finite observations")
+
+
 class VectorEnvSampler(SamplerBase):
     """Episodes of ``env_id`` under a policy over feature rows φ(x), through ``num_envs`` vectorized copies. ``horizon``
     caps each episode (default: the environment's own time limit; one is required). Box actions are clipped to finite
@@ -207,8 +219,10 @@ class VectorEnvSampler(SamplerBase):
         obs, _ = envs.reset(seed=[start(e) if e < N else 0 for e in range(E)])
         rows = np.arange(E)
         while (episode >= 0).any():
-            phi = self.features(np.asarray(obs, dtype=np.float64))
             active = episode >= 0
+            obs = np.asarray(obs, dtype=np.float64)
+            _check_observations(self.env_id, obs, active, episode, step)
+            phi = self.features(obs)
             actions = draw(phi, noise[rows, np.minimum(step, T - 1)])
             lockstep = bool(active.all()) and episode[-1] - episode[0] == E - 1 and bool((step == step[0]).all())
             if lockstep:  # every copy runs episode e0 + e at the same step: plain slices, no gathers
