@@ -204,3 +204,15 @@ def test_result_is_frozen():
     result = solve(DenseMetric(np.eye(2)), np.ones(2))
     with pytest.raises(AttributeError):
         result.method = "cg"  # type: ignore[misc]
+
+
+def test_largest_eigenvalue_by_lanczos_matches_the_dense_one():
+    from covariant.solvers import largest_eigenvalue
+    rng = np.random.default_rng(7)
+    for n, rows in ((2, 5), (30, 50), (40, 10)):  # dense for tiny n; full rank; rank-deficient
+        A = rng.standard_normal((rows, n))
+        exact = np.linalg.eigvalsh(A.T @ A)[-1]
+        assert largest_eigenvalue(DenseMetric(A.T @ A), start=rng.standard_normal(n)) == pytest.approx(exact, rel=1e-6)
+    assert largest_eigenvalue(DenseMetric(np.zeros((6, 6)))) == 0.0
+    null_start = np.eye(6)[0]  # G·start = 0: restarted from ones
+    assert largest_eigenvalue(DenseMetric(np.diag([0.0, 0, 0, 0, 0, 3])), start=null_start) == pytest.approx(3.0)

@@ -293,9 +293,13 @@ def largest_eigenvalue(metric: Metric, start: ArrayLike | None = None, rtol: flo
         v0 = np.ones(n)
     op = scipy.sparse.linalg.LinearOperator((n, n), matvec=lambda v: metric.matvec(np.asarray(v).reshape(-1)),
                                             dtype=np.float64)
-    try:
-        values = scipy.sparse.linalg.eigsh(op, k=1, which="LA", v0=v0, tol=rtol, ncv=min(n - 1, 20),
-                                           return_eigenvectors=False)
-    except scipy.sparse.linalg.ArpackNoConvergence as exc:  # keep the best Ritz value found
-        values = exc.eigenvalues
-    return float(max(np.max(values), 0.0)) if len(values) else 0.0
+    for v in (v0, np.ones(n)):
+        try:
+            values = scipy.sparse.linalg.eigsh(op, k=1, which="LA", v0=v, tol=rtol, ncv=min(n - 1, 20),
+                                               return_eigenvectors=False)
+        except scipy.sparse.linalg.ArpackNoConvergence as exc:  # keep the best Ritz value found
+            values = exc.eigenvalues
+        except scipy.sparse.linalg.ArpackError:  # G v = 0 (ARPACK's "starting vector is zero"): try ones
+            continue
+        return float(max(np.max(values), 0.0)) if len(values) else 0.0
+    return 0.0
