@@ -30,7 +30,9 @@ __all__ = ["COMPILED_ROLLOUTS", "VectorEnvSampler", "check_registered", "episode
            "make_vector_env"]
 
 _NATIVE_VECTOR_ENVS = {"covariant/LQR-v0"}
-COMPILED_ROLLOUTS: dict[str, str] = {}
+COMPILED_ROLLOUTS: dict[str, str] = {
+    "CartPole-v1": "covariant.samplers.cartpole:CartPoleSampler",
+}
 """Env id → ``module:Class`` of a :class:`VectorEnvSampler` subclass that runs that environment's episodes in a
 compiled loop (the same episodes as stepping its Gymnasium vector env); :func:`make_env_sampler` picks it."""
 _READ_AT_ONCE = 2**22
