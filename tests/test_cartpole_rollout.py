@@ -45,6 +45,14 @@ def test_start_states_are_those_of_the_real_reset():
     for s, state in zip(seeds, start_states(seeds), strict=True):
         env.reset(seed=int(s))
         np.testing.assert_array_equal(env.unwrapped.state, state)
+    # many more against numpy's own objects, across the one/two 32-bit-word boundary of SeedSequence
+    rng = np.random.default_rng(3)
+    many = np.concatenate([[2**32 - 1, 2**32, 2**63 - 1], rng.integers(0, 2**53, 1500), rng.integers(0, 2**32, 500)])
+    expected = [np.random.Generator(np.random.PCG64(np.random.SeedSequence(int(s)))).uniform(-0.05, 0.05, 4)
+                for s in many]
+    np.testing.assert_array_equal(start_states(many), expected)
+    with pytest.raises(ValueError, match="seeds"):
+        start_states([-1])
 
 
 @pytest.mark.parametrize("bias", [False, True])

@@ -41,9 +41,22 @@ def softmax_fisher_blocks(probs: NDArray[np.float64]) -> NDArray[np.float64]:
 
 
 def _log_softmax(logits: NDArray[np.float64]) -> NDArray[np.float64]:
-    """log π over the last axis by log-sum-exp (finite for any finite logits)."""
-    shifted = logits - logits.max(axis=-1, keepdims=True)
-    return shifted - np.log(np.exp(shifted).sum(axis=-1, keepdims=True))
+    """log π over the last axis by log-sum-exp (finite for any finite logits). With fewer than 8 actions the max and
+    the sum run column by column — numpy's reductions over a short last axis cost a pass per row, and for under 8
+    terms its sum adds them left to right, so the values are the same bits."""
+    A = logits.shape[-1] if logits.ndim else 0
+    if not 0 < A < 8:
+        shifted = logits - logits.max(axis=-1, keepdims=True)
+        return shifted - np.log(np.exp(shifted).sum(axis=-1, keepdims=True))
+    top = logits[..., 0].copy()
+    for a in range(1, A):
+        np.maximum(top, logits[..., a], out=top)
+    shifted = logits - top[..., None]
+    exp = np.exp(shifted)
+    total = exp[..., 0].copy()
+    for a in range(1, A):
+        total += exp[..., a]
+    return shifted - np.log(total)[..., None]
 
 
 def _check_obs_weights(weights: ArrayLike, n_observations: int) -> NDArray[np.float64]:

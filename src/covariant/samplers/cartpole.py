@@ -48,13 +48,108 @@ _ANGLE_LIMIT = 12 * 2 * math.pi / 360  # 12° in radians
 _START_BOUND = 0.05
 
 
-def start_states(seeds: NDArray[np.int64]) -> NDArray[np.float64]:
-    """The state (x, ẋ, angle, angular velocity) that ``reset(seed=s)`` of CartPole-v1 draws for each seed, (N, 4):
-    uniforms on [−0.05, 0.05) from the env's ``Generator(PCG64(SeedSequence(s)))``."""
-    out = np.empty((len(seeds), 4))
-    for i, s in enumerate(seeds):
-        rng = np.random.Generator(np.random.PCG64(np.random.SeedSequence(int(s))))
-        out[i] = rng.uniform(-_START_BOUND, _START_BOUND, 4)
+_U = np.uint64
+_LOW32 = np.uint64(0xFFFFFFFF)
+_PCG_MULT_HI, _PCG_MULT_LO = np.uint64(2549297995355413924), np.uint64(4865540595714422341)
+"""The 128-bit LCG multiplier of PCG64, as its high and low 64-bit halves."""
+
+
+@numba.njit(cache=True)
+def _hashmix(value: np.uint64, hash_const: NDArray[np.uint64]) -> np.uint64:
+    """SeedSequence's hash of one 32-bit word, advancing the running constant ``hash_const[0]``."""
+    value = value ^ hash_const[0]
+    hash_const[0] = (hash_const[0] * _U(0x931E8875)) & _LOW32
+    value = (value * hash_const[0]) & _LOW32
+    return value ^ (value >> _U(16))
+
+
+@numba.njit(cache=True)
+def _mix(x: np.uint64, y: np.uint64) -> np.uint64:
+    """SeedSequence's combination of two pool words."""
+    out = (_U(0xCA01F9DD) * x - _U(0x4973F715) * y) & _LOW32
+    return out ^ (out >> _U(16))
+
+
+@numba.njit(cache=True)
+def _seed_sequence_words(seed: int) -> NDArray[np.uint64]:
+    """``numpy.random.SeedSequence(seed).generate_state(4, uint64)`` for 0 ≤ seed < 2⁶⁴, no spawn key: the seed's
+    32-bit words (one, or two above 2³² − 1) hashed into a pool of four, the pool mixed with itself, then eight
+    32-bit output words paired little-end first (numpy's documented seed_seq_fe design, after O'Neill)."""
+    seed_u = _U(seed)
+    entropy = np.zeros(2, dtype=np.uint64)
+    entropy[0], entropy[1] = seed_u & _LOW32, seed_u >> _U(32)
+    n_words = 2 if entropy[1] != _U(0) else 1
+    pool = np.zeros(4, dtype=np.uint64)
+    hash_const = np.full(1, _U(0x43B0D7E5))
+    for i in range(4):
+        pool[i] = _hashmix(entropy[i] if i < n_words else _U(0), hash_const)
+    for src in range(4):
+        for dst in range(4):
+            if src != dst:
+                pool[dst] = _mix(pool[dst], _hashmix(pool[src], hash_const))
+    out = np.zeros(4, dtype=np.uint64)
+    const = _U(0x8B51F9DD)
+    for k in range(8):
+        word = pool[k % 4] ^ const
+        const = (const * _U(0x58F38DED)) & _LOW32
+        word = (word * const) & _LOW32
+        word = word ^ (word >> _U(16))
+        out[k // 2] |= word if k % 2 == 0 else word << _U(32)
+    return out
+
+
+@numba.njit(cache=True)
+def _mul_high(a: np.uint64, b: np.uint64) -> np.uint64:
+    """The high 64 bits of the 128-bit product a·b, from 32-bit halves."""
+    a0, a1, b0, b1 = a & _LOW32, a >> _U(32), b & _LOW32, b >> _U(32)
+    p00, p01, p10, p11 = a0 * b0, a0 * b1, a1 * b0, a1 * b1
+    middle = (p00 >> _U(32)) + (p01 & _LOW32) + (p10 & _LOW32)
+    return p11 + (p01 >> _U(32)) + (p10 >> _U(32)) + (middle >> _U(32))
+
+
+@numba.njit(cache=True)
+def _add128(hi: np.uint64, lo: np.uint64, add_hi: np.uint64, add_lo: np.uint64) -> tuple[np.uint64, np.uint64]:
+    total = lo + add_lo
+    return hi + add_hi + (_U(1) if total < lo else _U(0)), total
+
+
+@numba.njit(cache=True)
+def _lcg_step(hi: np.uint64, lo: np.uint64, inc_hi: np.uint64, inc_lo: np.uint64) -> tuple[np.uint64, np.uint64]:
+    """PCG64's state update s ← s·M + inc mod 2¹²⁸."""
+    prod_hi = _mul_high(lo, _PCG_MULT_LO) + lo * _PCG_MULT_HI + hi * _PCG_MULT_LO
+    return _add128(prod_hi, lo * _PCG_MULT_LO, inc_hi, inc_lo)
+
+
+@numba.njit(cache=True)
+def _start_states(seeds: NDArray[np.int64], out: NDArray[np.float64]) -> None:
+    """Row i of ``out``: four uniforms on [−0.05, 0.05) from ``Generator(PCG64(SeedSequence(seeds[i])))``. PCG64
+    (O'Neill 2014, XSL-RR 128/64) is seeded with state word pair w0:w1 and stream w2:w3 of the SeedSequence words
+    (increment = stream·2 + 1, then step, add the state, step); each output xors the state's halves and rotates right
+    by its top 6 bits; a double is the output's top 53 bits × 2⁻⁵³; the uniform is low + (high − low)·double."""
+    for i in range(seeds.shape[0]):
+        words = _seed_sequence_words(seeds[i])
+        inc_hi = (words[2] << _U(1)) | (words[3] >> _U(63))
+        inc_lo = (words[3] << _U(1)) | _U(1)
+        hi, lo = _lcg_step(_U(0), _U(0), inc_hi, inc_lo)
+        hi, lo = _add128(hi, lo, words[0], words[1])
+        hi, lo = _lcg_step(hi, lo, inc_hi, inc_lo)
+        for j in range(4):
+            hi, lo = _lcg_step(hi, lo, inc_hi, inc_lo)
+            mixed, rot = hi ^ lo, hi >> _U(58)
+            word = (mixed >> rot) | (mixed << ((_U(64) - rot) & _U(63)))
+            unit = np.float64(word >> _U(11)) * (1.0 / 9007199254740992.0)
+            out[i, j] = -_START_BOUND + (_START_BOUND - (-_START_BOUND)) * unit
+
+
+def start_states(seeds: ArrayLike) -> NDArray[np.float64]:
+    """The state (x, ẋ, angle, angular velocity) that ``reset(seed=s)`` of CartPole-v1 draws for each seed
+    0 ≤ s < 2⁶³, (N, 4): uniforms on [−0.05, 0.05) from the env's ``Generator(PCG64(SeedSequence(s)))``, computed
+    in a compiled loop (about 0.1 µs a seed against 10 µs for numpy's objects)."""
+    s = np.asarray(seeds, dtype=np.int64).reshape(-1)
+    if s.size and s.min() < 0:
+        raise ValueError("seeds: must be >= 0")
+    out = np.empty((s.size, 4))
+    _start_states(s, out)
     return out
 
 
