@@ -382,12 +382,18 @@ def estimate(policy: Policy, theta: ArrayLike, batch: StepBatch | PathSums, redu
                     step_weights=weights, metric_step_weights=w_steps)
 
 
-def _log_ratio(policy: Policy, theta: NDArray[np.float64], theta_new: NDArray[np.float64],
-               batch: StepBatch) -> NDArray[np.float64]:
-    """log π_θ'(a|o) − log π_θ(a|o) on every step, capped at 700 (so exp stays finite)."""
-    new = policy.log_prob(theta_new, batch.observations, batch.actions)
-    old = policy.log_prob(theta, batch.observations, batch.actions)
-    return np.minimum(np.where(batch.mask, new - old, 0.0), 700.0)
+def _kl_and_log_ratio(policy: Policy, theta: NDArray[np.float64], theta_new: NDArray[np.float64],
+                     batch: StepBatch) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """KL(π_θ(·|o) ‖ π_θ'(·|o)) and log π_θ'(a|o) − log π_θ(a|o) on every step, the ratio zero off the paths and
+    capped at 700 (so exp stays finite); in one pass where the policy offers ``kl_and_log_ratio``."""
+    joint = getattr(policy, "kl_and_log_ratio", None)
+    if joint is not None:
+        kl, ratio = joint(theta, theta_new, batch.observations, batch.actions)
+    else:
+        kl = policy.kl(theta, theta_new, batch.observations)
+        ratio = (policy.log_prob(theta_new, batch.observations, batch.actions)
+                 - policy.log_prob(theta, batch.observations, batch.actions))
+    return kl, np.minimum(np.where(batch.mask, ratio, 0.0), 700.0)
 
 
 def step_trial(policy: Policy, theta: ArrayLike, theta_new: ArrayLike, batch: StepBatch,
@@ -396,9 +402,9 @@ def step_trial(policy: Policy, theta: ArrayLike, theta_new: ArrayLike, batch: St
     surrogate change (1/N) Σ_{i,t} (ρ_{i,t} − 1) c_{i,t} of a whole batch, for θ' (see :class:`Estimate`)."""
     assert est.step_weights is not None and est.metric_step_weights is not None
     theta, theta_new = check_theta(theta, policy.n_params), check_theta(theta_new, policy.n_params)
-    kl = policy.kl(theta, theta_new, batch.observations)
+    kl, log_ratio = _kl_and_log_ratio(policy, theta, theta_new, batch)
     kl_total = float((np.where(batch.mask, kl, 0.0) * est.metric_step_weights).sum())
-    surrogate = float((np.expm1(_log_ratio(policy, theta, theta_new, batch)) * est.step_weights).sum())
+    surrogate = float((np.expm1(log_ratio) * est.step_weights).sum())
     return kl_total, surrogate / batch.n_paths
 
 
@@ -420,8 +426,9 @@ def trial_terms(policy: Policy, theta: ArrayLike, trials: ArrayLike, batch: Step
     out = [np.zeros((N, K)) for _ in range(3)]
     for k in range(K):
         theta_k = check_theta(candidates[k], policy.n_params)
-        out[0][:, k] = (np.where(mask, policy.kl(theta, theta_k, batch.observations), 0.0) * w).sum(axis=1)
-        excess = np.expm1(_log_ratio(policy, theta, theta_k, batch))
+        kl, log_ratio = _kl_and_log_ratio(policy, theta, theta_k, batch)
+        out[0][:, k] = (np.where(mask, kl, 0.0) * w).sum(axis=1)
+        excess = np.expm1(log_ratio)
         out[1][:, k] = (excess * signal).sum(axis=1)
         out[2][:, k] = (excess * unit).sum(axis=1)
     return TrialSums(*out)

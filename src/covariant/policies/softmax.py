@@ -40,23 +40,29 @@ def softmax_fisher_blocks(probs: NDArray[np.float64]) -> NDArray[np.float64]:
     return blocks
 
 
-def _log_softmax(logits: NDArray[np.float64]) -> NDArray[np.float64]:
-    """log π over the last axis by log-sum-exp (finite for any finite logits). With fewer than 8 actions the max and
-    the sum run column by column — numpy's reductions over a short last axis cost a pass per row, and for under 8
-    terms its sum adds them left to right, so the values are the same bits."""
-    A = logits.shape[-1] if logits.ndim else 0
+def _sum_last(values: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Σ over the last axis. Under 8 terms numpy's sum adds them left to right, so a column-by-column sum is the same
+    bits without numpy's slow reductions over a short last axis (a pass per row)."""
+    A = values.shape[-1]
     if not 0 < A < 8:
+        return values.sum(axis=-1)
+    total = values[..., 0].copy()
+    for a in range(1, A):
+        total += values[..., a]
+    return total
+
+
+def _log_softmax(logits: NDArray[np.float64]) -> NDArray[np.float64]:
+    """log π over the last axis by log-sum-exp (finite for any finite logits); the max taken column by column (the
+    same values as ``max(axis=-1)``, without a short-axis reduction)."""
+    if logits.ndim == 0 or logits.shape[-1] == 0:
         shifted = logits - logits.max(axis=-1, keepdims=True)
         return shifted - np.log(np.exp(shifted).sum(axis=-1, keepdims=True))
     top = logits[..., 0].copy()
-    for a in range(1, A):
+    for a in range(1, logits.shape[-1]):
         np.maximum(top, logits[..., a], out=top)
     shifted = logits - top[..., None]
-    exp = np.exp(shifted)
-    total = exp[..., 0].copy()
-    for a in range(1, A):
-        total += exp[..., a]
-    return shifted - np.log(total)[..., None]
+    return shifted - np.log(_sum_last(np.exp(shifted)))[..., None]
 
 
 def _check_obs_weights(weights: ArrayLike, n_observations: int) -> NDArray[np.float64]:
@@ -363,8 +369,19 @@ class LinearSoftmaxFeaturePolicy(FeaturePolicyBase):
         return DenseMetric(self.scale ** 2 * G.reshape(A * k, A * k))
 
     def kl(self, theta: ArrayLike, theta_new: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
+        return self._kl(self.log_probs(theta, x), self.log_probs(theta_new, x))
+
+    @staticmethod
+    def _kl(lp: NDArray[np.float64], lq: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.maximum(_sum_last(np.exp(lp) * (lp - lq)), 0.0)
+
+    def kl_and_log_ratio(self, theta: ArrayLike, theta_new: ArrayLike, x: ArrayLike,
+                         u: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """:meth:`kl` and log π_θ'(u|x) − log π_θ(u|x) together, from one log-softmax per θ (what a step trial
+        needs; the same values as the two computed apart)."""
         lp, lq = self.log_probs(theta, x), self.log_probs(theta_new, x)
-        return np.maximum((np.exp(lp) * (lp - lq)).sum(axis=-1), 0.0)
+        a = self._actions(u, lp.shape[:-1])[..., None]
+        return self._kl(lp, lq), np.take_along_axis(lq, a, axis=-1)[..., 0] - np.take_along_axis(lp, a, axis=-1)[..., 0]
 
     def actions_from_uniforms(self, theta: ArrayLike, x: ArrayLike, uniforms: ArrayLike) -> NDArray[np.int64]:
         """Inverse-CDF draws, one uniform per row."""
