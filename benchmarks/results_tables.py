@@ -55,6 +55,17 @@ TABLES: dict[str, TableSpec] = {
         Column("dense / covariant", lambda r: r.get("ratio"), lambda v: "–" if v is None else f"{v:.0f}×"),
         Column("max \\|difference\\|", lambda r: r.get("max_abs_diff"), _num(".1e")),
     )),
+    "cartpole-loop": TableSpec("cartpole_loop.json", (
+        Column("copies E", lambda r: r["num_envs"]),
+        Column("episodes × iterations", lambda r: f"{r['episodes']} × {r['iterations']}"),
+        Column("env-steps", lambda r: r["env_steps"]),
+        Column("learning loop [steps/s]", lambda r: r["loop_steps_per_s"], _num(",.0f")),
+        Column("Gymnasium vector env alone [steps/s]", lambda r: r["gym_steps_per_s"], _num(",.0f")),
+        Column("loop / env: min – median – max", lambda r: r["ratio"],
+               lambda v: f"{v['min']:.2f} – {v['median']:.2f} – {v['max']:.2f}"),
+        Column("loop, rollout=gymnasium [steps/s]", lambda r: r["loop_gymnasium_steps_per_s"], _num(",.0f")),
+        Column("same numbers", lambda r: "yes" if r["identical_histories"] else "NO"),
+    )),
 }
 
 
