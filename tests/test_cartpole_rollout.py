@@ -140,3 +140,27 @@ def test_train_cli_is_identical_with_either_rollout(tmp_path, capsys):
         runs[rollout] = (result["theta"], lines)
     assert runs["auto"] == runs["gymnasium"]
     assert runs["auto"][1][-1]["iteration"] == 3 and any(v != 0 for v in runs["auto"][0])
+
+
+def test_log_probs_kept_only_for_frozen_rows():
+    """The policy keeps the log-probabilities of read-only owned rows (the compiled sampler's) at the last θ, equal
+    to a fresh computation; rows that can change are recomputed every time."""
+    import pickle
+
+    policy = LinearSoftmaxFeaturePolicy(4, 2)
+    compiled, _ = pair(IdentityFeatures(4), 2)
+    theta = balancing_theta(False)
+    batch = compiled.sample(policy, theta, 6, StreamKey(0, (1,)))
+    rows = batch.observations
+    assert not rows.flags.writeable and rows.base is None
+    first = policy.log_probs(theta, rows)
+    assert policy.log_probs(theta, rows) is first and not first.flags.writeable
+    np.testing.assert_array_equal(first, policy.log_probs(theta, rows.copy()))
+    other = policy.log_probs(2 * theta, rows)
+    assert other is not first
+    np.testing.assert_array_equal(other, LinearSoftmaxFeaturePolicy(4, 2).log_probs(2 * theta, rows.copy()))
+    changing = rows.copy()
+    before = policy.log_probs(theta, changing)
+    changing += 1.0
+    assert not np.array_equal(policy.log_probs(theta, changing), before)
+    assert "_rows_cache" not in pickle.loads(pickle.dumps(policy)).__dict__

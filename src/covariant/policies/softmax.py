@@ -30,10 +30,10 @@ def softmax_fisher_blocks(probs: NDArray[np.float64]) -> NDArray[np.float64]:
     likely action taken over the other entries directly, so every entry keeps full relative accuracy even for a nearly
     deterministic policy (where 1 − π_a would cancel catastrophically)."""
     rows, top = np.arange(probs.shape[0]), probs.argmax(axis=1)
-    others = probs.sum(axis=1, keepdims=True) - probs
+    others = _sum_last(probs)[:, None] - probs
     without_top = probs.copy()
     without_top[rows, top] = 0.0
-    others[rows, top] = without_top.sum(axis=1)
+    others[rows, top] = _sum_last(without_top)
     blocks = -probs[:, :, None] * probs[:, None, :]
     diag = np.arange(probs.shape[1])
     blocks[:, diag, diag] = probs * others
@@ -322,10 +322,26 @@ class LinearSoftmaxFeaturePolicy(FeaturePolicyBase):
             raise ValueError(f"actions: expected shape {shape}, got {a.shape}")
         return check_indices(a, self.n_actions, "actions")
 
+    _rows_cache: tuple[NDArray[np.float64], bytes, NDArray[np.float64]] | None = None
+
     def log_probs(self, theta: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
-        """log π(·|x) for every action, shape (…, A), by log-sum-exp."""
+        """log π(·|x) for every action, shape (…, A), by log-sum-exp. For feature rows that cannot change — a
+        read-only array owning its data, as :class:`~covariant.samplers.cartpole.CartPoleSampler` returns — the
+        result of the last θ is kept (read-only): the estimate and the step check ask for it at the same θ."""
         W = check_theta(theta, self.n_params).reshape(self.n_actions, self._k)
-        return _log_softmax(self.scale * (self._features(x) @ W.T))
+        phi = self._features(x)
+        frozen = phi.base is None and not phi.flags.writeable
+        cache = self._rows_cache
+        if frozen and cache is not None and cache[0] is phi and cache[1] == W.tobytes():
+            return cache[2]
+        out = _log_softmax(self.scale * (phi @ W.T))
+        if frozen:
+            out.setflags(write=False)
+            self._rows_cache = (phi, W.tobytes(), out)
+        return out
+
+    def __getstate__(self) -> dict[str, object]:
+        return {k: v for k, v in self.__dict__.items() if k != "_rows_cache"}  # the cache does not travel
 
     def probs(self, theta: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
         """π(·|x), shape (…, A)."""

@@ -296,6 +296,7 @@ class CartPoleSampler(VectorEnvSampler):
         valid = np.arange(width)[None, :] < lengths[:, None]
         observations = self.features(raw[:, :width].astype(np.float64))
         observations[~valid] = 0.0
+        observations.setflags(write=False)  # owned and read-only: the policy may keep its log-probabilities
         return StepBatch(observations=observations, actions=actions[:, :width], rewards=valid.astype(np.float64),
                          lengths=lengths, terminated=terminated,
                          summary={"truncated_episodes": int((~terminated & (lengths < T)).sum())})
