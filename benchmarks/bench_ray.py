@@ -24,15 +24,25 @@ Also measured, for the projection in docs/distributed.md:
   (``concurrent.futures``, no Ray, no gather) — the parallel speed-up the machine actually offers at that moment,
   which on a shared machine can be far below 2.
 
-Last, unless ``--train-iterations 0``: seconds per iteration of end-to-end eNAC training
-(``covariant.training.train(model=…, method="enac", metric="algorithm1", objective="average",
-step="metric-length:0.05", backend="local"|"ray", workers=1|2, gather="paths"|"statistics", no_exact=True)``, the
-median of the records' ``wall_time_iteration``), by backend and gather. The model goes in as a temporary JSON
-file.
+Last, unless ``--train-iterations 0``: seconds per iteration of end-to-end training with the *default* gather
+(``auto``, which sends per-path statistics here), local against Ray with 1 and 2 workers, for two configurations:
+
+* ``default`` — ``covariant.training.train(model=…, horizon=…, episodes=…, kernel=…, no_exact=True)``, nothing
+  else: the natural gradient with the per-step metric, GPOMDP with the mean baseline (one number for the average
+  reward), the backtracking step, whose checks run on the paths the workers kept;
+* ``enac`` — the same with ``method="enac", metric="algorithm1", step="metric-length:0.05"`` (the older rows).
+
+Each training runs ``--train-iterations`` iterations; its figure is the median of the records'
+``wall_time_iteration``. The three backends are run in turn, ``--train-repeats`` times (local, ray-1, ray-2,
+local, …); a row gives the median and best over repeats and the range of the per-repeat ratios local / backend.
+Every run's θ is checked bit-identical to the local one. The model goes in as a temporary JSON file.
+
+The record (``--out``; ``benchmarks/results/ray.json`` for RESULTS.md's "ray-train" table) has the training rows;
+the sampling measurements above, the 2-process control and the load average before and after are in its meta.
 
 Usage:
     python benchmarks/bench_ray.py [--episodes 1000] [--horizon 2000] [--repeats 7] [--kernel numba]
-        [--train-iterations 3] [--out FILE]
+        [--train-iterations 3] [--train-repeats 3] [--out FILE]
 """
 
 from __future__ import annotations
@@ -94,26 +104,53 @@ def same_sums(a: PathSums, b: PathSums) -> bool:
                and (getattr(a, n) is None or getattr(a, n).tobytes() == getattr(b, n).tobytes()) for n in names)
 
 
-def train_timings(model, args) -> dict[str, float]:
-    """Seconds per iteration of eNAC training (Algorithm-1 metric, metric-length step) for each backend and
-    gather — the end-to-end effect of returning per-path statistics instead of paths. Median over iterations."""
-    out: dict[str, float] = {}
+TRAIN_CONFIGS = {
+    "default": {},
+    "enac": {"method": "enac", "metric": "algorithm1", "step": "metric-length:0.05"},
+}
+"""The end-to-end configurations: the defaults of ``covariant train MODEL``, and eNAC (module docstring)."""
+
+TRAIN_BACKENDS = (("local", None), ("ray-1", 1), ("ray-2", 2))
+
+
+def train_timings(model, args) -> list[dict]:
+    """Seconds per iteration of training with the default gather, per configuration and backend (module
+    docstring): rows with the median and best over repeats and the per-repeat ratios local / backend."""
+    from covariant.loop import resolve_gather
+    from covariant.problems import build_run
+    from covariant.training import settings_from
+
+    rows = []
     with tempfile.TemporaryDirectory() as folder:
         path = Path(folder) / "random.json"
         path.write_text(json.dumps(model.to_mapping()))
-        base = {"model": str(path), "method": "enac", "metric": "algorithm1", "objective": "average",
-                "horizon": args.horizon, "episodes": args.episodes, "iterations": args.train_iterations,
-                "step": "metric-length:0.05", "seed": 0, "kernel": args.kernel, "no_exact": True}
-        for _ in range(2):  # interleaved repeats; the first also warms the workers
-            for backend, workers in (("local", None), ("ray", 1), ("ray", 2)):
-                for gather in ("paths", "statistics"):
-                    result = train(backend=backend, workers=workers, gather=gather, **base)
-                    name = f"{backend}{'' if workers is None else f'-{workers}'} {gather}"
-                    out[name] = float(np.median([h["wall_time_iteration"] for h in result.history]))
-    local = out["local paths"]
-    for name, seconds in out.items():
-        print(f"train {name:>16}: {seconds:.3f} s/iteration  (×{local / seconds:.2f} vs local paths)")
-    return out
+        for config, extra in TRAIN_CONFIGS.items():
+            base = {"model": str(path), "horizon": args.horizon, "episodes": args.episodes,
+                    "iterations": args.train_iterations, "seed": 0, "kernel": args.kernel, "no_exact": True, **extra}
+            parts = build_run(settings_from(base))
+            gather = resolve_gather("auto", parts.source.reduction, parts.policy, args.episodes)
+            parts.close()
+            train(**{**base, "iterations": 1}, backend="ray", workers=2)  # workers up, kernels compiled
+            seconds: dict[str, list[float]] = {name: [] for name, _ in TRAIN_BACKENDS}
+            reference = None
+            for _ in range(args.train_repeats):
+                for name, workers in TRAIN_BACKENDS:
+                    backend = {} if workers is None else {"backend": "ray", "workers": workers}
+                    result = train(**base, **backend)
+                    reference = result.theta if reference is None else reference
+                    assert result.theta.tobytes() == reference.tobytes(), f"{config} {name}: θ differs from local"
+                    seconds[name].append(float(np.median([h["wall_time_iteration"] for h in result.history])))
+            for name, _ in TRAIN_BACKENDS:
+                ratios = [a / b for a, b in zip(seconds["local"], seconds[name])]
+                row = {"config": config, "backend": name, "gather": gather,
+                       "median_s": statistics.median(seconds[name]), "best_s": min(seconds[name]),
+                       "speedup_median": statistics.median(seconds["local"]) / statistics.median(seconds[name]),
+                       "ratio_min": min(ratios), "ratio_max": max(ratios), "all_s": seconds[name]}
+                rows.append(row)
+                print(f"train {config:>7} {name:>5} ({gather}): median {row['median_s']:.3f} s/iteration, "
+                      f"best {row['best_s']:.3f}; local/this ×{row['speedup_median']:.2f} "
+                      f"(per repeat ×{row['ratio_min']:.2f}–{row['ratio_max']:.2f})", flush=True)
+    return rows
 
 
 def main() -> None:
@@ -125,7 +162,9 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--kernel", choices=("numpy", "numba"), default="numba")
     parser.add_argument("--train-iterations", type=int, default=3,
-                        help="iterations of each end-to-end eNAC training timing (0: skip)")
+                        help="iterations of each end-to-end training timing (0: skip)")
+    parser.add_argument("--train-repeats", type=int, default=3,
+                        help="interleaved repeats of the end-to-end timings (local, ray-1, ray-2, local, …)")
     parser.add_argument("--out", default=str(HERE / "out" / "ray.json"))
     args = parser.parse_args()
 
@@ -135,6 +174,7 @@ def main() -> None:
     N, T = args.episodes, args.horizon
     key = StreamKey.for_iteration(0, 0)
 
+    load_before = os.getloadavg()
     t0 = time.perf_counter()
     ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
     init_s = time.perf_counter() - t0
@@ -201,11 +241,12 @@ def main() -> None:
           + ", ".join(f"{w} worker(s) {v * 1e3:.1f} ms" for w, v in overhead.items())
           + f"; returned {sent / (N * T):.2f} B/step (local batch {local_bytes / (N * T):.0f} B/step); "
           f"driver assembly {assemble_s / (N * T) * 1e9:.1f} ns/step")
-    training = train_timings(model, args) if args.train_iterations > 0 else {}
-    extra["training_s_per_iteration"] = training
+    training = train_timings(model, args) if args.train_iterations > 0 else []
     write_results(args.out, machine_meta(ray=ray.__version__, states=args.states, actions=args.actions,
                                          episodes=N, horizon=T, repeats=args.repeats, kernel=args.kernel,
-                                         load_average_1_5_15=os.getloadavg(), **extra), rows)
+                                         train_iterations=args.train_iterations, train_repeats=args.train_repeats,
+                                         load_average_before_1_5_15=load_before,
+                                         load_average_1_5_15=os.getloadavg(), sampling=rows, **extra), training)
     ray.shutdown()
 
 

@@ -55,6 +55,15 @@ TABLES: dict[str, TableSpec] = {
         Column("dense / covariant", lambda r: r.get("ratio"), lambda v: "–" if v is None else f"{v:.0f}×"),
         Column("max \\|difference\\|", lambda r: r.get("max_abs_diff"), _num(".1e")),
     )),
+    "ray-train": TableSpec("ray.json", (
+        Column("configuration", lambda r: r["config"], align="left"),
+        Column("backend", lambda r: r["backend"], align="left"),
+        Column("gather", lambda r: r["gather"], align="left"),
+        Column("median [s/iteration]", lambda r: r["median_s"], _num(".3f")),
+        Column("best [s/iteration]", lambda r: r["best_s"], _num(".3f")),
+        Column("local / this (medians)", lambda r: r["speedup_median"], lambda v: f"×{v:.2f}"),
+        Column("per repeat", lambda r: (r["ratio_min"], r["ratio_max"]), lambda v: f"×{v[0]:.2f}–{v[1]:.2f}"),
+    )),
 }
 
 

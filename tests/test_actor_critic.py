@@ -259,15 +259,15 @@ def _enac_run(model, gather, iterations=8):
 
 def test_statistics_gather_trains_exactly_like_the_path_gather():
     """eNAC needs only per-path sums: gathering just those (gather="statistics") gives the same steps as sampling
-    whole paths (finite horizon, where both metrics are the mean of ΦΦᵀ)."""
+    whole paths (finite horizon, where both metrics are the mean of ΦΦᵀ), and the same sampled KL of each step."""
     model = random_model(4, 3, np.random.default_rng(70))
     paths = _enac_run(model, "paths")
     stats = _enac_run(model, "statistics")
-    np.testing.assert_allclose(stats.theta, paths.theta, rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose([h["J"] for h in stats.history], [h["J"] for h in paths.history], rtol=1e-12)
+    assert stats.theta.tobytes() == paths.theta.tobytes()  # per-path arithmetic: the same numbers bit for bit
+    assert [h["J"] for h in stats.history] == [h["J"] for h in paths.history]
     assert all(h["accepted"] for h in paths.history) and np.abs(paths.theta).max() > 0.1
-    assert all(h["kl"] is None for h in stats.history)  # a metric-length step is not re-measured by replay
-    assert all(h["kl"] > 0 for h in paths.history)  # while the stored steps measure it for free
+    assert all(h["kl"] > 0 for h in paths.history)  # the stored steps measure the accepted step for free
+    assert [h["kl"] for h in stats.history] == [h["kl"] for h in paths.history]  # and so do the kept ones
     # and the eNAC direction of the first iteration is the regression on that batch's sums
     policy, theta = TabularSoftmaxPolicy(4, 3), np.zeros(12)
     batch = FiniteModelSampler(model, 6).sample(policy, theta, 40, StreamKey.for_iteration(5, 0))

@@ -65,3 +65,53 @@ def test_every_combination_trains_equal_on_ray_and_after_a_resume(cluster, tmp_p
     resumed, _ = resume(out)
     assert resumed.theta.tobytes() == local.theta.tobytes()
     assert comparable(resumed.history) == comparable(local.history)
+
+
+# The per-path statistics gather on a finite model (policies with exact per-path sums): every direction, step rule
+# and metric gives the path gather's numbers bit for bit, in this process and on 1, 2 and 3 Ray workers, and the
+# default gather (auto) is one of them. Paths of unequal lengths (the 1 − γ termination) and a finite-state
+# controller are included: a range's rows are padded to its own longest path, not the batch's.
+GATHER_CASES = [dict(method=m, step=f"{r}:{SIZES[r]}", metric=metric)
+                for m in ("vanilla", "natural", "enac", "nac") for r in sorted(SIZES) for metric in ("per-step",)]
+GATHER_CASES += [dict(method="natural", step=f"{r}:{SIZES[r]}", metric="algorithm1") for r in sorted(SIZES)]
+GATHER_CASES += [dict(method="natural", step="backtracking:0.1", objective="discounted", discount=0.8,
+                      termination="geometric", horizon=30, baseline="constant"),
+                 dict(method="enac", step="metric-length:0.1", policy="fsc:2", metric="algorithm1"),
+                 dict(method="vanilla", step="backtracking:0.1", objective="finite", estimator="reinforce",
+                      baseline="optimal")]
+
+
+@pytest.mark.parametrize("case", GATHER_CASES, ids=lambda c: "-".join(str(v) for v in c.values()))
+def test_statistics_gather_equals_paths_gather_on_any_worker_count(cluster, case):
+    options = {**dict(model="two-state", horizon=10, episodes=10, iterations=3, seed=11), **case}
+    paths = train(**options, gather="paths")
+    assert any(h["accepted"] for h in paths.history), [h["reason"] for h in paths.history]
+    if case["step"].startswith("backtracking") or case["step"].startswith("metric-length"):
+        assert all(h["kl"] is not None for h in paths.history if h["accepted"])  # the step check was measured
+    runs = {"local statistics": train(**options, gather="statistics"), "local auto": train(**options)}
+    for workers in (1, 2, 3):
+        runs[f"ray {workers} statistics"] = train(**options, backend="ray", workers=workers, gather="statistics")
+    runs["ray 3 auto"] = train(**options, backend="ray", workers=3)
+    for name, run in runs.items():
+        assert run.theta.tobytes() == paths.theta.tobytes(), name
+        assert comparable(run.history) == comparable(paths.history), name
+
+
+def test_auto_gather_sends_sums_where_they_are_exact_and_paths_elsewhere():
+    from covariant.estimators import EstimatorSettings, Reduction
+    from covariant.loop import resolve_gather
+    from covariant.objectives import AverageReward, FiniteHorizon
+    from covariant.policies.softmax import LinearSoftmaxFeaturePolicy, TabularSoftmaxPolicy
+
+    tabular, features = TabularSoftmaxPolicy(3, 2), LinearSoftmaxFeaturePolicy(4, 2)
+    average = Reduction(AverageReward())
+    assert resolve_gather("auto", average, tabular, 100) == "statistics"
+    assert resolve_gather("auto", average, features, 100) == "paths"  # BLAS-rounded per-step products
+    assert resolve_gather("auto", Reduction(FiniteHorizon(10)), tabular, 100) == "paths"  # per-time mean baseline
+    constant = Reduction(FiniteHorizon(10), EstimatorSettings(baseline="constant"))
+    assert resolve_gather("auto", constant, tabular, 100) == "statistics"
+    nac = Reduction(AverageReward(), critic="nac")
+    assert resolve_gather("auto", nac, tabular, 100) == "statistics"
+    assert resolve_gather("auto", nac, TabularSoftmaxPolicy(2000, 20), 100) == "paths"  # per-path LSTD-Q too big
+    assert resolve_gather("auto", average, TabularSoftmaxPolicy(10**6, 2), 100) == "paths"  # N × Ω visit counts
+    assert resolve_gather("paths", average, tabular, 100) == "paths"

@@ -168,7 +168,7 @@ def _our_busy_workers():
             continue
         try:
             with open(f"/proc/{name}/cmdline", "rb") as f:
-                if not f.read().startswith(b"ray::_run_range"):
+                if not f.read().startswith(b"ray::_RangeWorker.run_range"):
                     continue
         except OSError:
             continue

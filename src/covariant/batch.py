@@ -16,7 +16,7 @@ import numpy as np
 import scipy.signal
 from numpy.typing import NDArray
 
-__all__ = ["PathSums", "StepBatch", "TrialSums", "discounted_suffix_sums"]
+__all__ = ["PathSums", "StepBatch", "TrialSums", "discounted_suffix_sums", "row_sums"]
 
 
 def discounted_suffix_sums(values: NDArray[np.float64], factor: float) -> NDArray[np.float64]:
@@ -24,6 +24,18 @@ def discounted_suffix_sums(values: NDArray[np.float64], factor: float) -> NDArra
     if factor == 0.0:
         return np.array(values, dtype=np.float64)
     return scipy.signal.lfilter([1.0], [1.0, -factor], values[:, ::-1], axis=1)[:, ::-1]
+
+
+def row_sums(values: NDArray[Any]) -> NDArray[np.float64]:
+    """Σ_t values[i, t] per row of an (N, T) array, added left to right (docs/distributed.md, "Per-path arithmetic").
+
+    numpy's ``sum(axis=1)`` adds pairwise in blocks whose layout depends on the padded width T, so a path padded to
+    a longer batch would round differently; a left-to-right sum is the same for any T (trailing zeros add
+    exactly) and any number of rows, which makes per-path sums independent of how paths are split or gathered."""
+    x = np.asarray(values, dtype=np.float64)
+    if x.shape[1] == 0:
+        return np.zeros(x.shape[0])
+    return np.cumsum(x, axis=1)[:, -1] + 0.0  # + 0.0: a sum of −0.0 reads 0.0, as it would with padding
 
 
 def _added_summaries(parts: list[Any]) -> dict[str, Any]:

@@ -107,9 +107,11 @@ OPTIONS: tuple[Option, ...] = (
     _o("kernel", "str", "finite model: the path kernel (identical paths)", "numpy", choices=("numpy", "numba"),
        problems=("model",)), _o("workers", "int", "ray: tasks per batch (default: the cluster's CPUs)", minimum=1),
     _o("ray-address", "str", "ray: join this cluster (auto, or ray://HEAD:10001) (default: start a local one)"),
-    _o("gather", "str", "what the sampler returns: paths, or per-path statistics (sums only; Tetris always)",
-       {"model": "paths", "env": "paths", "tetris": "statistics"},
-       choices={"model": ("paths", "statistics"), "env": ("paths", "statistics"), "tetris": ("statistics",)}),
+    _o("gather", "str", "what the sampler returns: paths, per-path statistics (sums only; Tetris always), or auto: "
+       "statistics wherever the settings allow, else paths (the same numbers either way)",
+       {"model": "auto", "env": "auto", "tetris": "statistics"},
+       choices={"model": ("auto", "paths", "statistics"), "env": ("auto", "paths", "statistics"),
+                "tetris": ("statistics",)}),
     _o("checkpoint-every", "int", "write a checkpoint into OUT/checkpoint every K iterations (and after the last; "
        "0: never)", 0, minimum=0, metavar="K"),
     _o("no-exact", "bool", "do not record the exact J of each iterate", False, problems=("model", "env")),

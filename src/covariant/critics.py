@@ -34,7 +34,7 @@ from covariant.objectives import Objective
 from covariant.policies.base import Policy, check_theta
 
 __all__ = ["ENAC_START_FEATURES", "CriticFit", "enac_fit", "enac_from_sums", "lstdq_fit", "lstdq_from_terms",
-           "lstdq_terms"]
+           "lstdq_per_path_fits", "lstdq_terms"]
 
 ENAC_START_FEATURES: tuple[str, ...] = ("constant", "start-state")
 
@@ -118,6 +118,18 @@ def enac_fit(policy: Policy, theta: ArrayLike, batch: StepBatch, objective: Obje
                           start_features=start_features)
     sums, _ = reduce_steps(policy, check_theta(theta, policy.n_params), batch, reduction)
     return enac_from_sums(sums, objective, start_features, getattr(policy, "n_observations", None))
+
+
+def _lstdq_width(policy: Policy, objective: Objective) -> int:
+    """m, the length of LSTD-Q's feature rows x_t = [φ(o_t), ψ_t(, 1)] (see :func:`lstdq_fit`)."""
+    first_value = 1 if objective.differential else 0
+    return policy.n_observations - first_value + policy.n_params + first_value  # type: ignore[attr-defined]
+
+
+def lstdq_per_path_fits(policy: Policy, n_paths: int, objective: Objective) -> bool:
+    """Whether per-path LSTD-Q terms (N, m, m) for ``n_paths`` paths stay within the memory limit."""
+    m = _lstdq_width(policy, objective)
+    return n_paths * m * m <= _PER_PATH_LIMIT
 
 
 def lstdq_terms(policy: Policy, theta: ArrayLike, batch: StepBatch, objective: Objective, lam: float = 0.0,

@@ -49,19 +49,23 @@ import numpy as np
 import scipy.signal
 from numpy.typing import ArrayLike, NDArray
 
-from covariant.batch import PathSums, StepBatch, TrialSums, discounted_suffix_sums
+from covariant.batch import PathSums, StepBatch, TrialSums, discounted_suffix_sums, row_sums
 from covariant.metric import Metric, ScoreMatrixMetric
 from covariant.objectives import GradientTerms, Objective
 from covariant.policies.base import Policy, check_theta
 
-__all__ = ["BASELINES", "GRADIENT_ESTIMATORS", "METRIC_ESTIMATORS", "METRIC_SCALES", "Estimate",
-           "EstimatorSettings", "GradientEstimate", "Reduction", "cross_fitted_values", "estimate", "gae_weights",
-           "metric_factor", "reduce_steps", "standard_errors", "step_trial", "trial_terms", "value_features"]
+__all__ = ["BASELINES", "GRADIENT_ESTIMATORS", "METRIC_ESTIMATORS", "METRIC_SCALES", "Estimate", "EstimatorSettings",
+           "GradientEstimate", "Reduction", "cross_fitted_values", "estimate", "exact_fisher_rows", "gae_weights",
+           "metric_factor", "reduce_steps", "standard_errors", "step_trial", "trial_outcomes", "trial_terms",
+           "value_features"]
 
 GRADIENT_ESTIMATORS: tuple[str, ...] = ("reinforce", "gpomdp")
 BASELINES: tuple[str, ...] = ("none", "mean", "constant", "optimal", "value")
 METRIC_ESTIMATORS: tuple[str, ...] = ("per-step", "algorithm1")
 METRIC_SCALES: tuple[str, ...] = ("path", "step")
+
+_FISHER_ROWS_LIMIT = 2**25
+"""The most floats of per-path metric rows (N × Ω visit counts) a whole batch builds to match a worker's."""
 
 _DENSE_SCORE_LIMIT = 2**27
 """The largest N·T·n for which the per-time, per-component optimal GPOMDP baseline builds its (N, T, n) array."""
@@ -172,6 +176,14 @@ class Estimate:
     metric_factor: float
     step_weights: NDArray[np.float64] | None = None
     metric_step_weights: NDArray[np.float64] | None = None
+
+
+def exact_fisher_rows(policy: Policy, n_paths: int) -> bool:
+    """Whether ``n_paths`` paths' per-step metric rows are exact and small enough to build for a whole batch
+    (:attr:`~covariant.policies.base.PolicyBase.exact_path_sums`; Ω numbers a path within a memory limit), so that
+    the path gather's metric is made from the same rows as the statistics gather's."""
+    return bool(getattr(policy, "exact_path_sums", False)) and \
+        n_paths * int(getattr(policy, "n_observations", 0)) <= _FISHER_ROWS_LIMIT
 
 
 def _constant_baseline(total: NDArray[np.float64], count: NDArray[np.float64]) -> float:
@@ -300,12 +312,13 @@ def reduce_steps(policy: Policy, theta: ArrayLike, batch: StepBatch, reduction: 
                 out.update(unit_scores=policy.path_score_sums(theta, obs, actions, terms.unit),
                            baseline_total=terms.total, baseline_count=terms.count)
     w = objective.metric_weights(mask, lengths)
-    out["metric_weight"] = w.sum(axis=1)
+    out["metric_weight"] = row_sums(w)
     if settings.metric == "algorithm1":
         if np.any(w < 0):
             raise ValueError("metric: step weights must be non-negative")
         out["metric_scores"] = policy.path_score_sums(theta, obs, actions, np.sqrt(w))
-    elif not whole_batch:
+    elif not whole_batch or exact_fisher_rows(policy, batch.n_paths):
+        # a whole batch takes the same rows where they are small, so both gathers give the same metric
         out["fisher"] = policy.fisher_rows(theta, obs, w)
     if reduction.critic == "enac":
         c = objective.reward_discount()
@@ -316,11 +329,12 @@ def reduce_steps(policy: Policy, theta: ArrayLike, batch: StepBatch, reduction: 
         if obs.ndim != 2 or not np.issubdtype(obs.dtype, np.integer):
             raise ValueError(f"method: the {reduction.critic} critic's state features need finite observations")
         out["first_observations"] = obs[:, 0].astype(np.int64)
-    if reduction.critic == "nac" and not whole_batch:
-        from covariant.critics import lstdq_terms
+    if reduction.critic == "nac":
+        from covariant.critics import lstdq_per_path_fits, lstdq_terms
 
-        A, bvec, rows = lstdq_terms(policy, theta, batch, objective, reduction.critic_lambda, per_path=True)
-        out.update(lstdq_matrix=A, lstdq_vector=bvec, lstdq_rows=rows)
+        if not whole_batch or lstdq_per_path_fits(policy, batch.n_paths, objective):  # the same terms either way
+            A, bvec, rows = lstdq_terms(policy, theta, batch, objective, reduction.critic_lambda, per_path=True)
+            out.update(lstdq_matrix=A, lstdq_vector=bvec, lstdq_rows=rows)
     return PathSums(**out, summary=dict(batch.summary)), weights
 
 
@@ -373,7 +387,7 @@ def estimate(policy: Policy, theta: ArrayLike, batch: StepBatch | PathSums, redu
     if settings.metric == "algorithm1":
         rows = sums.require("metric_scores", "Algorithm 1's metric")
         metric: Metric = ScoreMatrixMetric(rows, scale=factor * sums.n_paths)
-    elif isinstance(batch, StepBatch):
+    elif sums.fisher is None:  # a whole batch whose policy has no compact per-path statistic
         flat = batch.observations.reshape((-1,) + batch.observations.shape[2:])
         metric = policy.fisher_metric(theta, flat, w_steps.reshape(-1))
     else:
@@ -420,8 +434,21 @@ def trial_terms(policy: Policy, theta: ArrayLike, trials: ArrayLike, batch: Step
     out = [np.zeros((N, K)) for _ in range(3)]
     for k in range(K):
         theta_k = check_theta(candidates[k], policy.n_params)
-        out[0][:, k] = (np.where(mask, policy.kl(theta, theta_k, batch.observations), 0.0) * w).sum(axis=1)
+        out[0][:, k] = row_sums(np.where(mask, policy.kl(theta, theta_k, batch.observations), 0.0) * w)
         excess = np.expm1(_log_ratio(policy, theta, theta_k, batch))
-        out[1][:, k] = (excess * signal).sum(axis=1)
-        out[2][:, k] = (excess * unit).sum(axis=1)
+        out[1][:, k] = row_sums(excess * signal)
+        out[2][:, k] = row_sums(excess * unit)
     return TrialSums(*out)
+
+
+def trial_outcomes(trials: TrialSums, est: Estimate) -> list[tuple[float, float]]:
+    """Per candidate k, the sampled KL c Σ_i kl_{i,k} (c the metric's factor) and the surrogate change
+    (1/N) Σ_i (signal_{i,k} − b·unit_{i,k}) with the estimate's constant baseline b (REINFORCE's per-component
+    optimal one is replaced by the mean return, as in :class:`Estimate`'s weights): the step check of both
+    gathers, from per-path :class:`~covariant.batch.TrialSums` summed in path order."""
+    b = est.gradient.baseline_value
+    if not math.isfinite(b):
+        b = float(est.sums.values.mean()) if est.gradient.estimator == "reinforce" else 0.0
+    kl = trials.kl.sum(axis=0) * est.metric_factor
+    surrogate = (trials.signal - b * trials.unit).sum(axis=0) / est.sums.n_paths
+    return [(float(kl[k]), float(surrogate[k])) for k in range(kl.shape[0])]

@@ -32,16 +32,17 @@ from numpy.typing import ArrayLike, NDArray
 
 from covariant.batch import PathSums, StepBatch
 from covariant.critics import CriticFit, enac_from_sums, lstdq_fit, lstdq_from_terms
-from covariant.estimators import Estimate, Reduction, estimate, step_trial
+from covariant.estimators import (Estimate, Reduction, estimate, exact_fisher_rows, step_trial, trial_outcomes,
+                                  trial_terms)
 from covariant.metric import Metric
 from covariant.policies.base import check_theta
 from covariant.samplers.streams import StreamKey
 from covariant.updates import Step, TrialOutcome, Update
 
 __all__ = ["GATHERS", "Diverged", "Evidence", "LoopState", "RunResult", "SampledSource", "Source", "TrainState",
-           "record_of", "run"]
+           "record_of", "resolve_gather", "run"]
 
-GATHERS: tuple[str, ...] = ("paths", "statistics")
+GATHERS: tuple[str, ...] = ("auto", "paths", "statistics")
 
 
 class Diverged(Exception):
@@ -74,43 +75,70 @@ class Source(Protocol):
     def evidence(self, policy: Any, theta: NDArray[np.float64], iteration: int) -> Evidence: ...
 
 
-class _ReplayTrial:
-    """The step check of per-path sums: the candidates are measured by replaying the batch's paths from their
-    streams (``sampler.trial_sums``), all at once when the rule prefetches them."""
+def resolve_gather(gather: str, reduction: Reduction, policy: Any, episodes: int) -> str:
+    """``paths`` or ``statistics`` for the setting ``gather``: ``auto`` is ``statistics`` where per-path sums carry
+    the whole estimate and give exactly the path gather's numbers — a policy whose per-path sums are exact
+    (:attr:`~covariant.policies.base.PolicyBase.exact_path_sums`: the finite-observation softmax policies), no
+    per-time baseline, the per-step metric's and NAC's per-path terms within their memory limits — and ``paths``
+    otherwise. The choice is one
+    of cost only: statistics send O(n) numbers per path instead of every step (docs/distributed.md)."""
+    if gather != "auto":
+        return gather
+    if reduction.per_time_baseline or not getattr(policy, "exact_path_sums", False):
+        return "paths"
+    if reduction.settings.metric == "per-step" and not exact_fisher_rows(policy, episodes):
+        return "paths"  # so many visit counts that a whole batch uses its flat metric instead
+    if reduction.critic == "nac":
+        from covariant.critics import lstdq_per_path_fits
+
+        if not hasattr(policy, "n_observations") or not lstdq_per_path_fits(policy, episodes, reduction.objective):
+            return "paths"
+    return "statistics"
+
+
+class _SumsTrial:
+    """The step check of per-path sums: the candidates are measured on the batch's paths by the sampler
+    (``sampler.trial_sums``: on the paths it kept, or by replaying them from their streams) and combined by
+    :func:`~covariant.estimators.trial_outcomes`, as the path gather combines its own trial sums."""
 
     def __init__(self, sampler: Any, policy: Any, theta: NDArray[np.float64], n_paths: int, key: StreamKey,
                  reduction: Reduction, est: Estimate) -> None:
         self._args, self._est = (sampler, policy, theta, n_paths, key, reduction), est
         self._cache: dict[bytes, TrialOutcome] = {}
 
-    def prefetch(self, deltas: Sequence[NDArray[np.float64]]) -> None:
+    def _measure(self, deltas: Sequence[NDArray[np.float64]]) -> None:
         sampler, policy, theta, n_paths, key, reduction = self._args
         if not (todo := [d for d in deltas if d.tobytes() not in self._cache]):
             return
         sums = sampler.trial_sums(policy, theta, theta[None, :] + np.stack(todo), n_paths, key, reduction)
-        b = self._est.gradient.baseline_value
-        b = 0.0 if not math.isfinite(b) else b
-        kl = sums.kl.sum(axis=0) * self._est.metric_factor
-        surrogate = (sums.signal - b * sums.unit).sum(axis=0) / n_paths
-        for j, d in enumerate(todo):
-            self._cache[d.tobytes()] = TrialOutcome(float(kl[j]), float(surrogate[j]))
+        for d, outcome in zip(todo, trial_outcomes(sums, self._est)):
+            self._cache[d.tobytes()] = TrialOutcome(*outcome)
 
     def __call__(self, delta: NDArray[np.float64]) -> TrialOutcome:
         if delta.tobytes() not in self._cache:
-            self.prefetch([delta])
+            self._measure([delta])
         return self._cache[delta.tobytes()]
+
+
+class _ReplayTrial(_SumsTrial):
+    """A :class:`_SumsTrial` whose sampler re-samples for every check: all candidates in one replay when the rule
+    prefetches them."""
+
+    def prefetch(self, deltas: Sequence[NDArray[np.float64]]) -> None:
+        self._measure(deltas)
 
 
 @dataclass
 class SampledSource:
     """Evidence from a sampler: ``episodes`` paths per iteration from the stream (seed, (k,)), every step gathered
-    (``paths``) or each path reduced where it was sampled (``statistics``)."""
+    (``paths``), each path reduced where it was sampled (``statistics``), or the latter wherever it applies
+    (``auto``, :func:`resolve_gather`)."""
 
     sampler: Any
     reduction: Reduction
     episodes: int
     seed: int
-    gather: str = "paths"
+    gather: str = "auto"
 
     def __post_init__(self) -> None:
         if self.gather not in GATHERS:
@@ -121,7 +149,7 @@ class SampledSource:
     def evidence(self, policy: Any, theta: NDArray[np.float64], iteration: int) -> Evidence:
         key = StreamKey.for_iteration(self.seed, iteration)
         reduction = self.reduction
-        if self.gather == "paths":
+        if resolve_gather(self.gather, reduction, policy, self.episodes) == "paths":
             batch: StepBatch | PathSums = self.sampler.sample(policy, theta, self.episodes, key)
         else:
             batch = self.sampler.sample_sums(policy, theta, self.episodes, key, reduction)
@@ -131,20 +159,25 @@ class SampledSource:
                                                 and not np.all(np.isfinite(batch.observations))):
             raise Diverged("sampled rewards or observations are not finite: the controller diverged")
         est = estimate(policy, theta, batch, reduction)
-        g, cheap = est.gradient, isinstance(batch, StepBatch)
+        g = est.gradient
+        keeps = isinstance(batch, StepBatch) or bool(getattr(self.sampler, "keeps_paths", False))
         if isinstance(batch, StepBatch):
             step_batch = batch
 
             def trial(delta: NDArray[np.float64]) -> TrialOutcome:
-                return TrialOutcome(*step_trial(policy, theta, theta + delta, step_batch, est))
+                if reduction.per_time_baseline:  # weights over the whole batch: no per-path trial sums
+                    return TrialOutcome(*step_trial(policy, theta, theta + delta, step_batch, est))
+                sums = trial_terms(policy, theta, (theta + delta)[None, :], step_batch, reduction)
+                return TrialOutcome(*trial_outcomes(sums, est)[0])
         else:
-            trial = _ReplayTrial(self.sampler, policy, theta, self.episodes, key, reduction, est)
+            trial = (_SumsTrial if keeps else _ReplayTrial)(self.sampler, policy, theta, self.episodes, key,
+                                                            reduction, est)
 
         def critic(kind: str) -> CriticFit:
             if kind == "enac":
                 return enac_from_sums(est.sums, reduction.objective, reduction.start_features,
                                       getattr(policy, "n_observations", None))
-            if isinstance(batch, StepBatch):
+            if est.sums.lstdq_matrix is None:  # paths beyond the per-path terms' memory limit
                 return lstdq_fit(policy, theta, batch, reduction.objective, reduction.critic_lambda)
             matrix, vector, rows = (est.sums.require(k, "nac") for k in ("lstdq_matrix", "lstdq_vector", "lstdq_rows"))
             return lstdq_from_terms(matrix.sum(axis=0), vector.sum(axis=0), int(rows.sum()), policy.n_params,
@@ -152,7 +185,7 @@ class SampledSource:
 
         return Evidence(J=g.value, J_stderr=_finite(g.value_stderr), gradient=g.gradient, gradient_stderr=g.stderr,
                         metric=est.metric, n_paths=batch.n_paths, n_steps=batch.n_steps, trial=trial, critic=critic,
-                        cheap_trial=cheap, figures=figures)
+                        cheap_trial=keeps, figures=figures)
 
 
 @dataclass(frozen=True)

@@ -24,7 +24,7 @@ from typing import Any, ClassVar
 import numpy as np
 from numpy.typing import NDArray
 
-from covariant.batch import discounted_suffix_sums
+from covariant.batch import discounted_suffix_sums, row_sums
 
 __all__ = ["OBJECTIVE_KINDS", "TERMINATIONS", "AverageReward", "Discounted", "FiniteHorizon", "GradientTerms",
            "Objective", "make_objective"]
@@ -144,8 +144,8 @@ def _reward_to_go_terms(signal: NDArray[np.float64], mask: NDArray[np.bool_], be
     """G_t = Σ_{u≥t} β^{u−t} signal_u on valid steps, unit 1 per step, and the parts of the constant baseline
     b = Σ_i Σ_t G_{i,t} / Σ_i L_i (the mean reward-to-go over visited steps)."""
     to_go = discounted_suffix_sums(signal, beta) * mask
-    return GradientTerms(signal=to_go, unit=mask.astype(np.float64), total=to_go.sum(axis=1),
-                         count=mask.sum(axis=1).astype(np.float64))
+    return GradientTerms(signal=to_go, unit=mask.astype(np.float64), total=row_sums(to_go),
+                         count=row_sums(mask))
 
 
 @dataclass(frozen=True)
@@ -173,7 +173,7 @@ class FiniteHorizon(Objective):
         return self.T
 
     def path_values(self, rewards, mask, lengths):
-        return (rewards * mask).sum(axis=1)
+        return row_sums(rewards * mask)
 
     def metric_weights(self, mask, lengths):
         return mask.astype(np.float64)
@@ -197,7 +197,7 @@ class AverageReward(Objective):
         return 1000
 
     def path_values(self, rewards, mask, lengths):
-        return (rewards * mask).sum(axis=1) / np.maximum(lengths, 1)
+        return row_sums(rewards * mask) / np.maximum(lengths, 1)
 
     def metric_weights(self, mask, lengths):
         return mask / np.maximum(lengths, 1)[:, None]
@@ -210,7 +210,7 @@ class AverageReward(Objective):
         valid = mask.astype(np.float64)
         return GradientTerms(signal=discounted_suffix_sums(rewards * valid, beta) * inv,
                              unit=discounted_suffix_sums(valid, beta) * inv,
-                             total=(rewards * valid).sum(axis=1), count=valid.sum(axis=1))
+                             total=row_sums(rewards * valid), count=row_sums(valid))
 
     def per_time_baseline(self) -> bool:
         return False
@@ -275,7 +275,7 @@ class Discounted(Objective):
         return weights
 
     def path_values(self, rewards, mask, lengths):
-        return (rewards * self._step_discounts(mask)).sum(axis=1)
+        return row_sums(rewards * self._step_discounts(mask))
 
     def metric_weights(self, mask, lengths):
         return (1.0 - self.gamma) * self._step_discounts(mask)

@@ -159,6 +159,11 @@ class PolicyBase:
 
     n_params: int
     uniforms_per_step: int = 1
+    exact_path_sums: bool = False
+    """Whether every per-path quantity the estimators read (score sums, :meth:`fisher_rows`, log-likelihoods and KL)
+    is computed from that path alone in a fixed order, and :meth:`fisher_rows` is a small statistic: then a range of
+    paths gives exactly the whole batch's rows, a whole batch's per-step metric is made from the same rows, and the
+    ``auto`` gather sends per-path sums (docs/distributed.md, "Per-path arithmetic")."""
     actions_from_uniforms: Callable[[ArrayLike, ArrayLike, ArrayLike], NDArray[Any]]
     mode: Callable[[ArrayLike, ArrayLike], NDArray[Any]]
     score: Callable[[ArrayLike, ArrayLike, ArrayLike], NDArray[np.float64]]

@@ -68,6 +68,7 @@ class _SoftmaxPolicyBase(PolicyBase):
     probabilities of the most recent θ, since exact analysis and the estimators ask for π several times at the same θ
     (gradient, metric, value, KL)."""
 
+    exact_path_sums: bool = True  # table lookups, and sums by bincount (in step order per path)
     _cache_key: bytes | None = None
     _cache_log_probs: NDArray[np.float64] | None = None
     _cache_probs: NDArray[np.float64] | None = None

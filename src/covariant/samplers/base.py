@@ -43,19 +43,42 @@ class Sampler(Protocol):
 
 class SamplerBase:
     """``sample_sums`` and ``trial_sums`` for samplers that keep steps: sample, then reduce
-    (:func:`~covariant.estimators.reduce_steps`, :func:`~covariant.estimators.trial_terms`). ``pack``/``unpack``
-    let a worker send its range compactly (identity here)."""
+    (:func:`~covariant.estimators.reduce_steps`, :func:`~covariant.estimators.trial_terms`). The paths of the last
+    ``sample_sums`` are kept (one batch), so the step checks of that batch (``trial_sums`` with the same policy
+    object, θ, key and range) read them instead of re-sampling; any other call re-samples, with the same result.
+    ``pack``/``unpack`` let a worker send its range compactly (identity here)."""
 
     check_policy: Callable[[Any], None]
     sample: Callable[..., StepBatch]
+    keeps_paths: bool = True
+    """Whether ``trial_sums`` after ``sample_sums`` reads kept paths (cheap) rather than re-sampling."""
+    _kept: tuple[Any, ...] | None = None
 
     def sample_sums(self, policy: Any, theta: ArrayLike, n_paths: int, rng: StreamKey, reduction: Reduction,
                     first_path: int = 0) -> PathSums:
-        return reduce_steps(policy, theta, self.sample(policy, theta, n_paths, rng, first_path), reduction)[0]
+        batch = self.sample(policy, theta, n_paths, rng, first_path)
+        self._kept = (policy, np.asarray(theta, dtype=np.float64).tobytes(), n_paths, rng, first_path, batch)
+        return reduce_steps(policy, theta, batch, reduction)[0]
+
+    def _kept_batch(self, policy: Any, theta: ArrayLike, n_paths: int, rng: StreamKey,
+                    first_path: int) -> StepBatch | None:
+        """The kept paths if they are exactly these (same policy object, θ, count, key and first path)."""
+        if self._kept is None:
+            return None
+        kept_policy, kept_theta, kept_n, kept_rng, kept_first, batch = self._kept
+        same = (kept_policy is policy and kept_theta == np.asarray(theta, dtype=np.float64).tobytes()
+                and kept_n == n_paths and kept_first == first_path and isinstance(rng, StreamKey) and kept_rng == rng)
+        return batch if same else None
 
     def trial_sums(self, policy: Any, theta: ArrayLike, trials: NDArray[np.float64], n_paths: int,
                    rng: StreamKey, reduction: Reduction, first_path: int = 0) -> TrialSums:
-        return trial_terms(policy, theta, trials, self.sample(policy, theta, n_paths, rng, first_path), reduction)
+        batch = self._kept_batch(policy, theta, n_paths, rng, first_path)
+        if batch is None:
+            batch = self.sample(policy, theta, n_paths, rng, first_path)
+        return trial_terms(policy, theta, trials, batch, reduction)
+
+    def __getstate__(self) -> dict[str, Any]:
+        return {**self.__dict__, "_kept": None}  # kept paths stay where they were sampled
 
     def sample_packed(self, policy: Any, theta: ArrayLike, n_paths: int, rng: StreamKey, first_path: int = 0) -> Any:
         """What a worker sends back for a range of paths (:meth:`unpack` restores the batch)."""

@@ -1,18 +1,23 @@
 """Sampling on a Ray cluster: any sampler's batch split over tasks, the same numbers however it is split.
 
 :class:`RaySampler` wraps any :class:`~covariant.samplers.base.Sampler` (finite model, Gymnasium environment, Tetris). A
-keyed batch (:class:`~covariant.samplers.streams.StreamKey`) gives path i its own block of the key's stream, so a task
-that samples paths [a, b) needs only (key, a, b), the sampler, the policy and θ. Per call the driver
+keyed batch (:class:`~covariant.samplers.streams.StreamKey`) gives path i its own block of the key's stream, so a worker
+that samples paths [a, b) needs only (key, a, b), the sampler, the policy and θ. The driver keeps a pool of Ray actors
+for the connection (made on first use, shared by every wrapper in the process, so a worker process starts — and
+compiles its kernels — once); range j of every batch goes to actor j. Per call the driver
 
-1. broadcasts the policy and θ once with ``ray.put`` (the wrapped sampler went once, when the wrapper was made);
-2. launches one task per contiguous range of paths; each runs the wrapped sampler on its range and returns its
+1. puts the policy in the object store when it is a new object (once per run; the wrapped sampler went once, when
+   the wrapper was made) and sends θ with the call; an actor fetches each sampler and policy once and keeps them;
+2. calls each actor on its contiguous range of paths; each runs the wrapped sampler on its range and returns its
    paths (in the sampler's compact form, e.g. narrow integers without rewards for a finite model), its per-path
-   sums (:class:`~covariant.batch.PathSums`) or its step-check sums (:class:`~covariant.batch.TrialSums`);
+   sums (:class:`~covariant.batch.PathSums`) or its step-check sums (:class:`~covariant.batch.TrialSums`) — the
+   last on the paths the actor kept from its ``sample_sums`` (:class:`~covariant.samplers.base.SamplerBase`), so a
+   step check sends only K numbers a path back and re-samples nothing;
 3. joins the ranges in path order — bit-identical to the wrapped sampler's own batch for the same key, since
-   every per-path quantity is computed from that path alone and joined in order.
+   every per-path quantity is computed from that path alone, in a fixed order, and joined in order.
 
-A task whose worker process dies is re-run by Ray (``max_retries``) on a fresh worker: it re-samples the same range from
-the same streams, so the iteration completes with exactly the same numbers."""
+An actor whose process dies is restarted by Ray and its call re-run (``max_retries``): it re-samples the same range
+from the same streams (its kept paths are gone), so the iteration completes with exactly the same numbers."""
 
 from __future__ import annotations
 
@@ -38,10 +43,56 @@ def split_paths(n_paths: int, n_parts: int) -> list[tuple[int, int]]:
     return [(edges[k], edges[k + 1]) for k in range(n_parts)]
 
 
-def _run_range(sampler: Any, method: str, policy: Any, theta: NDArray[np.float64], count: int, key: StreamKey,
-               first: int, options: dict[str, Any]) -> Any:
-    """Worker side: ``sampler.<method>`` on paths [first, first + count) of the keyed batch."""
-    return getattr(sampler, method)(policy, theta, n_paths=count, rng=key, first_path=first, **options)
+_KEEP_OBJECTS = 8
+"""Samplers and policies an actor keeps fetched (the most recently used; a sampler keeps its last range's paths)."""
+
+
+class _RangeWorker:
+    """Worker side (a Ray actor): the samplers and policies it was sent (fetched once per object reference, the
+    most recent :data:`_KEEP_OBJECTS` kept), each sampler with the paths of its last range (kept by the sampler)."""
+
+    def __init__(self) -> None:
+        self._objects: dict[bytes, Any] = {}
+
+    def _fetch(self, ref: Any) -> Any:
+        import ray
+
+        key = ref.binary()
+        value = self._objects.pop(key) if key in self._objects else ray.get(ref)
+        self._objects[key] = value  # most recent last
+        while len(self._objects) > _KEEP_OBJECTS:
+            del self._objects[next(iter(self._objects))]
+        return value
+
+    def run_range(self, method: str, refs: list[Any], theta: NDArray[np.float64], count: int, key: StreamKey,
+                  first: int, options: dict[str, Any]) -> Any:
+        """``sampler.<method>`` on paths [first, first + count) of the keyed batch. ``refs`` holds the sampler's
+        and the policy's object references (boxed, so that Ray does not fetch them for every call)."""
+        sampler, policy = self._fetch(refs[0]), self._fetch(refs[1])
+        return getattr(sampler, method)(policy, theta, n_paths=count, rng=key, first_path=first, **options)
+
+    def forget(self, ref_ids: list[bytes]) -> None:
+        """Drop these objects (a closed wrapper's sampler, with its kept paths)."""
+        for key in ref_ids:
+            self._objects.pop(key, None)
+
+
+_POOL: dict[str, Any] = {"connection": None, "actors": []}
+"""The driver's actors, for the Ray connection named by ``connection``."""
+
+
+def _actors(ray: Any, count: int, max_retries: int) -> list[Any]:
+    """The first ``count`` actors of the pool of this Ray connection, made as needed."""
+    context = ray.get_runtime_context()
+    connection = f"{context.gcs_address}/{context.get_job_id()}"
+    if _POOL["connection"] != connection:
+        _POOL.update(connection=connection, actors=[])
+    actors = _POOL["actors"]
+    if len(actors) < count:
+        cls = ray.remote(num_cpus=0, max_restarts=max_retries, max_task_retries=max_retries,
+                         scheduling_strategy="SPREAD")(_RangeWorker)
+        actors.extend(cls.remote() for _ in range(count - len(actors)))
+    return actors[:count]
 
 
 def _probe(address: str, timeout_s: float = 5.0) -> None:
@@ -83,10 +134,14 @@ def connect_ray(address: str | None = None, num_cpus: int | None = None) -> Any:
 
 
 class RaySampler:
-    """Samples a keyed batch with Ray tasks: the wrapped sampler's interface and exactly its numbers. ``workers`` is the
-    number of tasks a batch is split into (default: the cluster's CPU count); ``address`` an existing cluster to join
-    (default: the running Ray instance, or a new local one); ``max_retries`` how often a task whose worker died is
-    re-run."""
+    """Samples a keyed batch with Ray actors: the wrapped sampler's interface and exactly its numbers. ``workers`` is
+    the number of ranges (and actors) a batch is split into (default: the cluster's CPU count); ``address`` an
+    existing cluster to join (default: the running Ray instance, or a new local one); ``max_retries`` how often an
+    actor whose process died is restarted and its call re-run.
+
+    The actors (module docstring) reserve no CPU (``num_cpus=0``, so that any number of workers can be asked for)
+    and are spread over the cluster's nodes (``SPREAD``); they live as long as the connection. ``max_retries`` of
+    the first wrapper that makes an actor holds for it."""
 
     def __init__(self, inner: Any, workers: int | None = None, address: str | None = None,
                  max_retries: int = 3) -> None:
@@ -99,19 +154,36 @@ class RaySampler:
         cpus = self._ray.cluster_resources().get("CPU", 1.0)
         self.workers = int(workers) if workers is not None else max(1, math.floor(cpus))
         self._inner_ref = self._ray.put(inner)
-        self._task = self._ray.remote(num_cpus=1, max_retries=max_retries)(_run_range)
+        self._max_retries = max_retries
+        self._used: list[Any] = []  # the actors this wrapper has called
+        self._policy: tuple[Any, Any] | None = None  # (policy object, its object reference)
+
+    @property
+    def keeps_paths(self) -> bool:
+        """Whether the workers keep their ranges' paths for the step checks (as the wrapped sampler does)."""
+        return bool(getattr(self.inner, "keeps_paths", False))
 
     def check_policy(self, policy: Any) -> None:
         self.inner.check_policy(policy)
+
+    def _policy_ref(self, policy: Any) -> Any:
+        """The policy's object reference, put once per policy object."""
+        if self._policy is None or self._policy[0] is not policy:
+            self._policy = (policy, self._ray.put(policy))
+        return self._policy[1]
 
     def _map(self, method: str, policy: Any, theta: ArrayLike, n_paths: int, rng: Any, **options: Any) -> list[Any]:
         if not isinstance(rng, StreamKey):
             raise ValueError("rng: the ray backend needs a StreamKey (per-path streams), not a Generator")
         n = check_count(n_paths, "episodes")
         self.inner.check_policy(policy)
-        policy_ref, theta_ref = self._ray.put(policy), self._ray.put(np.asarray(theta, dtype=np.float64))
-        futures = [self._task.remote(self._inner_ref, method, policy_ref, theta_ref, b - a, rng, a, options)
-                   for a, b in split_paths(n, self.workers)]
+        ranges = split_paths(n, self.workers)
+        actors = _actors(self._ray, len(ranges), self._max_retries)
+        if len(actors) > len(self._used):
+            self._used = actors
+        refs, theta = [self._inner_ref, self._policy_ref(policy)], np.asarray(theta, dtype=np.float64)
+        futures = [actor.run_range.remote(method, refs, theta, b - a, rng, a, options)
+                   for actor, (a, b) in zip(actors, ranges)]
         try:
             return self._ray.get(futures)
         except self._ray.exceptions.RayError as exc:  # retries exhausted, cluster lost, covariant missing on a node
@@ -139,4 +211,8 @@ class RaySampler:
                                                trials=np.asarray(trials, dtype=np.float64)))
 
     def close(self) -> None:
-        """Nothing to release on the driver (the workers' samplers are theirs)."""
+        """Have the actors drop this wrapper's sampler (with the paths they keep) and policy; it can be used again."""
+        ids = [self._inner_ref.binary()] + ([self._policy[1].binary()] if self._policy is not None else [])
+        for actor in self._used:
+            actor.forget.remote(ids)
+        self._used, self._policy = [], None

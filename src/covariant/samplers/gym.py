@@ -146,7 +146,7 @@ class VectorEnvSampler(SamplerBase):
         return self._envs
 
     def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "_envs": None}  # environments do not travel; a worker makes its own
+        return {**self.__dict__, "_envs": None, "_kept": None}  # environments do not travel; a worker makes its own
 
     def close(self) -> None:
         if self._envs is not None:

@@ -29,6 +29,8 @@ class TetrisSampler(SamplerBase):
     """Games of Tetris on a ``board`` (width, height) with the ``features`` set, cut after ``max_pieces`` pieces
     when > 0, under a :class:`~covariant.tetris.policy.GibbsPolicy`."""
 
+    keeps_paths = False  # a step check replays the games in the kernel
+
     def __init__(self, features: str = "bcts", board: tuple[int, int] | str = (10, 20), max_pieces: int = 0) -> None:
         feature_code(features)
         self.features = features
