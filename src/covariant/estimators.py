@@ -397,10 +397,12 @@ def estimate(policy: Policy, theta: ArrayLike, batch: StepBatch | PathSums, redu
 
 
 def _log_ratio(policy: Policy, theta: NDArray[np.float64], theta_new: NDArray[np.float64],
-               batch: StepBatch) -> NDArray[np.float64]:
-    """log π_θ'(a|o) − log π_θ(a|o) on every step, capped at 700 (so exp stays finite)."""
+               batch: StepBatch, old: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
+    """log π_θ'(a|o) − log π_θ(a|o) on every step, capped at 700 (so exp stays finite); ``old`` is log π_θ(a|o)
+    if already known."""
     new = policy.log_prob(theta_new, batch.observations, batch.actions)
-    old = policy.log_prob(theta, batch.observations, batch.actions)
+    if old is None:
+        old = policy.log_prob(theta, batch.observations, batch.actions)
     return np.minimum(np.where(batch.mask, new - old, 0.0), 700.0)
 
 
@@ -432,10 +434,11 @@ def trial_terms(policy: Policy, theta: ArrayLike, trials: ArrayLike, batch: Step
         signal, unit = terms.signal, terms.unit
     N, K = batch.n_paths, candidates.shape[0]
     out = [np.zeros((N, K)) for _ in range(3)]
+    old = policy.log_prob(theta, batch.observations, batch.actions)  # once for all candidates
     for k in range(K):
         theta_k = check_theta(candidates[k], policy.n_params)
         out[0][:, k] = row_sums(np.where(mask, policy.kl(theta, theta_k, batch.observations), 0.0) * w)
-        excess = np.expm1(_log_ratio(policy, theta, theta_k, batch))
+        excess = np.expm1(_log_ratio(policy, theta, theta_k, batch, old))
         out[1][:, k] = row_sums(excess * signal)
         out[2][:, k] = row_sums(excess * unit)
     return TrialSums(*out)
