@@ -42,6 +42,7 @@ visited steps, the normalisation of TRPO's mean KL and of Kakade's (2002) Tetris
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -57,7 +58,7 @@ from covariant.policies.base import Policy, check_theta
 __all__ = ["BASELINES", "GRADIENT_ESTIMATORS", "METRIC_ESTIMATORS", "METRIC_SCALES", "Estimate", "EstimatorSettings",
            "GradientEstimate", "Reduction", "cross_fitted_values", "estimate", "exact_fisher_rows", "gae_weights",
            "metric_factor", "reduce_steps", "standard_errors", "step_trial", "trial_outcomes", "trial_terms",
-           "value_features"]
+           "trial_weights", "value_features"]
 
 GRADIENT_ESTIMATORS: tuple[str, ...] = ("reinforce", "gpomdp")
 BASELINES: tuple[str, ...] = ("none", "mean", "constant", "optimal", "value")
@@ -186,6 +187,28 @@ def exact_fisher_rows(policy: Policy, n_paths: int) -> bool:
         n_paths * int(getattr(policy, "n_observations", 0)) <= _FISHER_ROWS_LIMIT
 
 
+_TRIAL_WEIGHTS: weakref.WeakKeyDictionary[StepBatch, tuple[Any, ...]] = weakref.WeakKeyDictionary()
+"""Per batch, the step check's weights (:func:`trial_weights`) that :func:`reduce_steps` already computed."""
+
+
+def trial_weights(batch: StepBatch, reduction: Reduction) -> tuple[NDArray[np.float64], ...]:
+    """The (N, T) metric weights w and the surrogate's signal and unit weights of ``batch`` for the step check
+    (:func:`trial_terms`); computed once per batch and reduction (:func:`reduce_steps` leaves them here)."""
+    memo = _TRIAL_WEIGHTS.get(batch)
+    if memo is not None and memo[0] == reduction:
+        return memo[1]
+    objective, settings, mask, lengths = reduction.objective, reduction.settings, batch.mask, batch.lengths
+    if settings.estimator == "reinforce":
+        R = objective.path_values(batch.rewards, mask, lengths)
+        signal, unit = R[:, None] * mask, mask.astype(np.float64)
+    else:
+        terms = objective.gradient_terms(batch.rewards, mask, lengths, settings.trace(objective))
+        signal, unit = terms.signal, terms.unit
+    weights = (objective.metric_weights(mask, lengths), signal, unit)
+    _TRIAL_WEIGHTS[batch] = (reduction, weights)
+    return weights
+
+
 def _constant_baseline(total: NDArray[np.float64], count: NDArray[np.float64]) -> float:
     """b = Σ_i total_i / Σ_i count_i (see :class:`~covariant.objectives.GradientTerms`)."""
     return float(total.sum() / max(count.sum(), np.finfo(np.float64).tiny))
@@ -312,6 +335,11 @@ def reduce_steps(policy: Policy, theta: ArrayLike, batch: StepBatch, reduction: 
                 out.update(unit_scores=policy.path_score_sums(theta, obs, actions, terms.unit),
                            baseline_total=terms.total, baseline_count=terms.count)
     w = objective.metric_weights(mask, lengths)
+    if settings.estimator == "reinforce":
+        trial = (w, out["returns"][:, None] * mask, valid)
+    else:
+        trial = (w, terms.signal, terms.unit)
+    _TRIAL_WEIGHTS[batch] = (reduction, trial)  # for a step check of this batch (trial_weights)
     out["metric_weight"] = row_sums(w)
     if settings.metric == "algorithm1":
         if np.any(w < 0):
@@ -424,14 +452,8 @@ def trial_terms(policy: Policy, theta: ArrayLike, trials: ArrayLike, batch: Step
     paths: what a worker returns to check steps without sending its paths."""
     theta = check_theta(theta, policy.n_params)
     candidates = np.asarray(trials, dtype=np.float64)
-    objective, settings, mask, lengths = reduction.objective, reduction.settings, batch.mask, batch.lengths
-    w = objective.metric_weights(mask, lengths)
-    if settings.estimator == "reinforce":
-        R = objective.path_values(batch.rewards, mask, lengths)
-        signal, unit = R[:, None] * mask, mask.astype(np.float64)
-    else:
-        terms = objective.gradient_terms(batch.rewards, mask, lengths, settings.trace(objective))
-        signal, unit = terms.signal, terms.unit
+    mask = batch.mask
+    w, signal, unit = trial_weights(batch, reduction)
     N, K = batch.n_paths, candidates.shape[0]
     out = [np.zeros((N, K)) for _ in range(3)]
     old = policy.log_prob(theta, batch.observations, batch.actions)  # once for all candidates

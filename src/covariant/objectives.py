@@ -145,7 +145,7 @@ def _reward_to_go_terms(signal: NDArray[np.float64], mask: NDArray[np.bool_], be
     b = Σ_i Σ_t G_{i,t} / Σ_i L_i (the mean reward-to-go over visited steps)."""
     to_go = discounted_suffix_sums(signal, beta) * mask
     return GradientTerms(signal=to_go, unit=mask.astype(np.float64), total=row_sums(to_go),
-                         count=row_sums(mask))
+                         count=mask.sum(axis=1).astype(np.float64))  # integers: exact in any order
 
 
 @dataclass(frozen=True)
@@ -210,7 +210,7 @@ class AverageReward(Objective):
         valid = mask.astype(np.float64)
         return GradientTerms(signal=discounted_suffix_sums(rewards * valid, beta) * inv,
                              unit=discounted_suffix_sums(valid, beta) * inv,
-                             total=row_sums(rewards * valid), count=row_sums(valid))
+                             total=row_sums(rewards * valid), count=valid.sum(axis=1))
 
     def per_time_baseline(self) -> bool:
         return False
