@@ -88,7 +88,8 @@ class SamplerBase:
         return packed  # type: ignore[no-any-return]
 
     def close(self) -> None:
-        """Release what the sampler holds (environments); it can be used again afterwards."""
+        """Release what the sampler holds (environments, kept paths); it can be used again afterwards."""
+        self._kept = None
 
     def __enter__(self) -> SamplerBase:  # noqa: PYI034
         return self

@@ -149,6 +149,7 @@ class VectorEnvSampler(SamplerBase):
         return {**self.__dict__, "_envs": None, "_kept": None}  # environments do not travel; a worker makes its own
 
     def close(self) -> None:
+        self._kept = None
         if self._envs is not None:
             self._envs.close()
             self._envs = None
