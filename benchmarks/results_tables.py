@@ -85,6 +85,15 @@ TABLES: dict[str, TableSpec] = {
         Column("loop, rollout=gymnasium [steps/s]", lambda r: r["loop_gymnasium_steps_per_s"], _num(",.0f")),
         Column("same numbers", lambda r: "yes" if r["identical_histories"] else "NO"),
     )),
+    "ray-train": TableSpec("ray.json", (
+        Column("configuration", lambda r: r["config"], align="left"),
+        Column("backend", lambda r: r["backend"], align="left"),
+        Column("gather", lambda r: r["gather"], align="left"),
+        Column("median [s/iteration]", lambda r: r["median_s"], _num(".3f")),
+        Column("best [s/iteration]", lambda r: r["best_s"], _num(".3f")),
+        Column("local / this (medians)", lambda r: r["speedup_median"], lambda v: f"×{v:.2f}"),
+        Column("per repeat", lambda r: (r["ratio_min"], r["ratio_max"]), lambda v: f"×{v[0]:.2f}–{v[1]:.2f}"),
+    )),
 }
 
 

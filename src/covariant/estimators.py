@@ -42,6 +42,7 @@ visited steps, the normalisation of TRPO's mean KL and of Kakade's (2002) Tetris
 from __future__ import annotations
 
 import math
+import weakref
 from dataclasses import dataclass
 from typing import Any
 
@@ -49,19 +50,23 @@ import numpy as np
 import scipy.signal
 from numpy.typing import ArrayLike, NDArray
 
-from covariant.batch import PathSums, StepBatch, TrialSums, discounted_suffix_sums
+from covariant.batch import PathSums, StepBatch, TrialSums, discounted_suffix_sums, row_sums
 from covariant.metric import Metric, ScoreMatrixMetric
 from covariant.objectives import GradientTerms, Objective
 from covariant.policies.base import Policy, check_theta
 
-__all__ = ["BASELINES", "GRADIENT_ESTIMATORS", "METRIC_ESTIMATORS", "METRIC_SCALES", "Estimate",
-           "EstimatorSettings", "GradientEstimate", "Reduction", "cross_fitted_values", "estimate", "gae_weights",
-           "metric_factor", "reduce_steps", "standard_errors", "step_trial", "trial_terms", "value_features"]
+__all__ = ["BASELINES", "GRADIENT_ESTIMATORS", "METRIC_ESTIMATORS", "METRIC_SCALES", "Estimate", "EstimatorSettings",
+           "GradientEstimate", "Reduction", "cross_fitted_values", "estimate", "exact_fisher_rows", "gae_weights",
+           "metric_factor", "reduce_steps", "standard_errors", "step_trial", "trial_outcomes", "trial_terms",
+           "trial_weights", "value_features"]
 
 GRADIENT_ESTIMATORS: tuple[str, ...] = ("reinforce", "gpomdp")
 BASELINES: tuple[str, ...] = ("none", "mean", "constant", "optimal", "value")
 METRIC_ESTIMATORS: tuple[str, ...] = ("per-step", "algorithm1")
 METRIC_SCALES: tuple[str, ...] = ("path", "step")
+
+_FISHER_ROWS_LIMIT = 2**25
+"""The most floats of per-path metric rows (N × Ω visit counts) a whole batch builds to match a worker's."""
 
 _DENSE_SCORE_LIMIT = 2**27
 """The largest N·T·n for which the per-time, per-component optimal GPOMDP baseline builds its (N, T, n) array."""
@@ -172,6 +177,36 @@ class Estimate:
     metric_factor: float
     step_weights: NDArray[np.float64] | None = None
     metric_step_weights: NDArray[np.float64] | None = None
+
+
+def exact_fisher_rows(policy: Policy, n_paths: int) -> bool:
+    """Whether ``n_paths`` paths' per-step metric rows are exact and small enough to build for a whole batch
+    (:attr:`~covariant.policies.base.PolicyBase.exact_path_sums`; Ω numbers a path within a memory limit), so that
+    the path gather's metric is made from the same rows as the statistics gather's."""
+    return bool(getattr(policy, "exact_path_sums", False)) and \
+        n_paths * int(getattr(policy, "n_observations", 0)) <= _FISHER_ROWS_LIMIT
+
+
+_TRIAL_WEIGHTS: weakref.WeakKeyDictionary[StepBatch, tuple[Any, ...]] = weakref.WeakKeyDictionary()
+"""Per batch, the step check's weights (:func:`trial_weights`) that :func:`reduce_steps` already computed."""
+
+
+def trial_weights(batch: StepBatch, reduction: Reduction) -> tuple[NDArray[np.float64], ...]:
+    """The (N, T) metric weights w and the surrogate's signal and unit weights of ``batch`` for the step check
+    (:func:`trial_terms`); computed once per batch and reduction (:func:`reduce_steps` leaves them here)."""
+    memo = _TRIAL_WEIGHTS.get(batch)
+    if memo is not None and memo[0] == reduction:
+        return memo[1]
+    objective, settings, mask, lengths = reduction.objective, reduction.settings, batch.mask, batch.lengths
+    if settings.estimator == "reinforce":
+        R = objective.path_values(batch.rewards, mask, lengths)
+        signal, unit = R[:, None] * mask, mask.astype(np.float64)
+    else:
+        terms = objective.gradient_terms(batch.rewards, mask, lengths, settings.trace(objective))
+        signal, unit = terms.signal, terms.unit
+    weights = (objective.metric_weights(mask, lengths), signal, unit)
+    _TRIAL_WEIGHTS[batch] = (reduction, weights)
+    return weights
 
 
 def _constant_baseline(total: NDArray[np.float64], count: NDArray[np.float64]) -> float:
@@ -300,12 +335,18 @@ def reduce_steps(policy: Policy, theta: ArrayLike, batch: StepBatch, reduction: 
                 out.update(unit_scores=policy.path_score_sums(theta, obs, actions, terms.unit),
                            baseline_total=terms.total, baseline_count=terms.count)
     w = objective.metric_weights(mask, lengths)
-    out["metric_weight"] = w.sum(axis=1)
+    if settings.estimator == "reinforce":
+        trial = (w, out["returns"][:, None] * mask, valid)
+    else:
+        trial = (w, terms.signal, terms.unit)
+    _TRIAL_WEIGHTS[batch] = (reduction, trial)  # for a step check of this batch (trial_weights)
+    out["metric_weight"] = row_sums(w)
     if settings.metric == "algorithm1":
         if np.any(w < 0):
             raise ValueError("metric: step weights must be non-negative")
         out["metric_scores"] = policy.path_score_sums(theta, obs, actions, np.sqrt(w))
-    elif not whole_batch:
+    elif not whole_batch or exact_fisher_rows(policy, batch.n_paths):
+        # a whole batch takes the same rows where they are small, so both gathers give the same metric
         out["fisher"] = policy.fisher_rows(theta, obs, w)
     if reduction.critic == "enac":
         c = objective.reward_discount()
@@ -316,11 +357,12 @@ def reduce_steps(policy: Policy, theta: ArrayLike, batch: StepBatch, reduction: 
         if obs.ndim != 2 or not np.issubdtype(obs.dtype, np.integer):
             raise ValueError(f"method: the {reduction.critic} critic's state features need finite observations")
         out["first_observations"] = obs[:, 0].astype(np.int64)
-    if reduction.critic == "nac" and not whole_batch:
-        from covariant.critics import lstdq_terms
+    if reduction.critic == "nac":
+        from covariant.critics import lstdq_per_path_fits, lstdq_terms
 
-        A, bvec, rows = lstdq_terms(policy, theta, batch, objective, reduction.critic_lambda, per_path=True)
-        out.update(lstdq_matrix=A, lstdq_vector=bvec, lstdq_rows=rows)
+        if not whole_batch or lstdq_per_path_fits(policy, batch.n_paths, objective):  # the same terms either way
+            A, bvec, rows = lstdq_terms(policy, theta, batch, objective, reduction.critic_lambda, per_path=True)
+            out.update(lstdq_matrix=A, lstdq_vector=bvec, lstdq_rows=rows)
     return PathSums(**out, summary=dict(batch.summary)), weights
 
 
@@ -373,7 +415,7 @@ def estimate(policy: Policy, theta: ArrayLike, batch: StepBatch | PathSums, redu
     if settings.metric == "algorithm1":
         rows = sums.require("metric_scores", "Algorithm 1's metric")
         metric: Metric = ScoreMatrixMetric(rows, scale=factor * sums.n_paths)
-    elif isinstance(batch, StepBatch):
+    elif sums.fisher is None:  # a whole batch whose policy has no compact per-path statistic
         flat = batch.observations.reshape((-1,) + batch.observations.shape[2:])
         metric = policy.fisher_metric(theta, flat, w_steps.reshape(-1))
     else:
@@ -383,16 +425,19 @@ def estimate(policy: Policy, theta: ArrayLike, batch: StepBatch | PathSums, redu
 
 
 def _kl_and_log_ratio(policy: Policy, theta: NDArray[np.float64], theta_new: NDArray[np.float64],
-                     batch: StepBatch) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+                      batch: StepBatch, old: NDArray[np.float64] | None = None
+                      ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
     """KL(π_θ(·|o) ‖ π_θ'(·|o)) and log π_θ'(a|o) − log π_θ(a|o) on every step, the ratio zero off the paths and
-    capped at 700 (so exp stays finite); in one pass where the policy offers ``kl_and_log_ratio``."""
+    capped at 700 (so exp stays finite); in one pass where the policy offers ``kl_and_log_ratio``, else with ``old``
+    = log π_θ(a|o) when already known."""
     joint = getattr(policy, "kl_and_log_ratio", None)
     if joint is not None:
         kl, ratio = joint(theta, theta_new, batch.observations, batch.actions)
     else:
         kl = policy.kl(theta, theta_new, batch.observations)
-        ratio = (policy.log_prob(theta_new, batch.observations, batch.actions)
-                 - policy.log_prob(theta, batch.observations, batch.actions))
+        if old is None:
+            old = policy.log_prob(theta, batch.observations, batch.actions)
+        ratio = policy.log_prob(theta_new, batch.observations, batch.actions) - old
     return kl, np.minimum(np.where(batch.mask, ratio, 0.0), 700.0)
 
 
@@ -414,21 +459,29 @@ def trial_terms(policy: Policy, theta: ArrayLike, trials: ArrayLike, batch: Step
     paths: what a worker returns to check steps without sending its paths."""
     theta = check_theta(theta, policy.n_params)
     candidates = np.asarray(trials, dtype=np.float64)
-    objective, settings, mask, lengths = reduction.objective, reduction.settings, batch.mask, batch.lengths
-    w = objective.metric_weights(mask, lengths)
-    if settings.estimator == "reinforce":
-        R = objective.path_values(batch.rewards, mask, lengths)
-        signal, unit = R[:, None] * mask, mask.astype(np.float64)
-    else:
-        terms = objective.gradient_terms(batch.rewards, mask, lengths, settings.trace(objective))
-        signal, unit = terms.signal, terms.unit
+    mask = batch.mask
+    w, signal, unit = trial_weights(batch, reduction)
     N, K = batch.n_paths, candidates.shape[0]
     out = [np.zeros((N, K)) for _ in range(3)]
+    old = None if hasattr(policy, "kl_and_log_ratio") else policy.log_prob(theta, batch.observations, batch.actions)
     for k in range(K):
         theta_k = check_theta(candidates[k], policy.n_params)
-        kl, log_ratio = _kl_and_log_ratio(policy, theta, theta_k, batch)
-        out[0][:, k] = (np.where(mask, kl, 0.0) * w).sum(axis=1)
+        kl, log_ratio = _kl_and_log_ratio(policy, theta, theta_k, batch, old)
+        out[0][:, k] = row_sums(np.where(mask, kl, 0.0) * w)
         excess = np.expm1(log_ratio)
-        out[1][:, k] = (excess * signal).sum(axis=1)
-        out[2][:, k] = (excess * unit).sum(axis=1)
+        out[1][:, k] = row_sums(excess * signal)
+        out[2][:, k] = row_sums(excess * unit)
     return TrialSums(*out)
+
+
+def trial_outcomes(trials: TrialSums, est: Estimate) -> list[tuple[float, float]]:
+    """Per candidate k, the sampled KL c Σ_i kl_{i,k} (c the metric's factor) and the surrogate change
+    (1/N) Σ_i (signal_{i,k} − b·unit_{i,k}) with the estimate's constant baseline b (REINFORCE's per-component
+    optimal one is replaced by the mean return, as in :class:`Estimate`'s weights): the step check of both
+    gathers, from per-path :class:`~covariant.batch.TrialSums` summed in path order."""
+    b = est.gradient.baseline_value
+    if not math.isfinite(b):
+        b = float(est.sums.values.mean()) if est.gradient.estimator == "reinforce" else 0.0
+    kl = trials.kl.sum(axis=0) * est.metric_factor
+    surrogate = (trials.signal - b * trials.unit).sum(axis=0) / est.sums.n_paths
+    return [(float(kl[k]), float(surrogate[k])) for k in range(kl.shape[0])]
