@@ -1,0 +1,290 @@
+"""Deep-RL comparison (issue 12): covariant's natural gradient — a 64-64 tanh network, a linear policy and a linear
+policy over random Fourier (RBF) features — against sb3-contrib TRPO and tianshou NPG with the same network, on the
+same env-step budget, side by side.
+
+For each task and seed the learners run one after another, each in its own process (ours in this Python, the peers
+in their own venvs), the order alternating with the seed (even seeds: ours first; odd seeds: the peers first), every
+one given the same torch threads (``--threads``, default 1; sb3's default of 2 threads slows it 3–5× under load),
+and the same OpenMP/BLAS threads (numpy's linear algebra: ours' linear policies solve their metric with it).
+
+Every learner logs the same learning curve: one point per update — the env-steps so far, the mean return of the
+training episodes that finished since the previous point, and how many finished. The **final return** of a run is
+the episode-weighted mean of those returns over the points that end after 0.9 × budget: the mean return of the
+training episodes of the last 10 % of the budget (the stochastic policy's, the same for all learners; no separate
+evaluation). A run whose last 10 % saw no finished episode falls back to its last point with episodes. **Wall time**
+is the training alone, measured inside each learner's process (imports and start-up excluded).
+
+Budgets (``--budget`` overrides all): CartPole-v1 and Acrobot-v1 100 000 env-steps; Pendulum-v1 200 000; the MuJoCo
+v5 tasks Hopper, HalfCheetah, Swimmer and Walker2d 1 000 000 (the budget of Duan et al. 2016 and Henderson et al.
+2018 for these tasks).
+
+Learners (``--learners``):
+
+* ``covariant-mlp`` — ``covariant.training.train(env=…, policy="mlp:64,64")``: the natural gradient with the per-step
+  metric normalised per visited step (TRPO's mean KL) as the exact Gauss–Newton product, CG with damping 0.1 (TRPO's)
+  to relative tolerance 1e-3, the backtracking step of metric length 0.1 (sampled KL ≤ 0.01, TRPO's target), GPOMDP
+  with the per-time mean baseline (``--baseline value --gae-lambda L`` for the fitted linear V with GAE), the finite
+  (undiscounted) objective, the env's own time limit; weights from the run's seed. The same settings as
+  benchmarks/bench_cartpole_mlp.py.
+* ``covariant-linear`` — a linear policy over the raw observations with a constant feature (softmax for Discrete,
+  Gaussian with a learned state-free log σ for Box actions), otherwise the same settings but no damping (the metric
+  is small and solved exactly: ours' default solver).
+* ``covariant-rbf`` — the same over ``fourier:COUNT:BANDWIDTH`` random Fourier features (Rahimi & Recht 2007; the
+  RBF policies of Rajeswaran et al. 2017), 256 features of bandwidth 1 unless ``--rbf`` says otherwise.
+* ``sb3-trpo`` — benchmarks/peers/sb3_trpo.py: sb3-contrib TRPO, default MlpPolicy (64-64 tanh actor and critic) and
+  hyperparameters (2048 env-steps per update).
+* ``tianshou-npg`` — benchmarks/peers/tianshou_npg.py: tianshou NPG, 64-64 tanh actor and critic, NPG's defaults,
+  2048 env-steps per update.
+
+Episodes per update of ours (``--episodes`` overrides): 10 (CartPole, Acrobot, Pendulum — Pendulum's 200-step
+episodes make 2000 env-steps, TRPO's rollout —, Hopper, Walker2d), 4 for HalfCheetah and Swimmer (always 1000 steps).
+Ours steps ``min(episodes, 10)`` environment copies side by side.
+
+Writes the record (``--out``, default benchmarks/results/deeprl.json): one row per task and learner with the median
+and range of the final return and the wall time over seeds, the wall time over sb3 TRPO's (median of the per-seed
+ratios), and every run with its curve; and one figure per task (median and min–max band over seeds of the return
+against env-steps) under ``--figures`` (default docs/deeprl/TASK.png).
+
+    python benchmarks/bench_deeprl.py [--tasks CartPole-v1 …] [--seeds 5] [--budget N] [--threads 1]
+        [--learners covariant-mlp … sb3-trpo tianshou-npg] [--sb3-python PATH] [--tianshou-python PATH]
+    peers' venvs: bash benchmarks/peers/setup_sb3.sh; bash benchmarks/peers/setup_tianshou.sh
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import ROOT, machine_meta, write_results  # noqa: E402
+
+HERE = Path(__file__).resolve().parent
+PEERS = HERE / "peers"
+LEARNERS = ("covariant-mlp", "covariant-linear", "covariant-rbf", "sb3-trpo", "tianshou-npg")
+FINAL_FRACTION = 0.1
+
+
+@dataclass(frozen=True)
+class Task:
+    budget: int
+    episodes: int
+
+
+TASKS: dict[str, Task] = {
+    "CartPole-v1": Task(100_000, 10), "Acrobot-v1": Task(100_000, 10), "Pendulum-v1": Task(200_000, 10),
+    "Hopper-v5": Task(1_000_000, 10), "HalfCheetah-v5": Task(1_000_000, 4), "Swimmer-v5": Task(1_000_000, 4),
+    "Walker2d-v5": Task(1_000_000, 10),
+}
+
+
+def final_return(curve: list[list[Any]], budget: int) -> float | None:
+    """The episode-weighted mean return of the curve's points that end after (1 − FINAL_FRACTION) × budget; the last
+    point with episodes if none does; None if no episode finished at all."""
+    points = [(s, r, n) for s, r, n in curve if r is not None and n > 0]
+    if not points:
+        return None
+    tail = [(r, n) for s, r, n in points if s > (1.0 - FINAL_FRACTION) * budget] or [points[-1][1:]]
+    return sum(r * n for r, n in tail) / sum(n for _, n in tail)
+
+
+def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str, Any]:
+    """The options of ``covariant.training.train`` for one of ours' learners on ``task``."""
+    episodes = args.episodes or TASKS[task].episodes
+    common = dict(env=task, iterations=10**7, episodes=episodes, num_envs=min(episodes, 10), metric="per-step",
+                  metric_scale="step", tol=args.tol, step=f"backtracking:{args.step}", baseline=args.baseline,
+                  gae_lambda=args.gae_lambda, torch_threads=args.threads)
+    if learner == "covariant-mlp":
+        return {**common, "policy": "mlp:64,64", "damping": args.damping}
+    if learner == "covariant-linear":
+        return {**common, "features": "identity", "bias": True}
+    return {**common, "features": f"fourier:{args.rbf}", "bias": True}
+
+
+def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Namespace) -> dict[str, Any]:
+    """One run of ours (called in a child process: see ``--one``)."""
+    import statistics as st
+
+    from covariant.training import train
+
+    def stop_at_budget(state: Any) -> None:
+        if state.total_steps >= budget:
+            state.stop = True
+
+    options = ours_settings(learner, task, args)
+    t0 = time.perf_counter()
+    result = train(seed=seed, callbacks=[stop_at_budget], **options)
+    seconds = time.perf_counter() - t0
+    history = result.history
+    curve = [[int(h["total_steps"]), float(h["J"]) if h.get("J") is not None else None, int(h.get("episodes", 0))]
+             for h in history]
+    torch = sys.modules.get("torch")  # imported by the network policy only
+    return {"train_steps": int(history[-1]["total_steps"]) if history else 0, "seconds": seconds, "curve": curve,
+            "updates": len(history), "accepted": sum(bool(h.get("accepted")) for h in history),
+            "diverged": bool(history and history[-1].get("diverged")),
+            "cg_iterations_median": st.median(h.get("solver_iterations") or 0 for h in history) if history else None,
+            "settings": {k: v for k, v in options.items() if k not in ("env", "iterations")},
+            "torch_threads": torch.get_num_threads() if torch is not None else None}
+
+
+def child(command: list[str], threads: int, env: dict[str, str] | None = None) -> dict[str, Any]:
+    """The last JSON line a child process prints; a RuntimeError with its stderr's tail if it fails. The child's
+    OpenMP/BLAS threads are pinned to ``threads`` as well (numpy's linear algebra, and torch's default)."""
+    pinned = {name: str(threads) for name in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS")}
+    out = subprocess.run(command, capture_output=True, text=True, env={**(env or os.environ), **pinned})
+    if out.returncode != 0:
+        tail = "\n".join(out.stderr.strip().splitlines()[-5:])
+        raise RuntimeError(f"{' '.join(command[:4])} … exited {out.returncode}: {tail}")
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Namespace) -> dict[str, Any]:
+    """One run of ``learner`` in its own process; the row of the record."""
+    threads = ["--threads", str(args.threads)]
+    if learner.startswith("covariant-"):
+        passed = ["--tol", str(args.tol), "--step", str(args.step), "--damping", str(args.damping), "--baseline",
+                  args.baseline, "--gae-lambda", str(args.gae_lambda), "--rbf", args.rbf]
+        if args.episodes:
+            passed += ["--episodes", str(args.episodes)]
+        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
+        data = child([sys.executable, str(Path(__file__).resolve()), "--one", learner, task, str(seed), str(budget),
+                      *threads, *passed], args.threads, env)
+    elif learner == "sb3-trpo":
+        data = child([args.sb3_python, str(PEERS / "sb3_trpo.py"), "--env", task, "--seed", str(seed), "--budget",
+                      str(budget), *threads], args.threads)
+    else:
+        data = child([args.tianshou_python, str(PEERS / "tianshou_npg.py"), "--env", task, "--seed", str(seed),
+                      "--budget", str(budget), *threads], args.threads)
+    keep = ("train_steps", "seconds", "curve", "updates", "accepted", "diverged", "cg_iterations_median", "settings",
+            "torch_threads", "version")
+    return {"task": task, "learner": learner, "seed": seed, "budget": budget,
+            "final_return": final_return(data["curve"], budget), **{k: data[k] for k in keep if k in data}}
+
+
+def summarize(runs: list[dict[str, Any]], tasks: list[str], learners: list[str]) -> list[dict[str, Any]]:
+    """One row per task and learner: median and range of the final return and of the wall time over seeds, and the
+    median over seeds of the wall time / sb3 TRPO's on the same seed."""
+    rows = []
+    for task in tasks:
+        trpo = {r["seed"]: r["seconds"] for r in runs if r["task"] == task and r["learner"] == "sb3-trpo"}
+        for learner in learners:
+            mine = [r for r in runs if r["task"] == task and r["learner"] == learner]
+            if not mine:
+                continue
+            finals = [r["final_return"] for r in mine if r["final_return"] is not None]
+            walls = [r["seconds"] for r in mine]
+            ratios = [r["seconds"] / trpo[r["seed"]] for r in mine if r["seed"] in trpo]
+            rows.append({"task": task, "learner": learner, "seeds": len(mine), "budget": mine[0]["budget"],
+                         "final_median": statistics.median(finals) if finals else None,
+                         "final_min": min(finals) if finals else None, "final_max": max(finals) if finals else None,
+                         "wall_median": statistics.median(walls), "wall_min": min(walls), "wall_max": max(walls),
+                         "wall_over_trpo": statistics.median(ratios) if ratios and learner != "sb3-trpo" else None,
+                         "runs": mine})
+    return rows
+
+
+def plot(task: str, runs: list[dict[str, Any]], budget: int, path: Path) -> None:
+    """Median and min–max band over seeds of each learner's return against env-steps (each curve held constant
+    between its points), on a grid of 200 env-step counts."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    grid = np.linspace(0, budget, 201)[1:]
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for learner in LEARNERS:
+        curves = []
+        for r in (r for r in runs if r["task"] == task and r["learner"] == learner):
+            pts = [(s, v) for s, v, n in r["curve"] if v is not None and n > 0]
+            if not pts:
+                continue
+            steps, values = np.array([p[0] for p in pts], float), np.array([p[1] for p in pts], float)
+            idx = np.searchsorted(steps, grid, side="right") - 1
+            curves.append(np.where(idx >= 0, values[np.clip(idx, 0, None)], np.nan))
+        if not curves:
+            continue
+        stack = np.vstack(curves)
+        with np.errstate(all="ignore"):
+            ok = ~np.all(np.isnan(stack), axis=0)
+            med = np.full(grid.shape, np.nan)
+            lo, hi = med.copy(), med.copy()
+            med[ok] = np.nanmedian(stack[:, ok], axis=0)
+            lo[ok], hi[ok] = np.nanmin(stack[:, ok], axis=0), np.nanmax(stack[:, ok], axis=0)
+        line, = ax.plot(grid, med, label=f"{learner} ({len(curves)})")
+        ax.fill_between(grid, lo, hi, color=line.get_color(), alpha=0.2, linewidth=0)
+    ax.set_xlabel("env-steps")
+    ax.set_ylabel("mean training-episode return")
+    ax.set_title(f"{task}: median and min–max over seeds")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
+    ap.add_argument("--seeds", type=int, default=5)
+    ap.add_argument("--seed-list", type=int, nargs="*", default=None, help="these seeds instead of 0 … seeds − 1")
+    ap.add_argument("--budget", type=int, default=None, help="env-steps per run for every task (default: per task)")
+    ap.add_argument("--learners", nargs="+", default=list(LEARNERS), choices=LEARNERS)
+    ap.add_argument("--threads", type=int, default=1, help="torch threads of every learner")
+    ap.add_argument("--episodes", type=int, default=None, help="ours: episodes per update (default: per task)")
+    ap.add_argument("--damping", type=float, default=0.1, help="covariant-mlp: CG damping")
+    ap.add_argument("--tol", type=float, default=1e-3, help="ours: CG relative tolerance")
+    ap.add_argument("--step", type=float, default=0.1, help="ours: backtracking metric length (KL ≤ step²)")
+    ap.add_argument("--baseline", default="mean", help="ours: mean (per time step) or value (fitted V, GAE)")
+    ap.add_argument("--gae-lambda", type=float, default=1.0)
+    ap.add_argument("--rbf", default="256:1.0", help="covariant-rbf: COUNT:BANDWIDTH of the Fourier features")
+    ap.add_argument("--sb3-python", default=str(HERE / ".venv-sb3" / "bin" / "python"))
+    ap.add_argument("--tianshou-python", default=str(HERE / ".venv-tianshou" / "bin" / "python"))
+    ap.add_argument("--out", default=str(HERE / "results" / "deeprl.json"))
+    ap.add_argument("--figures", default=str(ROOT / "docs" / "deeprl"), help="folder of the figures (TASK.png)")
+    ap.add_argument("--one", nargs=4, metavar=("LEARNER", "TASK", "SEED", "BUDGET"), help=argparse.SUPPRESS)
+    return ap
+
+
+def main(argv: list[str]) -> None:
+    args = parser().parse_args(argv)
+    if args.one:  # a child process: one run of ours
+        learner, task, seed, budget = args.one
+        print(json.dumps(run_ours(learner, task, int(seed), int(budget), args)), flush=True)
+        return
+    for learner, python in (("sb3-trpo", args.sb3_python), ("tianshou-npg", args.tianshou_python)):
+        if learner in args.learners and not Path(python).exists():
+            raise SystemExit(f"{learner}: no peer python at {python} (run benchmarks/peers/setup_*.sh, or give "
+                             f"--{learner.split('-')[0]}-python)")
+    seeds = args.seed_list if args.seed_list else list(range(args.seeds))
+    runs: list[dict[str, Any]] = []
+    for task in args.tasks:
+        budget = args.budget or TASKS[task].budget
+        for seed in seeds:
+            order = list(args.learners) if seed % 2 == 0 else list(reversed(args.learners))
+            for learner in order:
+                row = run_one(learner, task, seed, budget, args)
+                runs.append(row)
+                print(json.dumps({k: v for k, v in row.items() if k != "curve"}), flush=True)
+        plot(task, runs, budget, Path(args.figures) / f"{task}.png")
+    rows = summarize(runs, args.tasks, args.learners)
+    for r in rows:
+        print(f"{r['task']:15s} {r['learner']:17s} final {r['final_median']} [{r['final_min']}, {r['final_max']}] "
+              f"wall {r['wall_median']:.1f} s  /TRPO {r['wall_over_trpo']}")
+    write_results(args.out, machine_meta(tasks=args.tasks, seeds=seeds, learners=args.learners, threads=args.threads,
+                                         budgets={t: args.budget or TASKS[t].budget for t in args.tasks},
+                                         final_return=f"mean training-episode return over the last "
+                                                      f"{FINAL_FRACTION:.0%} of the budget",
+                                         damping=args.damping, tol=args.tol, step=args.step, baseline=args.baseline,
+                                         gae_lambda=args.gae_lambda, rbf=args.rbf, episodes=args.episodes), rows)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

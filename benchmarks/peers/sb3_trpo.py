@@ -1,0 +1,70 @@
+"""Peer runner: sb3-contrib 2.9 TRPO (default MlpPolicy — 64-64 tanh actor and critic — and default
+hyperparameters) on any Gymnasium environment id, for a fixed env-step budget, logging its learning curve.
+
+Run with the benchmark's own venv (see setup_sb3.sh), never the project's:
+
+    benchmarks/.venv-sb3/bin/python benchmarks/peers/sb3_trpo.py --env Hopper-v5 --seed 0 --budget 1000000 --threads 1
+
+The curve has one point per rollout (TRPO's default n_steps = 2048 env-steps): the env-steps so far, the mean return
+of the training episodes that finished in that rollout (null if none did) and how many finished. Prints one JSON
+object; ``seconds`` is the wall time of ``learn`` alone (imports and the model's construction excluded).
+"""
+import argparse
+import json
+import sys
+import time
+
+import gymnasium
+import numpy as np
+import sb3_contrib
+import stable_baselines3
+import torch
+from sb3_contrib import TRPO
+from stable_baselines3.common.callbacks import BaseCallback
+
+
+class CurveCallback(BaseCallback):
+    """Collects the returns of the training episodes that finish (the Monitor wrapper's ``episode`` info) and, at
+    the end of each rollout, appends [env-steps so far, their mean or None, their count]."""
+
+    def __init__(self):
+        super().__init__()
+        self.curve = []
+        self._returns = []
+
+    def _on_step(self):
+        for info in self.locals["infos"]:
+            if "episode" in info:
+                self._returns.append(float(info["episode"]["r"]))
+        return True
+
+    def _on_rollout_end(self):
+        mean = float(np.mean(self._returns)) if self._returns else None
+        self.curve.append([int(self.num_timesteps), mean, len(self._returns)])
+        self._returns = []
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--env", required=True)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--budget", type=int, required=True, help="env-steps of training")
+    ap.add_argument("--threads", type=int, default=None, help="pin torch's threads (default: torch's own)")
+    args = ap.parse_args(argv)
+    if args.threads is not None:
+        torch.set_num_threads(args.threads)
+    model = TRPO("MlpPolicy", args.env, seed=args.seed, device="cpu", verbose=0)
+    cb = CurveCallback()
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=args.budget, callback=cb)
+    seconds = time.perf_counter() - t0
+    print(json.dumps({"peer": "sb3-contrib", "version": sb3_contrib.__version__,
+                      "stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__,
+                      "gymnasium": gymnasium.__version__, "algorithm": "TRPO", "policy": "MlpPolicy (defaults)",
+                      "env": args.env, "seed": args.seed, "train_steps": int(model.num_timesteps),
+                      "seconds": seconds, "curve": cb.curve, "torch_threads": torch.get_num_threads(),
+                      "python": sys.version.split()[0]}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,46 @@
+"""The deep-RL benchmark's bookkeeping (benchmarks/bench_deeprl.py): the final return of a learning curve, the
+per-task summary, and one run of ours through the same child-process path the benchmark uses."""
+
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import bench_deeprl  # noqa: E402
+
+
+def test_final_return_is_the_episode_weighted_mean_of_the_last_tenth():
+    # budget 1000: points ending after 900 count; (950: 3 episodes of mean 10) and (1010: 1 of 30) → (30 + 30) / 4
+    curve = [[300, 1.0, 5], [600, 2.0, 5], [900, 100.0, 2], [950, 10.0, 3], [1010, 30.0, 1]]
+    assert bench_deeprl.final_return(curve, 1000) == pytest.approx(15.0)
+
+
+def test_final_return_falls_back_to_the_last_point_with_episodes():
+    curve = [[400, 5.0, 2], [800, -3.0, 4], [1000, None, 0]]
+    assert bench_deeprl.final_return(curve, 1000) == -3.0
+    assert bench_deeprl.final_return([[1000, None, 0]], 1000) is None
+
+
+def test_summary_ratios_are_per_seed_against_trpo():
+    runs = [{"task": "T", "learner": "sb3-trpo", "seed": s, "budget": 10, "final_return": 1.0, "seconds": w}
+            for s, w in ((0, 10.0), (1, 20.0), (2, 40.0))]
+    runs += [{"task": "T", "learner": "covariant-mlp", "seed": s, "budget": 10, "final_return": f, "seconds": w}
+             for s, f, w in ((0, 3.0, 5.0), (1, None, 2.0), (2, 1.0, 40.0))]
+    rows = bench_deeprl.summarize(runs, ["T"], ["covariant-mlp", "sb3-trpo"])
+    ours, trpo = rows
+    assert (ours["final_median"], ours["final_min"], ours["final_max"]) == (2.0, 1.0, 3.0)
+    assert ours["wall_over_trpo"] == pytest.approx(0.5)  # ratios 0.5, 0.1, 1.0
+    assert trpo["wall_over_trpo"] is None and trpo["wall_median"] == 20.0
+
+
+def test_one_run_of_ours_logs_its_curve_from_the_real_environment():
+    args = bench_deeprl.parser().parse_args(["--learners", "covariant-linear", "--episodes", "4"])
+    row = bench_deeprl.run_one("covariant-linear", "CartPole-v1", 0, 300, args)
+    steps = [p[0] for p in row["curve"]]
+    assert steps == sorted(steps) and steps[-1] == row["train_steps"] >= 300 > steps[-2]
+    # CartPole pays 1 per step and each update plays 4 whole episodes: the mean return is the mean length
+    lengths = [b - a for a, b in zip([0, *steps], steps)]
+    assert [p[1] for p in row["curve"]] == pytest.approx([n / 4 for n in lengths])
+    assert all(p[2] == 4 for p in row["curve"]) and row["final_return"] is not None
