@@ -47,6 +47,7 @@ against env-steps) under ``--figures`` (default docs/deeprl/TASK.png).
 
     python benchmarks/bench_deeprl.py [--tasks CartPole-v1 …] [--seeds 5] [--budget N] [--threads 1]
         [--learners covariant-mlp … sb3-trpo tianshou-npg] [--sb3-python PATH] [--tianshou-python PATH]
+    python benchmarks/bench_deeprl.py --from A.json B.json …   # runs made in pieces (tasks, seeds) as one record
     peers' venvs: bash benchmarks/peers/setup_sb3.sh; bash benchmarks/peers/setup_tianshou.sh
 """
 
@@ -230,6 +231,21 @@ def plot(task: str, runs: list[dict[str, Any]], budget: int, path: Path) -> None
     plt.close(fig)
 
 
+def gather(args: argparse.Namespace) -> None:
+    """``--from``: the runs of several records of this script as one record (its meta lists theirs) and figures."""
+    metas, runs = [], []
+    for source in args.sources:
+        data = json.loads(Path(source).read_text(encoding="utf-8"))
+        metas.append(data["meta"])
+        runs += [run for row in data["rows"] for run in row["runs"]]
+    tasks = [t for t in TASKS if any(r["task"] == t for r in runs)]
+    learners = [name for name in LEARNERS if any(r["learner"] == name for r in runs)]
+    for task in tasks:
+        plot(task, runs, max(r["budget"] for r in runs if r["task"] == task), Path(args.figures) / f"{task}.png")
+    write_results(args.out, machine_meta(tasks=tasks, learners=learners, sources=metas,
+                                         final_return=metas[0]["final_return"]), summarize(runs, tasks, learners))
+
+
 def parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--tasks", nargs="+", default=list(TASKS), choices=list(TASKS))
@@ -249,6 +265,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--tianshou-python", default=str(HERE / ".venv-tianshou" / "bin" / "python"))
     ap.add_argument("--out", default=str(HERE / "results" / "deeprl.json"))
     ap.add_argument("--figures", default=str(ROOT / "docs" / "deeprl"), help="folder of the figures (TASK.png)")
+    ap.add_argument("--from", dest="sources", nargs="+", default=None, metavar="RECORD",
+                    help="run nothing: gather the runs of these records (of this script) into one record and figures")
     ap.add_argument("--one", nargs=4, metavar=("LEARNER", "TASK", "SEED", "BUDGET"), help=argparse.SUPPRESS)
     return ap
 
@@ -258,6 +276,9 @@ def main(argv: list[str]) -> None:
     if args.one:  # a child process: one run of ours
         learner, task, seed, budget = args.one
         print(json.dumps(run_ours(learner, task, int(seed), int(budget), args)), flush=True)
+        return
+    if args.sources:
+        gather(args)
         return
     for learner, python in (("sb3-trpo", args.sb3_python), ("tianshou-npg", args.tianshou_python)):
         if learner in args.learners and not Path(python).exists():
