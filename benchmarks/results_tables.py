@@ -55,6 +55,16 @@ TABLES: dict[str, TableSpec] = {
         Column("dense / covariant", lambda r: r.get("ratio"), lambda v: "–" if v is None else f"{v:.0f}×"),
         Column("max \\|difference\\|", lambda r: r.get("max_abs_diff"), _num(".1e")),
     )),
+    "deeprl": TableSpec("deeprl.json", (
+        Column("task", lambda r: r["task"], align="left"),
+        Column("learner", lambda r: r["learner"], align="left"),
+        Column("seeds", lambda r: r["seeds"]),
+        Column("env-steps", lambda r: r["budget"], lambda v: f"{v:,}".replace(",", " ")),
+        Column("median final return (range)", lambda r: (r["final_median"], r["final_min"], r["final_max"]),
+               lambda v: "–" if v[0] is None else f"{v[0]:.1f} ({v[1]:.1f} – {v[2]:.1f})"),
+        Column("median wall [s]", lambda r: r["wall_median"], _num(".1f")),
+        Column("wall / TRPO", lambda r: r.get("wall_over_trpo"), lambda v: "–" if v is None else f"{v:.2f}×"),
+    )),
 }
 
 
