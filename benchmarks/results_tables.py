@@ -94,6 +94,16 @@ TABLES: dict[str, TableSpec] = {
         Column("local / this (medians)", lambda r: r["speedup_median"], lambda v: f"×{v:.2f}"),
         Column("per repeat", lambda r: (r["ratio_min"], r["ratio_max"]), lambda v: f"×{v[0]:.2f}–{v[1]:.2f}"),
     )),
+    "deeprl": TableSpec("deeprl.json", (
+        Column("task", lambda r: r["task"], align="left"),
+        Column("learner", lambda r: r["learner"], align="left"),
+        Column("seeds", lambda r: r["seeds"]),
+        Column("env-steps", lambda r: r["budget"], lambda v: f"{v:,}".replace(",", " ")),
+        Column("median final return (range)", lambda r: (r["final_median"], r["final_min"], r["final_max"]),
+               lambda v: "–" if v[0] is None else f"{v[0]:.1f} ({v[1]:.1f} – {v[2]:.1f})"),
+        Column("median wall [s]", lambda r: r["wall_median"], _num(".1f")),
+        Column("wall / TRPO", lambda r: r.get("wall_over_trpo"), lambda v: "–" if v is None else f"{v:.2f}×"),
+    )),
 }
 
 
