@@ -22,7 +22,8 @@ RESULTS_DIR = ROOT / "benchmarks" / "results"
 
 
 def provenance() -> dict[str, Any]:
-    """The command line (relative to the repository), the commit checked out and whether the sources differ from it."""
+    """The command line (relative to the repository), the commit checked out and whether the sources differ from it
+    (the code and the scripts: records and the markdown they feed are not sources)."""
     def git(*args: str) -> str:
         try:
             return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
@@ -34,7 +35,8 @@ def provenance() -> dict[str, Any]:
     except ValueError:
         script_text = str(script)
     return {"command": "python " + shlex.join([script_text, *sys.argv[1:]]), "commit": git("rev-parse", "HEAD"),
-            "dirty": bool(git("status", "--porcelain", "--untracked-files=no", "--", "src", "benchmarks"))}
+            "dirty": bool(git("status", "--porcelain", "--untracked-files=no", "--", "src", "benchmarks",
+                              ":!benchmarks/results", ":!benchmarks/*.md"))}
 
 
 def machine_meta(**extra: Any) -> dict[str, Any]:

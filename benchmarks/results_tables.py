@@ -97,6 +97,19 @@ def _tetris_eval(r: dict[str, Any]) -> str:
     return f"{bound}{ev['mean_lines']:,.0f}{se}"
 
 
+def _speed(unit: str | None, v: Any) -> str:
+    """An env-steps/s figure with spaces between thousands (12 448), a ratio as 145× (3.9× below 10)."""
+    if v is None:
+        return "–"
+    if unit == "ratio":
+        return f"{v:.1f}×" if v < 10 else f"{v:.0f}×"
+    return f"{v:,.0f}".replace(",", " ")
+
+
+def _speed_range(r: dict[str, Any]) -> str:
+    return f"{_speed(r.get('unit'), r.get('min'))} – {_speed(r.get('unit'), r.get('max'))}"
+
+
 TABLES: dict[str, TableSpec] = {
     "exact": TableSpec("exact.json", (
         Column("S", lambda r: r["S"]),
@@ -156,7 +169,7 @@ TABLES: dict[str, TableSpec] = {
         _text("against", "baseline"),
         Column("× (best of repeats)", lambda r: r["speedup_vs_local"], _times()),
         Column("× (median)", lambda r: r["median_speedup_vs_local"], _times()),
-    ), _has("paths_per_s")),
+    ), lambda data: list(data["meta"]["sampling"])),
     "tetris-speed": TableSpec("tetris.json", (
         _text("what", "what"),
         Column("placements/s, 1 thread", lambda r: r.get("placements_per_second"), _num(",.0f")),
@@ -274,6 +287,42 @@ TABLES: dict[str, TableSpec] = {
             f"{k} {v:.2f}× ({r['ratio_range'][k][0]:.2f}–{r['ratio_range'][k][1]:.2f})"
             for k, v in r["ratio_median"].items()), align="left"),
         Column("max relative difference", lambda r: r.get("relative_difference_gn_vs_double_backprop"), _num(".1e")),
+    )),
+    "lqr-speed": TableSpec("lqr.json", (
+        Column("measurement", lambda r: r.get("speed"), align="left"),
+        Column("median", lambda r: _speed(r.get("unit"), r.get("median"))),
+        Column("range over repeats", _speed_range),
+        Column("repeats", lambda r: len(r.get("values", []))),
+    ), _has("speed")),
+    "cartpole-loop": TableSpec("cartpole_loop.json", (
+        Column("copies E", lambda r: r["num_envs"]),
+        Column("episodes × iterations", lambda r: f"{r['episodes']} × {r['iterations']}"),
+        Column("env-steps", lambda r: r["env_steps"]),
+        Column("learning loop [steps/s]", lambda r: r["loop_steps_per_s"], _num(",.0f")),
+        Column("Gymnasium vector env alone [steps/s]", lambda r: r["gym_steps_per_s"], _num(",.0f")),
+        Column("loop / env: min – median – max", lambda r: r["ratio"],
+               lambda v: f"{v['min']:.2f} – {v['median']:.2f} – {v['max']:.2f}"),
+        Column("loop, rollout=gymnasium [steps/s]", lambda r: r["loop_gymnasium_steps_per_s"], _num(",.0f")),
+        Column("same numbers", lambda r: "yes" if r["identical_histories"] else "NO"),
+    )),
+    "ray-train": TableSpec("ray.json", (
+        Column("configuration", lambda r: r["config"], align="left"),
+        Column("backend", lambda r: r["backend"], align="left"),
+        Column("gather", lambda r: r["gather"], align="left"),
+        Column("median [s/iteration]", lambda r: r["median_s"], _num(".3f")),
+        Column("best [s/iteration]", lambda r: r["best_s"], _num(".3f")),
+        Column("local / this (medians)", lambda r: r["speedup_median"], lambda v: f"×{v:.2f}"),
+        Column("per repeat", lambda r: (r["ratio_min"], r["ratio_max"]), lambda v: f"×{v[0]:.2f}–{v[1]:.2f}"),
+    )),
+    "deeprl": TableSpec("deeprl.json", (
+        Column("task", lambda r: r["task"], align="left"),
+        Column("learner", lambda r: r["learner"], align="left"),
+        Column("seeds", lambda r: r["seeds"]),
+        Column("env-steps", lambda r: r["budget"], lambda v: f"{v:,}".replace(",", " ")),
+        Column("median final return (range)", lambda r: (r["final_median"], r["final_min"], r["final_max"]),
+               lambda v: "–" if v[0] is None else f"{v[0]:.1f} ({v[1]:.1f} – {v[2]:.1f})"),
+        Column("median wall [s]", lambda r: r["wall_median"], _num(".1f")),
+        Column("wall / TRPO", lambda r: r.get("wall_over_trpo"), lambda v: "–" if v is None else f"{v:.2f}×"),
     )),
 }
 

@@ -96,6 +96,8 @@ OPTIONS: tuple[Option, ...] = (
        minimum=0.0, maximum=1.0),
     _o("solver", "str", "linear solver for G⁺g", "auto", choices=("auto", "pinv", "cholesky", "cg", "woodbury")),
     _o("damping", "float", "metric damping δ: solve (G + δI)x = g", 0.0, minimum=0.0),
+    _o("relative-damping", "float", "add ρ·λ_max(G) to the damping (λ_max by Lanczos, each iteration) (default: "
+       "1e-4 for a network policy's per-step metric with --damping 0, else 0)", minimum=0.0, metavar="RHO"),
     _o("tol", "float", "CG relative tolerance", 1e-10, minimum=0.0, exclusive=True),
     _o("max-iter", "int", "CG iteration limit (default min(10n, 1000))", minimum=1),
     _o("critic-lambda", "float", "nac: the critic's trace λ in [0, 1]", 0.0, minimum=0.0, maximum=1.0),
@@ -107,11 +109,15 @@ OPTIONS: tuple[Option, ...] = (
     _o("kernel", "str", "finite model: the path kernel (identical paths)", "numpy", choices=("numpy", "numba"),
        problems=("model",)), _o("workers", "int", "ray: tasks per batch (default: the cluster's CPUs)", minimum=1),
     _o("ray-address", "str", "ray: join this cluster (auto, or ray://HEAD:10001) (default: start a local one)"),
-    _o("gather", "str", "what the sampler returns: paths, or per-path statistics (sums only; Tetris always)",
-       {"model": "paths", "env": "paths", "tetris": "statistics"},
-       choices={"model": ("paths", "statistics"), "env": ("paths", "statistics"), "tetris": ("statistics",)}),
+    _o("gather", "str", "what the sampler returns: paths, per-path statistics (sums only; Tetris always), or auto: "
+       "statistics wherever the settings allow, else paths (the same numbers either way)",
+       {"model": "auto", "env": "auto", "tetris": "statistics"},
+       choices={"model": ("auto", "paths", "statistics"), "env": ("auto", "paths", "statistics"),
+                "tetris": ("statistics",)}),
     _o("checkpoint-every", "int", "write a checkpoint into OUT/checkpoint every K iterations (and after the last; "
        "0: never)", 0, minimum=0, metavar="K"),
+    _o("tensorboard", "bool", "write TensorBoard event files into OUT/tensorboard while the run goes on (default: "
+       "when the tensorboard package is installed)"),
     _o("no-exact", "bool", "do not record the exact J of each iterate", False, problems=("model", "env")),
     _o("out", "str", "output folder (no default: required, here or in the config file)", metavar="DIR"), # Gymnasium environments
     _o("env-kwargs", "table", "keyword arguments of the environment (TOML table)", problems=("env",), cli=False),

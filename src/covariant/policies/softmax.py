@@ -30,20 +30,39 @@ def softmax_fisher_blocks(probs: NDArray[np.float64]) -> NDArray[np.float64]:
     likely action taken over the other entries directly, so every entry keeps full relative accuracy even for a nearly
     deterministic policy (where 1 − π_a would cancel catastrophically)."""
     rows, top = np.arange(probs.shape[0]), probs.argmax(axis=1)
-    others = probs.sum(axis=1, keepdims=True) - probs
+    others = _sum_last(probs)[:, None] - probs
     without_top = probs.copy()
     without_top[rows, top] = 0.0
-    others[rows, top] = without_top.sum(axis=1)
+    others[rows, top] = _sum_last(without_top)
     blocks = -probs[:, :, None] * probs[:, None, :]
     diag = np.arange(probs.shape[1])
     blocks[:, diag, diag] = probs * others
     return blocks
 
 
+def _sum_last(values: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Σ over the last axis. Under 8 terms numpy's sum adds them left to right, so a column-by-column sum is the same
+    bits without numpy's slow reductions over a short last axis (a pass per row)."""
+    A = values.shape[-1]
+    if not 0 < A < 8:
+        return values.sum(axis=-1)
+    total = values[..., 0].copy()
+    for a in range(1, A):
+        total += values[..., a]
+    return total
+
+
 def _log_softmax(logits: NDArray[np.float64]) -> NDArray[np.float64]:
-    """log π over the last axis by log-sum-exp (finite for any finite logits)."""
-    shifted = logits - logits.max(axis=-1, keepdims=True)
-    return shifted - np.log(np.exp(shifted).sum(axis=-1, keepdims=True))
+    """log π over the last axis by log-sum-exp (finite for any finite logits); the max taken column by column (the
+    same values as ``max(axis=-1)``, without a short-axis reduction)."""
+    if logits.ndim == 0 or logits.shape[-1] == 0:
+        shifted = logits - logits.max(axis=-1, keepdims=True)
+        return shifted - np.log(np.exp(shifted).sum(axis=-1, keepdims=True))
+    top = logits[..., 0].copy()
+    for a in range(1, logits.shape[-1]):
+        np.maximum(top, logits[..., a], out=top)
+    shifted = logits - top[..., None]
+    return shifted - np.log(_sum_last(np.exp(shifted)))[..., None]
 
 
 def _check_obs_weights(weights: ArrayLike, n_observations: int) -> NDArray[np.float64]:
@@ -68,6 +87,7 @@ class _SoftmaxPolicyBase(PolicyBase):
     probabilities of the most recent θ, since exact analysis and the estimators ask for π several times at the same θ
     (gradient, metric, value, KL)."""
 
+    exact_path_sums: bool = True  # table lookups, and sums by bincount (in step order per path)
     _cache_key: bytes | None = None
     _cache_log_probs: NDArray[np.float64] | None = None
     _cache_probs: NDArray[np.float64] | None = None
@@ -303,10 +323,26 @@ class LinearSoftmaxFeaturePolicy(FeaturePolicyBase):
             raise ValueError(f"actions: expected shape {shape}, got {a.shape}")
         return check_indices(a, self.n_actions, "actions")
 
+    _rows_cache: tuple[NDArray[np.float64], bytes, NDArray[np.float64]] | None = None
+
     def log_probs(self, theta: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
-        """log π(·|x) for every action, shape (…, A), by log-sum-exp."""
+        """log π(·|x) for every action, shape (…, A), by log-sum-exp. For feature rows that cannot change — a
+        read-only array owning its data, as :class:`~covariant.samplers.cartpole.CartPoleSampler` returns — the
+        result of the last θ is kept (read-only): the estimate and the step check ask for it at the same θ."""
         W = check_theta(theta, self.n_params).reshape(self.n_actions, self._k)
-        return _log_softmax(self.scale * (self._features(x) @ W.T))
+        phi = self._features(x)
+        frozen = phi.base is None and not phi.flags.writeable
+        cache = self._rows_cache
+        if frozen and cache is not None and cache[0] is phi and cache[1] == W.tobytes():
+            return cache[2]
+        out = _log_softmax(self.scale * (phi @ W.T))
+        if frozen:
+            out.setflags(write=False)
+            self._rows_cache = (phi, W.tobytes(), out)
+        return out
+
+    def __getstate__(self) -> dict[str, object]:
+        return {k: v for k, v in self.__dict__.items() if k != "_rows_cache"}  # the cache does not travel
 
     def probs(self, theta: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
         """π(·|x), shape (…, A)."""
@@ -350,8 +386,19 @@ class LinearSoftmaxFeaturePolicy(FeaturePolicyBase):
         return DenseMetric(self.scale ** 2 * G.reshape(A * k, A * k))
 
     def kl(self, theta: ArrayLike, theta_new: ArrayLike, x: ArrayLike) -> NDArray[np.float64]:
+        return self._kl(self.log_probs(theta, x), self.log_probs(theta_new, x))
+
+    @staticmethod
+    def _kl(lp: NDArray[np.float64], lq: NDArray[np.float64]) -> NDArray[np.float64]:
+        return np.maximum(_sum_last(np.exp(lp) * (lp - lq)), 0.0)
+
+    def kl_and_log_ratio(self, theta: ArrayLike, theta_new: ArrayLike, x: ArrayLike,
+                         u: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """:meth:`kl` and log π_θ'(u|x) − log π_θ(u|x) together, from one log-softmax per θ (what a step trial
+        needs; the same values as the two computed apart)."""
         lp, lq = self.log_probs(theta, x), self.log_probs(theta_new, x)
-        return np.maximum((np.exp(lp) * (lp - lq)).sum(axis=-1), 0.0)
+        a = self._actions(u, lp.shape[:-1])[..., None]
+        return self._kl(lp, lq), np.take_along_axis(lq, a, axis=-1)[..., 0] - np.take_along_axis(lp, a, axis=-1)[..., 0]
 
     def actions_from_uniforms(self, theta: ArrayLike, x: ArrayLike, uniforms: ArrayLike) -> NDArray[np.int64]:
         """Inverse-CDF draws, one uniform per row."""
