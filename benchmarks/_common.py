@@ -23,7 +23,8 @@ RESULTS_DIR = ROOT / "benchmarks" / "results"
 
 def provenance() -> dict[str, Any]:
     """The command line (relative to the repository), the commit checked out and whether the sources differ from it
-    (the code and the scripts: records and the markdown they feed are not sources)."""
+    (the code and the scripts: records, the markdown they feed and the Tetris weights that
+    ``bench_tetris_learning.py`` rewrites are outputs, not sources)."""
     def git(*args: str) -> str:
         try:
             return subprocess.run(["git", *args], cwd=ROOT, capture_output=True, text=True, check=True).stdout.strip()
@@ -36,7 +37,7 @@ def provenance() -> dict[str, Any]:
         script_text = str(script)
     return {"command": "python " + shlex.join([script_text, *sys.argv[1:]]), "commit": git("rev-parse", "HEAD"),
             "dirty": bool(git("status", "--porcelain", "--untracked-files=no", "--", "src", "benchmarks",
-                              ":!benchmarks/results", ":!benchmarks/*.md"))}
+                              ":!benchmarks/results", ":!benchmarks/*.md", ":!src/covariant/tetris/weights"))}
 
 
 def machine_meta(**extra: Any) -> dict[str, Any]:
