@@ -51,6 +51,7 @@ figures: $(TEST_STAMP) peers
 	$(BIN)/python benchmarks/bench_reproduce.py lqr
 	$(BIN)/python benchmarks/bench_lqr.py
 	$(BIN)/python benchmarks/bench_cartpole.py
+	$(BIN)/python benchmarks/bench_cartpole_loop.py --repeats 5
 	$(BIN)/python benchmarks/bench_cartpole_mlp.py
 	$(BIN)/python benchmarks/bench_fvp.py --repeats 9 --products 15
 	$(BIN)/python benchmarks/bench_reproduce.py memory -- --starts 6

@@ -75,7 +75,7 @@ def main() -> None:
     parser.add_argument("--iterations", type=int, default=40)
     parser.add_argument("--repeats", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--out", default="benchmarks/out/cartpole_loop.json")
+    parser.add_argument("--out", default="benchmarks/results/cartpole_loop.json")
     args = parser.parse_args()
     configs = [tuple(int(x) for x in c.split(":")) for c in args.configs.split(",")]
     load_before = os.getloadavg()
