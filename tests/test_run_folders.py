@@ -139,7 +139,7 @@ def test_outputs_honour_the_umask_and_stray_temporaries_are_removed(tmp_path):
 
 
 def test_ctrl_c_is_one_line_and_the_run_resumes_bit_identical(tmp_path, capsys):
-    common = ["train", "two-state", "--iterations", "300", "--episodes", "20", "--horizon", "20", "--seed", "3",
+    common = ["train", "two-state", "--iterations", "500", "--episodes", "20", "--horizon", "20", "--seed", "3",
               "--json"]
     whole = tmp_path / "whole"
     assert main([*common, "--out", str(whole)]) == 0
