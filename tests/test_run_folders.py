@@ -138,6 +138,11 @@ def test_outputs_honour_the_umask_and_stray_temporaries_are_removed(tmp_path):
     assert not [p for p in out.rglob(".*") if p.name.endswith(".tmp") or p.name.startswith(".staging-")]
 
 
+def _default_sigint() -> None:
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def test_ctrl_c_is_one_line_and_the_run_resumes_bit_identical(tmp_path, capsys):
     common = ["train", "two-state", "--iterations", "500", "--episodes", "20", "--horizon", "20", "--seed", "3",
               "--json"]
@@ -145,8 +150,11 @@ def test_ctrl_c_is_one_line_and_the_run_resumes_bit_identical(tmp_path, capsys):
     assert main([*common, "--out", str(whole)]) == 0
     capsys.readouterr()
     broken = tmp_path / "broken"
+    # A terminal's Ctrl-C reaches a process whose SIGINT is neither ignored nor blocked; by this point of the suite
+    # the test process may have it ignored or blocked (earlier tests' libraries), and the child would inherit that.
     proc = subprocess.Popen([sys.executable, "-m", "covariant.cli", *common, "--out", str(broken),
-                             "--checkpoint-every", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                             "--checkpoint-every", "1"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=_default_sigint)
     manifest = broken / "checkpoint" / "checkpoint.json"
     deadline = time.time() + 90
     while time.time() < deadline and proc.poll() is None:
