@@ -23,12 +23,13 @@ Learners (``--learners``):
 * ``covariant-mlp`` — ``covariant.training.train(env=…, policy="mlp:64,64")``: the natural gradient with the per-step
   metric normalised per visited step (TRPO's mean KL) as the exact Gauss–Newton product, CG with damping 0.1 (TRPO's)
   to relative tolerance 1e-3, the backtracking step of metric length 0.1 (sampled KL ≤ 0.01, TRPO's target), GPOMDP
-  with the per-time mean baseline (``--baseline value --gae-lambda L`` for the fitted linear V with GAE), the finite
-  (undiscounted) objective, the env's own time limit; weights from the run's seed. The same settings as
-  benchmarks/bench_cartpole_mlp.py.
+  with GAE(λ = 0.95) advantages from a learned 64-64 tanh V(o, t) (``value-function mlp:64,64``: fitted on each
+  batch by 10 passes of Adam, learning rate 1e-3, minibatches of 128 steps — TRPO's critic — and used on the next)
+  and trace β = 0.99 (TRPO's γ), the finite objective, the env's own time limit; weights from the run's seed.
+  ``--baseline mean --beta 1 --gae-lambda 1`` gives the per-time mean baseline of the earlier record (HISTORY.md).
 * ``covariant-linear`` — a linear policy over the raw observations with a constant feature (softmax for Discrete,
-  Gaussian with a learned state-free log σ for Box actions), otherwise the same settings but no damping (the metric
-  is small and solved exactly: ours' default solver).
+  Gaussian with a learned state-free log σ for Box actions), otherwise the same settings (the same learned V) but no
+  damping (the metric is small and solved exactly: ours' default solver).
 * ``covariant-rbf`` — the same over ``fourier:COUNT:BANDWIDTH`` random Fourier features (Rahimi & Recht 2007; the
   RBF policies of Rajeswaran et al. 2017), 256 features of bandwidth 1 unless ``--rbf`` says otherwise.
 * ``sb3-trpo`` — benchmarks/peers/sb3_trpo.py: sb3-contrib TRPO, default MlpPolicy (64-64 tanh actor and critic) and
@@ -101,7 +102,9 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
     episodes = args.episodes or TASKS[task].episodes
     common = dict(env=task, iterations=10**7, episodes=episodes, num_envs=min(episodes, 10), metric="per-step",
                   metric_scale="step", tol=args.tol, step=f"backtracking:{args.step}", baseline=args.baseline,
-                  gae_lambda=args.gae_lambda, torch_threads=args.threads)
+                  gae_lambda=args.gae_lambda, beta=args.beta, torch_threads=args.threads)
+    if args.baseline == "value":
+        common["value_function"] = args.value_function
     if learner == "covariant-mlp":
         return {**common, "policy": "mlp:64,64", "damping": args.damping}
     if learner == "covariant-linear":
@@ -151,7 +154,8 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
     threads = ["--threads", str(args.threads)]
     if learner.startswith("covariant-"):
         passed = ["--tol", str(args.tol), "--step", str(args.step), "--damping", str(args.damping), "--baseline",
-                  args.baseline, "--gae-lambda", str(args.gae_lambda), "--rbf", args.rbf]
+                  args.baseline, "--gae-lambda", str(args.gae_lambda), "--beta", str(args.beta), "--value-function",
+                  args.value_function, "--rbf", args.rbf]
         if args.episodes:
             passed += ["--episodes", str(args.episodes)]
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
@@ -258,8 +262,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--damping", type=float, default=0.1, help="covariant-mlp: CG damping")
     ap.add_argument("--tol", type=float, default=1e-3, help="ours: CG relative tolerance")
     ap.add_argument("--step", type=float, default=0.1, help="ours: backtracking metric length (KL ≤ step²)")
-    ap.add_argument("--baseline", default="mean", help="ours: mean (per time step) or value (fitted V, GAE)")
-    ap.add_argument("--gae-lambda", type=float, default=1.0)
+    ap.add_argument("--baseline", default="value", help="ours: value (a learned V, GAE) or mean (per time step)")
+    ap.add_argument("--value-function", default="mlp:64,64", help="ours, baseline value: V's model (linear or mlp:…)")
+    ap.add_argument("--gae-lambda", type=float, default=0.95, help="ours, baseline value: GAE's λ")
+    ap.add_argument("--beta", type=float, default=0.99, help="ours: GPOMDP's trace β (TRPO's γ)")
     ap.add_argument("--rbf", default="256:1.0", help="covariant-rbf: COUNT:BANDWIDTH of the Fourier features")
     ap.add_argument("--sb3-python", default=str(HERE / ".venv-sb3" / "bin" / "python"))
     ap.add_argument("--tianshou-python", default=str(HERE / ".venv-tianshou" / "bin" / "python"))
@@ -304,7 +310,8 @@ def main(argv: list[str]) -> None:
                                          final_return=f"mean training-episode return over the last "
                                                       f"{FINAL_FRACTION:.0%} of the budget",
                                          damping=args.damping, tol=args.tol, step=args.step, baseline=args.baseline,
-                                         gae_lambda=args.gae_lambda, rbf=args.rbf, episodes=args.episodes), rows)
+                                         value_function=args.value_function, gae_lambda=args.gae_lambda,
+                                         beta=args.beta, rbf=args.rbf, episodes=args.episodes), rows)
 
 
 if __name__ == "__main__":

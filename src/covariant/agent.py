@@ -11,7 +11,7 @@
 Options are the training settings of :mod:`covariant.config` (``max_kl`` or ``max-kl``). ``learn`` continues the run:
 its iterations go on numbering from the last call's, so each batch reads its own keyed stream, as in one run that was
 checkpointed and resumed (:class:`covariant.loop.TrainState`). Nothing is pickled: ``save`` writes the resolved
-settings (``config.toml``), θ and the counters (``agent.npz``, ``agent.json``), and for a network its named weights
+settings (``config.toml``), θ, a learned value function's weights and the counters (``agent.npz``, ``agent.json``), and for a network its named weights
 (:func:`covariant.policies.neural.save_policy`)."""
 
 from __future__ import annotations
@@ -56,7 +56,7 @@ class Agent:
 
         parts = self._parts
         start = TrainState(len(self.history), self.theta, tuple(self.history), self.num_timesteps,
-                           int(self.settings["seed"]))
+                           int(self.settings["seed"]), source_arrays=parts.source.state_arrays())
         try:
             result = run(parts.source, parts.policy, parts.theta0, parts.update, len(self.history) + 2**31,
                          callbacks=[*parts.callbacks, budget], start=start, exact_value=parts.exact_value)
@@ -81,7 +81,8 @@ class Agent:
         folder = ensure_output_dir(path)
         atomic_write_text(folder / "config.toml", to_toml(self.settings))
         buffer = io.BytesIO()
-        np.savez(buffer, theta=self.theta)
+        learned = {f"source.{k}": v for k, v in self._parts.source.state_arrays().items()}
+        np.savez(buffer, theta=self.theta, **learned)
         atomic_write(folder / "agent.npz", lambda f: f.write(buffer.getvalue()))
         atomic_write_json(folder / "agent.json", {"format": "covariant-agent", "version": 1,
                                                   "num_timesteps": self.num_timesteps, "history": self.history})
@@ -103,6 +104,8 @@ class Agent:
             raise ValueError(f"agent: '{folder / 'agent.json'}' is not a covariant agent file")
         with np.load(folder / "agent.npz", allow_pickle=False) as arrays:
             agent.theta = check_theta(arrays["theta"], agent.policy.n_params).copy()
+            agent._parts.source.load_state_arrays({k.removeprefix("source."): np.array(arrays[k])
+                                                   for k in arrays.files if k.startswith("source.")})
         agent.history, agent.num_timesteps = list(doc["history"]), int(doc["num_timesteps"])
         return agent
 

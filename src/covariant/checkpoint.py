@@ -5,7 +5,8 @@ A checkpoint folder holds
 * ``checkpoint.json`` — the manifest, and the commit point: format tag and version, the iterations done, the
   random-stream state, the step rule's state, the run's resolved settings, a fingerprint of the problem, the history
   so far, the name and SHA-256 of the array file, and a SHA-256 of the manifest's own canonical JSON;
-* ``state-<iteration>-<hash>.npz`` — θ (and any other arrays), written with ``numpy.savez``, read with
+* ``state-<iteration>-<hash>.npz`` — θ and what the source learned (``source.<name>``: a learned value function's
+  weights, :mod:`covariant.value`), written with ``numpy.savez``, read with
   ``allow_pickle=False``. Nothing is ever pickled.
 
 Both files are written atomically (write to a temporary file, fsync, rename; :mod:`covariant.io`), the array file
@@ -69,7 +70,10 @@ def save_checkpoint(directory: str | Path, state: TrainState, settings: dict[str
     folder = ensure_output_dir(directory, "checkpoint")
     theta = np.ascontiguousarray(state.theta, dtype=np.float64)
     buffer = io.BytesIO()
-    np.savez(buffer, theta=theta)
+    source = {f"source.{k}": np.ascontiguousarray(v, dtype=np.float64) for k, v in state.source_arrays.items()}
+    if not all(np.all(np.isfinite(v)) for v in source.values()):
+        raise ValueError(f"checkpoint: cannot write a checkpoint in '{folder}' (learned arrays are not finite)")
+    np.savez(buffer, theta=theta, **source)
     blob = buffer.getvalue()
     digest = hashlib.sha256(blob).hexdigest()
     name = f"state-{state.iteration:08d}-{digest[:16]}.npz"  # by content: a referenced file is never rewritten
@@ -78,7 +82,8 @@ def save_checkpoint(directory: str | Path, state: TrainState, settings: dict[str
         "rng": {"kind": "per-path streams", "stream_seed": int(state.stream_seed),
                 "next_iteration_key": [int(state.stream_seed), int(state.iteration)]},
         "step_state": state.step_state, "settings": settings, "problem_sha256": problem_sha256,
-        "arrays": {"file": name, "sha256": digest, "theta_size": int(theta.size)}, "history": list(state.history),
+        "arrays": {"file": name, "sha256": digest, "theta_size": int(theta.size),
+                   "source": sorted(state.source_arrays)}, "history": list(state.history),
         "run_id": run_id}
     try:
         manifest = json.loads(json.dumps(manifest, allow_nan=False))  # JSON's own types (tuples become lists)
@@ -176,13 +181,19 @@ def load_checkpoint(directory: str | Path) -> Checkpoint:
             if "theta" not in npz.files:
                 raise ValueError(f"checkpoint '{npz_path}': no 'theta' array")
             theta = np.array(npz["theta"])
+            source = {k.removeprefix("source."): np.array(npz[k]) for k in npz.files if k.startswith("source.")}
     except (OSError, ValueError, EOFError) as exc:
         raise ValueError(f"checkpoint '{npz_path}': unreadable ({' '.join(str(exc).split())[:200]})") from None
     if theta.dtype != np.float64 or theta.ndim != 1 or theta.size != size or not np.all(np.isfinite(theta)):
         raise ValueError(f"checkpoint '{npz_path}': theta must be {size} finite float64 values, got "
                          f"{theta.dtype} shape {theta.shape}")
+    listed = arrays.get("source", [])
+    if not isinstance(listed, list) or sorted(source) != sorted(listed) \
+            or not all(v.dtype == np.float64 and np.all(np.isfinite(v)) for v in source.values()):
+        raise ValueError(f"checkpoint '{npz_path}': its learned arrays {sorted(source)} are not the manifest's "
+                         f"{listed} of finite float64 values")
     state = TrainState(iteration=iteration, theta=theta, history=tuple(history), total_steps=total_steps,
-                       stream_seed=stream_seed, step_state=step_state)
+                       stream_seed=stream_seed, step_state=step_state, source_arrays=source)
     run_id = data.get("run_id")
     if run_id is not None and not isinstance(run_id, str):
         raise ValueError(f"{where}: 'run_id' has the wrong type ({type(run_id).__name__})")

@@ -89,6 +89,13 @@ OPTIONS: tuple[Option, ...] = (
        "with GAE(λ), environments)",
        {"model": "mean", "env": "mean", "tetris": "constant"}, choices=("none", "mean", "constant", "optimal", "value")),
     _o("gae-lambda", "float", "baseline value: GAE's λ in [0, 1] (1: unbiased)", 1.0, minimum=0.0, maximum=1.0),
+    _o("value-function", "str", "baseline value: V's model, linear (features of the observation and time, fitted "
+       "on the batch with two folds) or mlp:H1,H2,... (a network of the observation and time, fitted on each "
+       "batch and used on the next; needs torch)", "linear", problems=("env",), metavar="linear|mlp:H1,H2,..."),
+    _o("value-epochs", "int", "value-function mlp: passes of Adam over each batch", 10, minimum=0, problems=("env",)),
+    _o("value-lr", "float", "value-function mlp: Adam's learning rate", 1e-3, minimum=0.0, exclusive=True,
+       problems=("env",)),
+    _o("value-minibatch", "int", "value-function mlp: steps per Adam minibatch", 128, minimum=1, problems=("env",)),
     _o("metric", "str", "metric estimator", "per-step", choices=("per-step", "algorithm1")),
     _o("metric-scale", "str", "path: the path metric; step: normalised per visited step (TRPO's mean KL)",
        {"model": "path", "env": "path", "tetris": "step"}, choices=("path", "step")),
@@ -128,7 +135,7 @@ OPTIONS: tuple[Option, ...] = (
        "observations) or fsc:M (an M-node finite-state controller); environment linear (over the features) or "
        "mlp:H1,H2,... (a PyTorch network with these hidden widths; needs torch)", {"model": "tabular", "env": "linear"},
        problems=("model", "env"), metavar="NAME[:ARGS]"),
-    _o("activation", "str", "mlp policy: the hidden layers' activation", "tanh",
+    _o("activation", "str", "mlp policy and value function: the hidden layers' activation", "tanh",
        choices=("tanh", "relu", "sigmoid", "elu"), problems=("env",)),
     _o("torch-threads", "int", "mlp policy: torch's intra-op threads (1 suits small networks on a busy machine)", 1,
        minimum=1, problems=("env",)),

@@ -24,7 +24,8 @@ b_k = E[z_k² R] / E[z_k²] (Greensmith, Bartlett & Baxter 2004; Peters & Schaal
 2016, eq. 16; :func:`gae_weights`): V is the linear feature baseline of Duan et al. (2016) — least squares of the
 reward-to-go on [φ, φ², t/100, (t/100)², (t/100)³, 1] — fitted on the batch itself with two folds (the paths of even
 index get the V fitted on the odd ones and vice versa), so a path's baseline never depends on its own actions and
-λ = 1 stays unbiased; λ < 1 trades bias for variance. Per-time and value baselines need every path of the batch; the
+λ = 1 stays unbiased; λ < 1 trades bias for variance. With a learned V (:attr:`Reduction.value_function`, a network
+of :mod:`covariant.value`) V is the one fitted on the earlier batches, unbiased for the same reason. Per-time and value baselines need every path of the batch; the
 others are computed from per-path sums.
 
 Metric estimators (the expectation of each is the exact metric of :mod:`covariant.exact`):
@@ -43,7 +44,7 @@ from __future__ import annotations
 
 import math
 import weakref
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
@@ -118,6 +119,9 @@ class Reduction:
     critic: str | None = None
     start_features: str = "constant"
     critic_lambda: float = 0.0
+    value_function: Any = field(default=None, compare=False)
+    """``baseline = value``: a learned V with ``predict(observations, mask)`` (:class:`covariant.value.NetworkValue`,
+    fitted by the source between iterations), or None for the cross-fitted linear V of :func:`value_features`."""
 
     def __post_init__(self) -> None:
         self.objective.check_estimator(self.settings.estimator, self.settings.baseline)
@@ -267,7 +271,10 @@ def _whole_batch_weights(terms: GradientTerms, mask: NDArray[np.bool_], reductio
         return terms.signal
     if reduction.settings.baseline == "value":
         beta = reduction.settings.trace(reduction.objective)
-        V = cross_fitted_values(value_features(observations, mask), terms.signal, mask)
+        if reduction.value_function is not None:  # fitted on earlier batches only (covariant.value)
+            V = reduction.value_function.predict(observations, mask)
+        else:
+            V = cross_fitted_values(value_features(observations, mask), terms.signal, mask)
         return gae_weights(terms.signal, V, mask, beta, reduction.settings.gae_lambda)
     if reduction.per_time_baseline:  # mean over the paths alive at each u (optimal's weights for the surrogate)
         alive = mask.sum(axis=0)

@@ -36,7 +36,7 @@ from covariant.estimators import (Estimate, Reduction, estimate, exact_fisher_ro
                                   trial_terms)
 from covariant.metric import Metric
 from covariant.policies.base import check_theta
-from covariant.samplers.streams import StreamKey
+from covariant.samplers.streams import VALUE_FIT, StreamKey
 from covariant.updates import Step, TrialOutcome, Update
 
 __all__ = ["GATHERS", "Diverged", "Evidence", "LoopState", "RunResult", "SampledSource", "Source", "TrainState",
@@ -159,6 +159,8 @@ class SampledSource:
                                                 and not np.all(np.isfinite(batch.observations))):
             raise Diverged("sampled rewards or observations are not finite: the controller diverged")
         est = estimate(policy, theta, batch, reduction)
+        if reduction.value_function is not None and isinstance(batch, StepBatch):
+            figures.update(self._fit_value(batch, est, iteration))
         g = est.gradient
         keeps = isinstance(batch, StepBatch) or bool(getattr(self.sampler, "keeps_paths", False))
         if isinstance(batch, StepBatch):
@@ -187,6 +189,38 @@ class SampledSource:
                         metric=est.metric, n_paths=batch.n_paths, n_steps=batch.n_steps, trial=trial, critic=critic,
                         cheap_trial=keeps, figures=figures)
 
+    def _fit_value(self, batch: StepBatch, est: Estimate, iteration: int) -> dict[str, Any]:
+        """Fit the learned V (:mod:`covariant.value`) on this batch's λ-returns V + A, after the estimate used the V
+        of the earlier batches; the minibatch orders come from the stream (seed, (k, VALUE_FIT)). Its figures:
+        ``value_explained_variance`` of the V used (before the fit: out of sample) and the fit's ``value_loss``."""
+        from covariant.value import explained_variance
+
+        value, mask = self.reduction.value_function, batch.mask
+        assert est.step_weights is not None  # a value baseline's weights are the advantages
+        V = value.predict(batch.observations, mask)
+        targets = est.step_weights + V
+        rng = np.random.Generator(StreamKey(self.seed, (iteration, VALUE_FIT)).bit_generator())
+        return {"value_explained_variance": explained_variance(V[mask], targets[mask]),
+                **value.fit(batch.observations, targets, mask, rng)}
+
+    def state_arrays(self) -> dict[str, NDArray[np.float64]]:
+        """What the source learns between iterations (a learned V's weights), for checkpoints; empty otherwise."""
+        value = self.reduction.value_function
+        return {} if value is None else {f"value.{k}": v for k, v in value.state_arrays().items()}
+
+    def load_state_arrays(self, arrays: dict[str, NDArray[np.float64]]) -> None:
+        """Restore :meth:`state_arrays` (from a checkpoint); a ValueError if they do not belong to this source."""
+        value = self.reduction.value_function
+        if value is None:
+            if arrays:
+                raise ValueError(f"checkpoint: arrays {sorted(arrays)} belong to a learned value function, which "
+                                 "this run has none of")
+            return
+        mine = {k.removeprefix("value."): v for k, v in arrays.items() if k.startswith("value.")}
+        if not mine:
+            raise ValueError("checkpoint: no arrays of the learned value function (value-function) in it")
+        value.load_state_arrays(mine)
+
 
 @dataclass(frozen=True)
 class TrainState:
@@ -200,6 +234,8 @@ class TrainState:
     total_steps: int
     stream_seed: int
     step_state: dict[str, Any] = field(default_factory=dict)
+    source_arrays: dict[str, NDArray[np.float64]] = field(default_factory=dict)
+    """What the source learned (:meth:`SampledSource.state_arrays`: a learned V's weights), by name."""
 
 
 @dataclass
@@ -217,6 +253,7 @@ class LoopState:
     stream_seed: int
     last: bool
     stop: bool = False
+    source_arrays: Callable[[], dict[str, NDArray[np.float64]]] | None = None
 
     @property
     def finished(self) -> bool:
@@ -226,7 +263,7 @@ class LoopState:
     def train_state(self) -> TrainState:
         """The state to checkpoint."""
         return TrainState(self.iteration + 1, self.theta.copy(), tuple(self.history), self.total_steps,
-                          self.stream_seed)
+                          self.stream_seed, source_arrays=self.source_arrays() if self.source_arrays else {})
 
 
 Callback = Callable[[LoopState], None]
@@ -283,6 +320,11 @@ def run(source: Source, policy: Any, theta0: ArrayLike, update: Update, iteratio
         history, total_steps, first, stream_seed = list(start.history), start.total_steps, start.iteration, \
             start.stream_seed
         offset = float(history[-1].get("wall_time_total") or 0.0) if history else 0.0
+        load = getattr(source, "load_state_arrays", None)
+        if load is not None:
+            load(dict(start.source_arrays))
+        elif start.source_arrays:
+            raise ValueError("checkpoint: it holds learned arrays (a value function), which this source cannot take")
     callbacks, began, stopped = tuple(callbacks), time.perf_counter(), False
     for k in range(first, int(iterations)):
         started = time.perf_counter()
@@ -305,7 +347,8 @@ def run(source: Source, policy: Any, theta0: ArrayLike, update: Update, iteratio
         record.update(wall_time_iteration=now - started, wall_time_total=offset + (now - began))
         history.append(record)
         state = LoopState(k, record, theta, history, total_steps, stream_seed,
-                          last=k + 1 == iterations or evidence is None)
+                          last=k + 1 == iterations or evidence is None,
+                          source_arrays=getattr(source, "state_arrays", None))
         for callback in callbacks:
             callback(state)
         if state.finished:

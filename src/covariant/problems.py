@@ -10,6 +10,7 @@ loops.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import math
@@ -26,7 +27,7 @@ from covariant.estimators import EstimatorSettings, Reduction
 from covariant.io import read_json
 from covariant.loop import LoopState, SampledSource
 from covariant.objectives import Objective, make_objective
-from covariant.samplers.streams import EVALUATION, FEATURES, NETWORK, StreamKey
+from covariant.samplers.streams import EVALUATION, FEATURES, NETWORK, VALUE_NETWORK, StreamKey
 from covariant.updates import Update, make_direction, make_step_rule
 
 __all__ = ["RunParts", "build_run", "parse_theta", "problem_label"]
@@ -220,6 +221,7 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
         settings = {**settings, "horizon": sampler.horizon}
     objective, reduction, update = _common(settings)
     k, learn = features.n_features, not settings["fixed-std"]
+    reduction = _with_value_function(reduction, settings, k)
     kind, hidden = _policy_kind(settings)
     if kind == "mlp":
         policy, theta0 = _mlp_policy(settings, sampler, k, hidden)
@@ -252,6 +254,27 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
                                   *([] if kind == "linear" else [settings["policy"], settings["activation"]])), env_id,
                      exact_value=exact, extra={"features": features})
     return _evaluated(parts, settings, play)
+
+
+def _with_value_function(reduction: Reduction, settings: dict[str, Any], n_features: int) -> Reduction:
+    """``reduction`` with the learned V of ``value-function`` (:mod:`covariant.value`) when it names a network, its
+    weights initialised from the stream (seed, (VALUE_NETWORK,)); unchanged for the linear V."""
+    from covariant.value import parse_value_function
+    spec = settings["value-function"]
+    kind, hidden = parse_value_function(spec)
+    if kind == "linear":
+        return reduction
+    if settings["baseline"] != "value":
+        raise ValueError(f"value-function: '{spec}' is the model of baseline 'value'; the baseline is "
+                         f"'{settings['baseline']}'")
+    import torch
+
+    from covariant.value import NetworkValue
+    torch.set_num_threads(settings["torch-threads"])
+    seed = int(np.random.Generator(StreamKey(settings["seed"], (VALUE_NETWORK,)).bit_generator()).integers(2**63))
+    value = NetworkValue(n_features, hidden, settings["activation"], settings["value-epochs"], settings["value-lr"],
+                         settings["value-minibatch"], seed=seed)
+    return dataclasses.replace(reduction, value_function=value)
 
 
 def _policy_kind(settings: dict[str, Any]) -> tuple[str, tuple[int, ...]]:

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["EVALUATION", "FEATURES", "NETWORK", "StreamKey", "UniformStream", "check_count", "path_words"]
+__all__ = ["EVALUATION", "FEATURES", "NETWORK", "VALUE_FIT", "VALUE_NETWORK", "StreamKey", "UniformStream", "check_count", "path_words"]
 
 EVALUATION = 1
 """Second key entry of the evaluation streams: evaluation after iteration k reads (seed, (k, EVALUATION))."""
@@ -25,6 +25,11 @@ FEATURES = 2**31 - 1
 """Key of the stream that draws random feature maps: (seed, (FEATURES,))."""
 NETWORK = 2**31 - 2
 """Key of the stream that seeds a neural policy's initial weights: (seed, (NETWORK,))."""
+VALUE_FIT = 2
+"""Second key entry of the learned value function's minibatch orders: its fit after iteration k reads
+(seed, (k, VALUE_FIT)) (:mod:`covariant.value`)."""
+VALUE_NETWORK = 2**31 - 3
+"""Key of the stream that seeds a learned value function's initial weights: (seed, (VALUE_NETWORK,))."""
 
 _SEEKABLE = (np.random.PCG64, np.random.PCG64DXSM)
 """Bit generators whose ``advance(k)`` skips exactly k doubles of ``Generator.random``."""

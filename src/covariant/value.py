@@ -1,0 +1,171 @@
+"""A learned state-value baseline: V(o, t) by a PyTorch network, fitted on each batch and used on the next.
+
+GPOMDP with ``baseline = value`` weights each step by its GAE(λ) advantage (Schulman et al. 2016, eq. 16;
+:func:`covariant.estimators.gae_weights`). Beside the cross-fitted linear V of the feature baseline (``value-function
+= linear``), ``value-function = mlp:H1,H2,...`` learns V with a network, as TRPO and PPO implementations do:
+
+1. iteration k predicts V on its batch with the weights fitted on batches 0 … k−1, so V does not depend on batch k's
+   actions and the gradient stays unbiased at λ = 1 (a baseline that is a function of the state alone: §5's compatible
+   critic argument, Sutton et al. 2000);
+2. the estimate is formed with those advantages A;
+3. the weights are then fitted to batch k's λ-returns V + A (the TD(λ) targets of GAE, Schulman et al. 2016 §5) by
+   ``epochs`` passes of Adam over minibatches, in an order drawn from the stream (seed, (k, VALUE_FIT)).
+
+The network's input is the observation row and t/100 (a path's time step: episodes cut at a time limit have values
+that depend on the time left; Pardo et al. 2018), its output is normalised: V = μ + σ·f(x). Before each fit μ and σ
+become the targets' mean and standard deviation and the last layer is rescaled so that V does not change (PopArt,
+van Hasselt et al. 2016), so returns of any scale are fitted at the same learning rate.
+
+The weights and (μ, σ) are the run's only state beyond θ and the iteration; :meth:`NetworkValue.state_arrays` gives
+them to checkpoints (:mod:`covariant.checkpoint`), so a resumed run ends bit-identical to an unbroken one.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+__all__ = ["TIME_SCALE", "NetworkValue", "explained_variance", "parse_value_function", "popart_rescale"]
+
+TIME_SCALE = 100.0
+"""The time input is t / TIME_SCALE (as in the linear feature baseline, :func:`covariant.estimators.value_features`)."""
+
+_SIGMA_FLOOR = 1e-6
+
+
+def parse_value_function(spec: str) -> tuple[str, tuple[int, ...]]:
+    """``linear`` → ("linear", ()); ``mlp:64,64`` → ("mlp", (64, 64)); anything else a ValueError naming
+    ``value-function``."""
+    name, _, args = str(spec).partition(":")
+    if name == "linear" and not args:
+        return "linear", ()
+    if name == "mlp":
+        try:
+            hidden = tuple(int(a) for a in args.split(",")) if args else ()
+        except ValueError:
+            hidden = (0,)
+        if not hidden or min(hidden) < 1:
+            raise ValueError(f"value-function: expected mlp:H1,H2,... with widths >= 1 (e.g. mlp:64,64), got '{spec}'")
+        return "mlp", hidden
+    raise ValueError(f"value-function: unknown '{spec}' (choose linear or mlp:H1,H2,...)")
+
+
+def explained_variance(prediction: NDArray[np.float64], target: NDArray[np.float64]) -> float | None:
+    """1 − Var(target − prediction) / Var(target): 1 for a perfect V, 0 for a constant, negative for worse; None
+    when the targets do not vary."""
+    var = float(np.var(target))
+    if not var > 0.0:
+        return None
+    return 1.0 - float(np.var(target - prediction)) / var
+
+
+def popart_rescale(weight: NDArray[np.float64], bias: NDArray[np.float64], old: tuple[float, float],
+                   new: tuple[float, float]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The last layer (W, b) that keeps μ + σ(Wh + b) unchanged when (μ, σ) = ``old`` becomes ``new`` (van Hasselt
+    et al. 2016, "Learning values across many orders of magnitude", eq. 8): W' = (σ/σ')W, b' = (σb + μ − μ')/σ'."""
+    (mu, sigma), (mu_new, sigma_new) = old, new
+    return weight * (sigma / sigma_new), (sigma * bias + mu - mu_new) / sigma_new
+
+
+class NetworkValue:
+    """V(o, t) = μ + σ·f([o, t/100]) with f an MLP (module docstring). ``n_inputs`` is the width of the observation
+    rows; the weights are initialised orthogonally (output gain 1) from a torch generator seeded by ``seed``."""
+
+    def __init__(self, n_inputs: int, hidden: Sequence[int], activation: str = "tanh", epochs: int = 10,
+                 learning_rate: float = 1e-3, minibatch: int = 128, seed: int = 0) -> None:
+        import torch
+
+        from covariant.policies.neural import MLP, init_mlp
+        for name, value, low in (("value-epochs", epochs, 0), ("value-minibatch", minibatch, 1),
+                                 ("n_inputs", n_inputs, 1)):
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+                raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
+        if isinstance(learning_rate, bool) or not isinstance(learning_rate, (int, float)) \
+                or not (math.isfinite(learning_rate) and learning_rate > 0):
+            raise ValueError(f"value-lr: must be a finite number > 0, got {learning_rate!r}")
+        self.n_inputs, self.hidden, self.activation = int(n_inputs), tuple(int(h) for h in hidden), activation
+        self.epochs, self.learning_rate, self.minibatch = int(epochs), float(learning_rate), int(minibatch)
+        self._torch = torch
+        self.net = MLP(self.n_inputs + 1, self.hidden, 1, activation).to(torch.float64)
+        init_mlp(self.net, torch.Generator().manual_seed(int(seed)), output_gain=1.0)
+        self.mu, self.sigma = 0.0, 1.0
+
+    # --- state ----------------------------------------------------------------------------------------------------
+
+    def state_arrays(self) -> dict[str, NDArray[np.float64]]:
+        """The weights (flat, in the module's parameter order) and (μ, σ): what a checkpoint keeps."""
+        flat = np.concatenate([p.detach().numpy().ravel() for p in self.net.parameters()])
+        return {"weights": flat, "normalisation": np.array([self.mu, self.sigma])}
+
+    def load_state_arrays(self, arrays: dict[str, NDArray[np.float64]]) -> None:
+        """Restore :meth:`state_arrays`; a ValueError naming the array if a size or value is wrong."""
+        params = list(self.net.parameters())
+        size = sum(p.numel() for p in params)
+        flat, norm = np.asarray(arrays.get("weights")), np.asarray(arrays.get("normalisation"))
+        if flat.shape != (size,) or not np.all(np.isfinite(flat)):
+            raise ValueError(f"value weights: expected {size} finite values for V's network, got shape {flat.shape}")
+        if norm.shape != (2,) or not np.all(np.isfinite(norm)) or not norm[1] > 0:
+            raise ValueError("value normalisation: expected (μ, σ) with σ > 0")
+        with self._torch.no_grad():
+            offset = 0
+            for p in params:
+                p.copy_(self._torch.from_numpy(flat[offset:offset + p.numel()].reshape(p.shape).copy()))
+                offset += p.numel()
+        self.mu, self.sigma = float(norm[0]), float(norm[1])
+
+    # --- prediction and fit ---------------------------------------------------------------------------------------
+
+    def _inputs(self, observations: NDArray[Any], mask: NDArray[np.bool_]) -> NDArray[np.float64]:
+        phi = np.asarray(observations)
+        if phi.dtype.kind != "f" or phi.ndim != 3 or phi.shape[2] != self.n_inputs:
+            raise ValueError(f"value-function: V's network takes (N, T, {self.n_inputs}) feature observations, got "
+                             f"{phi.dtype} observations of shape {phi.shape}")
+        N, T, _ = phi.shape
+        t = np.broadcast_to((np.arange(T) / TIME_SCALE)[None, :, None], (N, T, 1))
+        return np.concatenate([phi.astype(np.float64), t], axis=2)[mask]
+
+    def _raw(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        with self._torch.no_grad():
+            return self.net(self._torch.from_numpy(x)).numpy()[:, 0]
+
+    def predict(self, observations: NDArray[Any], mask: NDArray[np.bool_]) -> NDArray[np.float64]:
+        """V (N, T) on the visited steps, 0 on padding."""
+        out = np.zeros(mask.shape)
+        out[mask] = self.mu + self.sigma * self._raw(self._inputs(observations, mask))
+        return out
+
+    def fit(self, observations: NDArray[Any], targets: NDArray[np.float64], mask: NDArray[np.bool_],
+            rng: np.random.Generator) -> dict[str, float | None]:
+        """Fit V to ``targets`` (N, T) on the visited steps: PopArt renormalisation, then ``epochs`` passes of Adam
+        over minibatches in orders drawn from ``rng``. Returns the figures of the fit: the mean squared error after
+        it (``value_loss``, in the targets' units)."""
+        torch = self._torch
+        x, y = self._inputs(observations, mask), np.asarray(targets, dtype=np.float64)[mask]
+        if y.size == 0:
+            return {"value_loss": None}
+        if not np.all(np.isfinite(y)):
+            raise ValueError("value-function: the λ-return targets are not finite")
+        new = (float(y.mean()), max(float(y.std()), _SIGMA_FLOOR))
+        last = self.net.layers[-1]
+        with torch.no_grad():
+            w, b = popart_rescale(last.weight.numpy(), last.bias.numpy(), (self.mu, self.sigma), new)
+            last.weight.copy_(torch.from_numpy(w.copy()))
+            last.bias.copy_(torch.from_numpy(b.copy()))
+        self.mu, self.sigma = new
+        xt, yt = torch.from_numpy(x), torch.from_numpy((y - self.mu) / self.sigma)
+        optimizer = torch.optim.Adam(self.net.parameters(), lr=self.learning_rate)
+        n = y.size
+        for _ in range(self.epochs):
+            order = torch.from_numpy(rng.permutation(n))
+            for start in range(0, n, self.minibatch):
+                idx = order[start:start + self.minibatch]
+                optimizer.zero_grad()
+                loss = torch.mean((self.net(xt[idx])[:, 0] - yt[idx]) ** 2)
+                loss.backward()
+                optimizer.step()
+        residual = self.mu + self.sigma * self._raw(x) - y
+        return {"value_loss": float(np.mean(residual ** 2))}

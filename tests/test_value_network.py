@@ -1,0 +1,184 @@
+"""The learned value function (covariant.value; ``--value-function mlp:H1,H2``): PopArt's rescaling and the explained
+variance against their definitions, the fit against a known V, the gradient against an explicit sum over the steps
+with the V fitted before the batch, reproducibility, checkpoints and the Agent, and one-line errors."""
+
+import numpy as np
+import pytest
+
+pytest.importorskip("torch")
+
+from covariant.cli import main  # noqa: E402
+from covariant.samplers.streams import StreamKey  # noqa: E402
+from covariant.training import resume, train  # noqa: E402
+from covariant.value import NetworkValue, explained_variance, parse_value_function, popart_rescale  # noqa: E402
+
+CARTPOLE = dict(env="CartPole-v1", policy="mlp:8,8", horizon=30, episodes=6, num_envs=3, seed=5, baseline="value",
+                value_function="mlp:16", damping=0.1, step="backtracking:0.1")
+
+
+def comparable(history):
+    return [{k: v for k, v in h.items() if not k.startswith("wall_time")} for h in history]
+
+
+def _observations(seed, N=40, T=25, k=3):
+    rng = np.random.default_rng(seed)
+    lengths = rng.integers(T // 2, T + 1, N)
+    mask = np.arange(T)[None, :] < lengths[:, None]
+    return rng.uniform(-1.5, 1.5, (N, T, k)) * mask[:, :, None], mask
+
+
+def _known_value(obs, mask):
+    """A nonlinear V*(o, t) of large scale and offset: what PopArt's normalisation is for."""
+    t = np.arange(obs.shape[1])[None, :] / 100.0
+    return (1000.0 + 300.0 * np.sin(2.0 * obs[..., 0]) + 100.0 * obs[..., 1] ** 2 - 2000.0 * t) * mask
+
+
+def test_popart_rescale_keeps_every_prediction():
+    rng = np.random.default_rng(0)
+    W, b, h = rng.standard_normal((1, 5)), rng.standard_normal(1), rng.standard_normal((20, 5))
+    old, new = (3.0, 0.5), (-40.0, 17.0)
+    W2, b2 = popart_rescale(W, b, old, new)
+    np.testing.assert_allclose(new[0] + new[1] * (h @ W2.T + b2), old[0] + old[1] * (h @ W.T + b), rtol=1e-13)
+
+
+def test_explained_variance_by_its_definition():
+    y = np.array([1.0, 2.0, 4.0, 8.0])
+    assert explained_variance(y, y) == 1.0
+    assert explained_variance(np.full(4, y.mean()), y) == pytest.approx(0.0, abs=1e-15)
+    assert explained_variance(y + 1.0, y) == pytest.approx(1.0)  # a shift is not variance
+    assert explained_variance(y[::-1], y) == pytest.approx(1.0 - np.var(y - y[::-1]) / np.var(y))
+    assert explained_variance(y, np.ones(4)) is None
+
+
+def test_the_network_learns_a_known_value_out_of_sample_and_is_reproducible():
+    """Fitted 25 times on fresh batches of V*'s values, V explains ≥ 90 % of V*'s variance on a batch it never saw
+    (fixed seeds); the same minibatch streams give the same weights to the bit, another stream other weights."""
+    value = NetworkValue(3, (32, 32), epochs=10, learning_rate=3e-3, minibatch=64, seed=1)
+    for k in range(25):
+        obs, mask = _observations(100 + k)
+        value.fit(obs, _known_value(obs, mask), mask, np.random.default_rng(k))
+    obs, mask = _observations(7)
+    V = value.predict(obs, mask)
+    assert np.all(V[~mask] == 0.0)
+    assert explained_variance(V[mask], _known_value(obs, mask)[mask]) >= 0.9
+    twin, other = NetworkValue(3, (32, 32), epochs=10, learning_rate=3e-3, minibatch=64, seed=1), \
+        NetworkValue(3, (32, 32), epochs=10, learning_rate=3e-3, minibatch=64, seed=1)
+    for k in range(3):
+        o, m = _observations(100 + k)
+        twin.fit(o, _known_value(o, m), m, np.random.default_rng(k))
+        other.fit(o, _known_value(o, m), m, np.random.default_rng(k + 50))
+    first = NetworkValue(3, (32, 32), epochs=10, learning_rate=3e-3, minibatch=64, seed=1)
+    for k in range(3):
+        o, m = _observations(100 + k)
+        first.fit(o, _known_value(o, m), m, np.random.default_rng(k))
+    assert first.state_arrays()["weights"].tobytes() == twin.state_arrays()["weights"].tobytes()
+    assert not np.array_equal(first.state_arrays()["weights"], other.state_arrays()["weights"])
+
+
+def test_state_arrays_round_trip_and_refuse_what_does_not_fit():
+    obs, mask = _observations(3)
+    value = NetworkValue(3, (8,), seed=2)
+    value.fit(obs, _known_value(obs, mask), mask, np.random.default_rng(0))
+    fresh = NetworkValue(3, (8,), seed=9)
+    fresh.load_state_arrays(value.state_arrays())
+    assert fresh.predict(obs, mask).tobytes() == value.predict(obs, mask).tobytes()
+    with pytest.raises(ValueError, match="value weights: expected 49 finite values"):
+        fresh.load_state_arrays({"weights": np.zeros(3), "normalisation": np.array([0.0, 1.0])})
+    with pytest.raises(ValueError, match="value normalisation"):
+        fresh.load_state_arrays({"weights": value.state_arrays()["weights"], "normalisation": np.array([0.0, -1.0])})
+    with pytest.raises(ValueError, match=r"value-function: V's network takes \(N, T, 3\)"):
+        value.predict(obs[:, :, :2], mask)
+
+
+def test_the_gradient_weights_each_score_by_the_advantage_of_the_V_fitted_before_the_batch():
+    """Iteration 0 of a run, by hand: the batch of stream (seed, (0,)), V from the weights before the fit, the
+    β-reward-to-go by an explicit loop, A = s − V (λ = 1), and g = (1/N) Σ_i Σ_t ∇log π(a_t|o_t) A_t from the dense
+    per-step scores; then the fit has moved V, and the record's explained variance is that of the V used."""
+    beta = 0.9
+    options = dict(CARTPOLE, beta=beta, gae_lambda=1.0)
+    parts = train(**options, iterations=0).parts
+    source, policy, theta = parts.source, parts.policy, parts.theta0
+    before = {k: v.copy() for k, v in source.reduction.value_function.state_arrays().items()}
+    evidence = source.evidence(policy, theta, 0)
+    batch = source.sampler.sample(policy, theta, source.episodes, StreamKey.for_iteration(options["seed"], 0))
+    old = NetworkValue(4, (16,), seed=0)
+    old.load_state_arrays(before)
+    mask, r = batch.mask, batch.rewards
+    V = old.predict(batch.observations, mask)
+    s = np.zeros_like(r)
+    for i in range(r.shape[0]):
+        for t in range(int(batch.lengths[i])):
+            s[i, t] = sum(beta ** (u - t) * r[i, u] for u in range(t, int(batch.lengths[i])))
+    A = (s - V) * mask
+    scores = policy.score(theta, batch.observations, batch.actions)
+    np.testing.assert_allclose(evidence.gradient, np.einsum("itn,it->n", scores, A) / r.shape[0], rtol=1e-9,
+                               atol=1e-12)
+    assert evidence.figures["value_explained_variance"] == pytest.approx(explained_variance(V[mask], s[mask]))
+    after = source.reduction.value_function.state_arrays()
+    assert not np.array_equal(after["weights"], before["weights"])
+    assert after["normalisation"][0] == pytest.approx(s[mask].mean())
+
+
+def test_same_seed_same_run_and_a_resumed_run_ends_bit_identical(tmp_path):
+    options = dict(CARTPOLE, iterations=3, gae_lambda=0.95)
+    local = train(**options)
+    assert local.theta.tobytes() == train(**options).theta.tobytes()
+    assert all(h["value_loss"] is not None and "value_explained_variance" in h for h in local.history)
+    out = tmp_path / "run"
+
+    class Crash(Exception):
+        pass
+
+    def crash(state):
+        if state.iteration == 1:
+            raise Crash
+
+    with pytest.raises(Crash):
+        train(**options, out=str(out), checkpoint_every=1, callbacks=[crash])
+    resumed, _ = resume(out)
+    assert resumed.theta.tobytes() == local.theta.tobytes()
+    assert comparable(resumed.history) == comparable(local.history)  # the V of iterations 1–2 came from the file
+
+
+def test_the_agent_saves_and_loads_the_learned_value(tmp_path):
+    from covariant.agent import Agent
+    options = {k: v for k, v in CARTPOLE.items() if k not in ("env", "policy", "seed")}
+    agent = Agent("CartPole-v1", policy="mlp:8,8", seed=5, **options).learn(total_timesteps=100)
+    agent.save(tmp_path / "agent")
+    loaded = Agent.load(tmp_path / "agent")
+    a, b = agent._parts.source.state_arrays(), loaded._parts.source.state_arrays()
+    assert sorted(a) == ["value.normalisation", "value.weights"]
+    assert all(a[k].tobytes() == b[k].tobytes() for k in a)
+    agent.learn(total_timesteps=100)
+    loaded.learn(total_timesteps=100)
+    assert agent.theta.tobytes() == loaded.theta.tobytes()
+
+
+def test_a_learned_value_explains_pendulums_returns_after_a_few_iterations():
+    """Pendulum-v1 with a 64-64 V (seed 0, 6 iterations of 10 episodes): the V used at the last iteration, fitted on
+    the five batches before it, explains at least half of the λ-returns' variance (it is 0.87 here; a V that did not
+    learn would be near 0)."""
+    run = train(env="Pendulum-v1", policy="mlp:32,32", episodes=10, num_envs=5, iterations=6, seed=0,
+                baseline="value", value_function="mlp:64,64", gae_lambda=0.95, beta=0.99, damping=0.1,
+                metric_scale="step", step="backtracking:0.1")
+    assert abs(run.history[0]["value_explained_variance"]) < 0.2
+    assert run.history[-1]["value_explained_variance"] >= 0.5
+
+
+@pytest.mark.parametrize("extra,message", [
+    (["--value-function", "mlp:8"], "value-function: 'mlp:8' is the model of baseline 'value'; the baseline is 'mean'"),
+    (["--baseline", "value", "--value-function", "mlp:0"], "value-function: expected mlp:H1,H2,..."),
+    (["--baseline", "value", "--value-function", "tree"], "value-function: unknown 'tree'"),
+    (["--baseline", "value", "--value-function", "mlp:8", "--value-lr", "0"], "value-lr"),
+])
+def test_cli_errors(tmp_path, capsys, extra, message):
+    rc = main(["train", "--env", "CartPole-v1", *extra, "--iterations", "1", "--episodes", "2",
+               "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()
+
+
+def test_parse_value_function():
+    assert parse_value_function("linear") == ("linear", ())
+    assert parse_value_function("mlp:64,32") == ("mlp", (64, 32))
