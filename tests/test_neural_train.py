@@ -184,3 +184,25 @@ def test_cli_default_mlp_run_needs_no_damping(tmp_path, capsys):
     assert main(["train", "--env", "CartPole-v1", "--policy", "mlp:64,64", "--iterations", "1", "--episodes", "5",
                  "--relative-damping", "0", "--damping", "0.5", "--out", str(tmp_path / "abs"), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["final"]["solver_damping"] == 0.5
+
+
+def test_enac_is_the_compatible_critic_of_a_network_through_its_score_sums():
+    """eNAC with an MLP policy (§5's compatible critic, features ∇log π): its fit is the minimum-norm least squares
+    of the returns on [z_i, 1], z_i = ∇_θ Σ_t log π(a_t|o_t) — here by central differences of the policy's
+    log-probabilities — and with fewer paths than parameters it interpolates the returns."""
+    from covariant.samplers.streams import StreamKey
+    parts = train(**CARTPOLE, method="enac", iterations=0).parts
+    source, policy, theta = parts.source, parts.policy, parts.theta0
+    fit = source.evidence(policy, theta, 0).critic("enac")
+    batch = source.sampler.sample(policy, theta, source.episodes, StreamKey.for_iteration(CARTPOLE["seed"], 0))
+
+    def path_log_probs(th):
+        return (policy.log_prob(th, batch.observations, batch.actions) * batch.mask).sum(axis=1)
+
+    eps, n = 1e-6, policy.n_params
+    Z = np.stack([(path_log_probs(theta + eps * e) - path_log_probs(theta - eps * e)) / (2 * eps)
+                  for e in np.eye(n)], axis=1)
+    design = np.hstack([Z, np.ones((Z.shape[0], 1))])
+    coef = np.linalg.lstsq(design, batch.returns(), rcond=None)[0]
+    np.testing.assert_allclose(fit.advantage_weights, coef[:n], rtol=1e-5, atol=1e-8 * np.abs(coef).max())
+    assert fit.rank == Z.shape[0] and fit.residual < 1e-8

@@ -140,6 +140,17 @@ class SampledSource:
     seed: int
     gather: str = "auto"
 
+    _resolved: list[tuple[Any, str]] = field(default_factory=list, init=False, repr=False, compare=False)
+
+    def _gather_for(self, policy: Any) -> str:
+        """:func:`resolve_gather` for ``policy``, resolved once per run (settings, policy and episodes are fixed)."""
+        for known, gather in self._resolved:
+            if known is policy:
+                return gather
+        gather = resolve_gather(self.gather, self.reduction, policy, self.episodes)
+        self._resolved.append((policy, gather))
+        return gather
+
     def __post_init__(self) -> None:
         if self.gather not in GATHERS:
             raise ValueError(f"gather: unknown '{self.gather}' (choose from {', '.join(GATHERS)})")
@@ -149,7 +160,7 @@ class SampledSource:
     def evidence(self, policy: Any, theta: NDArray[np.float64], iteration: int) -> Evidence:
         key = StreamKey.for_iteration(self.seed, iteration)
         reduction = self.reduction
-        if resolve_gather(self.gather, reduction, policy, self.episodes) == "paths":
+        if self._gather_for(policy) == "paths":
             batch: StepBatch | PathSums = self.sampler.sample(policy, theta, self.episodes, key)
         else:
             batch = self.sampler.sample_sums(policy, theta, self.episodes, key, reduction)

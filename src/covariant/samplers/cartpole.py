@@ -35,7 +35,7 @@ from covariant.gym.features import IdentityFeatures, PolynomialFeatures
 from covariant.policies.base import check_theta
 from covariant.policies.softmax import LinearSoftmaxFeaturePolicy
 from covariant.samplers.gym import _READ_AT_ONCE, VectorEnvSampler
-from covariant.samplers.streams import StreamKey, UniformStream, check_count
+from covariant.samplers.streams import StreamKey, UniformStream
 
 __all__ = ["CartPoleSampler", "start_states"]
 
@@ -270,11 +270,7 @@ class CartPoleSampler(VectorEnvSampler):
         """Episodes first_path … first_path + n_paths − 1 of the keyed batch under π_θ (its mode with ``greedy``)."""
         if not self.compiled_for(policy):
             return super().sample(policy, theta, n_paths, rng, first_path, greedy)
-        N = check_count(n_paths, "episodes")
-        first = check_count(first_path, "first_path", 0)
-        if first and not isinstance(rng, StreamKey):
-            raise ValueError("first_path: sampling part of a batch needs a StreamKey stream")
-        self.check_policy(policy)
+        N, first = self._request(policy, n_paths, rng, first_path)
         W = check_theta(theta, policy.n_params).reshape(policy.n_actions, -1)
         T = self.horizon
         L = 1 + T

@@ -187,14 +187,22 @@ class VectorEnvSampler(SamplerBase):
         if size != self.n_actions:
             raise ValueError(f"policy: has {size} action(s)/dimension(s), '{self.env_id}' has {self.n_actions}")
 
-    def sample(self, policy: Any, theta: ArrayLike, n_paths: int, rng: np.random.Generator | StreamKey,
-               first_path: int = 0, greedy: bool = False) -> StepBatch:
-        """Episodes first_path … first_path + n_paths − 1 of the keyed batch under π_θ (its mode with ``greedy``)."""
+    def _request(self, policy: Any, n_paths: int, rng: np.random.Generator | StreamKey,
+                 first_path: int) -> tuple[int, int]:
+        """(N, first) of a request for episodes first_path … first_path + n_paths − 1, checked: counts, a keyed
+        stream for part of a batch, and a policy this sampler can run (every rollout of this class and its
+        compiled subclasses checks the same)."""
         N = check_count(n_paths, "episodes")
         first = check_count(first_path, "first_path", 0)
         if first and not isinstance(rng, StreamKey):
             raise ValueError("first_path: sampling part of a batch needs a StreamKey stream")
         self.check_policy(policy)
+        return N, first
+
+    def sample(self, policy: Any, theta: ArrayLike, n_paths: int, rng: np.random.Generator | StreamKey,
+               first_path: int = 0, greedy: bool = False) -> StepBatch:
+        """Episodes first_path … first_path + n_paths − 1 of the keyed batch under π_θ (its mode with ``greedy``)."""
+        N, first = self._request(policy, n_paths, rng, first_path)
         draw = policy.bind_sampler(check_theta(theta, policy.n_params), greedy)
         T, E, m = self.horizon, self.num_envs, self.uniforms_per_step
         L = 1 + T * m

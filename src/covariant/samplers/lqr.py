@@ -27,7 +27,7 @@ from covariant.lqr.env import _psd_root, _rows_times_parts, _splitmix_normals
 from covariant.policies.base import check_theta
 from covariant.policies.gaussian import LinearGaussianPolicy
 from covariant.samplers.gym import _READ_AT_ONCE, VectorEnvSampler
-from covariant.samplers.streams import StreamKey, UniformStream, check_count
+from covariant.samplers.streams import StreamKey, UniformStream
 
 __all__ = ["LQRSampler"]
 
@@ -60,11 +60,7 @@ class LQRSampler(VectorEnvSampler):
         if not self.compiled_for(policy):
             return super().sample(policy, theta, n_paths, rng, first_path, greedy)
         from covariant.samplers._lqr_kernel import lqr_episodes
-        N = check_count(n_paths, "episodes")
-        first = check_count(first_path, "first_path", 0)
-        if first and not isinstance(rng, StreamKey):
-            raise ValueError("first_path: sampling part of a batch needs a StreamKey stream")
-        self.check_policy(policy)
+        N, first = self._request(policy, n_paths, rng, first_path)
         theta = check_theta(theta, policy.n_params)
         gain, std = np.ascontiguousarray(policy.gain(theta)), np.ascontiguousarray(policy.std(theta))
         T, m, d, k = self.horizon, self.uniforms_per_step, self.obs_dim, self.features.n_features
