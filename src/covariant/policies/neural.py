@@ -253,12 +253,7 @@ class MLP(torch.nn.Module):
 
 class _MLPLinearization:
     """The MLP at fixed parameters and inputs: its output, Jv by forward tangents through the stored activations,
-    and Jᵀu by backpropagation (two matrix products per layer each).
-
-    The (rows × width) tangents of the hidden layers are written into buffers kept with the linearization (one per
-    hidden layer, shared by both products), since a CG solve makes many products on the same one: a fresh tensor of a
-    batch's size costs the allocator more than the matrix product that fills it (pages are returned to the system
-    and faulted in again). Arguments that require gradients take the allocating path, so autograd can see through."""
+    and Jᵀu by backpropagation (two matrix products per layer each)."""
 
     def __init__(self, mlp: MLP, params: dict[str, Tensor], x: Tensor) -> None:
         act, deriv = ACTIVATIONS[mlp.activation]
@@ -274,40 +269,24 @@ class _MLPLinearization:
                 self.inputs.append(h)
         self.value = z
         self._sizes = [n for W in self.W for n in (W.numel(), W.shape[0])]
-        self._buffers: list[Tensor] | None = None
-
-    def _buffer(self, i: int, track: bool) -> Tensor | None:
-        """The tangent buffer of hidden layer i, or None (allocate) when autograd must track the product."""
-        if track:
-            return None
-        if self._buffers is None:
-            self._buffers = [torch.empty_like(s) for s in self.slopes]
-        return self._buffers[i]
 
     def jvp(self, v: Tensor) -> Tensor:
         parts = torch.split(v, self._sizes)
-        track = torch.is_grad_enabled() and v.requires_grad
         t = None
         for i, W in enumerate(self.W):
-            hidden = i < len(self.slopes)
-            dz = torch.addmm(parts[2 * i + 1], self.inputs[i], parts[2 * i].view(W.shape).T,
-                             out=self._buffer(i, track) if hidden else None)
+            dz = torch.addmm(parts[2 * i + 1], self.inputs[i], parts[2 * i].view(W.shape).T)
             if t is not None:
-                dz = dz.addmm_(t, W.T) if not track else dz + t @ W.T
-            if hidden:
-                t = dz.mul_(self.slopes[i]) if not track else dz * self.slopes[i]
+                dz = dz.addmm_(t, W.T)
+            if i < len(self.slopes):
+                t = dz * self.slopes[i]
         return dz
 
     def vjp(self, u: Tensor) -> Tensor:
-        track = torch.is_grad_enabled() and u.requires_grad
         out: list[Tensor] = []
         for i in range(len(self.W) - 1, -1, -1):
             out += [u.sum(0), (u.T @ self.inputs[i]).reshape(-1)]
             if i:
-                if track:
-                    u = (u @ self.W[i]) * self.slopes[i - 1]
-                else:
-                    u = torch.mm(u, self.W[i], out=self._buffer(i - 1, track)).mul_(self.slopes[i - 1])
+                u = (u @ self.W[i]) * self.slopes[i - 1]
         return torch.cat(out[::-1])
 
 
