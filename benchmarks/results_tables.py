@@ -231,6 +231,15 @@ TABLES: dict[str, TableSpec] = {
         Column("of which evaluation [s]", lambda r: r.get("eval_seconds"), _num(".1f")),
         Column("last evaluation", lambda r: r.get("final_eval"), _num(".1f")),
     )),
+    "cartpole-mlp-value": TableSpec("cartpole_mlp_value.json", (
+        _text("learner", "learner"),
+        Column("seed", lambda r: r["seed"]),
+        Column("solved", lambda r: "yes" if r["solved"] else "no"),
+        Column("env-steps", lambda r: r["train_steps"], _num(",")),
+        Column("wall [s]", lambda r: r["seconds"], _num(".1f")),
+        Column("of which evaluation [s]", lambda r: r.get("eval_seconds"), _num(".1f")),
+        Column("last evaluation", lambda r: r.get("final_eval"), _num(".1f")),
+    )),
     "two-state": TableSpec("reproduce_two_state.json", (
         _text("method", "method"),
         Column("scale", lambda r: r["scale"], _num("g")),
