@@ -140,6 +140,19 @@ def test_same_seed_same_run_and_a_resumed_run_ends_bit_identical(tmp_path):
     assert comparable(resumed.history) == comparable(local.history)  # the V of iterations 1–2 came from the file
 
 
+def test_ray_workers_give_the_local_numbers_with_a_learned_value():
+    ray = pytest.importorskip("ray")
+    options = dict(CARTPOLE, iterations=3)
+    local = train(**options)
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
+    try:
+        remote = train(**options, backend="ray", workers=2)
+    finally:
+        ray.shutdown()
+    assert remote.theta.tobytes() == local.theta.tobytes()
+    assert comparable(remote.history) == comparable(local.history)
+
+
 def test_the_agent_saves_and_loads_the_learned_value(tmp_path):
     from covariant.agent import Agent
     options = {k: v for k, v in CARTPOLE.items() if k not in ("env", "policy", "seed")}

@@ -6,8 +6,10 @@ Each iteration k:
       → update(evidence)            — direction ∘ step rule (:mod:`covariant.updates`) → Δθ, or a refusal
       → θ ← θ + Δθ, one record, callbacks (evaluation, progress, checkpoints; any may stop the run)
 
-The only randomness is the keyed streams, so the iteration number and θ are the whole state: a run resumed from
-a checkpoint after iteration k (:class:`~covariant.checkpoint.TrainState`) ends bit-identical to an unbroken one.
+The only randomness is the keyed streams, so the iteration number and θ are the whole state — with what the source
+learns between iterations, when it learns anything (a learned value function's weights,
+:meth:`SampledSource.state_arrays`): a run resumed from a checkpoint after iteration k
+(:class:`~covariant.checkpoint.TrainState`) ends bit-identical to an unbroken one.
 
 Records (one per iteration, :func:`record_of`): ``iteration``; ``J`` and ``J_stderr`` (at θ before the step;
 the exact J when the source is exact); ``exact_J`` when an exact value is known; ``grad_norm``,
