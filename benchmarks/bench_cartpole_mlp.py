@@ -15,8 +15,10 @@ the backtracking step of metric length ``--step`` (0.1: sampled KL ≤ ε² = 0.
     python benchmarks/bench_cartpole_mlp.py [--seeds 5] [--threads 1] [--budget 300000] [--baseline value --gae-lambda 0.95]
         [--value-function mlp:64,64] [--beta 0.99] [--no-peer] [--peer-python PATH] [--out FILE]
 
-``--baseline value --value-function mlp:64,64 --gae-lambda 0.95 --beta 0.99 --out
-benchmarks/results/cartpole_mlp_value.json`` is TRPO's critic and γ (benchmarks/RESULTS.md, second table).
+``--baseline value --value-function mlp:64,64 --gae-lambda 0.95 --beta 0.99 --step 0.1414 --max-kl 0.01
+--eval-every 1 --out benchmarks/results/cartpole_mlp_value.json`` is TRPO's critic, γ and trust region (a proposed
+step of quadratic KL ½ΔᵀGΔ = 0.1414²/2 = 0.01, accepted at a sampled KL ≤ 0.01: sb3's ``target_kl``), evaluated
+after every update as the peer is after every rollout (benchmarks/RESULTS.md, second table).
 """
 
 from __future__ import annotations
@@ -49,7 +51,7 @@ def ours(seed: int, args: argparse.Namespace) -> dict:
                    episodes=10, num_envs=10, metric="per-step", metric_scale="step", damping=args.damping,
                    tol=args.tol, step=f"backtracking:{args.step}", seed=seed, eval_episodes=100,
                    eval_every=args.eval_every, target_return=475.0, baseline=args.baseline, gae_lambda=args.gae_lambda,
-                   beta=args.beta, callbacks=[budget],
+                   beta=args.beta, max_kl=args.max_kl, callbacks=[budget],
                    **({"value_function": args.value_function} if args.baseline == "value" else {}))
     seconds = time.perf_counter() - t0
     solved = result.solved_at is not None
@@ -84,6 +86,7 @@ def main(argv: list[str]) -> None:
     ap.add_argument("--gae-lambda", type=float, default=1.0)
     ap.add_argument("--value-function", default="linear", help="ours, baseline value: linear or mlp:H1,H2,...")
     ap.add_argument("--beta", type=float, default=None, help="ours: GPOMDP's trace β (default 1)")
+    ap.add_argument("--max-kl", type=float, default=None, help="ours: bound on the sampled KL (default step²)")
     ap.add_argument("--seed-list", type=int, nargs="*", default=None, help="these seeds instead of 0 … seeds − 1")
     ap.add_argument("--eval-every", type=int, default=5)
     ap.add_argument("--no-peer", action="store_true")
@@ -105,7 +108,7 @@ def main(argv: list[str]) -> None:
     write_results(args.out, machine_meta(threads=args.threads, budget=args.budget, damping=args.damping,
                                          tol=args.tol, step=args.step, baseline=args.baseline,
                                          gae_lambda=args.gae_lambda, value_function=args.value_function,
-                                         beta=args.beta), rows)
+                                         beta=args.beta, max_kl=args.max_kl, eval_every=args.eval_every), rows)
 
 
 if __name__ == "__main__":
