@@ -22,7 +22,8 @@ Learners (``--learners``):
 
 * ``covariant-mlp`` — ``covariant.training.train(env=…, policy="mlp:64,64")``: the natural gradient with the per-step
   metric normalised per visited step (TRPO's mean KL) as the exact Gauss–Newton product, CG with damping 0.1 (TRPO's)
-  to relative tolerance 1e-3, the backtracking step of metric length 0.1 (sampled KL ≤ 0.01, TRPO's target), GPOMDP
+  to relative tolerance 1e-3, the backtracking step of metric length 0.1 (a proposed step of quadratic KL
+  ½ΔᵀGΔ = 0.005, half of TRPO's, accepted at a sampled KL ≤ 0.01, TRPO's target), GPOMDP
   with GAE(λ = 0.95) advantages from a learned 64-64 tanh V(o, t) (``value-function mlp:64,64``: fitted on each
   batch by 10 passes of Adam, learning rate 1e-3, minibatches of 128 steps — TRPO's critic — and used on the next)
   and trace β = 0.99 (TRPO's γ), the finite objective, the env's own time limit; weights from the run's seed.

@@ -75,6 +75,21 @@ def test_the_network_learns_a_known_value_out_of_sample_and_is_reproducible():
     assert not np.array_equal(first.state_arrays()["weights"], other.state_arrays()["weights"])
 
 
+@pytest.mark.parametrize("activation", ["tanh", "relu", "elu"])
+def test_the_written_out_loss_gradient_is_autograds(activation):
+    import torch
+    value = NetworkValue(3, (16, 8), activation=activation, seed=4)
+    rng = np.random.default_rng(1)
+    x, y = torch.from_numpy(rng.standard_normal((50, 4))), torch.from_numpy(rng.standard_normal(50))
+    params = list(value.net.parameters())
+    reference = torch.autograd.grad(torch.mean((value.net(x)[:, 0] - y) ** 2), params)
+    with torch.no_grad():
+        ours = value.loss_gradient(x, y)
+    assert [g.shape for g in ours] == [p.shape for p in params]
+    for a, b in zip(ours, reference):
+        np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=1e-12, atol=1e-14)
+
+
 def test_state_arrays_round_trip_and_refuse_what_does_not_fit():
     obs, mask = _observations(3)
     value = NetworkValue(3, (8,), seed=2)

@@ -9,7 +9,8 @@ GPOMDP with ``baseline = value`` weights each step by its GAE(λ) advantage (Sch
    critic argument, Sutton et al. 2000);
 2. the estimate is formed with those advantages A;
 3. the weights are then fitted to batch k's λ-returns V + A (the TD(λ) targets of GAE, Schulman et al. 2016 §5) by
-   ``epochs`` passes of Adam over minibatches, in an order drawn from the stream (seed, (k, VALUE_FIT)).
+   ``epochs`` passes of Adam (torch's fused Adam; the gradients by backpropagation written out for the MLP) over
+   minibatches, in an order drawn from the stream (seed, (k, VALUE_FIT)).
 
 The network's input is the observation row and t/100 (a path's time step: episodes cut at a time limit have values
 that depend on the time left; Pardo et al. 2018), its output is normalised: V = μ + σ·f(x). Before each fit μ and σ
@@ -132,6 +133,28 @@ class NetworkValue:
         with self._torch.no_grad():
             return self.net(self._torch.from_numpy(x)).numpy()[:, 0]
 
+    def loss_gradient(self, x: Any, y: Any) -> list[Any]:
+        """∇ of the mean squared error mean_i (f(x_i) − y_i)² over the network's parameters (in their order), by one
+        forward pass and backpropagation written out layer by layer (as the policy's products,
+        :mod:`covariant.policies.neural`); the tests check it against autograd."""
+        from covariant.policies.neural import ACTIVATIONS
+        act, deriv = ACTIVATIONS[self.activation]
+        layers = self.net.layers
+        inputs, slopes, h = [x], [], x
+        for i, layer in enumerate(layers):
+            z = self._torch.addmm(layer.bias, h, layer.weight.T)
+            if i + 1 < len(layers):
+                h = act(z)
+                slopes.append(deriv(z, h))
+                inputs.append(h)
+        u = (2.0 / x.shape[0]) * (z - y[:, None])
+        grads: list[Any] = []
+        for i in range(len(layers) - 1, -1, -1):
+            grads += [u.sum(0), u.T @ inputs[i]]
+            if i:
+                u = (u @ layers[i].weight) * slopes[i - 1]
+        return grads[::-1]
+
     def predict(self, observations: NDArray[Any], mask: NDArray[np.bool_]) -> NDArray[np.float64]:
         """V (N, T) on the visited steps, 0 on padding."""
         out = np.zeros(mask.shape)
@@ -157,15 +180,16 @@ class NetworkValue:
             last.bias.copy_(torch.from_numpy(b.copy()))
         self.mu, self.sigma = new
         xt, yt = torch.from_numpy(x), torch.from_numpy((y - self.mu) / self.sigma)
-        optimizer = torch.optim.Adam(self.net.parameters(), lr=self.learning_rate)
+        params = list(self.net.parameters())
+        optimizer = torch.optim.Adam(params, lr=self.learning_rate, fused=True)
         n = y.size
-        for _ in range(self.epochs):
-            order = torch.from_numpy(rng.permutation(n))
-            for start in range(0, n, self.minibatch):
-                idx = order[start:start + self.minibatch]
-                optimizer.zero_grad()
-                loss = torch.mean((self.net(xt[idx])[:, 0] - yt[idx]) ** 2)
-                loss.backward()
-                optimizer.step()
+        with torch.no_grad():
+            for _ in range(self.epochs):
+                order = torch.from_numpy(rng.permutation(n))
+                for start in range(0, n, self.minibatch):
+                    idx = order[start:start + self.minibatch]
+                    for p, g in zip(params, self.loss_gradient(xt[idx], yt[idx])):
+                        p.grad = g
+                    optimizer.step()
         residual = self.mu + self.sigma * self._raw(x) - y
         return {"value_loss": float(np.mean(residual ** 2))}
