@@ -53,6 +53,8 @@ figures: $(TEST_STAMP) peers
 	$(BIN)/python benchmarks/bench_cartpole.py
 	$(BIN)/python benchmarks/bench_cartpole_loop.py --repeats 5
 	$(BIN)/python benchmarks/bench_cartpole_mlp.py
+	$(BIN)/python benchmarks/bench_cartpole_mlp.py --baseline value --value-function mlp:64,64 --gae-lambda 0.95 \
+		--beta 0.99 --step 0.1414 --max-kl 0.01 --eval-every 1 --out benchmarks/results/cartpole_mlp_value.json
 	$(BIN)/python benchmarks/bench_fvp.py --repeats 9 --products 15
 	$(BIN)/python benchmarks/bench_reproduce.py memory -- --starts 6
 	$(BIN)/python benchmarks/bench_startup.py --repeats 10
