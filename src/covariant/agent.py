@@ -56,7 +56,7 @@ class Agent:
 
         parts = self._parts
         start = TrainState(len(self.history), self.theta, tuple(self.history), self.num_timesteps,
-                           int(self.settings["seed"]), source_arrays=parts.source.state_arrays())
+                           int(self.settings["seed"]))  # the source keeps what it learned (a value function)
         try:
             result = run(parts.source, parts.policy, parts.theta0, parts.update, len(self.history) + 2**31,
                          callbacks=[*parts.callbacks, budget], start=start, exact_value=parts.exact_value)

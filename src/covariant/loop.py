@@ -333,11 +333,12 @@ def run(source: Source, policy: Any, theta0: ArrayLike, update: Update, iteratio
         history, total_steps, first, stream_seed = list(start.history), start.total_steps, start.iteration, \
             start.stream_seed
         offset = float(history[-1].get("wall_time_total") or 0.0) if history else 0.0
-        load = getattr(source, "load_state_arrays", None)
-        if load is not None:
+        if start.source_arrays:
+            load = getattr(source, "load_state_arrays", None)
+            if load is None:
+                raise ValueError("checkpoint: it holds learned arrays (a value function), which this source cannot "
+                                 "take")
             load(dict(start.source_arrays))
-        elif start.source_arrays:
-            raise ValueError("checkpoint: it holds learned arrays (a value function), which this source cannot take")
     callbacks, began, stopped = tuple(callbacks), time.perf_counter(), False
     for k in range(first, int(iterations)):
         started = time.perf_counter()

@@ -134,26 +134,14 @@ class NetworkValue:
             return self.net(self._torch.from_numpy(x)).numpy()[:, 0]
 
     def loss_gradient(self, x: Any, y: Any) -> list[Any]:
-        """∇ of the mean squared error mean_i (f(x_i) − y_i)² over the network's parameters (in their order), by one
-        forward pass and backpropagation written out layer by layer (as the policy's products,
-        :mod:`covariant.policies.neural`); the tests check it against autograd."""
-        from covariant.policies.neural import ACTIVATIONS
-        act, deriv = ACTIVATIONS[self.activation]
-        layers = self.net.layers
-        inputs, slopes, h = [x], [], x
-        for i, layer in enumerate(layers):
-            z = self._torch.addmm(layer.bias, h, layer.weight.T)
-            if i + 1 < len(layers):
-                h = act(z)
-                slopes.append(deriv(z, h))
-                inputs.append(h)
-        u = (2.0 / x.shape[0]) * (z - y[:, None])
-        grads: list[Any] = []
-        for i in range(len(layers) - 1, -1, -1):
-            grads += [u.sum(0), u.T @ inputs[i]]
-            if i:
-                u = (u @ layers[i].weight) * slopes[i - 1]
-        return grads[::-1]
+        """∇ of the mean squared error mean_i (f(x_i) − y_i)² over the network's parameters (in their order): the
+        backward product Jᵀu of the MLP's linearization (:meth:`covariant.policies.neural.MLP.linearization`, as the
+        policy's metric products) with u = 2(f(x) − y)/n; the tests check it against autograd."""
+        params = dict(self.net.named_parameters())
+        lin = self.net.linearization(params, x)
+        flat = lin.vjp((2.0 / x.shape[0]) * (lin.value - y[:, None]))
+        return [g.view(p.shape) for g, p in zip(self._torch.split(flat, [p.numel() for p in params.values()]),
+                                                 params.values())]
 
     def predict(self, observations: NDArray[Any], mask: NDArray[np.bool_]) -> NDArray[np.float64]:
         """V (N, T) on the visited steps, 0 on padding."""
