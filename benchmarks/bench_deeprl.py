@@ -39,8 +39,11 @@ Learners (``--learners``):
   2048 env-steps per update.
 
 Episodes per update of ours (``--episodes`` overrides): 10 (CartPole, Acrobot, Pendulum — Pendulum's 200-step
-episodes make 2000 env-steps, TRPO's rollout —, Hopper, Walker2d), 4 for HalfCheetah and Swimmer (always 1000 steps).
-Ours steps ``min(episodes, 10)`` environment copies side by side.
+episodes make 2000 env-steps, TRPO's rollout —, Hopper, Walker2d), 4 for Swimmer and 2 for HalfCheetah (always 1000
+steps; 2 episodes are TRPO's rollout of about 2000 env-steps, so as many updates per env-step as TRPO). Ours steps
+``min(episodes, 10)`` environment copies side by side. The backtracking step (``--step`` overrides) is 0.1 except on
+HalfCheetah, where it is TRPO's trust region: metric length 0.1414 (a proposed step of quadratic KL 0.01) accepted at
+a sampled KL ≤ 0.01 (``max-kl``). HalfCheetah's settings were chosen on seed 0 (RESULTS.md says so).
 
 Writes the record (``--out``, default benchmarks/results/deeprl.json): one row per task and learner with the median
 and range of the final return and the wall time over seeds, the wall time over sb3 TRPO's (median of the per-seed
@@ -73,17 +76,23 @@ HERE = Path(__file__).resolve().parent
 PEERS = HERE / "peers"
 LEARNERS = ("covariant-mlp", "covariant-linear", "covariant-rbf", "sb3-trpo", "tianshou-npg")
 FINAL_FRACTION = 0.1
+DEFAULT_STEP = 0.1
 
 
 @dataclass(frozen=True)
 class Task:
+    """A task's env-step budget and ours' defaults on it: episodes per update and the backtracking step (its metric
+    length and the bound on the sampled KL; None: ``--step`` and the rule's default bound, its square)."""
+
     budget: int
     episodes: int
+    step: float | None = None
+    max_kl: float | None = None
 
 
 TASKS: dict[str, Task] = {
     "CartPole-v1": Task(100_000, 10), "Acrobot-v1": Task(100_000, 10), "Pendulum-v1": Task(200_000, 10),
-    "Hopper-v5": Task(1_000_000, 10), "HalfCheetah-v5": Task(1_000_000, 4), "Swimmer-v5": Task(1_000_000, 4),
+    "Hopper-v5": Task(1_000_000, 10), "HalfCheetah-v5": Task(1_000_000, 2, 0.1414, 0.01), "Swimmer-v5": Task(1_000_000, 4),
     "Walker2d-v5": Task(1_000_000, 10),
 }
 
@@ -98,12 +107,23 @@ def final_return(curve: list[list[Any]], budget: int) -> float | None:
     return sum(r * n for r, n in tail) / sum(n for _, n in tail)
 
 
+def task_step(task: str, args: argparse.Namespace) -> tuple[float, float | None]:
+    """Ours' backtracking metric length and sampled-KL bound on ``task``: ``--step`` (with the rule's default bound)
+    when given, else the task's own, else 0.1."""
+    if args.step is not None:
+        return args.step, None
+    return (TASKS[task].step, TASKS[task].max_kl) if TASKS[task].step is not None else (DEFAULT_STEP, None)
+
+
 def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str, Any]:
     """The options of ``covariant.training.train`` for one of ours' learners on ``task``."""
     episodes = args.episodes or TASKS[task].episodes
+    step, max_kl = task_step(task, args)
     common = dict(env=task, iterations=10**7, episodes=episodes, num_envs=min(episodes, 10), metric="per-step",
-                  metric_scale="step", tol=args.tol, step=f"backtracking:{args.step}", baseline=args.baseline,
+                  metric_scale="step", tol=args.tol, step=f"backtracking:{step}", baseline=args.baseline,
                   gae_lambda=args.gae_lambda, beta=args.beta, torch_threads=args.threads)
+    if max_kl is not None:
+        common["max_kl"] = max_kl
     if args.baseline == "value":
         common["value_function"] = args.value_function
     if learner == "covariant-mlp":
@@ -154,9 +174,11 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
     """One run of ``learner`` in its own process; the row of the record."""
     threads = ["--threads", str(args.threads)]
     if learner.startswith("covariant-"):
-        passed = ["--tol", str(args.tol), "--step", str(args.step), "--damping", str(args.damping), "--baseline",
-                  args.baseline, "--gae-lambda", str(args.gae_lambda), "--beta", str(args.beta), "--value-function",
+        passed = ["--tol", str(args.tol), "--damping", str(args.damping), "--baseline", args.baseline,
+                  "--gae-lambda", str(args.gae_lambda), "--beta", str(args.beta), "--value-function",
                   args.value_function, "--rbf", args.rbf]
+        if args.step is not None:
+            passed += ["--step", str(args.step)]
         if args.episodes:
             passed += ["--episodes", str(args.episodes)]
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
@@ -262,7 +284,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--episodes", type=int, default=None, help="ours: episodes per update (default: per task)")
     ap.add_argument("--damping", type=float, default=0.1, help="covariant-mlp: CG damping")
     ap.add_argument("--tol", type=float, default=1e-3, help="ours: CG relative tolerance")
-    ap.add_argument("--step", type=float, default=0.1, help="ours: backtracking metric length (KL ≤ step²)")
+    ap.add_argument("--step", type=float, default=None,
+                    help="ours: backtracking metric length, accepted at a sampled KL ≤ step² (default: per task)")
     ap.add_argument("--baseline", default="value", help="ours: value (a learned V, GAE) or mean (per time step)")
     ap.add_argument("--value-function", default="mlp:64,64", help="ours, baseline value: V's model (linear or mlp:…)")
     ap.add_argument("--gae-lambda", type=float, default=0.95, help="ours, baseline value: GAE's λ")
@@ -310,7 +333,8 @@ def main(argv: list[str]) -> None:
                                          budgets={t: args.budget or TASKS[t].budget for t in args.tasks},
                                          final_return=f"mean training-episode return over the last "
                                                       f"{FINAL_FRACTION:.0%} of the budget",
-                                         damping=args.damping, tol=args.tol, step=args.step, baseline=args.baseline,
+                                         damping=args.damping, tol=args.tol, baseline=args.baseline,
+                                         steps={t: task_step(t, args) for t in args.tasks},
                                          value_function=args.value_function, gae_lambda=args.gae_lambda,
                                          beta=args.beta, rbf=args.rbf, episodes=args.episodes), rows)
 

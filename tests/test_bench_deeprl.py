@@ -44,3 +44,14 @@ def test_one_run_of_ours_logs_its_curve_from_the_real_environment():
     lengths = [b - a for a, b in zip([0, *steps], steps)]
     assert [p[1] for p in row["curve"]] == pytest.approx([n / 4 for n in lengths])
     assert all(p[2] == 4 for p in row["curve"]) and row["final_return"] is not None
+
+
+def test_the_step_is_the_tasks_own_unless_the_command_line_gives_one():
+    default = bench_deeprl.parser().parse_args([])
+    assert bench_deeprl.task_step("CartPole-v1", default) == (bench_deeprl.DEFAULT_STEP, None)
+    assert bench_deeprl.task_step("HalfCheetah-v5", default) == (0.1414, 0.01)
+    options = bench_deeprl.ours_settings("covariant-mlp", "HalfCheetah-v5", default)
+    assert options["step"] == "backtracking:0.1414" and options["max_kl"] == 0.01 and options["episodes"] == 2
+    given = bench_deeprl.parser().parse_args(["--step", "0.05"])
+    assert bench_deeprl.task_step("HalfCheetah-v5", given) == (0.05, None)
+    assert "max_kl" not in bench_deeprl.ours_settings("covariant-mlp", "HalfCheetah-v5", given)
