@@ -33,6 +33,7 @@ from __future__ import annotations
 import copy
 import hashlib
 import io
+import itertools
 import math
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -96,9 +97,11 @@ class CategoricalHead:
     def score(self, h: Tensor, a: Tensor) -> Tensor:
         return torch.nn.functional.one_hot(a.long(), self.n_actions).to(h.dtype) - torch.softmax(h, -1)
 
-    def fisher(self, h: Tensor, u: Tensor) -> Tensor:
-        p = torch.softmax(h, -1)
-        return p * u - p * (p * u).sum(-1, keepdim=True)
+    def fisher_product(self, h: Tensor, w: Tensor) -> Callable[[Tensor], Tensor]:
+        """u ↦ w ⊙ F_h u row by row, F_h = diag(p) − ppᵀ the Fisher of the softmax in its logits; p and w·p are
+        computed once (a softmax over few actions costs more than the product itself)."""
+        p, w = torch.softmax(h, -1), w[:, None]
+        return lambda u: w * (p * u - p * (p * u).sum(-1, keepdim=True))
 
     def kl(self, h0: Tensor, h1: Tensor) -> Tensor:
         lp0, lp1 = torch.log_softmax(h0, -1), torch.log_softmax(h1, -1)
@@ -175,9 +178,12 @@ class GaussianHead:
         r = a - mu
         return torch.cat([r * inv_var, r * r * inv_var - 1.0], -1)
 
-    def fisher(self, h: Tensor, u: Tensor) -> Tensor:
+    def fisher_product(self, h: Tensor, w: Tensor) -> Callable[[Tensor], Tensor]:
+        """u ↦ w ⊙ F_h u row by row, F_h = diag(σ⁻², 2) the Fisher of N(μ, σ²) in (μ, log σ); σ⁻² is computed
+        once."""
         _, ls = self._split(h)
-        return torch.cat([u[..., :self.action_dim] * torch.exp(-2.0 * ls), 2.0 * u[..., self.action_dim:]], -1)
+        inv_var, w, m = torch.exp(-2.0 * ls), w[:, None], self.action_dim
+        return lambda u: w * torch.cat([u[..., :m] * inv_var, 2.0 * u[..., m:]], -1)
 
     def kl(self, h0: Tensor, h1: Tensor) -> Tensor:
         (mu0, ls0), (mu1, ls1) = self._split(h0), self._split(h1)
@@ -269,6 +275,7 @@ class _MLPLinearization:
                 self.inputs.append(h)
         self.value = z
         self._sizes = [n for W in self.W for n in (W.numel(), W.shape[0])]
+        self._offsets = [0, *itertools.accumulate(self._sizes)]
 
     def jvp(self, v: Tensor) -> Tensor:
         parts = torch.split(v, self._sizes)
@@ -281,13 +288,17 @@ class _MLPLinearization:
                 t = dz * self.slopes[i]
         return dz
 
-    def vjp(self, u: Tensor) -> Tensor:
-        out: list[Tensor] = []
+    def vjp(self, u: Tensor, extra: int = 0) -> Tensor:
+        """Jᵀu, written layer by layer into one flat vector (no concatenation), with ``extra`` entries left after it
+        for the caller (uninitialised)."""
+        out = u.new_empty(self._offsets[-1] + extra)
         for i in range(len(self.W) - 1, -1, -1):
-            out += [u.sum(0), (u.T @ self.inputs[i]).reshape(-1)]
+            start, middle, end = self._offsets[2 * i], self._offsets[2 * i + 1], self._offsets[2 * i + 2]
+            torch.mm(u.T, self.inputs[i], out=out[start:middle].view(self.W[i].shape))
+            torch.sum(u, 0, out=out[middle:end])
             if i:
-                u = (u @ self.W[i]) * self.slopes[i - 1]
-        return torch.cat(out[::-1])
+                u = torch.mm(u, self.W[i]).mul_(self.slopes[i - 1])
+        return out
 
 
 class _FunctionalLinearization:
@@ -341,8 +352,13 @@ class _HeadLinearization:
         return torch.cat([Jv, tail], -1)
 
     def vjp(self, u: Tensor) -> Tensor:
-        g = self.net.vjp(u[:, :self._k].contiguous())
-        return torch.cat([g, u[:, self._k:].sum(0)]) if self._extra else g
+        if not self._extra:
+            return self.net.vjp(u[:, :self._k].contiguous())
+        if isinstance(self.net, _MLPLinearization):
+            g = self.net.vjp(u[:, :self._k].contiguous(), extra=self._extra)
+            torch.sum(u[:, self._k:], 0, out=g[self._n_net:])
+            return g
+        return torch.cat([self.net.vjp(u[:, :self._k].contiguous()), u[:, self._k:].sum(0)])
 
 
 class TorchPolicy(FeaturePolicyBase):
@@ -615,9 +631,10 @@ class GaussNewtonMetric(_LinearizedMetric):
     def __init__(self, policy: TorchPolicy, lin: _HeadLinearization, weights: Tensor) -> None:
         self._policy, self._lin, self._w = policy, lin, weights
         self._n, self._dtype = policy.n_params, policy._torch_dtype
+        self._head_fisher = policy.head.fisher_product(lin.value, weights)
 
     def _product(self, v: Tensor) -> Tensor:
-        return self._lin.vjp(self._w[:, None] * self._policy.head.fisher(self._lin.value, self._lin.jvp(v)))
+        return self._lin.vjp(self._head_fisher(self._lin.jvp(v)))
 
     def scaled(self, factor: float) -> GaussNewtonMetric:
         return GaussNewtonMetric(self._policy, self._lin, self._w * factor)
