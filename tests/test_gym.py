@@ -25,9 +25,9 @@ from covariant.gym import IdentityFeatures, PolynomialFeatures, RandomFourierFea
 from covariant.lqr import LQRProblem, analyze_lqr, kakade_lqr, lqr_gradient, lqr_value
 from covariant.objectives import FiniteHorizon, Objective
 from covariant.policies import LinearGaussianPolicy, LinearSoftmaxFeaturePolicy
-from covariant.problems import build_run
-from covariant.samplers.gym import VectorEnvSampler
-from covariant.samplers.streams import StreamKey
+from covariant.problems import PILOT_STEPS, build_run
+from covariant.samplers.gym import VectorEnvSampler, observation_scales
+from covariant.samplers.streams import OBSERVATION_PILOT, StreamKey
 from covariant.training import settings_from, train
 
 # ----------------------------------------------------------------------------------------------- features
@@ -58,6 +58,54 @@ def test_fourier_features_approximate_the_gaussian_kernel():
 def test_bad_feature_specs(spec, match):
     with pytest.raises(ValueError, match=match):
         make_features(spec, 3, np.random.default_rng(0))
+
+
+def test_fourier_bandwidths_per_entry_and_in_units_of_the_observation_scales():
+    """ℓ = one number, one per entry, or (``:std``) those times the entries' scales: the kernel of the features is
+    then exp(−Σ_j (x_j − y_j)²/(2ℓ_j²)) (20 000 features: ±0.03), the same as features of x/ℓ at bandwidth 1."""
+    scales = np.array([0.5, 2.0, 8.0])
+    f = make_features("fourier:20000:1,0.5,2:std", 3, np.random.default_rng(0), scales=scales)
+    np.testing.assert_allclose(f.bandwidth, [0.5, 1.0, 16.0])
+    rng = np.random.default_rng(1)
+    x, y = rng.standard_normal((2, 6, 3)) * np.array([0.3, 1.0, 8.0])
+    exact = np.exp(-(((x - y) / f.bandwidth) ** 2).sum(axis=1) / 2)
+    np.testing.assert_allclose((f(x) * f(y)).sum(axis=1), exact, atol=0.03)
+    g = make_features("fourier:20000", 3, np.random.default_rng(0))
+    np.testing.assert_allclose(f(x), g(x / f.bandwidth), atol=1e-12)  # the same draws of Ω and b
+    np.testing.assert_array_equal(make_features("fourier:8:2:std", 3, np.random.default_rng(0),
+                                                scales=scales).bandwidth, 2 * scales)
+
+
+@pytest.mark.parametrize("spec, scales, match", [("fourier:8:1,2", None, "2 bandwidths for observations of 3"),
+                                                 ("fourier:8:1:std", None, "needs the observation scales"),
+                                                 ("fourier:8:1:max", None, r"fourier:COUNT\[:BANDWIDTH\[:std\]\]"),
+                                                 ("fourier:8:1:std", [1.0, 0.0, 1.0], "scales: expected 3"),
+                                                 ("fourier:8:1,x,1", None, "bandwidth 'x'")])
+def test_bad_fourier_bandwidths(spec, scales, match):
+    with pytest.raises(ValueError, match=match):
+        make_features(spec, 3, np.random.default_rng(0), scales=scales)
+
+
+def test_observation_scales_are_the_spread_of_random_action_pilot_episodes():
+    """The scales are the per-entry standard deviations of the pilot's observations, rebuilt here step by step with a
+    plain ``gymnasium.make`` and the same seeds; a training run's ``:std`` features use the scales of its seed."""
+    key = StreamKey(5, (OBSERVATION_PILOT,))
+    scales = observation_scales("CartPole-v1", None, 500, key)
+    rng = np.random.Generator(key.bit_generator())
+    env = gymnasium.make("CartPole-v1")
+    env.action_space.seed(int(rng.integers(2**32)))
+    obs, _ = env.reset(seed=int(rng.integers(2**32)))
+    seen = [obs]
+    while len(seen) < 500:
+        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            obs, _ = env.reset(seed=int(rng.integers(2**32)))
+        seen.append(obs)
+    np.testing.assert_allclose(scales, np.std(np.array(seen, dtype=np.float64), axis=0), rtol=1e-12)
+    res = train(env="CartPole-v1", features="fourier:16:0.5:std", bias=True, iterations=1, episodes=2, seed=5)
+    expected = 0.5 * observation_scales("CartPole-v1", None, PILOT_STEPS, StreamKey(5, (OBSERVATION_PILOT,)))
+    np.testing.assert_array_equal(res.parts.extra["features"].bandwidth, expected)
+    assert res.history[0]["total_steps"] == res.history[0]["steps"]  # the pilot is not training data
 
 
 # ------------------------------------------------------------------------------------ softmax over features

@@ -72,6 +72,7 @@ def test_train_env_on_lqr_with_box_actions(tmp_path, capsys):
     (["--env", "CartPole-v1", "--kernel", "numba"], "kernel: does not apply to a Gymnasium environment"),
     (["--env", "CartPole-v1", "--backend", "numba"], "argument --backend: invalid choice: 'numba'"),
     (["--env", "CartPole-v1", "--features", "wavelet"], "features: unknown kind 'wavelet'"),
+    (["--env", "CartPole-v1", "--features", "fourier:8:1,2:std"], "features: 'fourier:8:1,2:std' gives 2 bandwidths"),
     (["--env", "CartPole-v1", "--objective", "average"], "objective: environments are episodic"),
     (["--env", "CartPole-v1", "--objective", "discounted", "--discount", "0.9", "--termination", "geometric"],
      "termination: environments end episodes themselves"),

@@ -129,7 +129,9 @@ OPTIONS: tuple[Option, ...] = (
     _o("out", "str", "output folder (no default: required, here or in the config file)", metavar="DIR"), # Gymnasium environments
     _o("env-kwargs", "table", "keyword arguments of the environment (TOML table)", problems=("env",), cli=False),
     _o("features", "str", "environment: observation features identity, polynomial:DEGREE or "
-       "fourier:COUNT[:BANDWIDTH]; Tetris: the afterstate feature set",
+       "fourier:COUNT[:BANDWIDTH[:std]] (BANDWIDTH one number or one per observation entry, comma-separated; "
+       "std: in units of each entry's standard deviation over 2000 random-action steps); Tetris: the afterstate "
+       "feature set",
        {"env": "identity", "tetris": "bcts"}, choices={"tetris": TETRIS_FEATURES}, problems=("env", "tetris")),
     _o("policy", "str", "policy class NAME[:ARGS]: finite model tabular (memoryless), window:K (the last K "
        "observations) or fsc:M (an M-node finite-state controller); environment linear (over the features) or "

@@ -27,10 +27,15 @@ from covariant.estimators import EstimatorSettings, Reduction
 from covariant.io import read_json
 from covariant.loop import LoopState, SampledSource
 from covariant.objectives import Objective, make_objective
-from covariant.samplers.streams import EVALUATION, FEATURES, NETWORK, VALUE_NETWORK, StreamKey
+from covariant.samplers.streams import EVALUATION, FEATURES, NETWORK, OBSERVATION_PILOT, VALUE_NETWORK, StreamKey
 from covariant.updates import Update, make_direction, make_step_rule
 
-__all__ = ["RunParts", "build_run", "parse_theta", "problem_label"]
+__all__ = ["PILOT_STEPS", "RunParts", "build_run", "parse_theta", "problem_label"]
+
+PILOT_STEPS = 2000
+"""Env-steps of random-action pilot episodes that measure the observation scales of ``fourier:COUNT:BANDWIDTH:std``
+features (:func:`covariant.samplers.gym.observation_scales`), once before the run; they are not training data and do
+not count in ``total_steps``."""
 
 
 @dataclass
@@ -195,10 +200,10 @@ def _model_run(settings: dict[str, Any]) -> RunParts:
 
 
 def _env_run(settings: dict[str, Any]) -> RunParts:
-    from covariant.gym.features import make_features
+    from covariant.gym.features import features_need_scales, make_features
     from covariant.policies.gaussian import LinearGaussianPolicy
     from covariant.policies.softmax import LinearSoftmaxFeaturePolicy
-    from covariant.samplers.gym import make_env_sampler, make_vector_env
+    from covariant.samplers.gym import make_env_sampler, make_vector_env, observation_scales
     env_id, kwargs = settings["env"], dict(settings["env-kwargs"] or {})
     if settings["objective"] == "average":
         raise ValueError("objective: environments are episodic here; use 'finite' or 'discounted'")
@@ -214,7 +219,9 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
     finally:
         probe.close()
     feature_rng = np.random.Generator(StreamKey(settings["seed"], (FEATURES,)).bit_generator())
-    features = make_features(settings["features"], obs_dim, feature_rng, bias=settings["bias"])
+    scales = (observation_scales(env_id, kwargs, PILOT_STEPS, StreamKey(settings["seed"], (OBSERVATION_PILOT,)))
+              if features_need_scales(settings["features"]) else None)
+    features = make_features(settings["features"], obs_dim, feature_rng, bias=settings["bias"], scales=scales)
     sampler = make_env_sampler(env_id, features, settings["num-envs"], settings["horizon"], kwargs,
                                rollout=settings["rollout"])
     if settings["objective"] == "finite" and settings["horizon"] is None:

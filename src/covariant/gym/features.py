@@ -6,7 +6,9 @@
   (2007), an approximation of the Gaussian kernel of bandwidth ℓ.
 
 All take an optional ``bias`` (a constant 1 as the last feature) and act on arrays of shape (..., d).
-:func:`make_features` builds one from a short spec string (``identity``, ``polynomial:2``, ``fourier:128:0.5``).
+:func:`make_features` builds one from a short spec string (``identity``, ``polynomial:2``, ``fourier:128:0.5``,
+``fourier:128:0.5,1,2,4`` with one bandwidth per observation entry, or ``fourier:128:1:std`` with bandwidths in units
+of each entry's standard deviation, measured by :func:`covariant.samplers.gym.observation_scales`).
 """
 
 from __future__ import annotations
@@ -19,7 +21,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["FEATURE_KINDS", "FeatureMap", "IdentityFeatures", "PolynomialFeatures", "RandomFourierFeatures",
-           "make_features"]
+           "features_need_scales", "make_features"]
 
 FEATURE_KINDS: tuple[str, ...] = ("identity", "polynomial", "fourier")
 
@@ -126,12 +128,21 @@ class RandomFourierFeatures(_Base):
         return f"RandomFourierFeatures(obs_dim={self._d}, n_features={self.count}, bias={self.bias})"
 
 
-def make_features(spec: str, obs_dim: int, rng: np.random.Generator, bias: bool = False) -> FeatureMap:
-    """A feature map from ``identity``, ``polynomial:DEGREE`` or ``fourier:COUNT[:BANDWIDTH]``."""
+def features_need_scales(spec: str) -> bool:
+    """Whether ``spec`` sets its bandwidths in units of the observation entries' scales (``fourier:…:…:std``)."""
+    kind, *args = str(spec).split(":")
+    return kind == "fourier" and len(args) == 3 and args[2] == "std"
+
+
+def make_features(spec: str, obs_dim: int, rng: np.random.Generator, bias: bool = False,
+                  scales: ArrayLike | None = None) -> FeatureMap:
+    """A feature map from ``identity``, ``polynomial:DEGREE`` or ``fourier:COUNT[:BANDWIDTH[:std]]``: BANDWIDTH is one
+    number or ``obs_dim`` numbers joined by commas (default 1); ``std`` multiplies them by ``scales`` (one per
+    observation entry, e.g. :func:`covariant.samplers.gym.observation_scales`)."""
     kind, *args = str(spec).split(":")
     if kind not in FEATURE_KINDS:
         raise ValueError(f"features: unknown kind '{kind}' (choose from identity, polynomial:DEGREE, "
-                         "fourier:COUNT[:BANDWIDTH])")
+                         "fourier:COUNT[:BANDWIDTH[:std]])")
 
     def number(text: str, cast: type, what: str) -> float:
         try:
@@ -147,8 +158,19 @@ def make_features(spec: str, obs_dim: int, rng: np.random.Generator, bias: bool 
         if len(args) != 1:
             raise ValueError(f"features: expected polynomial:DEGREE, got '{spec}'")
         return PolynomialFeatures(obs_dim, int(number(args[0], int, "degree")), bias=bias)
-    if len(args) not in (1, 2):
-        raise ValueError(f"features: expected fourier:COUNT[:BANDWIDTH], got '{spec}'")
+    if len(args) not in (1, 2, 3) or (len(args) == 3 and args[2] != "std"):
+        raise ValueError(f"features: expected fourier:COUNT[:BANDWIDTH[:std]], got '{spec}'")
     count = int(number(args[0], int, "count"))
-    bandwidth = number(args[1], float, "bandwidth") if len(args) == 2 else 1.0
-    return RandomFourierFeatures(obs_dim, count, rng, bandwidth=bandwidth, bias=bias)
+    bandwidth = np.array([number(b, float, "bandwidth") for b in args[1].split(",")] if len(args) > 1 else [1.0])
+    if bandwidth.size not in (1, obs_dim):
+        raise ValueError(f"features: '{spec}' gives {bandwidth.size} bandwidths for observations of {obs_dim} "
+                         "entries (give one, or one per entry)")
+    if len(args) == 3:
+        if scales is None:
+            raise ValueError(f"features: '{spec}' needs the observation scales (make_features(..., scales=...))")
+        scale = np.asarray(scales, dtype=np.float64)
+        if scale.shape != (obs_dim,) or not np.all(np.isfinite(scale)) or np.any(scale <= 0):
+            raise ValueError(f"scales: expected {obs_dim} finite numbers > 0, got {scales!r}")
+        bandwidth = bandwidth * scale
+    return RandomFourierFeatures(obs_dim, count, rng, bandwidth=bandwidth if bandwidth.size > 1 else bandwidth[0],
+                                 bias=bias)

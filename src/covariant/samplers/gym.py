@@ -27,7 +27,7 @@ from covariant.samplers.base import SamplerBase
 from covariant.samplers.streams import StreamKey, UniformStream, check_count
 
 __all__ = ["COMPILED_ROLLOUTS", "VectorEnvSampler", "check_registered", "episode_limit", "make_env_sampler",
-           "make_vector_env"]
+           "make_vector_env", "observation_scales"]
 
 _NATIVE_VECTOR_ENVS = {"covariant/LQR-v0"}
 COMPILED_ROLLOUTS: dict[str, str] = {
@@ -87,6 +87,35 @@ def make_vector_env(env_id: str, num_envs: int, horizon: int | None = None,
         raise ValueError(f"env: '{env_id}' could not be made ({type(exc).__name__}: {exc})") from None
     except ImportError as exc:  # an environment module whose own import fails (a missing display, a library)
         raise ValueError(f"env: '{env_id}' could not be imported ({exc}); install what it names") from None
+
+
+def observation_scales(env_id: str, env_kwargs: dict[str, Any] | None, n_steps: int,
+                       key: StreamKey) -> NDArray[np.float64]:
+    """The standard deviation of each observation entry over ``n_steps`` steps of pilot episodes with uniformly random
+    actions (the action space's own sampler), reset and action seeds drawn from ``key``'s stream; an entry that never
+    varies gets 1. The scales of per-entry feature bandwidths (``fourier:COUNT:BANDWIDTH:std``,
+    :func:`covariant.gym.features.make_features`): velocities and angles can differ by orders of magnitude."""
+    check_count(n_steps, "n_steps", 2)
+    rng = np.random.Generator(key.bit_generator())
+    envs = make_vector_env(env_id, 1, None, env_kwargs)
+    try:
+        space = envs.single_action_space
+        space.seed(int(rng.integers(2**32)))
+        obs, _ = envs.reset(seed=int(rng.integers(2**32)))
+        seen = [np.asarray(obs, dtype=np.float64)[0]]
+        while len(seen) < n_steps:
+            obs, _, terminated, truncated, _ = _step(env_id, envs, np.asarray([space.sample()]))
+            if terminated[0] or truncated[0]:
+                obs, _ = envs.reset(seed=int(rng.integers(2**32)))
+            seen.append(np.asarray(obs, dtype=np.float64)[0])
+    finally:
+        envs.close()
+    x = np.stack(seen)
+    if not np.all(np.isfinite(x)):
+        raise ValueError(f"env: '{env_id}' returned a non-finite observation in the pilot episodes of the feature "
+                         "scales")
+    std = x.std(axis=0)
+    return np.where(std > 0, std, 1.0)
 
 
 def _step(env_id: str, envs: VectorEnv, actions: NDArray[Any]) -> tuple[Any, ...]:

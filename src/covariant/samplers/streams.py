@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["EVALUATION", "FEATURES", "NETWORK", "VALUE_FIT", "VALUE_NETWORK", "StreamKey", "UniformStream", "check_count", "path_words"]
+__all__ = ["EVALUATION", "FEATURES", "NETWORK", "OBSERVATION_PILOT", "VALUE_FIT", "VALUE_NETWORK", "StreamKey", "UniformStream", "check_count", "path_words"]
 
 EVALUATION = 1
 """Second key entry of the evaluation streams: evaluation after iteration k reads (seed, (k, EVALUATION))."""
@@ -30,6 +30,9 @@ VALUE_FIT = 2
 (seed, (k, VALUE_FIT)) (:mod:`covariant.value`)."""
 VALUE_NETWORK = 2**31 - 3
 """Key of the stream that seeds a learned value function's initial weights: (seed, (VALUE_NETWORK,))."""
+OBSERVATION_PILOT = 2**31 - 4
+"""Key of the stream of the pilot episodes that measure observation scales for feature bandwidths:
+(seed, (OBSERVATION_PILOT,)) (:func:`covariant.samplers.gym.observation_scales`)."""
 
 _SEEKABLE = (np.random.PCG64, np.random.PCG64DXSM)
 """Bit generators whose ``advance(k)`` skips exactly k doubles of ``Generator.random``."""
