@@ -1,6 +1,7 @@
 """The deep-RL benchmark's bookkeeping (benchmarks/bench_deeprl.py): the final return of a learning curve, the
 per-task summary, and one run of ours through the same child-process path the benchmark uses."""
 
+import json
 import sys
 from pathlib import Path
 
@@ -55,3 +56,17 @@ def test_the_step_is_the_tasks_own_unless_the_command_line_gives_one():
     given = bench_deeprl.parser().parse_args(["--step", "0.05"])
     assert bench_deeprl.task_step("HalfCheetah-v5", given) == (0.05, None)
     assert "max_kl" not in bench_deeprl.ours_settings("covariant-mlp", "HalfCheetah-v5", given)
+
+
+def test_the_env_floor_counts_every_step_and_reads_trpos_walls(tmp_path):
+    """bench_env_floor.py: random-action steps of CartPole (whose random episodes last about 20 steps) reset at each
+    episode's end; TRPO's wall times come from the deep-RL record's TRPO rows."""
+    import bench_env_floor
+    seconds, resets = bench_env_floor.time_steps("CartPole-v1", 400, seed=0)
+    assert seconds > 0 and 400 // 60 <= resets <= 400 // 8
+    record = tmp_path / "deeprl.json"
+    record.write_text(json.dumps({"meta": {"commit": "abc"}, "rows": [
+        {"task": "T", "learner": "sb3-trpo", "runs": [{"seconds": 3.0}, {"seconds": 5.0}]},
+        {"task": "T", "learner": "covariant-mlp", "runs": [{"seconds": 1.0}]}]}))
+    assert bench_env_floor.trpo_walls(record) == ({"T": [3.0, 5.0]}, "abc")
+    assert bench_env_floor.trpo_walls(tmp_path / "none.json") == ({}, None)
