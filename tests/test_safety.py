@@ -51,6 +51,11 @@ class _NaNObservation(gymnasium.Env):
         return self._obs(), 1.0, False, False, {}
 
 
+class _NaNAtReset(_NaNObservation):
+    def __init__(self):
+        super().__init__(nan_at=0)
+
+
 class _MultiDiscreteActions(_NaNObservation):
     action_space = gymnasium.spaces.MultiDiscrete([2, 3])
 
@@ -64,6 +69,7 @@ class _MatrixActions(_MultiDiscreteActions):
 
 gymnasium.register("test-covariant/BrokenStep-v0", entry_point=_BrokenStep, max_episode_steps=10)
 gymnasium.register("test-covariant/NaNObservation-v0", entry_point=_NaNObservation, max_episode_steps=10)
+gymnasium.register("test-covariant/NaNAtReset-v0", entry_point=_NaNAtReset, max_episode_steps=10)
 gymnasium.register("test-covariant/MultiDiscrete-v0", entry_point=_MultiDiscreteActions, max_episode_steps=10)
 gymnasium.register("test-covariant/MatrixActions-v0", entry_point=_MatrixActions, max_episode_steps=10)
 gymnasium.register("test-covariant/MissingDependency-v0", entry_point=_MissingDependency)
@@ -91,6 +97,11 @@ def test_environment_failures_are_one_line_naming_the_env(tmp_path, env_id, mess
                                         "float32); Discrete or a 1-D Box is needed"),
     ("test-covariant/NaNObservation-v0", "env: 'test-covariant/NaNObservation-v0' returned an observation with NaN "
                                          "(episode 0, step 3); covariant needs finite observations"),
+    # Gymnasium's own environment checker warns of the NaN at the first reset (a warning of the environment's, not
+    # covariant's: left to show, ignored here); the error is still covariant's one line
+    pytest.param("test-covariant/NaNAtReset-v0", "env: 'test-covariant/NaNAtReset-v0' returned an observation with NaN "
+                 "(episode 0, reset); covariant needs finite observations",
+                 marks=pytest.mark.filterwarnings("ignore:.*reset.*not within the observation space:UserWarning")),
 ])
 def test_unsupported_action_spaces_and_nan_observations_are_one_line_and_write_nothing(tmp_path, env_id, message,
                                                                                         policy):
@@ -108,6 +119,14 @@ def test_unsupported_action_spaces_and_nan_observations_are_one_line_and_write_n
     files = [p for p in old.iterdir() if p.is_file()]
     assert message in assert_one_line_error([*argv, "--out", str(old), "--overwrite"], files=files)
     assert sorted(p.name for p in old.iterdir()) == before  # no staging or moved-aside folder left
+
+
+def test_a_nan_in_the_pilot_of_the_feature_scales_is_one_line_naming_the_env(tmp_path):
+    out = tmp_path / "o"
+    err = assert_one_line_error(["train", "--env", "test-covariant/NaNObservation-v0", "--features", "fourier:8:1:std",
+                                 "--iterations", "1", "--episodes", "2", "--out", str(out)], absent=[out])
+    assert ("env: 'test-covariant/NaNObservation-v0' returned a non-finite observation in the pilot episodes of the "
+            "feature scales") in err, err
 
 
 def test_json_output_is_standard_json_one_game_has_no_standard_error():
