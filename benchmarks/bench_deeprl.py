@@ -31,8 +31,11 @@ Learners (``--learners``):
 * ``covariant-linear`` — a linear policy over the raw observations with a constant feature (softmax for Discrete,
   Gaussian with a learned state-free log σ for Box actions), otherwise the same settings (the same learned V) but no
   damping (the metric is small and solved exactly: ours' default solver).
-* ``covariant-rbf`` — the same over ``fourier:COUNT:BANDWIDTH`` random Fourier features (Rahimi & Recht 2007; the
-  RBF policies of Rajeswaran et al. 2017), 256 features of bandwidth 1 unless ``--rbf`` says otherwise.
+* ``covariant-rbf`` — the same over ``fourier:COUNT:BANDWIDTH:std`` random Fourier features (Rahimi & Recht 2007;
+  the RBF policies of Rajeswaran et al. 2017): 256 features whose bandwidth in each observation entry is 8 of that
+  entry's standard deviations over a 2000-step random-action pilot, unless ``--rbf`` says otherwise. The multiple 8
+  was chosen on seed 0 of the classic-control tasks among 1, 2, 4, 8 and 16 (RESULTS.md); the earlier scalar
+  bandwidth 1 (``--rbf 256:1.0``) is in HISTORY.md.
 * ``sb3-trpo`` — benchmarks/peers/sb3_trpo.py: sb3-contrib TRPO, default MlpPolicy (64-64 tanh actor and critic) and
   hyperparameters (2048 env-steps per update).
 * ``tianshou-npg`` — benchmarks/peers/tianshou_npg.py: tianshou NPG, 64-64 tanh actor and critic, NPG's defaults,
@@ -53,6 +56,7 @@ against env-steps) under ``--figures`` (default docs/deeprl/TASK.png).
     python benchmarks/bench_deeprl.py [--tasks CartPole-v1 …] [--seeds 5] [--budget N] [--threads 1]
         [--learners covariant-mlp … sb3-trpo tianshou-npg] [--sb3-python PATH] [--tianshou-python PATH]
     python benchmarks/bench_deeprl.py --from A.json B.json …   # runs made in pieces (tasks, seeds) as one record
+        [--skip A.json:TASK:LEARNER …]   # leave out runs a later piece supersedes (one row: one set of settings)
     peers' venvs: bash benchmarks/peers/setup_sb3.sh; bash benchmarks/peers/setup_tianshou.sh
 """
 
@@ -258,13 +262,44 @@ def plot(task: str, runs: list[dict[str, Any]], budget: int, path: Path) -> None
     plt.close(fig)
 
 
+def parse_skip(entries: list[str], sources: list[str]) -> dict[str, set[tuple[str, str]]]:
+    """``--skip RECORD:TASK:LEARNER …`` → {record: {(task, learner)}}; RECORD is one of the ``--from`` paths."""
+    out: dict[str, set[tuple[str, str]]] = {}
+    for entry in entries:
+        record, task, learner = (entry.rsplit(":", 2) + ["", ""])[:3] if entry.count(":") >= 2 else (entry, "", "")
+        if record not in sources or task not in TASKS or learner not in LEARNERS:
+            raise ValueError(f"--skip: expected RECORD:TASK:LEARNER with RECORD one of --from's, got '{entry}'")
+        out.setdefault(record, set()).add((task, learner))
+    return out
+
+
+def check_gathered(runs: list[dict[str, Any]]) -> None:
+    """The runs of one task and learner must be distinct seeds with the same settings (a row summarises one
+    configuration); a ValueError naming the first clash otherwise (leave superseded runs out with ``--skip``)."""
+    seen: dict[tuple[str, str], dict[str, Any]] = {}
+    seeds: set[tuple[str, str, int]] = set()
+    for run in runs:
+        key = (run["task"], run["learner"])
+        if key + (run["seed"],) in seeds:
+            raise ValueError(f"--from: two runs of {key[1]} on {key[0]} with seed {run['seed']}")
+        seeds.add(key + (run["seed"],))
+        settings = run.get("settings")
+        if key in seen and seen[key].get("settings") != settings:
+            raise ValueError(f"--from: runs of {key[1]} on {key[0]} with different settings (seeds "
+                             f"{seen[key]['seed']} and {run['seed']}); --skip {key[0]}:{key[1]} leaves a piece's out")
+        seen.setdefault(key, run)
+
+
 def gather(args: argparse.Namespace) -> None:
     """``--from``: the runs of several records of this script as one record (its meta lists theirs) and figures."""
     metas, runs = [], []
+    skip = parse_skip(args.skip or [], args.sources)
     for source in args.sources:
         data = json.loads(Path(source).read_text(encoding="utf-8"))
-        metas.append(data["meta"])
-        runs += [run for row in data["rows"] for run in row["runs"]]
+        left_out = skip.get(source, set())
+        metas.append({**data["meta"], **({"left_out": sorted(f"{t}:{ln}" for t, ln in left_out)} if left_out else {})})
+        runs += [run for row in data["rows"] for run in row["runs"] if (run["task"], run["learner"]) not in left_out]
+    check_gathered(runs)
     tasks = [t for t in TASKS if any(r["task"] == t for r in runs)]
     learners = [name for name in LEARNERS if any(r["learner"] == name for r in runs)]
     for task in tasks:
@@ -290,13 +325,17 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--value-function", default="mlp:64,64", help="ours, baseline value: V's model (linear or mlp:…)")
     ap.add_argument("--gae-lambda", type=float, default=0.95, help="ours, baseline value: GAE's λ")
     ap.add_argument("--beta", type=float, default=0.99, help="ours: GPOMDP's trace β (TRPO's γ)")
-    ap.add_argument("--rbf", default="256:1.0", help="covariant-rbf: COUNT:BANDWIDTH of the Fourier features")
+    ap.add_argument("--rbf", default="256:8:std",
+                    help="covariant-rbf: COUNT:BANDWIDTH[:std] of the Fourier features (fourier:… of --features)")
     ap.add_argument("--sb3-python", default=str(HERE / ".venv-sb3" / "bin" / "python"))
     ap.add_argument("--tianshou-python", default=str(HERE / ".venv-tianshou" / "bin" / "python"))
     ap.add_argument("--out", default=str(HERE / "results" / "deeprl.json"))
     ap.add_argument("--figures", default=str(ROOT / "docs" / "deeprl"), help="folder of the figures (TASK.png)")
     ap.add_argument("--from", dest="sources", nargs="+", default=None, metavar="RECORD",
                     help="run nothing: gather the runs of these records (of this script) into one record and figures")
+    ap.add_argument("--skip", nargs="+", default=None, metavar="RECORD:TASK:LEARNER",
+                    help="with --from: leave out that record's runs of that task and learner (superseded by another "
+                         "piece's); the record's meta in the gathered one lists what was left out")
     ap.add_argument("--one", nargs=4, metavar=("LEARNER", "TASK", "SEED", "BUDGET"), help=argparse.SUPPRESS)
     return ap
 

@@ -70,3 +70,25 @@ def test_the_env_floor_counts_every_step_and_reads_trpos_walls(tmp_path):
         {"task": "T", "learner": "covariant-mlp", "runs": [{"seconds": 1.0}]}]}))
     assert bench_env_floor.trpo_walls(record) == ({"T": [3.0, 5.0]}, "abc")
     assert bench_env_floor.trpo_walls(tmp_path / "none.json") == ({}, None)
+
+
+def test_gathering_pieces_refuses_mixed_settings_unless_the_superseded_runs_are_skipped(tmp_path):
+    def piece(name, seed, settings):
+        path = tmp_path / name
+        run = {"task": "CartPole-v1", "learner": "covariant-rbf", "seed": seed, "settings": settings}
+        path.write_text(json.dumps({"meta": {"final_return": "x"}, "rows": [{"runs": [run]}]}))
+        return str(path)
+
+    old, new, again = piece("old.json", 0, {"rbf": "a"}), piece("new.json", 1, {"rbf": "b"}), piece("b.json", 1, {})
+    runs = [{"task": "CartPole-v1", "learner": "covariant-rbf", "seed": s, "settings": {"rbf": v}}
+            for s, v in ((0, "a"), (1, "b"))]
+    with pytest.raises(ValueError, match="different settings"):
+        bench_deeprl.check_gathered(runs)
+    with pytest.raises(ValueError, match="seed 1"):
+        bench_deeprl.check_gathered([runs[1], runs[1]])
+    bench_deeprl.check_gathered(runs[1:])
+    assert bench_deeprl.parse_skip([f"{old}:CartPole-v1:covariant-rbf"], [old, new]) == {
+        old: {("CartPole-v1", "covariant-rbf")}}
+    for bad in (f"{again}:CartPole-v1:covariant-rbf", f"{old}:Nope-v0:covariant-rbf", "covariant-rbf"):
+        with pytest.raises(ValueError, match="--skip"):
+            bench_deeprl.parse_skip([bad], [old, new])
