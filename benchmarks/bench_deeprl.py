@@ -45,8 +45,9 @@ Episodes per update of ours (``--episodes`` overrides): 10 (CartPole, Acrobot, P
 episodes make 2000 env-steps, TRPO's rollout —, Hopper, Walker2d), 4 for Swimmer and 2 for HalfCheetah (always 1000
 steps; 2 episodes are TRPO's rollout of about 2000 env-steps, so as many updates per env-step as TRPO). Ours steps
 ``min(episodes, 10)`` environment copies side by side. The backtracking step (``--step`` overrides) is 0.1 except on
-HalfCheetah, where it is TRPO's trust region: metric length 0.1414 (a proposed step of quadratic KL 0.01) accepted at
-a sampled KL ≤ 0.01 (``max-kl``). HalfCheetah's settings were chosen on seed 0 (RESULTS.md says so).
+HalfCheetah, where it is TRPO's trust region and line search: metric length 0.1414 (a proposed step of quadratic KL
+0.01) accepted at a sampled KL ≤ 0.01 (``max-kl``), shrunk by 0.8 (TRPO's factor; ours' default is 0.5) while it is
+not. HalfCheetah's settings were chosen on seed 0 (RESULTS.md says so).
 
 Writes the record (``--out``, default benchmarks/results/deeprl.json): one row per task and learner with the median
 and range of the final return and the wall time over seeds, the wall time over sb3 TRPO's (median of the per-seed
@@ -92,11 +93,12 @@ class Task:
     episodes: int
     step: float | None = None
     max_kl: float | None = None
+    shrink: float | None = None  # the backtracking's shrink factor (None: the rule's default, 0.5)
 
 
 TASKS: dict[str, Task] = {
     "CartPole-v1": Task(100_000, 10), "Acrobot-v1": Task(100_000, 10), "Pendulum-v1": Task(200_000, 10),
-    "Hopper-v5": Task(1_000_000, 10), "HalfCheetah-v5": Task(1_000_000, 2, 0.1414, 0.01), "Swimmer-v5": Task(1_000_000, 4),
+    "Hopper-v5": Task(1_000_000, 10), "HalfCheetah-v5": Task(1_000_000, 2, 0.1414, 0.01, 0.8), "Swimmer-v5": Task(1_000_000, 4),
     "Walker2d-v5": Task(1_000_000, 10),
 }
 
@@ -128,6 +130,8 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
                   gae_lambda=args.gae_lambda, beta=args.beta, torch_threads=args.threads)
     if max_kl is not None:
         common["max_kl"] = max_kl
+    if TASKS[task].shrink is not None and args.step is None:
+        common["shrink"] = TASKS[task].shrink
     if args.baseline == "value":
         common["value_function"] = args.value_function
     if learner == "covariant-mlp":

@@ -53,9 +53,10 @@ def test_the_step_is_the_tasks_own_unless_the_command_line_gives_one():
     assert bench_deeprl.task_step("HalfCheetah-v5", default) == (0.1414, 0.01)
     options = bench_deeprl.ours_settings("covariant-mlp", "HalfCheetah-v5", default)
     assert options["step"] == "backtracking:0.1414" and options["max_kl"] == 0.01 and options["episodes"] == 2
+    assert options["shrink"] == 0.8 and "shrink" not in bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", default)
     given = bench_deeprl.parser().parse_args(["--step", "0.05"])
     assert bench_deeprl.task_step("HalfCheetah-v5", given) == (0.05, None)
-    assert "max_kl" not in bench_deeprl.ours_settings("covariant-mlp", "HalfCheetah-v5", given)
+    assert not {"max_kl", "shrink"} & set(bench_deeprl.ours_settings("covariant-mlp", "HalfCheetah-v5", given))
 
 
 def test_the_env_floor_counts_every_step_and_reads_trpos_walls(tmp_path):
