@@ -323,6 +323,17 @@ TABLES: dict[str, TableSpec] = {
         Column("local / this (medians)", lambda r: r["speedup_median"], lambda v: f"×{v:.2f}"),
         Column("per repeat", lambda r: (r["ratio_min"], r["ratio_max"]), lambda v: f"×{v[0]:.2f}–{v[1]:.2f}"),
     )),
+    "env-floor": TableSpec("env_floor.json", (
+        Column("task", lambda r: r["task"], align="left"),
+        Column("env-steps", lambda r: r["budget"], lambda v: f"{v:,}".replace(",", " ")),
+        Column("µs per step: median (range)", lambda r: sorted(r["us_per_step"]),
+               lambda v: f"{v[len(v) // 2]:.1f} ({v[0]:.1f}–{v[-1]:.1f})"),
+        Column("resets per repetition", lambda r: r["resets_median"], _num(",.0f")),
+        Column("env alone for the budget [s]", lambda r: r["floor_s"], _num(".1f")),
+        Column("sb3 TRPO's median wall [s]", lambda r: r.get("trpo_wall_median_s"), _num(".1f", "–")),
+        Column("TRPO runs", lambda r: r["trpo_runs"]),
+        Column("env alone / TRPO", lambda r: r.get("floor_over_trpo"), lambda v: "–" if v is None else f"{v:.2f}×"),
+    )),
     "deeprl": TableSpec("deeprl.json", (
         Column("task", lambda r: r["task"], align="left"),
         Column("learner", lambda r: r["learner"], align="left"),
