@@ -126,7 +126,8 @@ OPTIONS: tuple[Option, ...] = (
     _o("tensorboard", "bool", "write TensorBoard event files into OUT/tensorboard while the run goes on (default: "
        "when the tensorboard package is installed)"),
     _o("no-exact", "bool", "do not record the exact J of each iterate", False, problems=("model", "env")),
-    _o("out", "str", "output folder (no default: required, here or in the config file)", metavar="DIR"), # Gymnasium environments
+    _o("out", "str", "output folder (no default: required, here or in the config file)", metavar="DIR"),
+    # Gymnasium environments
     _o("env-kwargs", "table", "keyword arguments of the environment (TOML table)", problems=("env",), cli=False),
     _o("features", "str", "environment: observation features identity, polynomial:DEGREE or "
        "fourier:COUNT[:BANDWIDTH[:std]] (BANDWIDTH one number or one per observation entry, comma-separated; "
