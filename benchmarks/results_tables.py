@@ -110,6 +110,18 @@ def _speed_range(r: dict[str, Any]) -> str:
     return f"{_speed(r.get('unit'), r.get('min'))} – {_speed(r.get('unit'), r.get('max'))}"
 
 
+_DEEPRL_COLUMNS = (
+    Column("task", lambda r: r["task"], align="left"),
+    Column("learner", lambda r: r["learner"], align="left"),
+    Column("seeds", lambda r: r["seeds"]),
+    Column("env-steps", lambda r: r["budget"], lambda v: f"{v:,}".replace(",", " ")),
+    Column("median final return (range)", lambda r: (r["final_median"], r["final_min"], r["final_max"]),
+           lambda v: "–" if v[0] is None else f"{v[0]:.1f} ({v[1]:.1f} – {v[2]:.1f})"),
+    Column("median wall [s]", lambda r: r["wall_median"], _num(".1f")),
+    Column("wall / TRPO", lambda r: r.get("wall_over_trpo"), lambda v: "–" if v is None else f"{v:.2f}×"),
+)
+"""The columns of bench_deeprl.py's records."""
+
 TABLES: dict[str, TableSpec] = {
     "exact": TableSpec("exact.json", (
         Column("S", lambda r: r["S"]),
@@ -334,16 +346,8 @@ TABLES: dict[str, TableSpec] = {
         Column("TRPO runs", lambda r: r["trpo_runs"]),
         Column("env alone / TRPO", lambda r: r.get("floor_over_trpo"), lambda v: "–" if v is None else f"{v:.2f}×"),
     )),
-    "deeprl": TableSpec("deeprl.json", (
-        Column("task", lambda r: r["task"], align="left"),
-        Column("learner", lambda r: r["learner"], align="left"),
-        Column("seeds", lambda r: r["seeds"]),
-        Column("env-steps", lambda r: r["budget"], lambda v: f"{v:,}".replace(",", " ")),
-        Column("median final return (range)", lambda r: (r["final_median"], r["final_min"], r["final_max"]),
-               lambda v: "–" if v[0] is None else f"{v[0]:.1f} ({v[1]:.1f} – {v[2]:.1f})"),
-        Column("median wall [s]", lambda r: r["wall_median"], _num(".1f")),
-        Column("wall / TRPO", lambda r: r.get("wall_over_trpo"), lambda v: "–" if v is None else f"{v:.2f}×"),
-    )),
+    "deeprl": TableSpec("deeprl.json", _DEEPRL_COLUMNS),
+    "deeprl-quiet": TableSpec("deeprl_quiet_halfcheetah.json", _DEEPRL_COLUMNS),
 }
 
 
