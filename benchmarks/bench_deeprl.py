@@ -270,7 +270,8 @@ def parse_skip(entries: list[str], sources: list[str]) -> dict[str, set[tuple[st
     """``--skip RECORD:TASK:LEARNER …`` → {record: {(task, learner)}}; RECORD is one of the ``--from`` paths."""
     out: dict[str, set[tuple[str, str]]] = {}
     for entry in entries:
-        record, task, learner = (entry.rsplit(":", 2) + ["", ""])[:3] if entry.count(":") >= 2 else (entry, "", "")
+        parts = entry.rsplit(":", 2)
+        record, task, learner = parts if len(parts) == 3 else (entry, "", "")
         if record not in sources or task not in TASKS or learner not in LEARNERS:
             raise ValueError(f"--skip: expected RECORD:TASK:LEARNER with RECORD one of --from's, got '{entry}'")
         out.setdefault(record, set()).add((task, learner))

@@ -98,8 +98,8 @@ class CategoricalHead:
         return torch.nn.functional.one_hot(a.long(), self.n_actions).to(h.dtype) - torch.softmax(h, -1)
 
     def fisher_product(self, h: Tensor, w: Tensor) -> Callable[[Tensor], Tensor]:
-        """u ↦ w ⊙ F_h u row by row, F_h = diag(p) − ppᵀ the Fisher of the softmax in its logits; p and w·p are
-        computed once (a softmax over few actions costs more than the product itself)."""
+        """u ↦ w ⊙ F_h u row by row, F_h = diag(p) − ppᵀ the Fisher of the softmax in its logits; p is computed
+        once (a softmax over few actions costs more than the product itself)."""
         p, w = torch.softmax(h, -1), w[:, None]
         return lambda u: w * (p * u - p * (p * u).sum(-1, keepdim=True))
 
@@ -312,8 +312,14 @@ class _FunctionalLinearization:
     def jvp(self, v: Tensor) -> Tensor:
         return jvp(self._fn, (self._theta,), (v,))[1]
 
-    def vjp(self, u: Tensor) -> Tensor:
-        return self._vjp(u)[0]
+    def vjp(self, u: Tensor, extra: int = 0) -> Tensor:
+        """Jᵀu, with ``extra`` entries left after it for the caller (uninitialised), as the MLP's."""
+        g = self._vjp(u)[0]
+        if not extra:
+            return g
+        out = g.new_empty(g.numel() + extra)
+        out[:g.numel()] = g
+        return out
 
 
 def init_mlp(mlp: MLP, generator: torch.Generator, output_gain: float = 0.01) -> None:
@@ -352,13 +358,10 @@ class _HeadLinearization:
         return torch.cat([Jv, tail], -1)
 
     def vjp(self, u: Tensor) -> Tensor:
-        if not self._extra:
-            return self.net.vjp(u[:, :self._k].contiguous())
-        if isinstance(self.net, _MLPLinearization):
-            g = self.net.vjp(u[:, :self._k].contiguous(), extra=self._extra)
+        g = self.net.vjp(u[:, :self._k].contiguous(), extra=self._extra)
+        if self._extra:
             torch.sum(u[:, self._k:], 0, out=g[self._n_net:])
-            return g
-        return torch.cat([self.net.vjp(u[:, :self._k].contiguous()), u[:, self._k:].sum(0)])
+        return g
 
 
 class TorchPolicy(FeaturePolicyBase):
