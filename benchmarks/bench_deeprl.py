@@ -41,13 +41,15 @@ Learners (``--learners``):
 * ``tianshou-npg`` — benchmarks/peers/tianshou_npg.py: tianshou NPG, 64-64 tanh actor and critic, NPG's defaults,
   2048 env-steps per update.
 
-Episodes per update of ours (``--episodes`` overrides): 10 (CartPole, Acrobot, Pendulum — Pendulum's 200-step
-episodes make 2000 env-steps, TRPO's rollout —, Hopper, Walker2d), 4 for Swimmer and 2 for HalfCheetah (always 1000
-steps; 2 episodes are TRPO's rollout of about 2000 env-steps, so as many updates per env-step as TRPO). Ours steps
-``min(episodes, 10)`` environment copies side by side. The backtracking step (``--step`` overrides) is 0.1 except on
-HalfCheetah, where it is TRPO's trust region and line search: metric length 0.1414 (a proposed step of quadratic KL
-0.01) accepted at a sampled KL ≤ 0.01 (``max-kl``), shrunk by 0.8 (TRPO's factor; ours' default is 0.5) while it is
-not. HalfCheetah's settings were chosen on seed 0 (RESULTS.md says so).
+Ours' batches (``--episodes``, ``--batch-steps`` override): 10 episodes per update on CartPole, Acrobot and Pendulum
+(Pendulum's 200-step episodes make 2000 env-steps, TRPO's rollout), stepped on 10 environment copies side by side.
+On the MuJoCo tasks (:data:`MUJOCO`) a batch is the fewest whole episodes with at least 2000 env-steps
+(``batch-steps``: TRPO's rollout of about 2000 env-steps at every stage, from Hopper's first 20-step falls to
+HalfCheetah's 1000-step episodes), on 2 copies, with centred advantages (``centre-advantages``; ``--centre-advantages
+no`` turns it off). The backtracking step (``--step`` overrides) is 0.1 on classic control; on MuJoCo it is TRPO's
+trust region and line search: metric length 0.1414 (a proposed step of quadratic KL 0.01) accepted at a sampled
+KL ≤ 0.01 (``max-kl``), shrunk by 0.8 (TRPO's factor; ours' default is 0.5) while it is not. These MuJoCo settings
+are TRPO's, not tuned; the earlier per-task episode counts are in HISTORY.md.
 
 Writes the record (``--out``, default benchmarks/results/deeprl.json): one row per task and learner with the median
 and range of the final return and the wall time over seeds, the wall time over sb3 TRPO's (median of the per-seed
@@ -94,12 +96,17 @@ class Task:
     step: float | None = None
     max_kl: float | None = None
     shrink: float | None = None  # the backtracking's shrink factor (None: the rule's default, 0.5)
+    batch_steps: int | None = None  # a batch of at least this many env-steps instead of ``episodes`` (batch-steps)
+    centre: bool = False  # centre the advantages per batch (centre-advantages)
 
+
+MUJOCO = Task(1_000_000, 2, 0.1414, 0.01, 0.8, 2000, True)
+"""Ours on the MuJoCo tasks: TRPO's rollout (2000 env-steps per update, in whole episodes), trust region (metric
+length 0.1414, sampled KL ≤ 0.01), line-search factor (0.8) and centred advantages."""
 
 TASKS: dict[str, Task] = {
     "CartPole-v1": Task(100_000, 10), "Acrobot-v1": Task(100_000, 10), "Pendulum-v1": Task(200_000, 10),
-    "Hopper-v5": Task(1_000_000, 10), "HalfCheetah-v5": Task(1_000_000, 2, 0.1414, 0.01, 0.8), "Swimmer-v5": Task(1_000_000, 4),
-    "Walker2d-v5": Task(1_000_000, 10),
+    "Hopper-v5": MUJOCO, "HalfCheetah-v5": MUJOCO, "Swimmer-v5": MUJOCO, "Walker2d-v5": MUJOCO,
 }
 
 
@@ -121,13 +128,29 @@ def task_step(task: str, args: argparse.Namespace) -> tuple[float, float | None]
     return (TASKS[task].step, TASKS[task].max_kl) if TASKS[task].step is not None else (DEFAULT_STEP, None)
 
 
+def task_batch(task: str, args: argparse.Namespace) -> tuple[int | None, bool]:
+    """Ours' batch in env-steps (None: ``episodes`` episodes) and whether the advantages are centred on ``task``:
+    ``--batch-steps`` (0: episodes) and ``--centre-advantages`` when given, else the task's own."""
+    steps = TASKS[task].batch_steps if args.batch_steps is None else (args.batch_steps or None)
+    centre = TASKS[task].centre if args.centre_advantages is None else args.centre_advantages == "yes"
+    return steps, centre
+
+
 def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str, Any]:
     """The options of ``covariant.training.train`` for one of ours' learners on ``task``."""
     episodes = args.episodes or TASKS[task].episodes
     step, max_kl = task_step(task, args)
-    common = dict(env=task, iterations=10**7, episodes=episodes, num_envs=min(episodes, 10), metric="per-step",
+    batch_steps, centre = task_batch(task, args)
+    # a batch in steps mostly ends with a piece of one or two episodes: few copies, so few step idle beside them
+    copies = 2 if batch_steps is not None else min(episodes, 10)
+    common = dict(env=task, iterations=10**7, episodes=episodes, num_envs=copies, metric="per-step",
                   metric_scale="step", tol=args.tol, step=f"backtracking:{step}", baseline=args.baseline,
                   gae_lambda=args.gae_lambda, beta=args.beta, torch_threads=args.threads)
+    if batch_steps is not None:  # replaces episodes
+        del common["episodes"]
+        common["batch_steps"] = batch_steps
+    if centre:
+        common["centre_advantages"] = True
     if max_kl is not None:
         common["max_kl"] = max_kl
     if TASKS[task].shrink is not None and args.step is None:
@@ -189,6 +212,10 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
             passed += ["--step", str(args.step)]
         if args.episodes:
             passed += ["--episodes", str(args.episodes)]
+        if args.batch_steps is not None:
+            passed += ["--batch-steps", str(args.batch_steps)]
+        if args.centre_advantages is not None:
+            passed += ["--centre-advantages", args.centre_advantages]
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
         data = child([sys.executable, str(Path(__file__).resolve()), "--one", learner, task, str(seed), str(budget),
                       *threads, *passed], args.threads, env)
@@ -322,6 +349,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--learners", nargs="+", default=list(LEARNERS), choices=LEARNERS)
     ap.add_argument("--threads", type=int, default=1, help="torch threads of every learner")
     ap.add_argument("--episodes", type=int, default=None, help="ours: episodes per update (default: per task)")
+    ap.add_argument("--batch-steps", type=int, default=None,
+                    help="ours: a batch of at least N env-steps instead of --episodes (0: episodes; default: per task)")
+    ap.add_argument("--centre-advantages", choices=("yes", "no"), default=None,
+                    help="ours: centre the advantages per batch (default: per task)")
     ap.add_argument("--damping", type=float, default=0.1, help="covariant-mlp: CG damping")
     ap.add_argument("--tol", type=float, default=1e-3, help="ours: CG relative tolerance")
     ap.add_argument("--step", type=float, default=None,

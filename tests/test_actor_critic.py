@@ -287,7 +287,7 @@ def test_enac_from_sums_is_enac_fit():
         batch = _sample(model, policy, theta, 200, horizon, 73, objective.continuation())
         for start in ("constant", "start-state"):
             reduction = Reduction(objective, EstimatorSettings(baseline="none"), critic="enac", start_features=start)
-            sums, _ = reduce_steps(policy, theta, batch, reduction)
+            sums, _, _ = reduce_steps(policy, theta, batch, reduction)
             a = enac_from_sums(sums, objective, start, policy.n_observations)
             b = enac_fit(policy, theta, batch, objective, start_features=start)
             np.testing.assert_allclose(a.natural, b.natural, rtol=1e-12, atol=1e-12)

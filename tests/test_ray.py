@@ -311,8 +311,9 @@ def test_ray_sampler_refuses_what_it_cannot_split(cluster):
         sampler.sample(policy, theta, 4, np.random.default_rng(0))
     with pytest.raises(ValueError, match="episodes"):
         sampler.sample(policy, theta, 0, StreamKey(0))
-    with pytest.raises(ValueError, match="first_path: the Ray backend samples whole batches"):
-        sampler.sample(policy, theta, 4, StreamKey(0), first_path=2)
+    part = sampler.sample(policy, theta, 3, StreamKey(0), first_path=2)  # a later range: what the sampler gives it
+    alone = inner.sample(policy, theta, 3, StreamKey(0), first_path=2)
+    assert np.array_equal(part.actions, alone.actions) and np.array_equal(part.lengths, alone.lengths)
     with pytest.raises(ValueError, match="workers"):
         RaySampler(inner, workers=0)
     with pytest.raises(ValueError, match="max_retries"):

@@ -455,7 +455,7 @@ def test_estimate_from_per_path_sums_equals_estimate_from_steps(objective, estim
     policy, theta, batch = sum_batch(objective)
     reduction = Reduction(objective, EstimatorSettings(estimator, baseline, metric, metric_scale=scale))
     from_steps = estimate(policy, theta, batch, reduction)
-    sums, weights = reduce_steps(policy, theta, batch, reduction, whole_batch=False)
+    sums, weights, _ = reduce_steps(policy, theta, batch, reduction, whole_batch=False)
     assert weights is None
     assert_same_estimate(estimate(policy, theta, sums, reduction), from_steps)
     # and the sums of three workers' ranges, joined in path order, are the sums of the batch
@@ -487,7 +487,7 @@ def test_per_time_baselines_are_refused_from_per_path_sums(estimator, baseline):
     with pytest.raises(ValueError, match=f"baseline: '{baseline}' is taken per time step") as err:
         reduce_steps(policy, theta, batch, reduction, whole_batch=False)
     assert "\n" not in str(err.value)
-    sums, _ = reduce_steps(policy, theta, batch, Reduction(objective, EstimatorSettings(estimator, "constant")))
+    sums, _, _ = reduce_steps(policy, theta, batch, Reduction(objective, EstimatorSettings(estimator, "constant")))
     with pytest.raises(ValueError, match=f"baseline: '{baseline}' is taken per time step") as err:
         estimate(policy, theta, sums, reduction)
     assert "\n" not in str(err.value)

@@ -131,6 +131,21 @@ class StepBatch(_Counts):
         """Σ_t γᵗ r_t per path (γ = 1 when ``discount`` is None)."""
         return self.rewards.sum(axis=1) if discount is None else self.rewards @ (discount ** np.arange(self.horizon))
 
+    def head(self, n_paths: int) -> StepBatch:
+        """The first ``n_paths`` paths, padded to the longest of them; the summary (the sampler's figures of all the
+        paths) is kept as it is."""
+        n = int(n_paths)
+        if not 1 <= n <= self.n_paths:
+            raise ValueError(f"n_paths: must lie in [1, {self.n_paths}], got {n_paths!r}")
+        width = max(1, int(self.lengths[:n].max()))
+
+        def cut(value: NDArray[Any] | None) -> NDArray[Any] | None:
+            return None if value is None else value[:n, :width]
+
+        return StepBatch(observations=cut(self.observations), actions=cut(self.actions), rewards=cut(self.rewards),
+                         lengths=self.lengths[:n], terminated=self.terminated[:n], states=cut(self.states),
+                         summary=dict(self.summary))
+
     @staticmethod
     def concatenate(parts: list[StepBatch]) -> StepBatch:
         """Consecutive ranges of one batch as one batch, padded to the longest path of all."""

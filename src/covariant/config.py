@@ -77,6 +77,9 @@ OPTIONS: tuple[Option, ...] = (
        "probability 1 − γ", "horizon", choices=("horizon", "geometric")),
     _o("iterations", "int", "number of steps", {"model": 100, "env": 100, "tetris": 50}, minimum=0),
     _o("episodes", "int", "paths (episodes, games) per iteration", 100, minimum=2),
+    _o("batch-steps", "int", "environment: each iteration's batch is the fewest episodes, in order, with at least "
+       "this many env-steps in all (and at least 2), instead of a fixed number (default: none, episodes)", minimum=2,
+       problems=("env",), metavar="N"),
     _o("step", "step", "step rule backtracking, constant or metric-length with its size α or ε "
        "(e.g. backtracking:0.05, or a bare size)",
        {"model": "backtracking:0.02", "env": "backtracking:0.05", "tetris": "metric-length:0.2"},
@@ -89,6 +92,8 @@ OPTIONS: tuple[Option, ...] = (
        "with GAE(λ), environments)",
        {"model": "mean", "env": "mean", "tetris": "constant"}, choices=("none", "mean", "constant", "optimal", "value")),
     _o("gae-lambda", "float", "baseline value: GAE's λ in [0, 1] (1: unbiased)", 1.0, minimum=0.0, maximum=1.0),
+    _o("centre-advantages", "bool", "baseline value: subtract the batch's mean advantage over its visited steps as "
+       "well (one constant baseline on top of V, as TRPO's normalised advantages)", False, problems=("env",)),
     _o("value-function", "str", "baseline value: V's model, linear (features of the observation and time, fitted "
        "on the batch with two folds) or mlp:H1,H2,... (a network of the observation and time, fitted on each "
        "batch and used on the next; needs torch)", "linear", problems=("env",), metavar="linear|mlp:H1,H2,..."),

@@ -116,7 +116,7 @@ def enac_fit(policy: Policy, theta: ArrayLike, batch: StepBatch, objective: Obje
     from covariant.estimators import EstimatorSettings, Reduction, reduce_steps
     reduction = Reduction(objective, EstimatorSettings(baseline="none", metric="algorithm1"), critic="enac",
                           start_features=start_features)
-    sums, _ = reduce_steps(policy, check_theta(theta, policy.n_params), batch, reduction)
+    sums = reduce_steps(policy, check_theta(theta, policy.n_params), batch, reduction)[0]
     return enac_from_sums(sums, objective, start_features, getattr(policy, "n_observations", None))
 
 

@@ -25,8 +25,11 @@ b_k = E[z_k² R] / E[z_k²] (Greensmith, Bartlett & Baxter 2004; Peters & Schaal
 reward-to-go on [φ, φ², t/100, (t/100)², (t/100)³, 1] — fitted on the batch itself with two folds (the paths of even
 index get the V fitted on the odd ones and vice versa), so a path's baseline never depends on its own actions and
 λ = 1 stays unbiased; λ < 1 trades bias for variance. With a learned V (:attr:`Reduction.value_function`, a network
-of :mod:`covariant.value`) V is the one fitted on the earlier batches, unbiased for the same reason. Per-time and value baselines need every path of the batch; the
-others are computed from per-path sums.
+of :mod:`covariant.value`) V is the one fitted on the earlier batches, unbiased for the same reason.
+:attr:`EstimatorSettings.centre_advantages` subtracts the batch's mean advantage over its visited steps as well: one
+constant baseline on top of V (unbiased up to the O(1/N) of any batch baseline), the centring of TRPO's normalised
+advantages (whose division by the spread a metric-length step makes irrelevant). Per-time and value baselines need
+every path of the batch; the others are computed from per-path sums.
 
 Metric estimators (the expectation of each is the exact metric of :mod:`covariant.exact`):
 
@@ -57,8 +60,8 @@ from covariant.objectives import GradientTerms, Objective
 from covariant.policies.base import Policy, check_theta
 
 __all__ = ["BASELINES", "GRADIENT_ESTIMATORS", "METRIC_ESTIMATORS", "METRIC_SCALES", "Estimate", "EstimatorSettings",
-           "GradientEstimate", "Reduction", "cross_fitted_values", "estimate", "exact_fisher_rows", "gae_weights",
-           "metric_factor", "reduce_steps", "standard_errors", "step_trial", "trial_outcomes", "trial_terms",
+           "GradientEstimate", "Reduction", "centred", "cross_fitted_values", "estimate", "exact_fisher_rows",
+           "gae_weights", "metric_factor", "reduce_steps", "standard_errors", "step_trial", "trial_outcomes", "trial_terms",
            "trial_weights", "value_features"]
 
 GRADIENT_ESTIMATORS: tuple[str, ...] = ("reinforce", "gpomdp")
@@ -89,12 +92,17 @@ class EstimatorSettings:
     beta: float | None = None
     metric_scale: str = "path"
     gae_lambda: float = 1.0
+    centre_advantages: bool = False
 
     def __post_init__(self) -> None:
         _check_choice(self.estimator, GRADIENT_ESTIMATORS, "estimator")
         _check_choice(self.baseline, BASELINES, "baseline")
         if self.baseline == "value" and self.estimator != "gpomdp":
             raise ValueError("baseline: 'value' weights each step by its advantage; use the 'gpomdp' estimator")
+        if not isinstance(self.centre_advantages, bool):
+            raise ValueError(f"centre_advantages: must be True or False, got {self.centre_advantages!r}")
+        if self.centre_advantages and self.baseline != "value":
+            raise ValueError("centre_advantages: centres the advantages of the learned V; needs baseline 'value'")
         if isinstance(self.gae_lambda, bool) or not isinstance(self.gae_lambda, (int, float)) \
                 or not 0.0 <= self.gae_lambda <= 1.0:
             raise ValueError(f"gae_lambda: must be in [0, 1], got {self.gae_lambda!r}")
@@ -173,6 +181,8 @@ class Estimate:
     (1/N) Σ_i Σ_t (ρ_{i,t} − 1) c_{i,t}; ``metric_step_weights`` (N, T) are w_{i,t} times ``metric_factor``, so the
     sampled KL Σ_{i,t} w_{i,t} KL(π_θ(·|o_{i,t}) ‖ π_θ'(·|o_{i,t})) has ½ΔᵀĜΔ as its second-order term (§3). Both
     are None for estimates from per-path sums (whose checks re-sample, :mod:`covariant.samplers.base`).
+    ``values`` and ``value_targets`` (N, T), for the value baseline only, are the V the advantages were taken
+    against and the λ-returns V + A (before any centring): what the next fit of a learned V needs.
     """
 
     gradient: GradientEstimate
@@ -181,6 +191,8 @@ class Estimate:
     metric_factor: float
     step_weights: NDArray[np.float64] | None = None
     metric_step_weights: NDArray[np.float64] | None = None
+    values: NDArray[np.float64] | None = None
+    value_targets: NDArray[np.float64] | None = None
 
 
 def exact_fisher_rows(policy: Policy, n_paths: int) -> bool:
@@ -264,23 +276,32 @@ def gae_weights(signal: NDArray[np.float64], values: NDArray[np.float64], mask: 
     return discounted_suffix_sums(delta, beta * lam) * valid
 
 
+def centred(weights: NDArray[np.float64], mask: NDArray[np.bool_]) -> NDArray[np.float64]:
+    """``weights`` less their mean over the visited steps, zero on padding: a constant baseline b subtracted from
+    every step's weight, whose term b Σ_t ∇log π has expectation zero (§4's baselines)."""
+    return (weights - float(weights[mask].mean())) * mask if mask.any() else weights
+
+
 def _whole_batch_weights(terms: GradientTerms, mask: NDArray[np.bool_], reduction: Reduction,
-                         observations: ArrayLike | None = None) -> NDArray[np.float64]:
-    """GPOMDP's per-step weights with the batch baseline subtracted."""
-    if reduction.settings.baseline == "none":
-        return terms.signal
-    if reduction.settings.baseline == "value":
-        beta = reduction.settings.trace(reduction.objective)
+                         observations: ArrayLike | None = None
+                         ) -> tuple[NDArray[np.float64], tuple[NDArray[np.float64], NDArray[np.float64]] | None]:
+    """GPOMDP's per-step weights with the batch baseline subtracted and, for the value baseline, (V, V + A)."""
+    settings = reduction.settings
+    if settings.baseline == "none":
+        return terms.signal, None
+    if settings.baseline == "value":
+        beta = settings.trace(reduction.objective)
         if reduction.value_function is not None:  # fitted on earlier batches only (covariant.value)
             V = reduction.value_function.predict(observations, mask)
         else:
             V = cross_fitted_values(value_features(observations, mask), terms.signal, mask)
-        return gae_weights(terms.signal, V, mask, beta, reduction.settings.gae_lambda)
+        A = gae_weights(terms.signal, V, mask, beta, settings.gae_lambda)
+        return (centred(A, mask) if settings.centre_advantages else A), (V, V + A)
     if reduction.per_time_baseline:  # mean over the paths alive at each u (optimal's weights for the surrogate)
         alive = mask.sum(axis=0)
         b_u = np.divide(terms.signal.sum(axis=0), alive, out=np.zeros(mask.shape[1]), where=alive > 0)
-        return (terms.signal - b_u[None, :]) * mask
-    return terms.signal - _constant_baseline(terms.total, terms.count) * terms.unit
+        return (terms.signal - b_u[None, :]) * mask, None
+    return terms.signal - _constant_baseline(terms.total, terms.count) * terms.unit, None
 
 
 def _optimal_gpomdp(policy: Policy, theta: NDArray[np.float64], batch: StepBatch, to_go: NDArray[np.float64],
@@ -301,9 +322,11 @@ def _optimal_gpomdp(policy: Policy, theta: NDArray[np.float64], batch: StepBatch
     return np.einsum("itn,itn->in", Z, (signal[:, :, None] - b[None]) * mask[:, :, None])
 
 
-def reduce_steps(policy: Policy, theta: ArrayLike, batch: StepBatch, reduction: Reduction,
-                 whole_batch: bool = False) -> tuple[PathSums, NDArray[np.float64] | None]:
-    """The per-path sums of ``batch`` that ``reduction`` asks for, and (``whole_batch``) the surrogate weights.
+def reduce_steps(policy: Policy, theta: ArrayLike, batch: StepBatch, reduction: Reduction, whole_batch: bool = False
+                 ) -> tuple[PathSums, NDArray[np.float64] | None,
+                            tuple[NDArray[np.float64], NDArray[np.float64]] | None]:
+    """The per-path sums of ``batch`` that ``reduction`` asks for and, with ``whole_batch``, the surrogate weights
+    and (value baseline) the V and λ-returns of :class:`Estimate`.
 
     With ``whole_batch`` the batch is all of it, so per-time baselines are subtracted here and the returned
     weights c_{i,t} include the baseline; otherwise (a worker's range) only sums that add up over paths are made
@@ -318,6 +341,7 @@ def reduce_steps(policy: Policy, theta: ArrayLike, batch: StepBatch, reduction: 
                            "terminated": batch.terminated}
     valid = mask.astype(np.float64)
     weights: NDArray[np.float64] | None = None
+    value_fit: tuple[NDArray[np.float64], NDArray[np.float64]] | None = None
     if settings.estimator == "reinforce":
         z = policy.path_score_sums(theta, obs, actions, valid)
         R = objective.path_values(rewards, mask, lengths)
@@ -331,7 +355,7 @@ def reduce_steps(policy: Policy, theta: ArrayLike, batch: StepBatch, reduction: 
     else:
         terms = objective.gradient_terms(rewards, mask, lengths, settings.trace(objective))
         if whole_batch:
-            weights = _whole_batch_weights(terms, mask, reduction, obs)
+            weights, value_fit = _whole_batch_weights(terms, mask, reduction, obs)
         if whole_batch and settings.baseline == "optimal":
             out["signal_scores"] = _optimal_gpomdp(policy, theta, batch, terms.signal, mask, settings.trace(objective))
         elif whole_batch and reduction.per_time_baseline:
@@ -370,7 +394,7 @@ def reduce_steps(policy: Policy, theta: ArrayLike, batch: StepBatch, reduction: 
         if not whole_batch or lstdq_per_path_fits(policy, batch.n_paths, objective):  # the same terms either way
             A, bvec, rows = lstdq_terms(policy, theta, batch, objective, reduction.critic_lambda, per_path=True)
             out.update(lstdq_matrix=A, lstdq_vector=bvec, lstdq_rows=rows)
-    return PathSums(**out, summary=dict(batch.summary)), weights
+    return PathSums(**out, summary=dict(batch.summary)), weights, value_fit
 
 
 def _gradient(sums: PathSums, reduction: Reduction) -> GradientEstimate:
@@ -410,9 +434,9 @@ def estimate(policy: Policy, theta: ArrayLike, batch: StepBatch | PathSums, redu
     """J, ∇J and the metric from a whole batch of paths or from per-path sums."""
     theta = check_theta(theta, policy.n_params)
     settings = reduction.settings
-    weights = None
+    weights = value_fit = None
     if isinstance(batch, StepBatch):
-        sums, weights = reduce_steps(policy, theta, batch, reduction, whole_batch=True)
+        sums, weights, value_fit = reduce_steps(policy, theta, batch, reduction, whole_batch=True)
     else:
         reduction.check_sums()
         sums = batch
@@ -427,8 +451,9 @@ def estimate(policy: Policy, theta: ArrayLike, batch: StepBatch | PathSums, redu
         metric = policy.fisher_metric(theta, flat, w_steps.reshape(-1))
     else:
         metric = policy.fisher_from_rows(theta, sums.require("fisher", "the per-step metric").sum(axis=0) * factor)
+    values, targets = value_fit if value_fit is not None else (None, None)
     return Estimate(gradient=_gradient(sums, reduction), metric=metric, sums=sums, metric_factor=factor,
-                    step_weights=weights, metric_step_weights=w_steps)
+                    step_weights=weights, metric_step_weights=w_steps, values=values, value_targets=targets)
 
 
 def _kl_and_log_ratio(policy: Policy, theta: NDArray[np.float64], theta_new: NDArray[np.float64],

@@ -16,8 +16,9 @@ the exact J when the source is exact); ``exact_J`` when an exact value is known;
 ``grad_stderr_norm``; ``natural_sq`` (gᵀG⁺g); ``step_metric_length``; ``kl`` and ``surrogate_improvement`` (of
 the accepted step, None where not measured); ``expected_improvement`` (gᵀΔθ); ``solver``, ``solver_residual``,
 ``solver_iterations``, ``solver_converged``, ``solver_damping`` (the δ solved with); ``accepted``, ``reason``,
-``backtracks``; ``episodes``, ``steps``, ``total_steps``, ``mean_length``; ``wall_time_iteration`` and ``wall_time_total`` (seconds, the total since the
-run began, resumed segments included); the sampler's own figures (e.g. Tetris' ``pieces``); and what callbacks
+``backtracks``; ``episodes``, ``steps``, ``total_steps`` (every env-step sampled so far, those of episodes a
+batch measured in steps left out included), ``mean_length``, ``discarded_steps`` (such a batch only);
+``wall_time_iteration`` and ``wall_time_total`` (seconds, the total since the run began, resumed segments included); the sampler's own figures (e.g. Tetris' ``pieces``); and what callbacks
 add (evaluations: ``eval_return``…). A diverged iteration has ``diverged`` true and ends the run.
 """
 
@@ -42,7 +43,7 @@ from covariant.samplers.streams import VALUE_FIT, StreamKey
 from covariant.updates import Step, TrialOutcome, Update
 
 __all__ = ["GATHERS", "Diverged", "Evidence", "LoopState", "RunResult", "SampledSource", "Source", "TrainState",
-           "record_of", "resolve_gather", "run"]
+           "record_of", "resolve_gather", "run", "steps_prefix"]
 
 GATHERS: tuple[str, ...] = ("auto", "paths", "statistics")
 
@@ -69,6 +70,8 @@ class Evidence:
     critic: Callable[[str], CriticFit]
     cheap_trial: bool = True
     figures: dict[str, Any] = field(default_factory=dict)
+    discarded_steps: int = 0
+    """Env-steps sampled for this iteration but not in its batch (episodes begun beyond a batch measured in steps)."""
 
 
 class Source(Protocol):
@@ -130,43 +133,91 @@ class _ReplayTrial(_SumsTrial):
         self._measure(deltas)
 
 
+def steps_prefix(lengths: NDArray[np.int64], min_steps: int, min_paths: int = 2) -> int | None:
+    """How many of the first paths make a batch of at least ``min_steps`` steps (and ``min_paths`` paths): the
+    fewest, in order; None while ``lengths`` (the first paths' lengths, in order) are not enough."""
+    reached = np.flatnonzero(np.cumsum(lengths) >= min_steps)
+    if reached.size == 0 or lengths.size < min_paths:
+        return None
+    return max(int(reached[0]) + 1, int(min_paths))
+
+
 @dataclass
 class SampledSource:
     """Evidence from a sampler: ``episodes`` paths per iteration from the stream (seed, (k,)), every step gathered
     (``paths``), each path reduced where it was sampled (``statistics``), or the latter wherever it applies
-    (``auto``, :func:`resolve_gather`)."""
+    (``auto``, :func:`resolve_gather`).
+
+    With ``batch_steps`` the batch is instead the fewest of the stream's paths 0, 1, 2, …, in order, with at least
+    that many steps in all (and at least 2 paths; :func:`steps_prefix`): which paths those are depends on the seed,
+    the key and θ alone, as every path does, so not on how many are sampled at once. They are sampled in pieces
+    (``sampler.sample(…, first_path=…)``) of as many paths as the mean length seen so far says still fit; the steps
+    of paths sampled beyond the batch are counted (:attr:`Evidence.discarded_steps`) but not used. Such batches keep their paths (the
+    ``paths`` gather)."""
 
     sampler: Any
     reduction: Reduction
     episodes: int
     seed: int
     gather: str = "auto"
+    batch_steps: int | None = None
 
     _resolved: list[tuple[Any, str]] = field(default_factory=list, init=False, repr=False, compare=False)
+    _mean_length: float | None = field(default=None, init=False, repr=False, compare=False)
 
     def _gather_for(self, policy: Any) -> str:
         """:func:`resolve_gather` for ``policy``, resolved once per run (settings, policy and episodes are fixed)."""
         for known, gather in self._resolved:
             if known is policy:
                 return gather
-        gather = resolve_gather(self.gather, self.reduction, policy, self.episodes)
+        gather = "paths" if self.batch_steps is not None else resolve_gather(self.gather, self.reduction, policy,
+                                                                             self.episodes)
         self._resolved.append((policy, gather))
         return gather
 
     def __post_init__(self) -> None:
         if self.gather not in GATHERS:
             raise ValueError(f"gather: unknown '{self.gather}' (choose from {', '.join(GATHERS)})")
+        if self.batch_steps is not None:
+            if isinstance(self.batch_steps, bool) or not isinstance(self.batch_steps, (int, np.integer)) \
+                    or self.batch_steps < 2:
+                raise ValueError(f"batch-steps: must be an integer >= 2, got {self.batch_steps!r}")
+            if self.gather == "statistics":
+                raise ValueError("gather: a batch measured in steps (batch-steps) keeps its paths; use 'paths' or "
+                                 "'auto'")
         if self.gather == "statistics":
             self.reduction.check_sums()
 
+    def _sample_steps(self, policy: Any, theta: NDArray[np.float64], key: StreamKey) -> tuple[StepBatch, int]:
+        """The batch of at least ``batch_steps`` steps (class docstring) and the steps sampled beyond it."""
+        assert self.batch_steps is not None
+        parts: list[StepBatch] = []
+        lengths = np.zeros(0, dtype=np.int64)
+        while (keep := steps_prefix(lengths, self.batch_steps)) is None:
+            mean = float(lengths.mean()) if lengths.size else self._mean_length
+            # as many as the mean length says fit in what is missing: the last piece is then mostly one path
+            need = 2 if mean is None else math.floor((self.batch_steps - int(lengths.sum())) / max(mean, 1.0))
+            part = self.sampler.sample(policy, theta, max(need, 2 - lengths.size, 1), key, first_path=lengths.size)
+            parts.append(part)
+            lengths = np.concatenate([lengths, part.lengths.astype(np.int64)])
+        whole = parts[0] if len(parts) == 1 else StepBatch.concatenate(parts)
+        self._mean_length = float(lengths.mean())
+        batch = whole if keep == whole.n_paths else whole.head(keep)
+        return batch, int(lengths[keep:].sum())
+
     def evidence(self, policy: Any, theta: NDArray[np.float64], iteration: int) -> Evidence:
         key = StreamKey.for_iteration(self.seed, iteration)
-        reduction = self.reduction
-        if self._gather_for(policy) == "paths":
-            batch: StepBatch | PathSums = self.sampler.sample(policy, theta, self.episodes, key)
+        reduction, discarded = self.reduction, 0
+        if self.batch_steps is not None:
+            batch: StepBatch | PathSums
+            batch, discarded = self._sample_steps(policy, theta, key)
+        elif self._gather_for(policy) == "paths":
+            batch = self.sampler.sample(policy, theta, self.episodes, key)
         else:
             batch = self.sampler.sample_sums(policy, theta, self.episodes, key, reduction)
         figures: dict[str, Any] = {"mean_length": float(batch.lengths.mean()), **batch.summary}
+        if self.batch_steps is not None:
+            figures["discarded_steps"] = discarded
         values = batch.rewards if isinstance(batch, StepBatch) else batch.values
         if not np.all(np.isfinite(values)) or (isinstance(batch, StepBatch) and batch.observations.dtype.kind == "f"
                                                 and not np.all(np.isfinite(batch.observations))):
@@ -200,7 +251,7 @@ class SampledSource:
 
         return Evidence(J=g.value, J_stderr=_finite(g.value_stderr), gradient=g.gradient, gradient_stderr=g.stderr,
                         metric=est.metric, n_paths=batch.n_paths, n_steps=batch.n_steps, trial=trial, critic=critic,
-                        cheap_trial=keeps, figures=figures)
+                        cheap_trial=keeps, figures=figures, discarded_steps=discarded)
 
     def _fit_value(self, batch: StepBatch, est: Estimate, iteration: int) -> dict[str, Any]:
         """Fit the learned V (:mod:`covariant.value`) on this batch's λ-returns V + A, after the estimate used the V
@@ -209,9 +260,8 @@ class SampledSource:
         from covariant.value import explained_variance
 
         value, mask = self.reduction.value_function, batch.mask
-        assert est.step_weights is not None  # a value baseline's weights are the advantages
-        V = value.predict(batch.observations, mask)
-        targets = est.step_weights + V
+        V, targets = est.values, est.value_targets
+        assert V is not None and targets is not None  # the value baseline's estimate carries both
         rng = np.random.Generator(StreamKey(self.seed, (iteration, VALUE_FIT)).bit_generator())
         return {"value_explained_variance": explained_variance(V[mask], targets[mask]),
                 **value.fit(batch.observations, targets, mask, rng)}
@@ -350,7 +400,7 @@ def run(source: Source, policy: Any, theta0: ArrayLike, update: Update, iteratio
                                       "reason": str(exc), "total_steps": total_steps}
             evidence = None
         if evidence is not None:
-            total_steps += evidence.n_steps
+            total_steps += evidence.n_steps + evidence.discarded_steps
             step, solved, kl, surrogate = update(evidence)
             record = record_of(k, evidence, solved, step, kl, surrogate, total_steps)
             if step.accepted:

@@ -111,7 +111,8 @@ def _source(sampler: Any, settings: dict[str, Any], reduction: Reduction) -> Sam
         from covariant.samplers.distributed import RaySampler
 
         sampler = RaySampler(sampler, workers=settings["workers"], address=settings["ray-address"])
-    return SampledSource(sampler, reduction, settings["episodes"], settings["seed"], settings["gather"])
+    return SampledSource(sampler, reduction, settings["episodes"], settings["seed"], settings["gather"],
+                         settings.get("batch-steps"))
 
 
 def _or_none(value: Callable[[NDArray[np.float64]], float]) -> Callable[[NDArray[np.float64]], float | None]:
@@ -165,7 +166,8 @@ def _common(settings: dict[str, Any]) -> tuple[Objective, Reduction, Update]:
     if settings["baseline"] == "value" and problem != "env":
         raise ValueError("baseline: 'value' fits V on feature observations; it is for environments")
     estimator = EstimatorSettings(settings["estimator"], settings["baseline"], settings["metric"], settings["beta"],
-                                  settings["metric-scale"], settings["gae-lambda"])
+                                  settings["metric-scale"], settings["gae-lambda"],
+                                  bool(settings.get("centre-advantages", False)))
     reduction = Reduction(objective, estimator, critic=method if method in ("enac", "nac") else None,
                           start_features=settings["enac-start-features"], critic_lambda=settings["critic-lambda"])
     if method == "nac":

@@ -181,7 +181,8 @@ class RaySampler:
             self._theta = (theta.tobytes(), self._ray.put(theta))
         return self._theta[1]
 
-    def _map(self, method: str, policy: Any, theta: ArrayLike, n_paths: int, rng: Any, **options: Any) -> list[Any]:
+    def _map(self, method: str, policy: Any, theta: ArrayLike, n_paths: int, rng: Any, first_path: int = 0,
+             **options: Any) -> list[Any]:
         if not isinstance(rng, StreamKey):
             raise ValueError("rng: the ray backend needs a StreamKey (per-path streams), not a Generator")
         n = check_count(n_paths, "episodes")
@@ -191,7 +192,8 @@ class RaySampler:
         if len(actors) > len(self._used):
             self._used = actors
         refs, theta_ref = [self._inner_ref, self._policy_ref(policy)], self._theta_ref(theta)
-        futures = [actor.run_range.remote(method, refs, theta_ref, b - a, rng, a, options)
+        first = check_count(first_path, "first_path", 0)
+        futures = [actor.run_range.remote(method, refs, theta_ref, b - a, rng, first + a, options)
                    for actor, (a, b) in zip(actors, ranges)]
         try:
             return self._ray.get(futures)
@@ -202,22 +204,21 @@ class RaySampler:
 
     def sample(self, policy: Any, theta: ArrayLike, n_paths: int, rng: StreamKey, first_path: int = 0) -> StepBatch:
         """As the wrapped sampler's ``sample``; ``rng`` must be a :class:`StreamKey` (a generator cannot be split)."""
-        if first_path:
-            raise ValueError("first_path: the Ray backend samples whole batches")
-        parts = self._map("sample_packed", policy, theta, n_paths, rng)
+        parts = self._map("sample_packed", policy, theta, n_paths, rng, first_path)
         return StepBatch.concatenate([self.inner.unpack(p) for p in parts])
 
     def sample_sums(self, policy: Any, theta: ArrayLike, n_paths: int, rng: StreamKey, reduction: Reduction,
                     first_path: int = 0) -> PathSums:
         """Each worker reduces its range to per-path sums; the driver only concatenates them."""
         reduction.check_sums()  # a settings error here, not a failed task on every worker
-        return PathSums.concatenate(self._map("sample_sums", policy, theta, n_paths, rng, reduction=reduction))
+        return PathSums.concatenate(self._map("sample_sums", policy, theta, n_paths, rng, first_path,
+                                              reduction=reduction))
 
     def trial_sums(self, policy: Any, theta: ArrayLike, trials: NDArray[np.float64], n_paths: int,
                    rng: StreamKey, reduction: Reduction, first_path: int = 0) -> TrialSums:
         """Each worker replays its range and measures the candidate steps."""
-        return TrialSums.concatenate(self._map("trial_sums", policy, theta, n_paths, rng, reduction=reduction,
-                                               trials=np.asarray(trials, dtype=np.float64)))
+        return TrialSums.concatenate(self._map("trial_sums", policy, theta, n_paths, rng, first_path,
+                                               reduction=reduction, trials=np.asarray(trials, dtype=np.float64)))
 
     def close(self) -> None:
         """Have the actors drop this wrapper's sampler (with the paths they keep) and policy; it can be used again."""
