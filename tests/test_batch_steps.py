@@ -58,6 +58,28 @@ def test_a_run_is_the_same_for_any_number_of_copies_and_counts_every_sampled_ste
     assert history[-1]["total_steps"] == sum(h["steps"] + h["discarded_steps"] for h in history)
 
 
+def test_a_resumed_run_ends_bit_identical(tmp_path):
+    """The pieces' sizes, and so the discarded steps, depend on the iteration's own paths: a resumed run has the
+    same batches, the same counts and the same numbers."""
+    from covariant.training import resume
+
+    options = dict(CARTPOLE, batch_steps=200, num_envs=2, iterations=4)
+    local = train(**options)
+
+    class Crash(Exception):
+        pass
+
+    def crash(state):
+        if state.iteration == 1:
+            raise Crash
+
+    with pytest.raises(Crash):
+        train(**options, out=str(tmp_path / "run"), checkpoint_every=1, callbacks=[crash])
+    resumed, _ = resume(tmp_path / "run")
+    assert resumed.theta.tobytes() == local.theta.tobytes()
+    assert comparable(resumed.history) == comparable(local.history)
+
+
 def test_ray_workers_give_the_local_numbers_for_a_batch_in_steps():
     ray = pytest.importorskip("ray")
     options = dict(CARTPOLE, batch_steps=200, num_envs=2, iterations=3)

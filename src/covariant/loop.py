@@ -151,7 +151,7 @@ class SampledSource:
     With ``batch_steps`` the batch is instead the fewest of the stream's paths 0, 1, 2, …, in order, with at least
     that many steps in all (and at least 2 paths; :func:`steps_prefix`): which paths those are depends on the seed,
     the key and θ alone, as every path does, so not on how many are sampled at once. They are sampled in pieces
-    (``sampler.sample(…, first_path=…)``) of as many paths as the mean length seen so far says still fit; the steps
+    (``sampler.sample(…, first_path=…)``): two paths, then as many as their mean length says still fit; the steps
     of paths sampled beyond the batch are counted (:attr:`Evidence.discarded_steps`) but not used. Such batches keep their paths (the
     ``paths`` gather)."""
 
@@ -163,7 +163,6 @@ class SampledSource:
     batch_steps: int | None = None
 
     _resolved: list[tuple[Any, str]] = field(default_factory=list, init=False, repr=False, compare=False)
-    _mean_length: float | None = field(default=None, init=False, repr=False, compare=False)
 
     def _gather_for(self, policy: Any) -> str:
         """:func:`resolve_gather` for ``policy``, resolved once per run (settings, policy and episodes are fixed)."""
@@ -194,14 +193,15 @@ class SampledSource:
         parts: list[StepBatch] = []
         lengths = np.zeros(0, dtype=np.int64)
         while (keep := steps_prefix(lengths, self.batch_steps)) is None:
-            mean = float(lengths.mean()) if lengths.size else self._mean_length
-            # as many as the mean length says fit in what is missing: the last piece is then mostly one path
-            need = 2 if mean is None else math.floor((self.batch_steps - int(lengths.sum())) / max(mean, 1.0))
+            # first two paths, then as many as their mean length says fit in what is missing (the last piece is
+            # then mostly one path): the pieces, like the paths, depend on this iteration alone, so a resumed run
+            # discards the same steps
+            need = 2 if not lengths.size else math.floor((self.batch_steps - int(lengths.sum()))
+                                                          / max(float(lengths.mean()), 1.0))
             part = self.sampler.sample(policy, theta, max(need, 2 - lengths.size, 1), key, first_path=lengths.size)
             parts.append(part)
             lengths = np.concatenate([lengths, part.lengths.astype(np.int64)])
         whole = parts[0] if len(parts) == 1 else StepBatch.concatenate(parts)
-        self._mean_length = float(lengths.mean())
         batch = whole if keep == whole.n_paths else whole.head(keep)
         return batch, int(lengths[keep:].sum())
 
