@@ -169,6 +169,29 @@ def test_sampling_kl_and_linearization(head):
     np.testing.assert_allclose(lin.jvp(torch.as_tensor(d)).numpy(), fd, atol=1e-8)
 
 
+@pytest.mark.parametrize("activation,dtype,head", list(itertools.product(["tanh", "relu", "sigmoid", "elu"],
+                                                                         ["float64", "float32"],
+                                                                         ["categorical", "gaussian"])))
+def test_the_samplers_numpy_forward_is_the_torch_forward(activation, dtype, head):
+    """The draws' h(θ, x) (numpy, :meth:`MLP.array_forward`) against torch's forward pass of the same module, to
+    rounding; actions and modes from the bound sampler are those of h; fixed σ enters h as the head says."""
+    head_ = CategoricalHead(3) if head == "categorical" else GaussianHead(2, learn_std=False, init_log_std=-0.7)
+    policy = TorchPolicy(MLP(4, (6, 5), head_.n_outputs, activation), head_, 4, dtype=dtype)
+    rng = np.random.default_rng(2)
+    theta = policy.initial_theta() + 0.5 * rng.standard_normal(policy.n_params)
+    x = 2.0 * rng.standard_normal((7, 3, 4))
+    with torch.no_grad():
+        expected = policy.head_params(policy._theta(theta), policy._rows(x)[0]).double().numpy().reshape(7, 3, -1)
+    h = policy._h(theta, x)[0]
+    np.testing.assert_allclose(h, expected, rtol=1e-6 if dtype == "float32" else 1e-13, atol=1e-6 if dtype ==
+                               "float32" else 1e-14)
+    u = rng.random((7, 3, policy.uniforms_per_step))
+    np.testing.assert_array_equal(policy.bind_sampler(theta)(x, u), policy.head.draw(h, u))
+    np.testing.assert_array_equal(policy.bind_sampler(theta, greedy=True)(x, u), policy.head.mode(h))
+    with pytest.raises(ValueError, match="observations: contain non-finite"):
+        policy.bind_sampler(theta)(np.full((2, 4), np.nan), u[0, :2])
+
+
 def test_float32_policy_agrees_with_float64():
     policy64, theta = make_mlp_policy(4, True, 2, (8, 8), seed=3)
     policy32 = TorchPolicy(policy64.module, policy64.head, 4, dtype="float32")

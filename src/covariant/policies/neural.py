@@ -91,6 +91,10 @@ class CategoricalHead:
     def params(self, out: Tensor, extra: Tensor) -> Tensor:
         return out
 
+    def params_array(self, out: NDArray[Any], extra: NDArray[Any]) -> NDArray[Any]:
+        """:meth:`params` for numpy arrays (the sampler's draws)."""
+        return out
+
     def log_prob(self, h: Tensor, a: Tensor) -> Tensor:
         return torch.log_softmax(h, -1).gather(-1, a.long()[..., None])[..., 0]
 
@@ -164,6 +168,11 @@ class GaussianHead:
         ls = extra if self.learn_std else torch.full((self.action_dim,), self.init_log_std, dtype=out.dtype)
         return torch.cat([out, ls.expand_as(out)], -1)
 
+    def params_array(self, out: NDArray[Any], extra: NDArray[Any]) -> NDArray[Any]:
+        """:meth:`params` for numpy arrays (the sampler's draws)."""
+        ls = extra if self.learn_std else np.full(self.action_dim, self.init_log_std, dtype=out.dtype)
+        return np.concatenate([out, np.broadcast_to(ls.astype(out.dtype), out.shape)], -1)
+
     def _split(self, h: Tensor) -> tuple[Tensor, Tensor]:
         return h[..., :self.action_dim], h[..., self.action_dim:]
 
@@ -221,6 +230,12 @@ ACTIVATIONS: dict[str, tuple[Callable[[Tensor], Tensor], Callable[[Tensor, Tenso
 }
 """Activation name → (σ, σ'(z) from z and y = σ(z))."""
 
+ARRAY_ACTIVATIONS: dict[str, Callable[[NDArray[Any]], NDArray[Any]]] = {
+    "tanh": np.tanh, "relu": lambda z: np.maximum(z, 0.0), "sigmoid": scipy.special.expit,
+    "elu": lambda z: np.where(z > 0, z, np.expm1(np.minimum(z, 0.0))),
+}
+"""The same activations σ on numpy arrays (:meth:`MLP.array_forward`)."""
+
 
 class MLP(torch.nn.Module):
     """x ↦ W_L σ(… σ(W_1 x + b_1) …) + b_L with ``hidden`` layer widths and activation ``activation``."""
@@ -255,6 +270,23 @@ class MLP(torch.nn.Module):
 
     def linearization(self, params: dict[str, Tensor], x: Tensor) -> _MLPLinearization:
         return _MLPLinearization(self, params, x)
+
+    def array_forward(self, params: dict[str, Tensor]) -> Callable[[NDArray[Any]], NDArray[Any]]:
+        """x ↦ the forward pass at ``params`` in numpy, in the parameters' dtype: the same function as :meth:`apply`
+        (equal to it up to rounding, ~1e-16), for the sampler's per-step draws, where torch's per-operation overhead
+        is about ten times a small network's arithmetic on a few rows."""
+        act, L = ARRAY_ACTIVATIONS[self.activation], len(self.layers)
+        layers = [(params[f"layers.{i}.weight"].detach().numpy().T.copy(),
+                   params[f"layers.{i}.bias"].detach().numpy().copy()) for i in range(L)]
+
+        def forward(x: NDArray[Any]) -> NDArray[Any]:
+            for i, (W, b) in enumerate(layers):
+                x = x @ W + b
+                if i + 1 < L:
+                    x = act(x)
+            return x
+
+        return forward
 
 
 class _MLPLinearization:
@@ -454,10 +486,30 @@ class TorchPolicy(FeaturePolicyBase):
         return self.head.params(out, theta[self.n_network_params:])
 
     def _h(self, theta: ArrayLike, x: ArrayLike) -> tuple[NDArray[np.float64], tuple[int, ...]]:
-        rows, batch = self._rows(x)
-        with torch.no_grad():
-            h = self.head_params(self._theta(theta), rows)
-        return h.double().numpy().reshape(batch + (self.head.width,)), batch
+        return self._head_arrays(self._theta(theta))(x)
+
+    def _head_arrays(self, theta: Tensor) -> Callable[[ArrayLike], tuple[NDArray[np.float64], tuple[int, ...]]]:
+        """x ↦ (h(θ, x) as an array, x's batch shape): what sampling needs. For an :class:`MLP` it is the numpy
+        forward pass (:meth:`MLP.array_forward`), with θ split once; for any other module the torch one."""
+        if not isinstance(self.module, MLP):
+            def torch_rows(x: ArrayLike) -> tuple[NDArray[np.float64], tuple[int, ...]]:
+                rows, batch = self._rows(x)
+                with torch.no_grad():
+                    h = self.head_params(theta, rows)
+                return h.double().numpy().reshape(batch + (self.head.width,)), batch
+            return torch_rows
+        params, extra = self._unflatten(theta)
+        forward, extra_array = self.module.array_forward(params), extra.detach().numpy().copy()
+        dtype = np.float64 if self.dtype == "float64" else np.float32
+
+        def array_rows(x: ArrayLike) -> tuple[NDArray[np.float64], tuple[int, ...]]:
+            phi = self._features(x)
+            if not np.all(np.isfinite(phi)):
+                raise ValueError("observations: contain non-finite values (NaN or inf)")
+            h = self.head.params_array(forward(phi.reshape(-1, self._k).astype(dtype)), extra_array)
+            return h.astype(np.float64, copy=False).reshape(phi.shape[:-1] + (self.head.width,)), phi.shape[:-1]
+
+        return array_rows
 
     def initial_theta(self) -> NDArray[np.float64]:
         """The module's own parameter values, then the head's initial parameters (log σ)."""
@@ -484,12 +536,10 @@ class TorchPolicy(FeaturePolicyBase):
         return self.head.mode(self._h(theta, x)[0])
 
     def bind_sampler(self, theta: ArrayLike, greedy: bool = False) -> Draw:
-        theta_t = self._theta(theta)
+        head_arrays = self._head_arrays(self._theta(theta))
 
         def draw(x: NDArray[np.float64], uniforms: NDArray[np.float64]) -> NDArray[Any]:
-            rows, batch = self._rows(x)
-            with torch.no_grad():
-                h = self.head_params(theta_t, rows).double().numpy().reshape(batch + (self.head.width,))
+            h = head_arrays(x)[0]
             return self.head.mode(h) if greedy else self.head.draw(h, uniforms)
 
         return draw
