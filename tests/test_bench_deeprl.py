@@ -53,8 +53,9 @@ def test_the_step_is_the_tasks_own_unless_the_command_line_gives_one():
     assert bench_deeprl.task_step("HalfCheetah-v5", default) == (0.1414, 0.01)
     options = bench_deeprl.ours_settings("covariant-mlp", "HalfCheetah-v5", default)
     assert options["step"] == "backtracking:0.1414" and options["max_kl"] == 0.01 and "episodes" not in options
-    assert options["batch_steps"] == 2000 and options["centre_advantages"] and options["num_envs"] == 2
-    assert options["shrink"] == 0.8 and "shrink" not in bench_deeprl.ours_settings("covariant-mlp", "Acrobot-v1", default)
+    assert options["batch_steps"] == 2000 and "centre_advantages" not in options and options["num_envs"] == 2
+    assert options["shrink"] == 0.8 and "shrink" not in bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", default)
+    assert bench_deeprl.ours_settings("covariant-mlp", "Walker2d-v5", default)["centre_advantages"]
     classic = bench_deeprl.ours_settings("covariant-mlp", "Pendulum-v1", default)
     assert classic["episodes"] == 10 and "batch_steps" not in classic and "centre_advantages" not in classic
     off = bench_deeprl.parser().parse_args(["--batch-steps", "0", "--centre-advantages", "no", "--episodes", "3"])
