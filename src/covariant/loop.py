@@ -18,8 +18,9 @@ the accepted step, None where not measured); ``expected_improvement`` (gᵀΔθ)
 ``solver_iterations``, ``solver_converged``, ``solver_damping`` (the δ solved with); ``accepted``, ``reason``,
 ``backtracks``; ``episodes``, ``steps``, ``total_steps`` (every env-step sampled so far, those of episodes a
 batch measured in steps left out included), ``mean_length``, ``discarded_steps`` (such a batch only);
-``wall_time_iteration`` and ``wall_time_total`` (seconds, the total since the run began, resumed segments included); the sampler's own figures (e.g. Tetris' ``pieces``); and what callbacks
-add (evaluations: ``eval_return``…). A diverged iteration has ``diverged`` true and ends the run.
+``wall_time_iteration`` and ``wall_time_total`` (seconds, the total since the run began, resumed segments
+included); the sampler's own figures (e.g. Tetris' ``pieces``); and what callbacks add (evaluations:
+``eval_return``…). A diverged iteration has ``diverged`` true and ends the run.
 """
 
 from __future__ import annotations
@@ -152,8 +153,8 @@ class SampledSource:
     that many steps in all (and at least 2 paths; :func:`steps_prefix`): which paths those are depends on the seed,
     the key and θ alone, as every path does, so not on how many are sampled at once. They are sampled in pieces
     (``sampler.sample(…, first_path=…)``): two paths, then as many as their mean length says still fit; the steps
-    of paths sampled beyond the batch are counted (:attr:`Evidence.discarded_steps`) but not used. Such batches keep their paths (the
-    ``paths`` gather)."""
+    of paths sampled beyond the batch are counted (:attr:`Evidence.discarded_steps`) but not used. Such batches
+    keep their paths (the ``paths`` gather)."""
 
     sampler: Any
     reduction: Reduction
@@ -198,7 +199,7 @@ class SampledSource:
             # discards the same steps
             need = 2 if not lengths.size else math.floor((self.batch_steps - int(lengths.sum()))
                                                           / max(float(lengths.mean()), 1.0))
-            part = self.sampler.sample(policy, theta, max(need, 2 - lengths.size, 1), key, first_path=lengths.size)
+            part = self.sampler.sample(policy, theta, max(need, 1), key, first_path=lengths.size)
             parts.append(part)
             lengths = np.concatenate([lengths, part.lengths.astype(np.int64)])
         whole = parts[0] if len(parts) == 1 else StepBatch.concatenate(parts)

@@ -462,11 +462,16 @@ class TorchPolicy(FeaturePolicyBase):
     def _theta(self, theta: ArrayLike) -> Tensor:
         return self._tensor(check_theta(theta, self.n_params))
 
-    def _rows(self, x: ArrayLike) -> tuple[Tensor, tuple[int, ...]]:
+    def _finite_rows(self, x: ArrayLike) -> tuple[NDArray[np.float64], tuple[int, ...]]:
+        """x's feature rows (M, n_features), checked finite, and x's batch shape."""
         phi = self._features(x)
         if not np.all(np.isfinite(phi)):
             raise ValueError("observations: contain non-finite values (NaN or inf)")
-        return self._tensor(phi.reshape(-1, self._k)), phi.shape[:-1]
+        return phi.reshape(-1, self._k), phi.shape[:-1]
+
+    def _rows(self, x: ArrayLike) -> tuple[Tensor, tuple[int, ...]]:
+        rows, batch = self._finite_rows(x)
+        return self._tensor(rows), batch
 
     def _unflatten(self, theta: Tensor) -> tuple[dict[str, Tensor], Tensor]:
         parts = torch.split(theta[:self.n_network_params], self._sizes)
@@ -503,11 +508,9 @@ class TorchPolicy(FeaturePolicyBase):
         dtype = np.float64 if self.dtype == "float64" else np.float32
 
         def array_rows(x: ArrayLike) -> tuple[NDArray[np.float64], tuple[int, ...]]:
-            phi = self._features(x)
-            if not np.all(np.isfinite(phi)):
-                raise ValueError("observations: contain non-finite values (NaN or inf)")
-            h = self.head.params_array(forward(phi.reshape(-1, self._k).astype(dtype)), extra_array)
-            return h.astype(np.float64, copy=False).reshape(phi.shape[:-1] + (self.head.width,)), phi.shape[:-1]
+            rows, batch = self._finite_rows(x)
+            h = self.head.params_array(forward(rows.astype(dtype)), extra_array)
+            return h.astype(np.float64, copy=False).reshape(batch + (self.head.width,)), batch
 
         return array_rows
 
