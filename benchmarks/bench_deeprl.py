@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import statistics
 import subprocess
@@ -88,10 +89,31 @@ FINAL_FRACTION = 0.1
 DEFAULT_STEP = 0.1
 
 
+TRPO_KL, TRPO_DAMPING = 0.01, 0.1
+"""sb3-contrib TRPO's defaults: target_kl and cg_damping."""
+ACTION_DIMS = {"Pendulum-v1": 1, "Hopper-v5": 3, "HalfCheetah-v5": 6, "Swimmer-v5": 2, "Walker2d-v5": 6}
+"""The Box action dimension d of each continuous task (Discrete tasks: none)."""
+
+
+def trpo_region(task: str) -> tuple[float, float, float]:
+    """sb3-contrib TRPO's trust region in ours' units on ``task``: (metric length, sampled-KL bound, damping).
+
+    sb3 measures the KL as ``kl_divergence(new, old).mean()``, and for a diagonal Gaussian its ``kl_divergence`` is
+    torch's KL per action dimension, so the mean runs over the steps *and* the d action dimensions: its target 0.01
+    bounds the KL of the whole action distribution, which ours measures, at 0.01·d per step, and its damping 0.1 is
+    added to the Hessian of that mean, F/d, so it is 0.1·d beside ours' per-step metric F. A categorical head's KL is
+    one number per step (d = 1). The proposed step has quadratic KL equal to the bound (TRPO's), so its metric length
+    is √(2·0.01·d). ``benchmarks/peers/sb3_trpo_kl.py`` measures both KLs of sb3's own updates."""
+    d = ACTION_DIMS.get(task, 1)
+    bound = TRPO_KL * d
+    return math.sqrt(2.0 * bound), bound, TRPO_DAMPING * d
+
+
 @dataclass(frozen=True)
 class Task:
     """A task's env-step budget and ours' defaults on it: episodes per update and the backtracking step (its metric
-    length and the bound on the sampled KL; None: ``--step`` and the rule's default bound, its square)."""
+    length and the bound on the sampled KL; None: ``--step`` and the rule's default bound, its square), or
+    ``trpo_region``: sb3 TRPO's trust region and damping measured in ours' units (:func:`trpo_region`)."""
 
     budget: int
     episodes: int
@@ -100,18 +122,19 @@ class Task:
     shrink: float | None = None  # the backtracking's shrink factor (None: the rule's default, 0.5)
     batch_steps: int | None = None  # a batch of at least this many env-steps instead of ``episodes`` (batch-steps)
     centre: bool = False  # centre the advantages per batch (centre-advantages)
+    trpo_region: bool = False  # step, bound and damping from trpo_region(task) (overrides step and max_kl)
 
 
-MUJOCO = Task(1_000_000, 2, 0.1414, 0.01, 0.8, 2000, True)
-"""Ours' MuJoCo recipe: TRPO's rollout (2000 env-steps per update, in whole episodes), trust region (metric length
-0.1414, sampled KL ≤ 0.01), line-search factor (0.8) and centred advantages (Swimmer, Walker2d)."""
+MUJOCO = Task(1_000_000, 2, shrink=0.8, batch_steps=2000, centre=True, trpo_region=True)
+"""Ours' MuJoCo recipe, TRPO's settings in ours' units: its rollout (2000 env-steps per update, in whole episodes),
+its trust region and damping (:func:`trpo_region`), its line-search factor (0.8) and its normalised advantages
+(centred: their scale does not change a step of fixed KL)."""
 
 TASKS: dict[str, Task] = {
     "CartPole-v1": Task(100_000, 10), "Acrobot-v1": Task(100_000, 10), "Pendulum-v1": Task(200_000, 10),
-    "Hopper-v5": Task(1_000_000, 10), "HalfCheetah-v5": Task(1_000_000, 2, 0.1414, 0.01, 0.8, 2000, False),
-    "Swimmer-v5": MUJOCO, "Walker2d-v5": MUJOCO,
+    "Hopper-v5": MUJOCO, "HalfCheetah-v5": MUJOCO, "Swimmer-v5": MUJOCO, "Walker2d-v5": MUJOCO,
 }
-"""Per task: the variant with the higher median over seeds 0–4 among those measured (RESULTS.md, HISTORY.md)."""
+"""Per task: ours' batch and step (classic control: 10 episodes, metric length 0.1; MuJoCo: :data:`MUJOCO`)."""
 
 
 def final_return(curve: list[list[Any]], budget: int) -> float | None:
@@ -126,10 +149,21 @@ def final_return(curve: list[list[Any]], budget: int) -> float | None:
 
 def task_step(task: str, args: argparse.Namespace) -> tuple[float, float | None]:
     """Ours' backtracking metric length and sampled-KL bound on ``task``: ``--step`` (with the rule's default bound)
-    when given, else the task's own, else 0.1."""
+    when given, else the task's own (:func:`trpo_region` where it says so), else 0.1."""
     if args.step is not None:
         return args.step, None
-    return (TASKS[task].step, TASKS[task].max_kl) if TASKS[task].step is not None else (DEFAULT_STEP, None)
+    spec = TASKS[task]
+    if spec.trpo_region:
+        return trpo_region(task)[:2]
+    return (spec.step, spec.max_kl) if spec.step is not None else (DEFAULT_STEP, None)
+
+
+def task_damping(task: str, args: argparse.Namespace) -> float:
+    """covariant-mlp's CG damping on ``task``: ``--damping`` when given, else TRPO's in ours' units where the task
+    takes its trust region (:func:`trpo_region`), else TRPO's 0.1."""
+    if args.damping is not None:
+        return float(args.damping)
+    return trpo_region(task)[2] if TASKS[task].trpo_region else TRPO_DAMPING
 
 
 def task_batch(task: str, args: argparse.Namespace) -> tuple[int | None, bool]:
@@ -162,7 +196,7 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
     if args.baseline == "value":
         common["value_function"] = args.value_function
     if learner == "covariant-mlp":
-        return {**common, "policy": "mlp:64,64", "damping": args.damping}
+        return {**common, "policy": "mlp:64,64", "damping": task_damping(task, args)}
     if learner == "covariant-linear":
         return {**common, "features": "identity", "bias": True}
     return {**common, "features": f"fourier:{args.rbf}", "bias": True}
@@ -209,11 +243,13 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
     """One run of ``learner`` in its own process; the row of the record."""
     threads = ["--threads", str(args.threads)]
     if learner.startswith("covariant-"):
-        passed = ["--tol", str(args.tol), "--damping", str(args.damping), "--baseline", args.baseline,
+        passed = ["--tol", str(args.tol), "--baseline", args.baseline,
                   "--gae-lambda", str(args.gae_lambda), "--beta", str(args.beta), "--value-function",
                   args.value_function, "--rbf", args.rbf]
         if args.step is not None:
             passed += ["--step", str(args.step)]
+        if args.damping is not None:
+            passed += ["--damping", str(args.damping)]
         if args.episodes:
             passed += ["--episodes", str(args.episodes)]
         if args.batch_steps is not None:
@@ -357,7 +393,8 @@ def parser() -> argparse.ArgumentParser:
                     help="ours: a batch of at least N env-steps instead of --episodes (0: episodes; default: per task)")
     ap.add_argument("--centre-advantages", choices=("yes", "no"), default=None,
                     help="ours: centre the advantages per batch (default: per task)")
-    ap.add_argument("--damping", type=float, default=0.1, help="covariant-mlp: CG damping")
+    ap.add_argument("--damping", type=float, default=None,
+                    help="covariant-mlp: CG damping (default: per task, TRPO's in ours' units)")
     ap.add_argument("--tol", type=float, default=1e-3, help="ours: CG relative tolerance")
     ap.add_argument("--step", type=float, default=None,
                     help="ours: backtracking metric length, accepted at a sampled KL ≤ step² (default: per task)")
@@ -412,7 +449,8 @@ def main(argv: list[str]) -> None:
                                          budgets={t: args.budget or TASKS[t].budget for t in args.tasks},
                                          final_return=f"mean training-episode return over the last "
                                                       f"{FINAL_FRACTION:.0%} of the budget",
-                                         damping=args.damping, tol=args.tol, baseline=args.baseline,
+                                         damping={t: task_damping(t, args) for t in args.tasks},
+                                         tol=args.tol, baseline=args.baseline,
                                          steps={t: task_step(t, args) for t in args.tasks},
                                          value_function=args.value_function, gae_lambda=args.gae_lambda,
                                          beta=args.beta, rbf=args.rbf, episodes=args.episodes), rows)

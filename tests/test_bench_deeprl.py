@@ -50,20 +50,37 @@ def test_one_run_of_ours_logs_its_curve_from_the_real_environment():
 def test_the_step_is_the_tasks_own_unless_the_command_line_gives_one():
     default = bench_deeprl.parser().parse_args([])
     assert bench_deeprl.task_step("CartPole-v1", default) == (bench_deeprl.DEFAULT_STEP, None)
-    assert bench_deeprl.task_step("HalfCheetah-v5", default) == (0.1414, 0.01)
-    options = bench_deeprl.ours_settings("covariant-mlp", "HalfCheetah-v5", default)
-    assert options["step"] == "backtracking:0.1414" and options["max_kl"] == 0.01 and "episodes" not in options
-    assert options["batch_steps"] == 2000 and "centre_advantages" not in options and options["num_envs"] == 2
-    assert options["shrink"] == 0.8 and "shrink" not in bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", default)
-    assert bench_deeprl.ours_settings("covariant-mlp", "Walker2d-v5", default)["centre_advantages"]
+    assert bench_deeprl.task_damping("CartPole-v1", default) == 0.1
+    # MuJoCo: sb3 TRPO's target KL 0.01 and damping 0.1 per action dimension (Walker2d: d = 6)
+    length, bound = bench_deeprl.task_step("Walker2d-v5", default)
+    assert bound == pytest.approx(0.06) and 0.5 * length ** 2 == pytest.approx(bound)
+    assert bench_deeprl.task_damping("Walker2d-v5", default) == pytest.approx(0.6)
+    options = bench_deeprl.ours_settings("covariant-mlp", "Swimmer-v5", default)  # d = 2
+    assert options["step"] == f"backtracking:{0.2 ** 1:.15g}" and options["max_kl"] == pytest.approx(0.02)
+    assert options["damping"] == pytest.approx(0.2) and "episodes" not in options
+    assert options["batch_steps"] == 2000 and options["centre_advantages"] and options["num_envs"] == 2
+    assert options["shrink"] == 0.8 and bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", default)["shrink"]
     classic = bench_deeprl.ours_settings("covariant-mlp", "Pendulum-v1", default)
-    assert classic["episodes"] == 10 and "batch_steps" not in classic and "centre_advantages" not in classic
+    assert classic["episodes"] == 10 and not {"batch_steps", "centre_advantages", "shrink", "max_kl"} & set(classic)
     off = bench_deeprl.parser().parse_args(["--batch-steps", "0", "--centre-advantages", "no", "--episodes", "3"])
     plain = bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", off)
     assert plain["episodes"] == 3 and plain["num_envs"] == 3 and not {"batch_steps", "centre_advantages"} & set(plain)
-    given = bench_deeprl.parser().parse_args(["--step", "0.05"])
+    given = bench_deeprl.parser().parse_args(["--step", "0.05", "--damping", "0.3"])
     assert bench_deeprl.task_step("HalfCheetah-v5", given) == (0.05, None)
+    assert bench_deeprl.task_damping("HalfCheetah-v5", given) == 0.3
     assert not {"max_kl", "shrink"} & set(bench_deeprl.ours_settings("covariant-mlp", "HalfCheetah-v5", given))
+
+
+def test_the_action_dimensions_are_the_environments_own():
+    """ACTION_DIMS (which scales TRPO's per-dimension KL into ours' units) against the environments' action spaces."""
+    gymnasium = pytest.importorskip("gymnasium")
+    pytest.importorskip("mujoco")
+    for task, d in bench_deeprl.ACTION_DIMS.items():
+        env = gymnasium.make(task)
+        try:
+            assert env.action_space.shape == (d,), task
+        finally:
+            env.close()
 
 
 def test_the_env_floor_counts_every_step_and_reads_trpos_walls(tmp_path):
