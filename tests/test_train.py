@@ -288,3 +288,16 @@ def test_step_batch_concatenate_pads_to_the_longest_path():
     joined = StepBatch.concatenate(parts)
     for name in ("observations", "actions", "rewards", "lengths", "terminated", "states"):
         assert getattr(joined, name).tobytes() == getattr(whole, name).tobytes(), name
+
+
+def test_a_theta_too_long_to_name_a_file_is_read_as_numbers():
+    """``theta`` as a comma list longer than a file name may be (a network's thousands of weights): read as numbers,
+    not an OSError from asking the file system about it."""
+    from covariant.problems import _is_saved_policy, parse_theta
+    values = [0.25 * k for k in range(3000)]
+    text = ",".join(repr(v) for v in values)
+    assert len(text) > 4096  # beyond PATH_MAX
+    np.testing.assert_array_equal(parse_theta(text, 3000, "a test"), values)
+    assert not _is_saved_policy(text)
+    with pytest.raises(ValueError, match="theta: expected 2999 finite values"):
+        parse_theta(text, 2999, "a test")

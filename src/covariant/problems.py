@@ -80,15 +80,24 @@ def _fingerprint(*parts: Any) -> str:
     return h.hexdigest()
 
 
+def _exists(path: Path, file: bool = False) -> bool:
+    """Whether ``path`` exists (is a file, with ``file``); False for text that cannot name a file at all (too long
+    for the file system, or with a NUL): ``theta`` may be a long list of numbers."""
+    try:
+        return path.is_file() if file else path.exists()
+    except (OSError, ValueError):
+        return False
+
+
 def parse_theta(value: Any, n_params: int, what: str, names: dict[str, Path] | None = None) -> NDArray[np.float64]:
     """θ₀ from settings: a list, ``v1,v2,…``, a JSON file with ``theta`` or ``weights``, or a committed name."""
     if isinstance(value, list):
         theta = np.asarray(value, dtype=np.float64)
     else:
         text, path = str(value), Path(str(value))
-        if names is not None and not path.exists() and text in names:
+        if names is not None and not _exists(path) and text in names:
             path = names[text]
-        if path.suffix == ".json" or path.exists():
+        if path.suffix == ".json" or _exists(path):
             doc = read_json(path, "theta", text)
             values = doc.get("theta", doc.get("weights")) if isinstance(doc, dict) else None
             if not isinstance(values, list):
@@ -334,7 +343,7 @@ def _mlp_policy(settings: dict[str, Any], sampler: Any, k: int, hidden: tuple[in
 
 def _is_saved_policy(value: Any) -> bool:
     path = Path(str(value)) if isinstance(value, (str, Path)) else None
-    return path is not None and (path.name == "policy.json" or (path / "policy.json").is_file())
+    return path is not None and (path.name == "policy.json" or _exists(path / "policy.json", file=True))
 
 
 def _saved_theta(value: Any, policy: Any) -> NDArray[np.float64]:
