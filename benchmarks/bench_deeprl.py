@@ -21,9 +21,8 @@ v5 tasks Hopper, HalfCheetah, Swimmer and Walker2d 1 000 000 (the budget of Duan
 Learners (``--learners``):
 
 * ``covariant-mlp`` — ``covariant.training.train(env=…, policy="mlp:64,64")``: the natural gradient with the per-step
-  metric normalised per visited step (TRPO's mean KL) as the exact Gauss–Newton product, CG with damping 0.1 (TRPO's)
-  to relative tolerance 1e-3, the backtracking step of metric length 0.1 (a proposed step of quadratic KL
-  ½ΔᵀGΔ = 0.005, half of TRPO's, accepted at a sampled KL ≤ 0.01, TRPO's target), GPOMDP
+  metric normalised per visited step (TRPO's mean KL) as the exact Gauss–Newton product, CG with TRPO's damping to
+  relative tolerance 1e-3, the backtracking step (below), GPOMDP
   with GAE(λ = 0.95) advantages from a learned 64-64 tanh V(o, t) (``value-function mlp:64,64``: fitted on each
   batch by 10 passes of Adam, learning rate 1e-3, minibatches of 128 steps — TRPO's critic — and used on the next)
   and trace β = 0.99 (TRPO's γ), the finite objective, the env's own time limit; weights from the run's seed.
@@ -41,17 +40,21 @@ Learners (``--learners``):
 * ``tianshou-npg`` — benchmarks/peers/tianshou_npg.py: tianshou NPG, 64-64 tanh actor and critic, NPG's defaults,
   2048 env-steps per update.
 
-Ours' batches (``--episodes``, ``--batch-steps`` override): 10 episodes per update on CartPole, Acrobot, Pendulum
-(Pendulum's 200-step episodes make 2000 env-steps, TRPO's rollout) and Hopper, stepped on 10 environment copies side
-by side. On Swimmer, Walker2d and HalfCheetah (:data:`MUJOCO`) a batch is the fewest whole episodes with at least
-2000 env-steps (``batch-steps``: TRPO's rollout of about 2000 env-steps at every stage, from the first falls to
-1000-step episodes), on 2 copies, with centred advantages (``centre-advantages``) except on HalfCheetah
-(``--centre-advantages yes|no`` overrides). The backtracking step (``--step`` overrides) is 0.1 on classic control
-and Hopper (halved until the sampled KL ≤ 0.01); on the other MuJoCo tasks it is TRPO's trust region and line
-search: metric length 0.1414 (a proposed step of quadratic KL 0.01) accepted at a sampled KL ≤ 0.01 (``max-kl``),
-shrunk by 0.8 (TRPO's factor; ours' default is 0.5) while it is not. Each MuJoCo task's settings are the variant
-with the higher median over the same seeds 0–4 among those measured (RESULTS.md, HISTORY.md): a choice made on the
-evaluation seeds, so those medians are optimistic.
+Ours' batches (``--episodes``, ``--batch-steps`` override): 10 episodes per update on CartPole, Acrobot and Pendulum
+(Pendulum's 200-step episodes make 2000 env-steps, TRPO's rollout), stepped on 10 environment copies side by side,
+with the backtracking step of metric length 0.1 (``--step`` overrides), halved until the sampled KL ≤ 0.01. On the
+four MuJoCo tasks (:data:`MUJOCO`) ours takes TRPO's own settings, measured in ours' units: a batch is the fewest whole
+episodes with at least 2000 env-steps (``batch-steps``: TRPO's rollout at every stage, from the first falls to
+1000-step episodes) on 2 copies; the advantages are centred (``centre-advantages``: TRPO normalises them, and their
+scale does not change a step of fixed KL); and the trust region, damping and line search are sb3 TRPO's
+(:func:`trpo_region`). sb3's KL is a mean over the steps *and* the d action dimensions of the diagonal Gaussian
+(``benchmarks/peers/sb3_trpo_kl.py`` measures it), so its target 0.01 and damping 0.1 are, in ours' per-step KL of
+the whole action distribution, a sampled-KL bound of 0.01·d (``max-kl``), a proposed step of that quadratic KL
+(metric length √(0.02·d)) and damping 0.1·d; the step shrinks by 0.8 (TRPO's factor; ours' default is 0.5) until the
+sampled KL is within the bound and the surrogate improves. On classic control the two units agree (Pendulum has
+d = 1; a categorical head's KL is one number per step). Until 2026-12-17 ours bounded the whole distribution's KL at
+0.01 on MuJoCo — a sixth of TRPO's bound on Walker2d and HalfCheetah, a third on Hopper, half on Swimmer — and each
+task's variant was chosen on the evaluation seeds (HISTORY.md); one recipe on all four tasks replaces both.
 
 Writes the record (``--out``, default benchmarks/results/deeprl.json): one row per task and learner with the median
 and range of the final return and the wall time over seeds, the wall time over sb3 TRPO's (median of the per-seed
