@@ -140,6 +140,43 @@ def _check_observations(env_id: str, obs: NDArray[np.float64], active: NDArray[n
                          f"{'reset' if step[e] == 0 else f'step {int(step[e])}'}); covariant needs finite observations")
 
 
+class _Copies:
+    """The copies of a sampler's vector env as the rollout uses them: reset and step the copies it names, keeping
+    each copy's latest observation (float64) in ``obs``. A ``SyncVectorEnv``'s copies are stepped one by one, only
+    those that run an episode: the same calls on the same environments as its own ``step`` makes for them, without
+    stepping idle copies or merging the per-copy info dicts (together about a fifth of a MuJoCo step's time). A
+    native vector env (:class:`~covariant.lqr.env.LQRVectorEnv`) steps all its copies at once, as it is built to."""
+
+    def __init__(self, env_id: str, envs: VectorEnv, obs_dim: int) -> None:
+        self.env_id, self.envs = env_id, envs
+        self.each = list(envs.envs) if isinstance(envs, SyncVectorEnv) else None
+        self.obs = np.zeros((envs.num_envs, obs_dim))
+
+    def reset(self, seeds: list[int], mask: NDArray[np.bool_]) -> None:
+        """Reset the copies where ``mask`` holds, copy e with seed ``seeds[e]``."""
+        if self.each is None:
+            options = None if mask.all() else {"reset_mask": mask.copy()}
+            obs, _ = self.envs.reset(seed=seeds, options=options)
+            self.obs = np.array(obs, dtype=np.float64)
+            return
+        for e in np.flatnonzero(mask):
+            self.obs[e] = self.each[e].reset(seed=seeds[e])[0]
+
+    def step(self, actions: NDArray[Any], active: NDArray[np.bool_]) -> tuple[NDArray[np.float64], ...]:
+        """Step the ``active`` copies (a native vector env: all) with their rows of ``actions``: the rewards,
+        terminations and truncations of every copy (0 and False for copies not stepped)."""
+        if self.each is None:
+            obs, reward, term, trunc, _ = _step(self.env_id, self.envs, actions)
+            self.obs = np.array(obs, dtype=np.float64)
+            return (np.asarray(reward, dtype=np.float64), np.asarray(term, dtype=bool),
+                    np.asarray(trunc, dtype=bool))
+        E = self.obs.shape[0]
+        reward, term, trunc = np.zeros(E), np.zeros(E, dtype=bool), np.zeros(E, dtype=bool)
+        for e in np.flatnonzero(active):
+            self.obs[e], reward[e], term[e], trunc[e], _ = _step(self.env_id, self.each[e], actions[e])
+        return reward, term, trunc
+
+
 class VectorEnvSampler(SamplerBase):
     """Episodes of ``env_id`` under a policy over feature rows φ(x), through ``num_envs`` vectorized copies. ``horizon``
     caps each episode (default: the environment's own time limit; one is required). Box actions are clipped to finite
@@ -244,7 +281,7 @@ class VectorEnvSampler(SamplerBase):
         # The action uniforms of each copy's current episode; 0.5 (the median draw) for copies with no episode yet,
         # which are stepped too and must get finite actions (a Gaussian's Φ⁻¹(0) would be −∞).
         noise = np.full((E, T, m), 0.5)
-        envs = self.envs
+        copies = _Copies(self.env_id, self.envs, self.obs_dim)
         # Per copy: the episode it runs (-1: none) and its step.
         episode, step = np.full(E, -1, dtype=np.int64), np.zeros(E, dtype=np.int64)
         started = 0
@@ -257,11 +294,12 @@ class VectorEnvSampler(SamplerBase):
             started += 1
             return int(u[0] * 2.0**53)
 
-        obs, _ = envs.reset(seed=[start(e) if e < N else 0 for e in range(E)])
         rows = np.arange(E)
+        # a native vector env resets (and steps) all its copies; single copies only those that run episodes
+        copies.reset([start(e) if e < N else 0 for e in range(E)], rows < N if copies.each else rows >= 0)
         while (episode >= 0).any():
             active = episode >= 0
-            obs = np.asarray(obs, dtype=np.float64)
+            obs = copies.obs
             _check_observations(self.env_id, obs, active, episode, step)
             phi = self.features(obs)
             actions = draw(phi, noise[rows, np.minimum(step, T - 1)])
@@ -272,13 +310,13 @@ class VectorEnvSampler(SamplerBase):
             else:
                 ep, ts = episode[active], step[active]
                 feat_buf[ep, ts], act_buf[ep, ts] = phi[active], actions[active]
-            obs, reward, term, trunc, _ = _step(self.env_id, envs, actions if self._clip is None
-                                                else np.clip(actions, *self._clip))
-            reward = np.asarray(reward, dtype=np.float64)
-            term, trunc = np.asarray(term, dtype=bool), np.asarray(trunc, dtype=bool)
+            reward, term, trunc = copies.step(actions if self._clip is None else np.clip(actions, *self._clip),
+                                              active)
             rew_buf[ep, ts] = reward if lockstep else reward[active]
             step[active] += 1
             ended = term | trunc | (step >= T)
+            if copies.each:
+                ended &= active
             if not ended.any():
                 continue
             reset_seeds = [0] * E
@@ -290,7 +328,7 @@ class VectorEnvSampler(SamplerBase):
                 else:
                     episode[e] = -1
                 step[e] = 0
-            obs, _ = envs.reset(seed=reset_seeds, options={"reset_mask": ended.copy()})
+            copies.reset(reset_seeds, ended & (episode >= 0) if copies.each else ended)
         stream.finish(N * L)
         width = max(1, int(lengths.max()))
         return StepBatch(observations=feat_buf[:, :width], actions=act_buf[:, :width], rewards=rew_buf[:, :width],
