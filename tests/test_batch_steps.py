@@ -2,6 +2,8 @@
 shortest prefix of the keyed episodes with enough steps, the same for any number of copies and on Ray workers, its
 discarded steps counted; the centred gradient against the explicit sum over the steps; one-line errors."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -133,3 +135,13 @@ def test_model_problems_have_no_batch_steps(tmp_path, capsys):
     rc = main(["train", "two-state", "--batch-steps", "100", "--iterations", "1", "--out", str(tmp_path / "x")])
     err = capsys.readouterr().err
     assert rc == 2 and "batch-steps" in err and len(err.strip().splitlines()) == 1
+
+
+def test_cli_summary_names_the_batch_in_steps(tmp_path, capsys):
+    """The closing line says what a batch was: ``batches of ≥ N steps``, not the unused episode count."""
+    rc = main(["train", "--env", "CartPole-v1", "--batch-steps", "60", "--iterations", "2", "--out",
+               str(tmp_path / "x")])
+    out = capsys.readouterr().out
+    assert rc == 0 and "2 iterations × batches of ≥ 60 steps" in out and "episodes (" not in out
+    steps = [json.loads(line)["steps"] for line in (tmp_path / "x" / "history.jsonl").read_text().splitlines()]
+    assert len(steps) == 2 and min(steps) >= 60

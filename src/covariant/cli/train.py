@@ -149,8 +149,10 @@ def _train_into(args: argparse.Namespace, console: Any, folder: Any, settings: d
                                        "files": {k: str(v) for k, v in paths.items()}}))
         return 0
     accepted = sum(bool(h.get("accepted")) for h in result.history)
+    batch = (f"batches of ≥ {settings['batch-steps']} steps" if settings.get("batch-steps") is not None
+             else f"{settings['episodes']} episodes")
     console.print(f"[bold]{shown(label)}[/bold]: {settings['method']} gradient, step {settings['step']}, "
-                  f"{len(result.history)} iterations × {settings['episodes']} episodes "
+                  f"{len(result.history)} iterations × {batch} "
                   f"({last.get('total_steps', 0)} steps), {accepted} steps accepted")
     if last.get("J") is not None:
         se, exact = last.get("J_stderr"), result.final_exact_J
