@@ -347,7 +347,7 @@ TABLES: dict[str, TableSpec] = {
         Column("env alone / TRPO", lambda r: r.get("floor_over_trpo"), lambda v: "–" if v is None else f"{v:.2f}×"),
     )),
     "deeprl": TableSpec("deeprl.json", _DEEPRL_COLUMNS),
-    "deeprl-quiet": TableSpec("deeprl_quiet_halfcheetah.json", _DEEPRL_COLUMNS),
+    "deeprl-quiet": TableSpec("deeprl_quiet.json", _DEEPRL_COLUMNS),
 }
 
 
