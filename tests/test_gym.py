@@ -331,12 +331,14 @@ class StrictEnv(gymnasium.Env):
     def __init__(self):
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(1,), dtype=np.float64)
         self.action_space = spaces.Box(-np.inf, np.inf, shape=(1,), dtype=np.float64)
+        self.steps = 0
 
     def reset(self, *, seed=None, options=None):
         super().reset(seed=seed)
         return self.np_random.standard_normal(1), {}
 
     def step(self, action):
+        self.steps += 1
         if not np.all(np.isfinite(action)):
             raise ValueError(f"non-finite action {action}")
         return self.np_random.standard_normal(1), -float(action[0] ** 2), False, False, {}
@@ -346,11 +348,16 @@ gymnasium.register("test/Strict-v0", entry_point=StrictEnv, max_episode_steps=4)
 
 
 def test_copies_without_an_episode_get_finite_actions():
-    """Fewer episodes than copies: the idle copies are stepped too, and must not be sent Φ⁻¹(0) = −∞."""
+    """Fewer episodes than copies: the idle copies draw finite actions (not Φ⁻¹(0) = −∞; a native vector env steps
+    them), and a SyncVectorEnv's idle copies are not stepped at all: the environments take exactly the batch's
+    steps."""
     policy = LinearGaussianPolicy(1, 1)
     with VectorEnvSampler("test/Strict-v0", IdentityFeatures(1), num_envs=5) as sampler:
+        taken = lambda: sum(env.unwrapped.steps for env in sampler.envs.envs)  # noqa: E731
         paths = sampler.sample(policy, np.array([0.5, 0.0]), 2, StreamKey(0, (0,)))
+        assert taken() == paths.lengths.sum() == 8
         more = sampler.sample(policy, np.array([0.5, 0.0]), 7, StreamKey(0, (0,)))  # copies idle at the end
+        assert taken() == 8 + more.lengths.sum() == 36
     np.testing.assert_array_equal(paths.lengths, 4)
     assert np.all(np.isfinite(paths.actions)) and np.all(np.isfinite(paths.rewards))
     assert_same_episodes(paths, rows(more, 0, 2))
