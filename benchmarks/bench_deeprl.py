@@ -114,18 +114,16 @@ def trpo_region(task: str) -> tuple[float, float, float]:
 
 @dataclass(frozen=True)
 class Task:
-    """A task's env-step budget and ours' defaults on it: episodes per update and the backtracking step (its metric
-    length and the bound on the sampled KL; None: ``--step`` and the rule's default bound, its square), or
-    ``trpo_region``: sb3 TRPO's trust region and damping measured in ours' units (:func:`trpo_region`)."""
+    """A task's env-step budget and ours' defaults on it: episodes per update, and either the backtracking step of
+    metric length 0.1 with the rule's default bound (its square) or, with ``trpo_region``, sb3 TRPO's trust region
+    and damping measured in ours' units (:func:`trpo_region`)."""
 
     budget: int
     episodes: int
-    step: float | None = None
-    max_kl: float | None = None
     shrink: float | None = None  # the backtracking's shrink factor (None: the rule's default, 0.5)
     batch_steps: int | None = None  # a batch of at least this many env-steps instead of ``episodes`` (batch-steps)
     centre: bool = False  # centre the advantages per batch (centre-advantages)
-    trpo_region: bool = False  # step, bound and damping from trpo_region(task) (overrides step and max_kl)
+    trpo_region: bool = False  # step, bound and damping from trpo_region(task)
 
 
 MUJOCO = Task(1_000_000, 2, shrink=0.8, batch_steps=2000, centre=True, trpo_region=True)
@@ -155,10 +153,7 @@ def task_step(task: str, args: argparse.Namespace) -> tuple[float, float | None]
     when given, else the task's own (:func:`trpo_region` where it says so), else 0.1."""
     if args.step is not None:
         return args.step, None
-    spec = TASKS[task]
-    if spec.trpo_region:
-        return trpo_region(task)[:2]
-    return (spec.step, spec.max_kl) if spec.step is not None else (DEFAULT_STEP, None)
+    return trpo_region(task)[:2] if TASKS[task].trpo_region else (DEFAULT_STEP, None)
 
 
 def task_damping(task: str, args: argparse.Namespace) -> float:

@@ -152,14 +152,15 @@ class _Copies:
         self.each = list(envs.envs) if isinstance(envs, SyncVectorEnv) else None
         self.obs = np.zeros((envs.num_envs, obs_dim))
 
-    def reset(self, seeds: list[int], mask: NDArray[np.bool_]) -> None:
-        """Reset the copies where ``mask`` holds, copy e with seed ``seeds[e]``."""
+    def reset(self, seeds: list[int], mask: NDArray[np.bool_], running: NDArray[np.bool_]) -> None:
+        """Reset copy e with seed ``seeds[e]`` where ``mask`` holds: a native vector env all of those, single copies
+        only those ``running`` an episode now (the others are not stepped again)."""
         if self.each is None:
             options = None if mask.all() else {"reset_mask": mask.copy()}
             obs, _ = self.envs.reset(seed=seeds, options=options)
             self.obs = np.array(obs, dtype=np.float64)
             return
-        for e in np.flatnonzero(mask):
+        for e in np.flatnonzero(mask & running):
             self.obs[e] = self.each[e].reset(seed=seeds[e])[0]
 
     def step(self, actions: NDArray[Any], active: NDArray[np.bool_]) -> tuple[NDArray[np.float64], ...]:
@@ -279,7 +280,7 @@ class VectorEnvSampler(SamplerBase):
         act_buf = np.zeros((N, T), dtype=np.int64) if self.discrete else np.zeros((N, T, m))
         lengths, terminated = np.zeros(N, dtype=np.int64), np.zeros(N, dtype=bool)
         # The action uniforms of each copy's current episode; 0.5 (the median draw) for copies with no episode yet,
-        # which are stepped too and must get finite actions (a Gaussian's Φ⁻¹(0) would be −∞).
+        # which draw actions too (a native vector env steps them) and must get finite ones (Φ⁻¹(0) would be −∞).
         noise = np.full((E, T, m), 0.5)
         copies = _Copies(self.env_id, self.envs, self.obs_dim)
         # Per copy: the episode it runs (-1: none) and its step.
@@ -295,8 +296,7 @@ class VectorEnvSampler(SamplerBase):
             return int(u[0] * 2.0**53)
 
         rows = np.arange(E)
-        # a native vector env resets (and steps) all its copies; single copies only those that run episodes
-        copies.reset([start(e) if e < N else 0 for e in range(E)], rows < N if copies.each else rows >= 0)
+        copies.reset([start(e) if e < N else 0 for e in range(E)], rows >= 0, rows < N)
         while (episode >= 0).any():
             active = episode >= 0
             obs = copies.obs
@@ -314,9 +314,7 @@ class VectorEnvSampler(SamplerBase):
                                               active)
             rew_buf[ep, ts] = reward if lockstep else reward[active]
             step[active] += 1
-            ended = term | trunc | (step >= T)
-            if copies.each:
-                ended &= active
+            ended = term | trunc | (step >= T)  # an idle copy that is not stepped keeps step 0 and no end
             if not ended.any():
                 continue
             reset_seeds = [0] * E
@@ -328,7 +326,7 @@ class VectorEnvSampler(SamplerBase):
                 else:
                     episode[e] = -1
                 step[e] = 0
-            copies.reset(reset_seeds, ended & (episode >= 0) if copies.each else ended)
+            copies.reset(reset_seeds, ended, episode >= 0)
         stream.finish(N * L)
         width = max(1, int(lengths.max()))
         return StepBatch(observations=feat_buf[:, :width], actions=act_buf[:, :width], rewards=rew_buf[:, :width],
