@@ -105,6 +105,24 @@ def test_state_arrays_round_trip_and_refuse_what_does_not_fit():
         value.predict(obs[:, :, :2], mask)
 
 
+def test_the_time_input_is_t_over_the_episode_cap():
+    """V's prediction at step t is the network's output at [o_t, t/T], by a forward pass of its own at that input;
+    a V of another scale differs, and a scale that is not a finite positive number is refused."""
+    import torch
+    obs, mask = _observations(3)
+    value = NetworkValue(3, (8,), seed=2, time_scale=250)
+    i, t = 1, 7
+    x = torch.tensor([[*obs[i, t], t / 250]], dtype=torch.float64)
+    with torch.no_grad():
+        expected = value.mu + value.sigma * float(value.net(x)[0, 0])
+    assert value.predict(obs, mask)[i, t] == pytest.approx(expected, rel=1e-12)
+    other = NetworkValue(3, (8,), seed=2)  # the default t/100
+    assert other.predict(obs, mask)[i, t] != pytest.approx(expected, rel=1e-6)
+    for bad in (0, -1.0, float("nan"), True):
+        with pytest.raises(ValueError, match="time_scale: must be a finite number > 0"):
+            NetworkValue(3, (8,), time_scale=bad)
+
+
 def test_the_gradient_weights_each_score_by_the_advantage_of_the_V_fitted_before_the_batch():
     """Iteration 0 of a run, by hand: the batch of stream (seed, (0,)), V from the weights before the fit, the
     β-reward-to-go by an explicit loop, A = s − V (λ = 1), and g = (1/N) Σ_i Σ_t ∇log π(a_t|o_t) A_t from the dense
@@ -116,7 +134,8 @@ def test_the_gradient_weights_each_score_by_the_advantage_of_the_V_fitted_before
     before = {k: v.copy() for k, v in source.reduction.value_function.state_arrays().items()}
     evidence = source.evidence(policy, theta, 0)
     batch = source.sampler.sample(policy, theta, source.episodes, StreamKey.for_iteration(options["seed"], 0))
-    old = NetworkValue(4, (16,), seed=0)
+    assert source.reduction.value_function.time_scale == source.sampler.horizon == 30  # t/T, T the episode cap
+    old = NetworkValue(4, (16,), seed=0, time_scale=30)
     old.load_state_arrays(before)
     mask, r = batch.mask, batch.rewards
     V = old.predict(batch.observations, mask)

@@ -239,7 +239,7 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
         settings = {**settings, "horizon": sampler.horizon}
     objective, reduction, update = _common(settings)
     k, learn = features.n_features, not settings["fixed-std"]
-    reduction = _with_value_function(reduction, settings, k)
+    reduction = _with_value_function(reduction, settings, k, sampler.horizon)
     kind, hidden = _policy_kind(settings)
     if kind == "mlp":
         policy, theta0 = _mlp_policy(settings, sampler, k, hidden)
@@ -274,9 +274,11 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
     return _evaluated(parts, settings, play)
 
 
-def _with_value_function(reduction: Reduction, settings: dict[str, Any], n_features: int) -> Reduction:
+def _with_value_function(reduction: Reduction, settings: dict[str, Any], n_features: int,
+                         horizon: int) -> Reduction:
     """``reduction`` with the learned V of ``value-function`` (:mod:`covariant.value`) when it names a network, its
-    weights initialised from the stream (seed, (VALUE_NETWORK,)); unchanged for the linear V."""
+    weights initialised from the stream (seed, (VALUE_NETWORK,)) and its time input t/``horizon`` (the episode cap);
+    unchanged for the linear V."""
     from covariant.value import parse_value_function
     spec = settings["value-function"]
     kind, hidden = parse_value_function(spec)
@@ -291,7 +293,7 @@ def _with_value_function(reduction: Reduction, settings: dict[str, Any], n_featu
     torch.set_num_threads(settings["torch-threads"])
     seed = int(np.random.Generator(StreamKey(settings["seed"], (VALUE_NETWORK,)).bit_generator()).integers(2**63))
     value = NetworkValue(n_features, hidden, settings["activation"], settings["value-epochs"], settings["value-lr"],
-                         settings["value-minibatch"], seed=seed)
+                         settings["value-minibatch"], seed=seed, time_scale=horizon)
     return dataclasses.replace(reduction, value_function=value)
 
 

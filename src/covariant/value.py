@@ -12,8 +12,11 @@ GPOMDP with ``baseline = value`` weights each step by its GAE(λ) advantage (Sch
    ``epochs`` passes of Adam (torch's fused Adam; the gradients by backpropagation written out for the MLP) over
    minibatches, in an order drawn from the stream (seed, (k, VALUE_FIT)).
 
-The network's input is the observation row and t/100 (a path's time step: episodes cut at a time limit have values
-that depend on the time left; Pardo et al. 2018), its output is normalised: V = μ + σ·f(x). Before each fit μ and σ
+The network's input is the observation row and t/T, a path's time step t over the episode cap T (``time_scale``: the
+pipeline passes the sampler's horizon, the environment's time limit). Episodes cut at a time limit have values that
+depend on the time left (Pardo et al. 2018); scaled by T the input lies in [0, 1) whatever the limit, as the
+observations roughly do. (Until 2026-12-17 it was t/100, which reaches 10 late in a 1000-step MuJoCo episode and
+saturates the first tanh layer there; benchmarks/HISTORY.md.) Its output is normalised: V = μ + σ·f(x). Before each fit μ and σ
 become the targets' mean and standard deviation and the last layer is rescaled so that V does not change (PopArt,
 van Hasselt et al. 2016), so returns of any scale are fitted at the same learning rate.
 
@@ -33,7 +36,8 @@ from numpy.typing import NDArray
 __all__ = ["TIME_SCALE", "NetworkValue", "explained_variance", "parse_value_function", "popart_rescale"]
 
 TIME_SCALE = 100.0
-"""The time input is t / TIME_SCALE (as in the linear feature baseline, :func:`covariant.estimators.value_features`)."""
+"""The default time scale of V's input t / time_scale when no horizon is given (that of the linear feature baseline,
+:func:`covariant.estimators.value_features`); the pipeline gives the episode cap (module docstring)."""
 
 _SIGMA_FLOOR = 1e-6
 
@@ -73,11 +77,13 @@ def popart_rescale(weight: NDArray[np.float64], bias: NDArray[np.float64], old: 
 
 
 class NetworkValue:
-    """V(o, t) = μ + σ·f([o, t/100]) with f an MLP (module docstring). ``n_inputs`` is the width of the observation
-    rows; the weights are initialised orthogonally (output gain 1) from a torch generator seeded by ``seed``."""
+    """V(o, t) = μ + σ·f([o, t/time_scale]) with f an MLP (module docstring). ``n_inputs`` is the width of the
+    observation rows; ``time_scale`` the episode cap T (:data:`TIME_SCALE` by default); the weights are initialised
+    orthogonally (output gain 1) from a torch generator seeded by ``seed``."""
 
     def __init__(self, n_inputs: int, hidden: Sequence[int], activation: str = "tanh", epochs: int = 10,
-                 learning_rate: float = 1e-3, minibatch: int = 128, seed: int = 0) -> None:
+                 learning_rate: float = 1e-3, minibatch: int = 128, seed: int = 0,
+                 time_scale: float = TIME_SCALE) -> None:
         import torch
 
         from covariant.policies.neural import MLP, init_mlp
@@ -88,8 +94,12 @@ class NetworkValue:
         if isinstance(learning_rate, bool) or not isinstance(learning_rate, (int, float)) \
                 or not (math.isfinite(learning_rate) and learning_rate > 0):
             raise ValueError(f"value-lr: must be a finite number > 0, got {learning_rate!r}")
+        if isinstance(time_scale, bool) or not isinstance(time_scale, (int, float, np.integer, np.floating)) \
+                or not (math.isfinite(time_scale) and time_scale > 0):
+            raise ValueError(f"time_scale: must be a finite number > 0, got {time_scale!r}")
         self.n_inputs, self.hidden, self.activation = int(n_inputs), tuple(int(h) for h in hidden), activation
         self.epochs, self.learning_rate, self.minibatch = int(epochs), float(learning_rate), int(minibatch)
+        self.time_scale = float(time_scale)
         self._torch = torch
         self.net = MLP(self.n_inputs + 1, self.hidden, 1, activation).to(torch.float64)
         init_mlp(self.net, torch.Generator().manual_seed(int(seed)), output_gain=1.0)
@@ -126,7 +136,7 @@ class NetworkValue:
             raise ValueError(f"value-function: V's network takes (N, T, {self.n_inputs}) feature observations, got "
                              f"{phi.dtype} observations of shape {phi.shape}")
         N, T, _ = phi.shape
-        t = np.broadcast_to((np.arange(T) / TIME_SCALE)[None, :, None], (N, T, 1))
+        t = np.broadcast_to((np.arange(T) / self.time_scale)[None, :, None], (N, T, 1))
         return np.concatenate([phi.astype(np.float64), t], axis=2)[mask]
 
     def _raw(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
