@@ -145,3 +145,16 @@ def test_cli_summary_names_the_batch_in_steps(tmp_path, capsys):
     assert rc == 0 and "2 iterations × batches of ≥ 60 steps" in out and "episodes (" not in out
     steps = [json.loads(line)["steps"] for line in (tmp_path / "x" / "history.jsonl").read_text().splitlines()]
     assert len(steps) == 2 and min(steps) >= 60
+
+
+def test_cli_says_why_steps_were_refused(tmp_path, capsys):
+    """A CG limit below what the solve needs refuses every step (an unconverged solve is not applied): the closing
+    lines say so, with the reason and the options that give the solver room."""
+    rc = main(["train", "--env", "CartPole-v1", "--policy", "mlp:8", "--episodes", "2", "--iterations", "2",
+               "--solver", "cg", "--max-iter", "1", "--out", str(tmp_path / "x")])
+    out = " ".join(capsys.readouterr().out.split())
+    assert rc == 0 and "0 steps accepted" in out
+    assert "2 of 2 steps refused: solver cg: CG did not converge in 1 iterations" in out and "--max-iter" in out
+    rc = main(["train", "--env", "CartPole-v1", "--policy", "mlp:8", "--episodes", "2", "--iterations", "2",
+               "--out", str(tmp_path / "y")])
+    assert rc == 0 and "refused" not in capsys.readouterr().out

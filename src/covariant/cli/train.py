@@ -3,11 +3,20 @@
 from __future__ import annotations
 
 import argparse
+import re
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
-from covariant.cli.options import add_training_options, apply_caps, flag_values, format_estimate, json_line, progress
-from covariant.cli.options import shown
+from covariant.cli.options import (
+    add_training_options,
+    apply_caps,
+    flag_values,
+    format_estimate,
+    json_line,
+    progress,
+    shown,
+)
 from covariant.config import load_config_file
 
 __all__ = ["add_model_train_parser", "add_train_parser", "run_train"]
@@ -57,6 +66,24 @@ def _settings(args: argparse.Namespace) -> dict[str, Any]:
     if settings.get("out") is None:
         raise ValueError("out: give --out DIR on the command line or `out` in the config file")
     return settings
+
+
+def refusals_line(history: list[dict[str, Any]]) -> str | None:
+    """One line on the steps a run refused — how many, and the most frequent reason — or None when it refused none.
+    An unconverged solve refuses its step (solvers: no truncated solve is applied), so then the line says which
+    options give the solver room: a run whose ``--max-iter`` is below what CG needs otherwise learns nothing
+    silently."""
+    # grouped without the figures in parentheses at the end (a residual, a KL), which differ from step to step
+    reasons = Counter(re.sub(r"\s*\([^()]*\)$", "", str(h.get("reason") or "no reason recorded"))
+                      for h in history if not h.get("accepted"))
+    if not reasons:
+        return None
+    reason, count = reasons.most_common(1)[0]
+    refused = sum(reasons.values())
+    hint = ("; give the solver room (--max-iter, --tol) or damping (--damping)"
+            if reason.startswith("solver ") and "converge" in reason else "")
+    why = "" if count == refused else f", {count} of them"
+    return f"{refused} of {len(history)} steps refused{' (most often' + why + ')' if why else ''}: {reason}{hint}"
 
 
 def _weights_document(result: Any) -> dict[str, Any]:
@@ -154,6 +181,9 @@ def _train_into(args: argparse.Namespace, console: Any, folder: Any, settings: d
     console.print(f"[bold]{shown(label)}[/bold]: {settings['method']} gradient, step {settings['step']}, "
                   f"{len(result.history)} iterations × {batch} "
                   f"({last.get('total_steps', 0)} steps), {accepted} steps accepted")
+    if (refusals := refusals_line(result.history)) is not None:
+        from rich.markup import escape
+        console.print(f"[yellow]{escape(refusals)}[/yellow]", highlight=False)
     if last.get("J") is not None:
         se, exact = last.get("J_stderr"), result.final_exact_J
         console.print(f"last estimate J = {format_estimate(last['J'], se)}"
