@@ -19,8 +19,9 @@ the accepted step, None where not measured); ``expected_improvement`` (gᵀΔθ)
 ``backtracks``; ``episodes``, ``steps``, ``total_steps`` (every env-step sampled so far, those of episodes a
 batch measured in steps left out included), ``mean_length``, ``discarded_steps`` (such a batch only);
 ``wall_time_iteration`` and ``wall_time_total`` (seconds, the total since the run began, resumed segments
-included); the sampler's own figures (e.g. Tetris' ``pieces``); and what callbacks add (evaluations:
-``eval_return``…). A diverged iteration has ``diverged`` true and ends the run.
+included); the sampler's own figures (e.g. Tetris' ``pieces``, an environment's ``truncated_episodes``: these
+count every path the sampler ran, so in a batch measured in steps the left-out ones too); and what callbacks add
+(evaluations: ``eval_return``…). A diverged iteration has ``diverged`` true and ends the run.
 """
 
 from __future__ import annotations
