@@ -31,6 +31,7 @@ metric is the Hessian of the KL), kept as the independent reference of the tests
 from __future__ import annotations
 
 import copy
+import functools
 import hashlib
 import io
 import itertools
@@ -708,7 +709,9 @@ class PathMetric(_LinearizedMetric):
                  rows: Callable[[], NDArray[np.float64]]) -> None:
         if not (math.isfinite(scale) and scale > 0):
             raise ValueError(f"scale: must be a finite number > 0, got {scale}")
-        self._lin, self._dlogp, self._c, self.scale, self._rows = lin, dlogp, weights, float(scale), rows
+        # the explicit rows are built once, on first use, and shared with the scaled copies (read-only)
+        self._lin, self._dlogp, self._c, self.scale = lin, dlogp, weights, float(scale)
+        self._rows = functools.cache(rows)
         self._n = lin._n_net + lin._extra
         self._dtype = dlogp.dtype
         self.n_samples = int(weights.shape[0])
