@@ -22,10 +22,9 @@ Learners (``--learners``):
 
 * ``covariant-mlp`` — ``covariant.training.train(env=…, policy="mlp:64,64")``: the natural gradient with the per-step
   metric normalised per visited step (TRPO's mean KL) as the exact Gauss–Newton product, CG with TRPO's damping to
-  relative tolerance 1e-3, the backtracking step (below), GPOMDP
-  with GAE(λ = 0.95) advantages from a learned 64-64 tanh V(o, t) (``value-function mlp:64,64``: fitted on each
-  batch by 10 passes of Adam, learning rate 1e-3, minibatches of 128 steps — TRPO's critic — and used on the next)
-  and trace β = 0.99 (TRPO's γ), the finite objective, the env's own time limit; weights from the run's seed.
+  relative tolerance 1e-3, the backtracking step (below), GPOMDP with GAE(λ = 0.95) advantages from a learned
+  64-64 tanh V(o, t/T), T the time limit (``value-function mlp:64,64``: fitted on each batch by 10 passes of Adam,
+  learning rate 1e-3, minibatches of 128 steps — TRPO's critic — and used on the next) and trace β = 0.99 (TRPO's γ), the finite objective, the env's own time limit; weights from the run's seed.
   ``--baseline mean --beta 1 --gae-lambda 1`` gives the per-time mean baseline of the earlier record (HISTORY.md).
 * ``covariant-linear`` — a linear policy over the raw observations with a constant feature (softmax for Discrete,
   Gaussian with a learned state-free log σ for Box actions), otherwise the same settings (the same learned V) but no
