@@ -91,12 +91,10 @@ class NetworkValue:
                                  ("n_inputs", n_inputs, 1)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
                 raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
-        if isinstance(learning_rate, bool) or not isinstance(learning_rate, (int, float)) \
-                or not (math.isfinite(learning_rate) and learning_rate > 0):
-            raise ValueError(f"value-lr: must be a finite number > 0, got {learning_rate!r}")
-        if isinstance(time_scale, bool) or not isinstance(time_scale, (int, float, np.integer, np.floating)) \
-                or not (math.isfinite(time_scale) and time_scale > 0):
-            raise ValueError(f"time_scale: must be a finite number > 0, got {time_scale!r}")
+        for name, value in (("value-lr", learning_rate), ("time_scale", time_scale)):
+            if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
+                    or not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: must be a finite number > 0, got {value!r}")
         self.n_inputs, self.hidden, self.activation = int(n_inputs), tuple(int(h) for h in hidden), activation
         self.epochs, self.learning_rate, self.minibatch = int(epochs), float(learning_rate), int(minibatch)
         self.time_scale = float(time_scale)

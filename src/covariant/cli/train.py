@@ -82,8 +82,8 @@ def refusals_line(history: list[dict[str, Any]]) -> str | None:
     refused = sum(reasons.values())
     hint = ("; give the solver room (--max-iter, --tol) or damping (--damping)"
             if reason.startswith("solver ") and "converge" in reason else "")
-    why = "" if count == refused else f", {count} of them"
-    return f"{refused} of {len(history)} steps refused{' (most often' + why + ')' if why else ''}: {reason}{hint}"
+    often = f" (most often, {count} of them)" if count < refused else ""
+    return f"{refused} of {len(history)} steps refused{often}: {reason}{hint}"
 
 
 def _weights_document(result: Any) -> dict[str, Any]:
