@@ -24,7 +24,9 @@ Learners (``--learners``):
   metric normalised per visited step (TRPO's mean KL) as the exact Gauss–Newton product, CG with TRPO's damping to
   relative tolerance 1e-3, the backtracking step (below), GPOMDP with GAE(λ = 0.95) advantages from a learned
   64-64 tanh V(o, t/T), T the time limit (``value-function mlp:64,64``: fitted on each batch by 10 passes of Adam,
-  learning rate 1e-3, minibatches of 128 steps — TRPO's critic — and used on the next) and trace β = 0.99 (TRPO's γ), the finite objective, the env's own time limit; weights from the run's seed.
+  learning rate 1e-3, minibatches of 128 steps — TRPO's critic — and used on the next) and trace β = 0.99 (TRPO's γ), the finite objective, the env's own time limit; weights from the run's seed. On MuJoCo an episode cut at
+  the time limit continues by β·V of its last observation instead (``truncation bootstrap``, V(o) without the time
+  input; ``--truncation end`` gives the finite V(o, t/T) of the record until 2026-12-17, HISTORY.md).
   ``--baseline mean --beta 1 --gae-lambda 1`` gives the per-time mean baseline of the earlier record (HISTORY.md).
 * ``covariant-linear`` — a linear policy over the raw observations with a constant feature (softmax for Discrete,
   Gaussian with a learned state-free log σ for Box actions), otherwise the same settings (the same learned V) but no
@@ -123,12 +125,15 @@ class Task:
     batch_steps: int | None = None  # a batch of at least this many env-steps instead of ``episodes`` (batch-steps)
     centre: bool = False  # centre the advantages per batch (centre-advantages)
     trpo_region: bool = False  # step, bound and damping from trpo_region(task)
+    truncation: str = "end"  # what a path cut at the time limit is worth past it (truncation)
 
 
-MUJOCO = Task(1_000_000, 2, shrink=0.8, batch_steps=2000, centre=True, trpo_region=True)
+MUJOCO = Task(1_000_000, 2, shrink=0.8, batch_steps=2000, centre=True, trpo_region=True, truncation="bootstrap")
 """Ours' MuJoCo recipe, TRPO's settings in ours' units: its rollout (2000 env-steps per update, in whole episodes),
-its trust region and damping (:func:`trpo_region`), its line-search factor (0.8) and its normalised advantages
-(centred: their scale does not change a step of fixed KL)."""
+its trust region and damping (:func:`trpo_region`), its line-search factor (0.8), its normalised advantages
+(centred: their scale does not change a step of fixed KL) and its bootstrap at the time limit (``truncation
+bootstrap``: an episode cut at 1000 steps continues by β·V(o) of its last observation, V without a time input, as
+sb3's rollout buffer adds γ·V(terminal observation) on a truncation)."""
 
 TASKS: dict[str, Task] = {
     "CartPole-v1": Task(100_000, 10), "Acrobot-v1": Task(100_000, 10), "Pendulum-v1": Task(200_000, 10),
@@ -186,6 +191,9 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
         common["batch_steps"] = batch_steps
     if centre:
         common["centre_advantages"] = True
+    truncation = args.truncation or TASKS[task].truncation
+    if truncation != "end":
+        common["truncation"] = truncation
     if max_kl is not None:
         common["max_kl"] = max_kl
     if TASKS[task].shrink is not None and args.step is None:
@@ -253,6 +261,8 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
             passed += ["--batch-steps", str(args.batch_steps)]
         if args.centre_advantages is not None:
             passed += ["--centre-advantages", args.centre_advantages]
+        if args.truncation is not None:
+            passed += ["--truncation", args.truncation]
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
         data = child([sys.executable, str(Path(__file__).resolve()), "--one", learner, task, str(seed), str(budget),
                       *threads, *passed], args.threads, env)
@@ -390,6 +400,8 @@ def parser() -> argparse.ArgumentParser:
                     help="ours: a batch of at least N env-steps instead of --episodes (0: episodes; default: per task)")
     ap.add_argument("--centre-advantages", choices=("yes", "no"), default=None,
                     help="ours: centre the advantages per batch (default: per task)")
+    ap.add_argument("--truncation", choices=("end", "bootstrap"), default=None,
+                    help="ours: a path cut at the time limit ends there or continues by V (default: per task)")
     ap.add_argument("--damping", type=float, default=None,
                     help="covariant-mlp: CG damping (default: per task, TRPO's in ours' units)")
     ap.add_argument("--tol", type=float, default=1e-3, help="ours: CG relative tolerance")

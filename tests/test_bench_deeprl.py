@@ -60,8 +60,12 @@ def test_the_step_is_the_tasks_own_unless_the_command_line_gives_one():
     assert options["damping"] == pytest.approx(0.2) and "episodes" not in options
     assert options["batch_steps"] == 2000 and options["centre_advantages"] and options["num_envs"] == 2
     assert options["shrink"] == 0.8 and bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", default)["shrink"]
+    assert options["truncation"] == "bootstrap"  # sb3's rollout adds γ·V(final observation) at a time limit
     classic = bench_deeprl.ours_settings("covariant-mlp", "Pendulum-v1", default)
-    assert classic["episodes"] == 10 and not {"batch_steps", "centre_advantages", "shrink", "max_kl"} & set(classic)
+    assert classic["episodes"] == 10 and not {"batch_steps", "centre_advantages", "shrink", "max_kl",
+                                              "truncation"} & set(classic)
+    ended = bench_deeprl.parser().parse_args(["--truncation", "end"])
+    assert "truncation" not in bench_deeprl.ours_settings("covariant-mlp", "Swimmer-v5", ended)
     off = bench_deeprl.parser().parse_args(["--batch-steps", "0", "--centre-advantages", "no", "--episodes", "3"])
     plain = bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", off)
     assert plain["episodes"] == 3 and plain["num_envs"] == 3 and not {"batch_steps", "centre_advantages"} & set(plain)

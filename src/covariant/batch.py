@@ -91,6 +91,9 @@ class StepBatch(_Counts):
         terminated: (N,) whether a path ended by itself (the 1 − γ termination of §4.2, an episode's end) rather
             than at the horizon.
         states: (N, T) hidden states of a finite model, or None.
+        final_observations: (N, k) the feature row of each path's last observation, the one its final step led
+            to (environments), or None. A path cut at the horizon continues from it: ``truncation = bootstrap``
+            reads V there (:func:`covariant.estimators.gae_weights`).
         summary: figures for the iteration record that only the sampler knows (e.g. truncated episodes).
     """
 
@@ -101,6 +104,7 @@ class StepBatch(_Counts):
     terminated: NDArray[np.bool_]
     states: NDArray[np.int64] | None = None
     summary: dict[str, Any] = field(default_factory=dict)
+    final_observations: NDArray[np.float64] | None = None
 
     def __post_init__(self) -> None:
         shape = self.rewards.shape
@@ -112,6 +116,11 @@ class StepBatch(_Counts):
                 raise ValueError(f"{name}: shape {value.shape} does not start with the rewards' (N, T) = {shape}")
         if self.lengths.shape != (shape[0],) or self.terminated.shape != (shape[0],):
             raise ValueError(f"lengths/terminated: expected shape ({shape[0]},)")
+        final = self.final_observations
+        if final is not None and (final.ndim != 2 or final.shape[0] != shape[0]
+                                  or (self.observations.ndim == 3 and final.shape[1] != self.observations.shape[2])):
+            raise ValueError(f"final_observations: expected one feature row per path, shape ({shape[0]}, k), got "
+                             f"{final.shape}")
         if np.any(self.lengths < 0) or np.any(self.lengths > shape[1]):
             raise ValueError(f"lengths: must lie in [0, {shape[1]}]")
 
@@ -144,7 +153,8 @@ class StepBatch(_Counts):
 
         return StepBatch(observations=cut(self.observations), actions=cut(self.actions), rewards=cut(self.rewards),
                          lengths=self.lengths[:n], terminated=self.terminated[:n], states=cut(self.states),
-                         summary=dict(self.summary))
+                         summary=dict(self.summary),
+                         final_observations=None if self.final_observations is None else self.final_observations[:n])
 
     @staticmethod
     def concatenate(parts: list[StepBatch]) -> StepBatch:
@@ -159,7 +169,9 @@ class StepBatch(_Counts):
 
         return StepBatch(observations=join("observations"), actions=join("actions"), rewards=join("rewards"),
                          lengths=lengths, terminated=np.concatenate([p.terminated for p in parts]).astype(bool),
-                         states=join("states"), summary=summary)
+                         states=join("states"), summary=summary,
+                         final_observations=None if any(p.final_observations is None for p in parts)
+                         else np.concatenate([p.final_observations for p in parts]))
 
 
 @dataclass(frozen=True, eq=False)

@@ -94,6 +94,10 @@ OPTIONS: tuple[Option, ...] = (
     _o("gae-lambda", "float", "baseline value: GAE's λ in [0, 1] (1: unbiased)", 1.0, minimum=0.0, maximum=1.0),
     _o("centre-advantages", "bool", "baseline value: subtract the batch's mean advantage over its visited steps as "
        "well (one constant baseline on top of V, as TRPO's normalised advantages)", False, problems=("env",)),
+    _o("truncation", "str", "baseline value: a path cut at the time limit (not terminated) ends there (end: the "
+       "finite objective, V takes t/T), or continues by β·V of its final observation (bootstrap: the time limit is "
+       "the sampler's cut, not the task's; V takes the observation alone)", "end", choices=("end", "bootstrap"),
+       problems=("env",)),
     _o("value-function", "str", "baseline value: V's model, linear (features of the observation and time, fitted "
        "on the batch with two folds) or mlp:H1,H2,... (a network of the observation and time, fitted on each "
        "batch and used on the next; needs torch)", "linear", problems=("env",), metavar="linear|mlp:H1,H2,..."),

@@ -59,15 +59,20 @@ from covariant.metric import Metric, ScoreMatrixMetric
 from covariant.objectives import GradientTerms, Objective
 from covariant.policies.base import Policy, check_theta
 
-__all__ = ["BASELINES", "GRADIENT_ESTIMATORS", "METRIC_ESTIMATORS", "METRIC_SCALES", "Estimate", "EstimatorSettings",
-           "GradientEstimate", "Reduction", "centred", "cross_fitted_values", "estimate", "exact_fisher_rows",
-           "gae_weights", "metric_factor", "reduce_steps", "standard_errors", "step_trial", "trial_outcomes", "trial_terms",
-           "trial_weights", "value_features"]
+__all__ = ["BASELINES", "GRADIENT_ESTIMATORS", "METRIC_ESTIMATORS", "METRIC_SCALES", "TRUNCATIONS", "Estimate",
+           "EstimatorSettings", "GradientEstimate", "Reduction", "centred", "cross_fitted_values", "estimate",
+           "exact_fisher_rows", "final_values", "gae_weights", "metric_factor", "reduce_steps", "standard_errors",
+           "step_trial", "trial_outcomes", "trial_terms", "trial_weights", "value_features"]
 
 GRADIENT_ESTIMATORS: tuple[str, ...] = ("reinforce", "gpomdp")
 BASELINES: tuple[str, ...] = ("none", "mean", "constant", "optimal", "value")
 METRIC_ESTIMATORS: tuple[str, ...] = ("per-step", "algorithm1")
 METRIC_SCALES: tuple[str, ...] = ("path", "step")
+TRUNCATIONS: tuple[str, ...] = ("end", "bootstrap")
+"""What a path cut at the horizon (not terminated) is worth after its last step: ``end`` — nothing (the finite
+objective: the cut is part of the problem); ``bootstrap`` — β·V of the observation it was cut at, as if the episode
+went on (partial-episode bootstrapping, Pardo et al. 2018: the time limit is a cut of the sampler, not of the task;
+:func:`gae_weights`)."""
 
 _FISHER_ROWS_LIMIT = 2**25
 """The most floats of per-path metric rows (N × Ω visit counts) a whole batch builds to match a worker's."""
@@ -93,10 +98,15 @@ class EstimatorSettings:
     metric_scale: str = "path"
     gae_lambda: float = 1.0
     centre_advantages: bool = False
+    truncation: str = "end"
 
     def __post_init__(self) -> None:
         _check_choice(self.estimator, GRADIENT_ESTIMATORS, "estimator")
         _check_choice(self.baseline, BASELINES, "baseline")
+        _check_choice(self.truncation, TRUNCATIONS, "truncation")
+        if self.truncation == "bootstrap" and self.baseline != "value":
+            raise ValueError("truncation: 'bootstrap' continues a cut path by the learned V of its final observation; "
+                             "needs baseline 'value'")
         if self.baseline == "value" and self.estimator != "gpomdp":
             raise ValueError("baseline: 'value' weights each step by its advantage; use the 'gpomdp' estimator")
         if not isinstance(self.centre_advantages, bool):
@@ -133,6 +143,9 @@ class Reduction:
 
     def __post_init__(self) -> None:
         self.objective.check_estimator(self.settings.estimator, self.settings.baseline)
+        if self.settings.truncation == "bootstrap" and self.objective.kind != "finite":
+            raise ValueError(f"truncation: 'bootstrap' continues the finite objective's cut paths; the "
+                             f"{self.objective.kind} objective has its own ending")
 
     @property
     def per_time_baseline(self) -> bool:
@@ -263,15 +276,23 @@ def cross_fitted_values(features: NDArray[np.float64], targets: NDArray[np.float
 
 
 def gae_weights(signal: NDArray[np.float64], values: NDArray[np.float64], mask: NDArray[np.bool_], beta: float,
-                lam: float) -> NDArray[np.float64]:
+                lam: float, final_values: NDArray[np.float64] | None = None) -> NDArray[np.float64]:
     """GAE(λ) (Schulman et al. 2016, eq. 16) in GPOMDP's weights: with the per-step signal r'_t = s_t − β s_{t+1} of
     the reward-to-go s, δ_t = r'_t + β V_{t+1} − V_t (V = 0 past a path's end) and A_t = Σ_{u≥t} (βλ)^{u−t} δ_u.
-    λ = 1 gives A_t = s_t − V_t exactly (the sum telescopes); λ = 0 the one-step δ_t."""
+    λ = 1 gives A_t = s_t − V_t exactly (the sum telescopes); λ = 0 the one-step δ_t.
+
+    ``final_values`` (N,), when given, is V past each path's last step L − 1 instead of 0 (``truncation =
+    bootstrap``: V of the observation a cut path ended at, 0 for a path that terminated), so that λ = 1 gives
+    A_t = s_t + β^{L−t} V_L − V_t."""
     valid = mask.astype(np.float64)
     nxt = np.zeros_like(signal)
     nxt[:, :-1] = signal[:, 1:]
     v_next = np.zeros_like(values)
     v_next[:, :-1] = values[:, 1:] * valid[:, 1:]
+    if final_values is not None:
+        lengths = mask.sum(axis=1)
+        ended = np.flatnonzero(lengths > 0)
+        v_next[ended, lengths[ended] - 1] = np.asarray(final_values, dtype=np.float64)[ended]
     delta = (signal - beta * nxt + beta * v_next - values) * valid
     return discounted_suffix_sums(delta, beta * lam) * valid
 
@@ -282,11 +303,27 @@ def centred(weights: NDArray[np.float64], mask: NDArray[np.bool_]) -> NDArray[np
     return (weights - float(weights[mask].mean())) * mask if mask.any() else weights
 
 
-def _whole_batch_weights(terms: GradientTerms, mask: NDArray[np.bool_], reduction: Reduction,
-                         observations: ArrayLike | None = None
+def final_values(batch: StepBatch, value_function: Any) -> NDArray[np.float64]:
+    """(N,) V of each path's final observation where the path was cut (not terminated), 0 where it terminated:
+    what ``truncation = bootstrap`` adds past a cut path's end (:data:`TRUNCATIONS`). A ValueError naming the
+    setting when the batch has no final observations or V cannot be read there."""
+    if batch.final_observations is None:
+        raise ValueError("truncation: 'bootstrap' needs each path's final observation, which this sampler does not "
+                         "keep (environments stepped through Gymnasium keep it: rollout gymnasium)")
+    if value_function is None or not hasattr(value_function, "predict_rows"):
+        raise ValueError("truncation: 'bootstrap' reads a learned V at the final observations; use a network "
+                         "value-function (mlp:…)")
+    out = np.zeros(batch.n_paths)
+    cut = ~batch.terminated & (batch.lengths > 0)
+    if cut.any():
+        out[cut] = value_function.predict_rows(batch.final_observations[cut], batch.lengths[cut])
+    return out
+
+
+def _whole_batch_weights(terms: GradientTerms, batch: StepBatch, reduction: Reduction
                          ) -> tuple[NDArray[np.float64], tuple[NDArray[np.float64], NDArray[np.float64]] | None]:
     """GPOMDP's per-step weights with the batch baseline subtracted and, for the value baseline, (V, V + A)."""
-    settings = reduction.settings
+    settings, mask, observations = reduction.settings, batch.mask, batch.observations
     if settings.baseline == "none":
         return terms.signal, None
     if settings.baseline == "value":
@@ -295,7 +332,8 @@ def _whole_batch_weights(terms: GradientTerms, mask: NDArray[np.bool_], reductio
             V = reduction.value_function.predict(observations, mask)
         else:
             V = cross_fitted_values(value_features(observations, mask), terms.signal, mask)
-        A = gae_weights(terms.signal, V, mask, beta, settings.gae_lambda)
+        tail = final_values(batch, reduction.value_function) if settings.truncation == "bootstrap" else None
+        A = gae_weights(terms.signal, V, mask, beta, settings.gae_lambda, tail)
         return (centred(A, mask) if settings.centre_advantages else A), (V, V + A)
     if reduction.per_time_baseline:  # mean over the paths alive at each u (optimal's weights for the surrogate)
         alive = mask.sum(axis=0)
@@ -355,7 +393,7 @@ def reduce_steps(policy: Policy, theta: ArrayLike, batch: StepBatch, reduction: 
     else:
         terms = objective.gradient_terms(rewards, mask, lengths, settings.trace(objective))
         if whole_batch:
-            weights, value_fit = _whole_batch_weights(terms, mask, reduction, obs)
+            weights, value_fit = _whole_batch_weights(terms, batch, reduction)
         if whole_batch and settings.baseline == "optimal":
             out["signal_scores"] = _optimal_gpomdp(policy, theta, batch, terms.signal, mask, settings.trace(objective))
         elif whole_batch and reduction.per_time_baseline:

@@ -176,7 +176,8 @@ def _common(settings: dict[str, Any]) -> tuple[Objective, Reduction, Update]:
         raise ValueError("baseline: 'value' fits V on feature observations; it is for environments")
     estimator = EstimatorSettings(settings["estimator"], settings["baseline"], settings["metric"], settings["beta"],
                                   settings["metric-scale"], settings["gae-lambda"],
-                                  bool(settings.get("centre-advantages", False)))
+                                  bool(settings.get("centre-advantages", False)),
+                                  settings.get("truncation") or "end")
     reduction = Reduction(objective, estimator, critic=method if method in ("enac", "nac") else None,
                           start_features=settings["enac-start-features"], critic_lambda=settings["critic-lambda"])
     if method == "nac":
@@ -253,6 +254,9 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
         theta0 = np.zeros(policy.n_params)
         if learn and not sampler.discrete:
             theta0[policy.n_mean_params:] = settings["init-log-std"] / settings["log-std-scale"]
+    if settings["truncation"] == "bootstrap" and getattr(sampler, "compiled_for", lambda _: False)(policy):
+        raise ValueError(f"truncation: 'bootstrap' reads V at each cut path's final observation, which the compiled "
+                         f"{env_id} rollout does not keep; use rollout 'gymnasium'")
     if kind == "mlp" and _is_saved_policy(settings["theta"]):
         theta0 = _saved_theta(settings["theta"], policy)
     elif settings["theta"] is not None:
@@ -277,11 +281,14 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
 def _with_value_function(reduction: Reduction, settings: dict[str, Any], n_features: int,
                          horizon: int) -> Reduction:
     """``reduction`` with the learned V of ``value-function`` (:mod:`covariant.value`) when it names a network, its
-    weights initialised from the stream (seed, (VALUE_NETWORK,)) and its time input t/``horizon`` (the episode cap);
-    unchanged for the linear V."""
+    weights initialised from the stream (seed, (VALUE_NETWORK,)) and its time input t/``horizon`` (the episode cap;
+    none with ``truncation = bootstrap``); unchanged for the linear V."""
     from covariant.value import parse_value_function
     spec = settings["value-function"]
     kind, hidden = parse_value_function(spec)
+    if kind == "linear" and settings["truncation"] == "bootstrap" and settings["baseline"] == "value":
+        raise ValueError("truncation: 'bootstrap' reads a learned V at the final observations; the linear V is "
+                         "fitted on each batch's own paths only; use value-function mlp:…")
     if kind == "linear":
         return reduction
     if settings["baseline"] != "value":
@@ -292,8 +299,10 @@ def _with_value_function(reduction: Reduction, settings: dict[str, Any], n_featu
     from covariant.value import NetworkValue
     torch.set_num_threads(settings["torch-threads"])
     seed = int(np.random.Generator(StreamKey(settings["seed"], (VALUE_NETWORK,)).bit_generator()).integers(2**63))
+    # continued past the time limit (truncation bootstrap) the value is the state's alone: no time input
+    time_scale = None if settings["truncation"] == "bootstrap" else horizon
     value = NetworkValue(n_features, hidden, settings["activation"], settings["value-epochs"], settings["value-lr"],
-                         settings["value-minibatch"], seed=seed, time_scale=horizon)
+                         settings["value-minibatch"], seed=seed, time_scale=time_scale)
     return dataclasses.replace(reduction, value_function=value)
 
 

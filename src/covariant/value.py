@@ -78,12 +78,14 @@ def popart_rescale(weight: NDArray[np.float64], bias: NDArray[np.float64], old: 
 
 class NetworkValue:
     """V(o, t) = μ + σ·f([o, t/time_scale]) with f an MLP (module docstring). ``n_inputs`` is the width of the
-    observation rows; ``time_scale`` the episode cap T (:data:`TIME_SCALE` by default); the weights are initialised
-    orthogonally (output gain 1) from a torch generator seeded by ``seed``."""
+    observation rows; ``time_scale`` the episode cap T (:data:`TIME_SCALE` by default), or None for V(o) = μ + σ·f(o)
+    without a time input (``truncation = bootstrap``: with the cut paths continued past the time limit the value
+    is a function of the state alone); the weights are initialised orthogonally (output gain 1) from a torch
+    generator seeded by ``seed``."""
 
     def __init__(self, n_inputs: int, hidden: Sequence[int], activation: str = "tanh", epochs: int = 10,
                  learning_rate: float = 1e-3, minibatch: int = 128, seed: int = 0,
-                 time_scale: float = TIME_SCALE) -> None:
+                 time_scale: float | None = TIME_SCALE) -> None:
         import torch
 
         from covariant.policies.neural import MLP, init_mlp
@@ -92,14 +94,16 @@ class NetworkValue:
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
                 raise ValueError(f"{name}: must be an integer >= {low}, got {value!r}")
         for name, value in (("value-lr", learning_rate), ("time_scale", time_scale)):
+            if value is None and name == "time_scale":
+                continue
             if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)) \
                     or not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: must be a finite number > 0, got {value!r}")
         self.n_inputs, self.hidden, self.activation = int(n_inputs), tuple(int(h) for h in hidden), activation
         self.epochs, self.learning_rate, self.minibatch = int(epochs), float(learning_rate), int(minibatch)
-        self.time_scale = float(time_scale)
+        self.time_scale = None if time_scale is None else float(time_scale)
         self._torch = torch
-        self.net = MLP(self.n_inputs + 1, self.hidden, 1, activation).to(torch.float64)
+        self.net = MLP(self.n_inputs + (self.time_scale is not None), self.hidden, 1, activation).to(torch.float64)
         init_mlp(self.net, torch.Generator().manual_seed(int(seed)), output_gain=1.0)
         self.mu, self.sigma = 0.0, 1.0
 
@@ -134,6 +138,8 @@ class NetworkValue:
             raise ValueError(f"value-function: V's network takes (N, T, {self.n_inputs}) feature observations, got "
                              f"{phi.dtype} observations of shape {phi.shape}")
         N, T, _ = phi.shape
+        if self.time_scale is None:
+            return phi.astype(np.float64)[mask]
         t = np.broadcast_to((np.arange(T) / self.time_scale)[None, :, None], (N, T, 1))
         return np.concatenate([phi.astype(np.float64), t], axis=2)[mask]
 
@@ -160,6 +166,17 @@ class NetworkValue:
         out = np.zeros(mask.shape)
         out[mask] = self.mu + self.sigma * self._raw(self._inputs(observations, mask))
         return out
+
+    def predict_rows(self, rows: NDArray[Any], steps: NDArray[np.int64]) -> NDArray[np.float64]:
+        """V (M,) at single feature rows (M, k) reached at time steps ``steps`` (M,): the final observations of
+        cut paths, where ``truncation = bootstrap`` reads V (:func:`covariant.estimators.final_values`)."""
+        x = np.asarray(rows, dtype=np.float64)
+        if x.ndim != 2 or x.shape[1] != self.n_inputs:
+            raise ValueError(f"value-function: V's network takes (M, {self.n_inputs}) feature rows, got shape "
+                             f"{x.shape}")
+        if self.time_scale is not None:
+            x = np.concatenate([x, (np.asarray(steps, dtype=np.float64) / self.time_scale)[:, None]], axis=1)
+        return self.mu + self.sigma * self._raw(x)
 
     def fit(self, observations: NDArray[Any], targets: NDArray[np.float64], mask: NDArray[np.bool_],
             rng: np.random.Generator) -> dict[str, float | None]:

@@ -8,7 +8,9 @@ Every episode has its own block of the batch's keyed stream (:mod:`covariant.sam
 L = 1 + T·m uniforms at positions [i·L, (i+1)·L) — one that seeds its copy's ``reset`` (so the environment's own
 randomness is the episode's), then m per step for the policy's action draw (:meth:`Policy.actions_from_uniforms`).
 Copies are reset explicitly per episode (autoreset disabled), so episode i is a function of the seed, the key and i
-alone: the same for any number of copies, any split over workers, and after a resume."""
+alone: the same for any number of copies, any split over workers, and after a resume. Each batch also keeps the
+feature row of the observation every episode's last step led to (``final_observations``), from which a path cut at
+the time limit continues (``truncation = bootstrap``)."""
 
 from __future__ import annotations
 
@@ -279,6 +281,7 @@ class VectorEnvSampler(SamplerBase):
         feat_buf, rew_buf = np.zeros((N, T, self.features.n_features)), np.zeros((N, T))
         act_buf = np.zeros((N, T), dtype=np.int64) if self.discrete else np.zeros((N, T, m))
         lengths, terminated = np.zeros(N, dtype=np.int64), np.zeros(N, dtype=bool)
+        final_buf = np.zeros((N, self.features.n_features))  # φ of the observation each episode's last step led to
         # The action uniforms of each copy's current episode; 0.5 (the median draw) for copies with no episode yet,
         # which draw actions too (a native vector env steps them) and must get finite ones (Φ⁻¹(0) would be −∞).
         noise = np.full((E, T, m), 0.5)
@@ -318,9 +321,11 @@ class VectorEnvSampler(SamplerBase):
             if not ended.any():
                 continue
             reset_seeds = [0] * E
+            last = self.features(copies.obs)  # before the resets replace the ended copies' observations
             for e in rows[ended]:
                 if episode[e] >= 0:
                     lengths[episode[e]], terminated[episode[e]] = step[e], bool(term[e])
+                    final_buf[episode[e]] = last[e]
                 if started < N:
                     reset_seeds[e] = start(e)
                 else:
@@ -331,7 +336,8 @@ class VectorEnvSampler(SamplerBase):
         width = max(1, int(lengths.max()))
         return StepBatch(observations=feat_buf[:, :width], actions=act_buf[:, :width], rewards=rew_buf[:, :width],
                          lengths=lengths, terminated=terminated,
-                         summary={"truncated_episodes": int((~terminated & (lengths < T)).sum())})
+                         summary={"truncated_episodes": int((~terminated & (lengths < T)).sum())},
+                         final_observations=final_buf)
 
 
 def make_env_sampler(env_id: str, features: FeatureMap, num_envs: int = 8, horizon: int | None = None,
