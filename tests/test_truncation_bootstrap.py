@@ -206,3 +206,16 @@ def test_cli_trains_with_bootstrap(tmp_path):
                "mlp:8", "--truncation", "bootstrap", "--horizon", "20", "--iterations", "2", "--episodes", "2",
                "--out", str(tmp_path / "run")])
     assert rc == 0 and (tmp_path / "run" / "history.jsonl").exists()
+
+
+def test_ray_workers_give_the_local_numbers_with_the_bootstrap():
+    """The final observations travel with each worker's paths: two Ray workers give the local run to the bit."""
+    ray = pytest.importorskip("ray")
+    local = train(**PENDULUM, iterations=2)
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
+    try:
+        remote = train(**PENDULUM, iterations=2, backend="ray", workers=2)
+    finally:
+        ray.shutdown()
+    assert remote.theta.tobytes() == local.theta.tobytes()
+    assert [h["J"] for h in remote.history] == [h["J"] for h in local.history]

@@ -28,7 +28,9 @@ index get the V fitted on the odd ones and vice versa), so a path's baseline nev
 of :mod:`covariant.value`) V is the one fitted on the earlier batches, unbiased for the same reason.
 :attr:`EstimatorSettings.centre_advantages` subtracts the batch's mean advantage over its visited steps as well: one
 constant baseline on top of V (unbiased up to the O(1/N) of any batch baseline), the centring of TRPO's normalised
-advantages (whose division by the spread a metric-length step makes irrelevant). Per-time and value baselines need
+advantages (whose division by the spread a metric-length step makes irrelevant). :attr:`EstimatorSettings.truncation`
+``bootstrap`` adds β·V of a cut path's final observation past its last step (:data:`TRUNCATIONS`), as if the
+episode went on past the time limit. Per-time and value baselines need
 every path of the batch; the others are computed from per-path sums.
 
 Metric estimators (the expectation of each is the exact metric of :mod:`covariant.exact`):

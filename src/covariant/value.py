@@ -16,9 +16,12 @@ The network's input is the observation row and t/T, a path's time step t over th
 pipeline passes the sampler's horizon, the environment's time limit). Episodes cut at a time limit have values that
 depend on the time left (Pardo et al. 2018); scaled by T the input lies in [0, 1) whatever the limit, as the
 observations roughly do. (Until 2026-12-17 it was t/100, which reaches 10 late in a 1000-step MuJoCo episode and
-saturates the first tanh layer there; benchmarks/HISTORY.md.) Its output is normalised: V = μ + σ·f(x). Before each fit μ and σ
-become the targets' mean and standard deviation and the last layer is rescaled so that V does not change (PopArt,
-van Hasselt et al. 2016), so returns of any scale are fitted at the same learning rate.
+saturates the first tanh layer there; benchmarks/HISTORY.md.) With ``truncation = bootstrap`` a path cut at the
+limit continues by β·V of its final observation (:func:`covariant.estimators.gae_weights`), the value no longer
+depends on the time left, and the input is the observation alone (``time_scale=None``). Its output is normalised:
+V = μ + σ·f(x). Before each fit μ and σ become the targets' mean and standard deviation and the last layer is
+rescaled so that V does not change (PopArt, van Hasselt et al. 2016), so returns of any scale are fitted at the
+same learning rate.
 
 The weights and (μ, σ) are the run's only state beyond θ and the iteration; :meth:`NetworkValue.state_arrays` gives
 them to checkpoints (:mod:`covariant.checkpoint`), so a resumed run ends bit-identical to an unbroken one.
