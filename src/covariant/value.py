@@ -140,11 +140,13 @@ class NetworkValue:
         if phi.dtype.kind != "f" or phi.ndim != 3 or phi.shape[2] != self.n_inputs:
             raise ValueError(f"value-function: V's network takes (N, T, {self.n_inputs}) feature observations, got "
                              f"{phi.dtype} observations of shape {phi.shape}")
-        N, T, _ = phi.shape
+        return self._with_time(phi.astype(np.float64)[mask], np.nonzero(mask)[1])
+
+    def _with_time(self, rows: NDArray[np.float64], steps: NDArray[Any]) -> NDArray[np.float64]:
+        """V's network inputs: the feature rows (M, k), and t/T beside them unless V has no time input."""
         if self.time_scale is None:
-            return phi.astype(np.float64)[mask]
-        t = np.broadcast_to((np.arange(T) / self.time_scale)[None, :, None], (N, T, 1))
-        return np.concatenate([phi.astype(np.float64), t], axis=2)[mask]
+            return rows
+        return np.concatenate([rows, (np.asarray(steps) / self.time_scale)[:, None]], axis=1)
 
     def _raw(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         with self._torch.no_grad():
@@ -177,9 +179,7 @@ class NetworkValue:
         if x.ndim != 2 or x.shape[1] != self.n_inputs:
             raise ValueError(f"value-function: V's network takes (M, {self.n_inputs}) feature rows, got shape "
                              f"{x.shape}")
-        if self.time_scale is not None:
-            x = np.concatenate([x, (np.asarray(steps, dtype=np.float64) / self.time_scale)[:, None]], axis=1)
-        return self.mu + self.sigma * self._raw(x)
+        return self.mu + self.sigma * self._raw(self._with_time(x, steps))
 
     def fit(self, observations: NDArray[Any], targets: NDArray[np.float64], mask: NDArray[np.bool_],
             rng: np.random.Generator) -> dict[str, float | None]:
