@@ -22,11 +22,12 @@ Learners (``--learners``):
 
 * ``covariant-mlp`` — ``covariant.training.train(env=…, policy="mlp:64,64")``: the natural gradient with the per-step
   metric normalised per visited step (TRPO's mean KL) as the exact Gauss–Newton product, CG with TRPO's damping to
-  relative tolerance 1e-3, the backtracking step (below), GPOMDP with GAE(λ = 0.95) advantages from a learned
-  64-64 tanh V(o, t/T), T the time limit (``value-function mlp:64,64``: fitted on each batch by 10 passes of Adam,
-  learning rate 1e-3, minibatches of 128 steps — TRPO's critic — and used on the next) and trace β = 0.99 (TRPO's γ), the finite objective, the env's own time limit; weights from the run's seed. On MuJoCo an episode cut at
-  the time limit continues by β·V of its last observation instead (``truncation bootstrap``, V(o) without the time
-  input; ``--truncation end`` gives the finite V(o, t/T) of the record until 2026-12-17, HISTORY.md).
+  relative tolerance 1e-3 (0.1 on MuJoCo, :data:`MUJOCO`), the backtracking step (below), GPOMDP with GAE(λ = 0.95)
+  advantages from a learned 64-64 tanh V(o, t/T), T the time limit (``value-function mlp:64,64``: fitted on each batch
+  by 10 passes of Adam, learning rate 1e-3, minibatches of 128 steps — TRPO's critic — and used on the next) and trace
+  β = 0.99 (TRPO's γ), the finite objective, the env's own time limit; weights from the run's seed. On MuJoCo an
+  episode cut at the time limit continues by β·V of its last observation instead (``truncation bootstrap``, V(o)
+  without the time input; ``--truncation end`` gives the finite V(o, t/T) of the record until 2026-12-17, HISTORY.md).
   ``--baseline mean --beta 1 --gae-lambda 1`` gives the per-time mean baseline of the earlier record (HISTORY.md).
 * ``covariant-linear`` — a linear policy over the raw observations with a constant feature (softmax for Discrete,
   Gaussian with a learned state-free log σ for Box actions), otherwise the same settings (the same learned V) but no
@@ -126,14 +127,17 @@ class Task:
     centre: bool = False  # centre the advantages per batch (centre-advantages)
     trpo_region: bool = False  # step, bound and damping from trpo_region(task)
     truncation: str = "end"  # what a path cut at the time limit is worth past it (truncation)
+    tol: float = 1e-3  # CG's relative tolerance (tol: the network's solve; linear and RBF metrics are solved densely)
 
 
-MUJOCO = Task(1_000_000, 2, shrink=0.8, batch_steps=2000, centre=True, trpo_region=True, truncation="bootstrap")
+MUJOCO = Task(1_000_000, 2, shrink=0.8, batch_steps=2000, centre=True, trpo_region=True, truncation="bootstrap",
+              tol=0.1)
 """Ours' MuJoCo recipe, TRPO's settings in ours' units: its rollout (2000 env-steps per update, in whole episodes),
 its trust region and damping (:func:`trpo_region`), its line-search factor (0.8), its normalised advantages
-(centred: their scale does not change a step of fixed KL) and its bootstrap at the time limit (``truncation
+(centred: their scale does not change a step of fixed KL), its bootstrap at the time limit (``truncation
 bootstrap``: an episode cut at 1000 steps continues by β·V(o) of its last observation, V without a time input, as
-sb3's rollout buffer adds γ·V(terminal observation) on a truncation)."""
+sb3's rollout buffer adds γ·V(terminal observation) on a truncation) and an inexact solve like its CG of 15
+iterations: CG stops at relative residual 0.1 (``tol``; 20–30 products, against 40–80 at 1e-3)."""
 
 TASKS: dict[str, Task] = {
     "CartPole-v1": Task(100_000, 10), "Acrobot-v1": Task(100_000, 10), "Pendulum-v1": Task(200_000, 10),
@@ -168,6 +172,11 @@ def task_damping(task: str, args: argparse.Namespace) -> float:
     return trpo_region(task)[2] if TASKS[task].trpo_region else TRPO_DAMPING
 
 
+def task_tol(task: str, args: argparse.Namespace) -> float:
+    """Ours' CG relative tolerance on ``task``: ``--tol`` when given, else the task's own."""
+    return TASKS[task].tol if args.tol is None else float(args.tol)
+
+
 def task_batch(task: str, args: argparse.Namespace) -> tuple[int | None, bool]:
     """Ours' batch in env-steps (None: ``episodes`` episodes) and whether the advantages are centred on ``task``:
     ``--batch-steps`` (0: episodes) and ``--centre-advantages`` when given, else the task's own."""
@@ -184,7 +193,7 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
     # a batch in steps mostly ends with a piece of one or two episodes: few copies, so few step idle beside them
     copies = 2 if batch_steps is not None else min(episodes, 10)
     common = dict(env=task, iterations=10**7, episodes=episodes, num_envs=copies, metric="per-step",
-                  metric_scale="step", tol=args.tol, step=f"backtracking:{step}", baseline=args.baseline,
+                  metric_scale="step", tol=task_tol(task, args), step=f"backtracking:{step}", baseline=args.baseline,
                   gae_lambda=args.gae_lambda, beta=args.beta, torch_threads=args.threads)
     if batch_steps is not None:  # replaces episodes
         del common["episodes"]
@@ -217,18 +226,27 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
         if state.total_steps >= budget:
             state.stop = True
 
+    dims = ACTION_DIMS.get(task)  # None: a discrete action space
+
+    def record_log_std(state: Any) -> None:
+        # a diagonal Gaussian policy (linear, RBF or network) keeps log σ as θ's last d entries, at scale 1
+        state.record["mean_log_std"] = st.fmean(float(v) for v in state.theta[-dims:])
+
     options = ours_settings(learner, task, args)
+    callbacks = [stop_at_budget] if dims is None else [stop_at_budget, record_log_std]
     t0 = time.perf_counter()
-    result = train(seed=seed, callbacks=[stop_at_budget], **options)
+    result = train(seed=seed, callbacks=callbacks, **options)
     seconds = time.perf_counter() - t0
     history = result.history
     curve = [[int(h["total_steps"]), float(h["J"]) if h.get("J") is not None else None, int(h.get("episodes", 0))]
              for h in history]
+    log_std = [[int(h["total_steps"]), h["mean_log_std"]] for h in history if "mean_log_std" in h]
     torch = sys.modules.get("torch")  # imported by the network policy only
     return {"train_steps": int(history[-1]["total_steps"]) if history else 0, "seconds": seconds, "curve": curve,
             "updates": len(history), "accepted": sum(bool(h.get("accepted")) for h in history),
             "diverged": bool(history and history[-1].get("diverged")),
             "cg_iterations_median": st.median(h.get("solver_iterations") or 0 for h in history) if history else None,
+            **({"log_std": log_std} if log_std else {}),
             "settings": {k: v for k, v in options.items() if k not in ("env", "iterations")},
             "torch_threads": torch.get_num_threads() if torch is not None else None}
 
@@ -248,11 +266,13 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
     """One run of ``learner`` in its own process; the row of the record."""
     threads = ["--threads", str(args.threads)]
     if learner.startswith("covariant-"):
-        passed = ["--tol", str(args.tol), "--baseline", args.baseline,
+        passed = ["--baseline", args.baseline,
                   "--gae-lambda", str(args.gae_lambda), "--beta", str(args.beta), "--value-function",
                   args.value_function, "--rbf", args.rbf]
         if args.step is not None:
             passed += ["--step", str(args.step)]
+        if args.tol is not None:
+            passed += ["--tol", str(args.tol)]
         if args.damping is not None:
             passed += ["--damping", str(args.damping)]
         if args.episodes:
@@ -272,8 +292,8 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
     else:
         data = child([args.tianshou_python, str(PEERS / "tianshou_npg.py"), "--env", task, "--seed", str(seed),
                       "--budget", str(budget), *threads], args.threads)
-    keep = ("train_steps", "seconds", "curve", "updates", "accepted", "diverged", "cg_iterations_median", "settings",
-            "torch_threads", "version")
+    keep = ("train_steps", "seconds", "curve", "updates", "accepted", "diverged", "cg_iterations_median", "log_std",
+            "settings", "torch_threads", "version")
     return {"task": task, "learner": learner, "seed": seed, "budget": budget,
             "final_return": final_return(data["curve"], budget), **{k: data[k] for k in keep if k in data}}
 
@@ -404,7 +424,8 @@ def parser() -> argparse.ArgumentParser:
                     help="ours: a path cut at the time limit ends there or continues by V (default: per task)")
     ap.add_argument("--damping", type=float, default=None,
                     help="covariant-mlp: CG damping (default: per task, TRPO's in ours' units)")
-    ap.add_argument("--tol", type=float, default=1e-3, help="ours: CG relative tolerance")
+    ap.add_argument("--tol", type=float, default=None,
+                    help="ours: CG relative tolerance (default: per task, 1e-3; 0.1 on MuJoCo)")
     ap.add_argument("--step", type=float, default=None,
                     help="ours: backtracking metric length, accepted at a sampled KL ≤ step² (default: per task)")
     ap.add_argument("--baseline", default="value", help="ours: value (a learned V, GAE) or mean (per time step)")
@@ -459,7 +480,7 @@ def main(argv: list[str]) -> None:
                                          final_return=f"mean training-episode return over the last "
                                                       f"{FINAL_FRACTION:.0%} of the budget",
                                          damping={t: task_damping(t, args) for t in args.tasks},
-                                         tol=args.tol, baseline=args.baseline,
+                                         tol={t: task_tol(t, args) for t in args.tasks}, baseline=args.baseline,
                                          steps={t: task_step(t, args) for t in args.tasks},
                                          value_function=args.value_function, gae_lambda=args.gae_lambda,
                                          beta=args.beta, rbf=args.rbf, episodes=args.episodes), rows)

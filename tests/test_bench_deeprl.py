@@ -5,6 +5,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -47,6 +48,25 @@ def test_one_run_of_ours_logs_its_curve_from_the_real_environment():
     assert all(p[2] == 4 for p in row["curve"]) and row["final_return"] is not None
 
 
+@pytest.mark.parametrize("learner", ["covariant-mlp", "covariant-linear"])
+def test_the_log_std_trace_is_the_policys_own_log_sigma(learner):
+    """run_ours' trace of mean log σ against the policy's own log σ at the θ of the same run, rebuilt from its
+    settings (the network's ``head.log_std``, the linear policy's ``log_std``): 3 updates of 2000 Pendulum steps."""
+    from covariant.problems import build_run
+    from covariant.training import train
+
+    args = bench_deeprl.parser().parse_args([])
+    run = bench_deeprl.run_ours(learner, "Pendulum-v1", 0, 6000, args)
+    assert [s for s, _ in run["log_std"]] == [p[0] for p in run["curve"]] == [2000, 4000, 6000]
+    options = {**bench_deeprl.ours_settings(learner, "Pendulum-v1", args), "iterations": 3}
+    result = train(seed=0, **options)
+    policy = build_run(result.settings).policy
+    own = policy.named_arrays(result.theta)["head.log_std"] if learner == "covariant-mlp" \
+        else policy.log_std(result.theta)
+    assert run["log_std"][-1][1] == pytest.approx(float(np.mean(own)), abs=1e-12)
+    assert run["log_std"][0][1] != run["log_std"][-1][1]  # σ is learned
+
+
 def test_the_step_is_the_tasks_own_unless_the_command_line_gives_one():
     default = bench_deeprl.parser().parse_args([])
     assert bench_deeprl.task_step("CartPole-v1", default) == (bench_deeprl.DEFAULT_STEP, None)
@@ -61,7 +81,11 @@ def test_the_step_is_the_tasks_own_unless_the_command_line_gives_one():
     assert options["batch_steps"] == 2000 and options["centre_advantages"] and options["num_envs"] == 2
     assert options["shrink"] == 0.8 and bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", default)["shrink"]
     assert options["truncation"] == "bootstrap"  # sb3's rollout adds γ·V(final observation) at a time limit
+    assert options["tol"] == 0.1  # an inexact solve, as TRPO's 15 CG iterations
     classic = bench_deeprl.ours_settings("covariant-mlp", "Pendulum-v1", default)
+    assert classic["tol"] == 1e-3
+    assert bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", bench_deeprl.parser().parse_args(
+        ["--tol", "1e-4"]))["tol"] == 1e-4
     assert classic["episodes"] == 10 and not {"batch_steps", "centre_advantages", "shrink", "max_kl",
                                               "truncation"} & set(classic)
     ended = bench_deeprl.parser().parse_args(["--truncation", "end"])
