@@ -6,8 +6,9 @@ Run with the benchmark's own venv (see setup_sb3.sh), never the project's:
     benchmarks/.venv-sb3/bin/python benchmarks/peers/sb3_trpo.py --env Hopper-v5 --seed 0 --budget 1000000 --threads 1
 
 The curve has one point per rollout (TRPO's default n_steps = 2048 env-steps): the env-steps so far, the mean return
-of the training episodes that finished in that rollout (null if none did) and how many finished. Prints one JSON
-object; ``seconds`` is the wall time of ``learn`` alone (imports and the model's construction excluded).
+of the training episodes that finished in that rollout (null if none did) and how many finished. On a Box action
+space ``log_std`` has one point per rollout too: the env-steps so far and the mean over the action dimensions of the
+policy's log σ that collected it. Prints one JSON object; ``seconds`` is the wall time of ``learn`` alone (imports and the model's construction excluded).
 """
 import argparse
 import json
@@ -25,11 +26,13 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 class CurveCallback(BaseCallback):
     """Collects the returns of the training episodes that finish (the Monitor wrapper's ``episode`` info) and, at
-    the end of each rollout, appends [env-steps so far, their mean or None, their count]."""
+    the end of each rollout, appends [env-steps so far, their mean or None, their count], and [env-steps so far,
+    the mean log σ] for a diagonal Gaussian policy."""
 
     def __init__(self):
         super().__init__()
         self.curve = []
+        self.log_std = []
         self._returns = []
 
     def _on_step(self):
@@ -42,6 +45,9 @@ class CurveCallback(BaseCallback):
         mean = float(np.mean(self._returns)) if self._returns else None
         self.curve.append([int(self.num_timesteps), mean, len(self._returns)])
         self._returns = []
+        log_std = getattr(self.model.policy, "log_std", None)  # DiagGaussianDistribution's parameter
+        if log_std is not None:
+            self.log_std.append([int(self.num_timesteps), float(log_std.detach().mean())])
 
 
 def main(argv=None):
@@ -62,7 +68,8 @@ def main(argv=None):
                       "stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__,
                       "gymnasium": gymnasium.__version__, "algorithm": "TRPO", "policy": "MlpPolicy (defaults)",
                       "env": args.env, "seed": args.seed, "train_steps": int(model.num_timesteps),
-                      "seconds": seconds, "curve": cb.curve, "torch_threads": torch.get_num_threads(),
+                      "seconds": seconds, "curve": cb.curve, **({"log_std": cb.log_std} if cb.log_std else {}),
+                      "torch_threads": torch.get_num_threads(),
                       "python": sys.version.split()[0]}))
 
 
