@@ -22,13 +22,13 @@ Learners (``--learners``):
 
 * ``covariant-mlp`` — ``covariant.training.train(env=…, policy="mlp:64,64")``: the natural gradient with the per-step
   metric normalised per visited step (TRPO's mean KL) as the exact Gauss–Newton product, CG with TRPO's damping to
-  relative tolerance 1e-3 (0.1 on MuJoCo, :data:`MUJOCO`), the backtracking step (below), GPOMDP with GAE(λ = 0.95)
-  advantages from a learned 64-64 tanh V(o, t/T), T the time limit (``value-function mlp:64,64``: fitted on each batch
-  by 10 passes of Adam, learning rate 1e-3, minibatches of 128 steps — TRPO's critic — and used on the next) and trace
-  β = 0.99 (TRPO's γ), the finite objective, the env's own time limit; weights from the run's seed. On MuJoCo an
-  episode cut at the time limit continues by β·V of its last observation instead (``truncation bootstrap``, V(o)
-  without the time input; ``--truncation end`` gives the finite V(o, t/T) of the record until 2026-12-17, HISTORY.md).
-  ``--baseline mean --beta 1 --gae-lambda 1`` gives the per-time mean baseline of the earlier record (HISTORY.md).
+  relative tolerance 1e-3, the backtracking step (below), GPOMDP with GAE(λ = 0.95) advantages from a learned 64-64
+  tanh V(o, t/T), T the time limit (``value-function mlp:64,64``: fitted on each batch by 10 passes of Adam, learning
+  rate 1e-3, minibatches of 128 steps — TRPO's critic — and used on the next) and trace β = 0.99 (TRPO's γ), the
+  finite objective, the env's own time limit; weights from the run's seed. On MuJoCo an episode cut at the time limit
+  continues by β·V of its last observation instead (``truncation bootstrap``, V(o) without the time input;
+  ``--truncation end`` gives the finite V(o, t/T) of the record until 2026-12-17, HISTORY.md). ``--baseline mean
+  --beta 1 --gae-lambda 1`` gives the per-time mean baseline of the earlier record (HISTORY.md).
 * ``covariant-linear`` — a linear policy over the raw observations with a constant feature (softmax for Discrete,
   Gaussian with a learned state-free log σ for Box actions), otherwise the same settings (the same learned V) but no
   damping (the metric is small and solved exactly: ours' default solver).
@@ -60,8 +60,10 @@ task's variant was chosen on the evaluation seeds (HISTORY.md); one recipe on al
 
 Writes the record (``--out``, default benchmarks/results/deeprl.json): one row per task and learner with the median
 and range of the final return and the wall time over seeds, the wall time over sb3 TRPO's (median of the per-seed
-ratios), and every run with its curve; and one figure per task (median and min–max band over seeds of the return
-against env-steps) under ``--figures`` (default docs/deeprl/TASK.png).
+ratios), and every run with its curve (on Box actions also ``log_std``, the policy's mean log σ over the action
+dimensions: ours' after each update, TRPO's of the policy that collected each rollout); and one figure per task
+(median and min–max band over seeds of the return against env-steps) under ``--figures`` (default
+docs/deeprl/TASK.png).
 
     python benchmarks/bench_deeprl.py [--tasks CartPole-v1 …] [--seeds 5] [--budget N] [--threads 1]
         [--learners covariant-mlp … sb3-trpo tianshou-npg] [--sb3-python PATH] [--tianshou-python PATH]
@@ -127,17 +129,15 @@ class Task:
     centre: bool = False  # centre the advantages per batch (centre-advantages)
     trpo_region: bool = False  # step, bound and damping from trpo_region(task)
     truncation: str = "end"  # what a path cut at the time limit is worth past it (truncation)
-    tol: float = 1e-3  # CG's relative tolerance (tol: the network's solve; linear and RBF metrics are solved densely)
 
 
-MUJOCO = Task(1_000_000, 2, shrink=0.8, batch_steps=2000, centre=True, trpo_region=True, truncation="bootstrap",
-              tol=0.1)
+MUJOCO = Task(1_000_000, 2, shrink=0.8, batch_steps=2000, centre=True, trpo_region=True, truncation="bootstrap")
 """Ours' MuJoCo recipe, TRPO's settings in ours' units: its rollout (2000 env-steps per update, in whole episodes),
 its trust region and damping (:func:`trpo_region`), its line-search factor (0.8), its normalised advantages
-(centred: their scale does not change a step of fixed KL), its bootstrap at the time limit (``truncation
+(centred: their scale does not change a step of fixed KL) and its bootstrap at the time limit (``truncation
 bootstrap``: an episode cut at 1000 steps continues by β·V(o) of its last observation, V without a time input, as
-sb3's rollout buffer adds γ·V(terminal observation) on a truncation) and an inexact solve like its CG of 15
-iterations: CG stops at relative residual 0.1 (``tol``; 20–30 products, against 40–80 at 1e-3)."""
+sb3's rollout buffer adds γ·V(terminal observation) on a truncation). CG is solved to relative residual 1e-3, not
+stopped at TRPO's 15 iterations: stopping it at 0.1 (``--tol 0.1``) was measured and not taken (HISTORY.md)."""
 
 TASKS: dict[str, Task] = {
     "CartPole-v1": Task(100_000, 10), "Acrobot-v1": Task(100_000, 10), "Pendulum-v1": Task(200_000, 10),
@@ -172,11 +172,6 @@ def task_damping(task: str, args: argparse.Namespace) -> float:
     return trpo_region(task)[2] if TASKS[task].trpo_region else TRPO_DAMPING
 
 
-def task_tol(task: str, args: argparse.Namespace) -> float:
-    """Ours' CG relative tolerance on ``task``: ``--tol`` when given, else the task's own."""
-    return TASKS[task].tol if args.tol is None else float(args.tol)
-
-
 def task_batch(task: str, args: argparse.Namespace) -> tuple[int | None, bool]:
     """Ours' batch in env-steps (None: ``episodes`` episodes) and whether the advantages are centred on ``task``:
     ``--batch-steps`` (0: episodes) and ``--centre-advantages`` when given, else the task's own."""
@@ -193,7 +188,7 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
     # a batch in steps mostly ends with a piece of one or two episodes: few copies, so few step idle beside them
     copies = 2 if batch_steps is not None else min(episodes, 10)
     common = dict(env=task, iterations=10**7, episodes=episodes, num_envs=copies, metric="per-step",
-                  metric_scale="step", tol=task_tol(task, args), step=f"backtracking:{step}", baseline=args.baseline,
+                  metric_scale="step", tol=args.tol, step=f"backtracking:{step}", baseline=args.baseline,
                   gae_lambda=args.gae_lambda, beta=args.beta, torch_threads=args.threads)
     if batch_steps is not None:  # replaces episodes
         del common["episodes"]
@@ -266,13 +261,11 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
     """One run of ``learner`` in its own process; the row of the record."""
     threads = ["--threads", str(args.threads)]
     if learner.startswith("covariant-"):
-        passed = ["--baseline", args.baseline,
+        passed = ["--tol", str(args.tol), "--baseline", args.baseline,
                   "--gae-lambda", str(args.gae_lambda), "--beta", str(args.beta), "--value-function",
                   args.value_function, "--rbf", args.rbf]
         if args.step is not None:
             passed += ["--step", str(args.step)]
-        if args.tol is not None:
-            passed += ["--tol", str(args.tol)]
         if args.damping is not None:
             passed += ["--damping", str(args.damping)]
         if args.episodes:
@@ -424,8 +417,7 @@ def parser() -> argparse.ArgumentParser:
                     help="ours: a path cut at the time limit ends there or continues by V (default: per task)")
     ap.add_argument("--damping", type=float, default=None,
                     help="covariant-mlp: CG damping (default: per task, TRPO's in ours' units)")
-    ap.add_argument("--tol", type=float, default=None,
-                    help="ours: CG relative tolerance (default: per task, 1e-3; 0.1 on MuJoCo)")
+    ap.add_argument("--tol", type=float, default=1e-3, help="ours: CG relative tolerance")
     ap.add_argument("--step", type=float, default=None,
                     help="ours: backtracking metric length, accepted at a sampled KL ≤ step² (default: per task)")
     ap.add_argument("--baseline", default="value", help="ours: value (a learned V, GAE) or mean (per time step)")
@@ -480,7 +472,7 @@ def main(argv: list[str]) -> None:
                                          final_return=f"mean training-episode return over the last "
                                                       f"{FINAL_FRACTION:.0%} of the budget",
                                          damping={t: task_damping(t, args) for t in args.tasks},
-                                         tol={t: task_tol(t, args) for t in args.tasks}, baseline=args.baseline,
+                                         tol=args.tol, baseline=args.baseline,
                                          steps={t: task_step(t, args) for t in args.tasks},
                                          value_function=args.value_function, gae_lambda=args.gae_lambda,
                                          beta=args.beta, rbf=args.rbf, episodes=args.episodes), rows)

@@ -81,11 +81,7 @@ def test_the_step_is_the_tasks_own_unless_the_command_line_gives_one():
     assert options["batch_steps"] == 2000 and options["centre_advantages"] and options["num_envs"] == 2
     assert options["shrink"] == 0.8 and bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", default)["shrink"]
     assert options["truncation"] == "bootstrap"  # sb3's rollout adds γ·V(final observation) at a time limit
-    assert options["tol"] == 0.1  # an inexact solve, as TRPO's 15 CG iterations
     classic = bench_deeprl.ours_settings("covariant-mlp", "Pendulum-v1", default)
-    assert classic["tol"] == 1e-3
-    assert bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", bench_deeprl.parser().parse_args(
-        ["--tol", "1e-4"]))["tol"] == 1e-4
     assert classic["episodes"] == 10 and not {"batch_steps", "centre_advantages", "shrink", "max_kl",
                                               "truncation"} & set(classic)
     ended = bench_deeprl.parser().parse_args(["--truncation", "end"])

@@ -8,7 +8,8 @@ Run with the benchmark's own venv (see setup_sb3.sh), never the project's:
 The curve has one point per rollout (TRPO's default n_steps = 2048 env-steps): the env-steps so far, the mean return
 of the training episodes that finished in that rollout (null if none did) and how many finished. On a Box action
 space ``log_std`` has one point per rollout too: the env-steps so far and the mean over the action dimensions of the
-policy's log σ that collected it. Prints one JSON object; ``seconds`` is the wall time of ``learn`` alone (imports and the model's construction excluded).
+policy's log σ that collected it. Prints one JSON object; ``seconds`` is the wall time of ``learn`` alone (imports
+and the model's construction excluded).
 """
 import argparse
 import json
