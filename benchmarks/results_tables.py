@@ -348,6 +348,7 @@ TABLES: dict[str, TableSpec] = {
     )),
     "deeprl": TableSpec("deeprl.json", _DEEPRL_COLUMNS),
     "deeprl-quiet": TableSpec("deeprl_quiet.json", _DEEPRL_COLUMNS),
+    "deeprl-amd": TableSpec("deeprl_amd.json", _DEEPRL_COLUMNS),
 }
 
 
