@@ -10,6 +10,7 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from covariant.training import resume, train  # noqa: E402
+from history_records import comparable  # noqa: E402
 
 PROBLEMS = {
     "model": dict(model="two-state", objective="finite", horizon=10, episodes=10),
@@ -26,11 +27,6 @@ def cluster():
     ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
     yield
     ray.shutdown()
-
-
-def comparable(history):
-    return [{k: v for k, v in h.items() if not k.startswith("wall_time") and k not in ("eval_seconds",)}
-            for h in history]
 
 
 class Crash(Exception):

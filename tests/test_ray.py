@@ -22,6 +22,7 @@ from covariant.policies import TabularSoftmaxPolicy  # noqa: E402
 from covariant.samplers import FiniteModelSampler, StreamKey  # noqa: E402
 from covariant.samplers.distributed import RaySampler, split_paths  # noqa: E402
 from covariant.training import train  # noqa: E402
+from history_records import comparable  # noqa: E402
 
 FIELDS = ("states", "observations", "actions", "rewards", "lengths", "terminated")
 SUM_FIELDS = ("values", "lengths", "terminated", "signal_scores", "unit_scores", "baseline_total", "baseline_count",
@@ -58,11 +59,6 @@ def assert_same_sums(a, b):
         if x is not None:
             assert x.dtype == y.dtype and x.shape == y.shape and x.tobytes() == y.tobytes(), name
     assert a.summary == b.summary
-
-
-def comparable(history):
-    """History records without the timings (the only fields that may differ between runs)."""
-    return [{k: v for k, v in h.items() if not k.startswith("wall_time") and k != "eval_seconds"} for h in history]
 
 
 def test_split_paths_covers_every_path_once():

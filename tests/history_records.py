@@ -1,0 +1,42 @@
+"""History records as the reproducibility tests compare them: every field to the bit, except the timings (which
+differ between runs) and ``solver_residual``, compared to within rounding.
+
+The residual is a diagnostic of how exactly a solve met its system, ‖Gx − g‖/‖g‖ or eNAC's projected
+‖Mᵀ(Mc − y)‖/‖Mᵀy‖. When the solve is exact it is rounding noise (about 1e-15), and its last bit can change with
+the order in which the BLAS kernels add the terms of Gx − g. That order is the CPU's, not ours: it differed between
+a Ray worker's run and a local run on an AMD EPYC with θ identical to the bit. Everything the run learns from,
+θ included, is still compared exactly."""
+
+from __future__ import annotations
+
+import math
+from typing import Any
+
+RESIDUAL_REL = 1e-9
+RESIDUAL_ABS = 1e-14
+
+
+class Residual(float):
+    """A solver residual that equals another within RESIDUAL_REL (relative) or RESIDUAL_ABS (absolute)."""
+
+    def __eq__(self, other: object) -> bool:
+        if not isinstance(other, (int, float)):
+            return NotImplemented
+        return math.isclose(float(self), float(other), rel_tol=RESIDUAL_REL, abs_tol=RESIDUAL_ABS)
+
+    def __ne__(self, other: object) -> bool:
+        equal = self.__eq__(other)
+        return equal if equal is NotImplemented else not equal
+
+    __hash__ = float.__hash__
+
+
+def comparable(history: Any) -> list[dict[str, Any]]:
+    """The records without their timings, with ``solver_residual`` compared to within rounding (module docstring)."""
+    out = []
+    for record in history:
+        kept = {k: v for k, v in record.items() if not k.startswith("wall_time") and k != "eval_seconds"}
+        if isinstance(kept.get("solver_residual"), float):
+            kept["solver_residual"] = Residual(kept["solver_residual"])
+        out.append(kept)
+    return out
