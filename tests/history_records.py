@@ -17,7 +17,8 @@ RESIDUAL_ABS = 1e-14
 
 
 class Residual(float):
-    """A solver residual that equals another within RESIDUAL_REL (relative) or RESIDUAL_ABS (absolute)."""
+    """A solver residual that equals another within RESIDUAL_REL (relative) or RESIDUAL_ABS (absolute); not
+    hashable (an approximate equality has no consistent hash), which record comparison does not need."""
 
     def __eq__(self, other: object) -> bool:
         if not isinstance(other, (int, float)):
@@ -27,8 +28,6 @@ class Residual(float):
     def __ne__(self, other: object) -> bool:
         equal = self.__eq__(other)
         return equal if equal is NotImplemented else not equal
-
-    __hash__ = float.__hash__
 
 
 def comparable(history: Any) -> list[dict[str, Any]]:
