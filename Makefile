@@ -1,5 +1,5 @@
 # `make run` and `make test` each work on a fresh clone with only Python present. `make run` installs only the
-# runtime dependencies; `make test` adds the test extras (pytest, hypothesis, Ray, torch, TensorBoard) to the same venv.
+# runtime dependencies; `make test` adds the test extras (pytest, pytest-xdist, hypothesis, Ray, torch, TensorBoard) to the same venv.
 PYTHON ?= python3
 VENV := .venv
 BIN := $(VENV)/bin
@@ -25,8 +25,11 @@ $(TEST_STAMP): pyproject.toml $(CREATED)
 run: $(RUN_STAMP)
 	$(BIN)/covariant reproduce two-state --out results --overwrite
 
+# Whole test files spread over this many pytest-xdist workers (1: no workers, one process as plain `pytest` runs).
+TEST_WORKERS ?= 2
+
 test: $(TEST_STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q $(if $(filter 1,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
 
 # Every figure of benchmarks/RESULTS.md, rerun (about an hour on 2 cores) and its tables regenerated from the
 # records the scripts write into benchmarks/results/. MDPTETRIS: a hand-built mdptetris_play_games (docs/tetris.md);

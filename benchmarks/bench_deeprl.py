@@ -204,6 +204,8 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
         common["shrink"] = TASKS[task].shrink
     if args.baseline == "value":
         common["value_function"] = args.value_function
+    if args.network_dtype != "float64" and (learner == "covariant-mlp" or args.value_function.startswith("mlp")):
+        common["network_dtype"] = args.network_dtype  # kept out of float64 runs' settings, as the records had them
     if learner == "covariant-mlp":
         return {**common, "policy": "mlp:64,64", "damping": task_damping(task, args)}
     if learner == "covariant-linear":
@@ -276,6 +278,8 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
             passed += ["--centre-advantages", args.centre_advantages]
         if args.truncation is not None:
             passed += ["--truncation", args.truncation]
+        if args.network_dtype != "float64":
+            passed += ["--network-dtype", args.network_dtype]
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
         data = child([sys.executable, str(Path(__file__).resolve()), "--one", learner, task, str(seed), str(budget),
                       *threads, *passed], args.threads, env)
@@ -418,6 +422,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--damping", type=float, default=None,
                     help="covariant-mlp: CG damping (default: per task, TRPO's in ours' units)")
     ap.add_argument("--tol", type=float, default=1e-3, help="ours: CG relative tolerance")
+    ap.add_argument("--network-dtype", choices=("float64", "float32"), default="float64",
+                    help="ours: the floating-point type of the policy network and V (covariant's network-dtype)")
     ap.add_argument("--step", type=float, default=None,
                     help="ours: backtracking metric length, accepted at a sampled KL ≤ step² (default: per task)")
     ap.add_argument("--baseline", default="value", help="ours: value (a learned V, GAE) or mean (per time step)")

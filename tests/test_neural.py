@@ -98,6 +98,31 @@ def test_gauss_newton_product_is_the_dense_fisher_and_the_kl_hessian(kind, head)
 
 
 @pytest.mark.parametrize("kind,head", CASES)
+def test_float32_products_are_the_float64_dense_fisher_to_float32_rounding(kind, head):
+    """A float32 copy of the policy (``network-dtype float32``): its Gauss–Newton product, its path-metric product and
+    its path score sums agree with the float64 dense Fisher / per-sample scores to float32's rounding (relative 1e-5
+    of the product's scale; float32's ε is 6e-8), and come back as float64 arrays."""
+    policy, theta, x, a, w, rng = _setup(kind, head)
+    policy32 = TorchPolicy(policy.module, policy.head, 3, dtype="float32")
+    rows, wf = x.reshape(-1, 3), w.reshape(-1)
+    dense = _dense_fisher(policy, theta, rows, wf)
+    G32 = policy32.fisher_metric(theta, rows, wf)
+    Z = np.einsum("it,itn->in", w, policy.score(theta, x, a))
+    P32 = policy32.path_metric(theta, x, a, w)
+    for _ in range(3):
+        v = rng.standard_normal(policy.n_params)
+        Gv = G32.matvec(v)
+        assert Gv.dtype == np.float64
+        np.testing.assert_allclose(Gv, dense @ v, atol=1e-5 * np.abs(dense @ v).max())
+        Pv = Z.T @ (Z @ v) / Z.shape[0]
+        np.testing.assert_allclose(P32.matvec(v), Pv, atol=1e-5 * np.abs(Pv).max())
+    Z32 = policy32.path_score_sums(theta, x, a, w)
+    assert Z32.dtype == np.float64
+    np.testing.assert_allclose(Z32, Z, atol=1e-5 * np.abs(Z).max())
+    assert not np.array_equal(Z32, Z)  # computed in float32 indeed, not promoted
+
+
+@pytest.mark.parametrize("kind,head", CASES)
 def test_path_metric_product_is_algorithm1_from_per_sample_gradients(kind, head):
     """Gv = c Zᵀ(Zv)/N (one forward-mode and one backward product) equals the dense c ZᵀZ/N with Z from the
     per-step scores, and its square is the quadratic form."""
@@ -268,6 +293,23 @@ def test_save_and_load_round_trip_without_pickle(tmp_path):
     paths["policy_arrays"].write_bytes(bytes(blob))
     with pytest.raises(ValueError, match="does not match its SHA-256"):
         load_policy(tmp_path / "policy.json")
+
+
+def test_a_float32_policy_saves_its_dtype_and_its_float64_theta(tmp_path):
+    """A float32 network keeps its dtype through save and load, and θ (float64 in the solvers) is saved unrounded."""
+    policy64, theta = make_mlp_policy(4, True, 3, (6,), seed=2, dtype="float64")
+    policy, same = make_mlp_policy(4, True, 3, (6,), seed=2, dtype="float32")
+    np.testing.assert_array_equal(same, theta)  # the same θ₀ whatever the dtype
+    theta = theta + np.random.default_rng(0).standard_normal(theta.size) * 1e-3
+    assert not np.array_equal(theta.astype(np.float32).astype(np.float64), theta)
+    save_policy(tmp_path, policy, theta)
+    loaded, theta2 = load_policy(tmp_path)
+    assert loaded.dtype == "float32" and json.loads((tmp_path / "policy.json").read_text())["dtype"] == "float32"
+    assert theta2.dtype == np.float64 and theta2.tobytes() == theta.tobytes()
+    x = np.random.default_rng(1).standard_normal((5, 4))
+    np.testing.assert_array_equal(loaded.log_prob(theta2, x, np.arange(5) % 3), policy.log_prob(theta, x, np.arange(5) % 3))
+    np.testing.assert_allclose(loaded.log_prob(theta2, x, np.arange(5) % 3),
+                               policy64.log_prob(theta, x, np.arange(5) % 3), atol=1e-5)
 
 
 def test_importing_covariant_does_not_import_torch():

@@ -111,7 +111,37 @@ def test_cli_pendulum_gaussian_mlp(tmp_path, capsys):
     assert json.loads((out / "policy.json").read_text())["init_log_std"] == -0.5
 
 
+def test_a_float32_run_follows_the_float64_run_and_repeats_itself(tmp_path):
+    """``network-dtype float32`` (policy and V): the first iteration — the same episodes, since the actions differ
+    from float64's only by rounding — gives the float64 run's estimate and gradient to float32's precision; CG meets
+    its float32 default tolerance; the same seed repeats the run to the bit; the saved network says float32, and its
+    θ starts a float64 run."""
+    options = dict(env="Pendulum-v1", policy="mlp:16,16", horizon=40, episodes=4, num_envs=2, seed=3,
+                   baseline="value", value_function="mlp:16", gae_lambda=0.95, truncation="bootstrap",
+                   step="backtracking:0.05", iterations=2)
+    f64 = train(**options)
+    f32 = train(**options, network_dtype="float32")
+    first64, first32 = f64.history[0], f32.history[0]
+    assert first32["J"] == pytest.approx(first64["J"], rel=1e-5)
+    assert first32["grad_norm"] == pytest.approx(first64["grad_norm"], rel=1e-3)
+    assert all(h["solver"] == "cg" and h["solver_converged"] and h["solver_residual"] <= 1e-3 for h in f32.history)
+    assert all(h["accepted"] for h in f32.history), [h["reason"] for h in f32.history]
+    flags = [f"--{k.replace('_', '-')}={v}" for k, v in options.items()]
+    assert main(["train", *flags, "--network-dtype", "float32", "--out", str(tmp_path / "f32")]) == 0
+    history = [json.loads(line) for line in (tmp_path / "f32" / "history.jsonl").read_text().splitlines()]
+    assert comparable(history) == comparable(f32.history)  # the same seed, the same run
+    saved, theta = load_policy(tmp_path / "f32")
+    assert saved.dtype == "float32" and theta.tobytes() == f32.theta.tobytes()
+    onward = train(**{**options, "iterations": 0}, theta=str(tmp_path / "f32"))
+    assert onward.parts.policy.dtype == "float64" and onward.theta.tobytes() == f32.theta.tobytes()
+
+
 @pytest.mark.parametrize("extra,message", [
+    (["--network-dtype", "float32"], "network-dtype: 'float32' sets the type of an mlp policy or value function; this "
+     "run has neither"),
+    (["--policy", "mlp:8", "--network-dtype", "float32", "--tol", "1e-8"], "tol: 1e-08 is below what CG reaches "
+     "with float32 products"),
+    (["--policy", "mlp:8", "--network-dtype", "float16"], "network-dtype"),
     (["--policy", "cnn:3"], "policy: unknown 'cnn:3'"),
     (["--policy", "mlp:8,0"], "policy: expected mlp:H1,H2,..."),
     (["--policy", "mlp:8", "--scale", "2"], "scale: scales the linear policy's parameters"),

@@ -105,6 +105,33 @@ def test_state_arrays_round_trip_and_refuse_what_does_not_fit():
         value.predict(obs[:, :, :2], mask)
 
 
+def test_a_float32_value_fits_as_the_float64_one_does_and_keeps_float64_state():
+    """``network-dtype float32``: V starts from the float64 V's weights rounded to float32, predicts as it does to
+    float32 rounding, learns the known V as well out of sample, and its state (float64 arrays) round-trips to the bit;
+    an unknown dtype is refused by name."""
+    import torch
+    v64, v32 = NetworkValue(3, (32, 32), seed=1), NetworkValue(3, (32, 32), seed=1, dtype="float32")
+    assert all(p.dtype == torch.float32 for p in v32.net.parameters())
+    np.testing.assert_array_equal(v32.state_arrays()["weights"],
+                                  v64.state_arrays()["weights"].astype(np.float32).astype(np.float64))
+    obs, mask = _observations(7)
+    np.testing.assert_allclose(v32.predict(obs, mask), v64.predict(obs, mask), atol=1e-5)
+    for value in (v64, v32):
+        for k in range(25):
+            o, m = _observations(100 + k)
+            value.fit(o, _known_value(o, m), m, np.random.default_rng(k))
+    ev = [explained_variance(v.predict(obs, mask)[mask], _known_value(obs, mask)[mask]) for v in (v64, v32)]
+    assert ev[1] >= 0.9 and abs(ev[1] - ev[0]) < 0.02, ev
+    state = v32.state_arrays()
+    assert state["weights"].dtype == np.float64
+    fresh = NetworkValue(3, (32, 32), seed=9, dtype="float32")
+    fresh.load_state_arrays(state)
+    assert fresh.predict(obs, mask).tobytes() == v32.predict(obs, mask).tobytes()
+    assert fresh.state_arrays()["weights"].tobytes() == state["weights"].tobytes()
+    with pytest.raises(ValueError, match="network-dtype: must be one of float64, float32, got 'float16'"):
+        NetworkValue(3, (8,), dtype="float16")
+
+
 def test_the_time_input_is_t_over_the_episode_cap():
     """V's prediction at step t is the network's output at [o_t, t/T], by a forward pass of its own at that input;
     a V of another scale differs, and a scale that is not a finite positive number is refused."""

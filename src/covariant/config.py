@@ -114,7 +114,8 @@ OPTIONS: tuple[Option, ...] = (
     _o("damping", "float", "metric damping δ: solve (G + δI)x = g", 0.0, minimum=0.0),
     _o("relative-damping", "float", "add ρ·λ_max(G) to the damping (λ_max by Lanczos, each iteration) (default: "
        "1e-4 for a network policy's per-step metric with --damping 0, else 0)", minimum=0.0, metavar="RHO"),
-    _o("tol", "float", "CG relative tolerance", 1e-10, minimum=0.0, exclusive=True),
+    _o("tol", "float", "CG relative tolerance (default: 1e-10, or 1e-4 with network-dtype float32)", minimum=0.0,
+       exclusive=True),
     _o("max-iter", "int", "CG iteration limit (default min(10n, 1000))", minimum=1),
     _o("critic-lambda", "float", "nac: the critic's trace λ in [0, 1]", 0.0, minimum=0.0, maximum=1.0),
     _o("enac-start-features", "str", "enac: critic of the start, constant or start-state", "constant",
@@ -149,6 +150,9 @@ OPTIONS: tuple[Option, ...] = (
        problems=("model", "env"), metavar="NAME[:ARGS]"),
     _o("activation", "str", "mlp policy and value function: the hidden layers' activation", "tanh",
        choices=("tanh", "relu", "sigmoid", "elu"), problems=("env",)),
+    _o("network-dtype", "str", "mlp policy and value function: the networks' floating-point type (float32: the "
+       "matrix products run 2–3× faster on CPUs with slow float64; θ, the solvers and the records stay float64)",
+       "float64", choices=("float64", "float32"), problems=("env",)),
     _o("torch-threads", "int", "mlp policy: torch's intra-op threads (1 suits small networks on a busy machine)", 1,
        minimum=1, problems=("env",)),
     _o("bias", "bool", "append a constant feature 1", False, problems=("env",)),

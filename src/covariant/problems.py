@@ -185,7 +185,7 @@ def _common(settings: dict[str, Any]) -> tuple[Objective, Reduction, Update]:
     rule, size = parse_step(settings["step"])
     default_rule, default_size = parse_step(next(o for o in OPTIONS if o.name == "step").default_for(problem))
     return objective, reduction, Update(
-        make_direction(method, settings["solver"], settings["damping"], settings["tol"], settings["max-iter"],
+        make_direction(method, settings["solver"], settings["damping"], cg_tolerance(settings), settings["max-iter"],
                        relative_damping(settings)),
         make_step_rule(rule or default_rule, size or default_size, settings["max-kl"],  # type: ignore
                        settings["max-backtracks"], settings["shrink"]))
@@ -222,6 +222,11 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
     if settings["objective"] == "discounted" and settings["termination"] == "geometric":
         # the sampler runs each episode to its end; it cannot stop paths with probability 1 − γ
         raise ValueError("termination: environments end episodes themselves; use 'horizon'")
+    if settings["network-dtype"] != "float64" and str(settings.get("policy") or "linear") == "linear" \
+            and not str(settings["value-function"]).startswith("mlp"):
+        raise ValueError(f"network-dtype: '{settings['network-dtype']}' sets the type of an mlp policy or value "
+                         "function; this run has neither (policy linear, value-function "
+                         f"{settings['value-function']})")
     probe = make_vector_env(env_id, 1, None, kwargs)
     try:
         space = probe.single_observation_space
@@ -302,7 +307,7 @@ def _with_value_function(reduction: Reduction, settings: dict[str, Any], n_featu
     # continued past the time limit (truncation bootstrap) the value is the state's alone: no time input
     time_scale = None if settings["truncation"] == "bootstrap" else horizon
     value = NetworkValue(n_features, hidden, settings["activation"], settings["value-epochs"], settings["value-lr"],
-                         settings["value-minibatch"], seed=seed, time_scale=time_scale)
+                         settings["value-minibatch"], seed=seed, time_scale=time_scale, dtype=settings["network-dtype"])
     return dataclasses.replace(reduction, value_function=value)
 
 
@@ -330,6 +335,32 @@ stalls at a relative residual near 1e-3 however long it runs; ρ = 1e-4 caps the
 1e4, and CG then reaches tol 1e-10 in a few dozen products, whatever the metric's normalisation."""
 
 
+CG_TOL = 1e-10
+"""The default ``tol`` (CG's relative residual) when the metric's products are float64."""
+
+FLOAT32_CG_TOL = 1e-4
+"""The default ``tol`` with ``network-dtype = float32``. A float32 product carries about 7 significant digits, and the
+true relative residual of CG on a network's damped metric levels off near 1e-6 (measured on Pendulum-v1 with a 64-64
+network, README "Neural-network policies"), so 1e-10 is never reached and every step would be refused as unconverged;
+1e-4 leaves a margin of 100 above that floor and is still ten times tighter than the MuJoCo recipe's 1e-3."""
+
+FLOAT32_MIN_TOL = 1e-6
+"""The smallest ``tol`` accepted with ``network-dtype = float32`` (:data:`FLOAT32_CG_TOL`)."""
+
+
+def cg_tolerance(settings: dict[str, Any]) -> float:
+    """The ``tol`` setting, or its default for the networks' dtype (:data:`CG_TOL`, :data:`FLOAT32_CG_TOL`); a
+    ValueError naming ``tol`` for one below what float32 products reach (:data:`FLOAT32_MIN_TOL`)."""
+    float32 = settings.get("network-dtype") == "float32"
+    given = settings.get("tol")
+    if given is None:
+        return FLOAT32_CG_TOL if float32 else CG_TOL
+    if float32 and given < FLOAT32_MIN_TOL:
+        raise ValueError(f"tol: {given:g} is below what CG reaches with float32 products (about {FLOAT32_MIN_TOL:g}); "
+                         f"use tol >= {FLOAT32_MIN_TOL:g}, or network-dtype float64")
+    return float(given)
+
+
 def relative_damping(settings: dict[str, Any]) -> float:
     """The ``relative-damping`` setting, or its default: :data:`NETWORK_RELATIVE_DAMPING` for the natural direction on
     a network policy's per-step metric with no absolute damping, else 0."""
@@ -349,7 +380,8 @@ def _mlp_policy(settings: dict[str, Any], sampler: Any, k: int, hidden: tuple[in
     torch.set_num_threads(settings["torch-threads"])
     init_seed = int(np.random.Generator(StreamKey(settings["seed"], (NETWORK,)).bit_generator()).integers(2**63))
     return make_mlp_policy(k, sampler.discrete, sampler.n_actions, hidden, settings["activation"],
-                           learn_std=not settings["fixed-std"], init_log_std=settings["init-log-std"], seed=init_seed)
+                           learn_std=not settings["fixed-std"], init_log_std=settings["init-log-std"], seed=init_seed,
+                           dtype=settings["network-dtype"])
 
 
 def _is_saved_policy(value: Any) -> bool:
@@ -361,7 +393,8 @@ def _saved_theta(value: Any, policy: Any) -> NDArray[np.float64]:
     """θ₀ from a network saved by a run (its folder or policy.json), which must have this run's architecture."""
     from covariant.policies.neural import load_policy
     saved, theta = load_policy(value)
-    if saved.spec() != policy.spec():
+    # θ is kept in float64 whatever the network computes in, so a network saved in one dtype starts a run in another
+    if {**saved.spec(), "dtype": policy.dtype} != policy.spec():
         raise ValueError(f"theta: '{value}' holds {saved.spec()}, this run builds {policy.spec()}")
     return theta
 

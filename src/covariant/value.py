@@ -84,14 +84,17 @@ class NetworkValue:
     observation rows; ``time_scale`` the episode cap T (:data:`TIME_SCALE` by default), or None for V(o) = μ + σ·f(o)
     without a time input (``truncation = bootstrap``: with the cut paths continued past the time limit the value
     is a function of the state alone); the weights are initialised orthogonally (output gain 1) from a torch
-    generator seeded by ``seed``."""
+    generator seeded by ``seed``. ``dtype`` ("float64" or "float32") is the type the network computes and is fitted
+    in; its inputs, predictions, (μ, σ) and :meth:`state_arrays` are float64 either way."""
 
     def __init__(self, n_inputs: int, hidden: Sequence[int], activation: str = "tanh", epochs: int = 10,
                  learning_rate: float = 1e-3, minibatch: int = 128, seed: int = 0,
-                 time_scale: float | None = TIME_SCALE) -> None:
+                 time_scale: float | None = TIME_SCALE, dtype: str = "float64") -> None:
         import torch
 
-        from covariant.policies.neural import MLP, init_mlp
+        from covariant.policies.neural import DTYPES, MLP, init_mlp
+        if dtype not in DTYPES:
+            raise ValueError(f"network-dtype: must be one of {', '.join(DTYPES)}, got {dtype!r}")
         for name, value, low in (("value-epochs", epochs, 0), ("value-minibatch", minibatch, 1),
                                  ("n_inputs", n_inputs, 1)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
@@ -105,16 +108,18 @@ class NetworkValue:
         self.n_inputs, self.hidden, self.activation = int(n_inputs), tuple(int(h) for h in hidden), activation
         self.epochs, self.learning_rate, self.minibatch = int(epochs), float(learning_rate), int(minibatch)
         self.time_scale = None if time_scale is None else float(time_scale)
-        self._torch = torch
+        self._torch, self.dtype = torch, dtype
+        self._np_dtype = np.float64 if dtype == "float64" else np.float32
         self.net = MLP(self.n_inputs + (self.time_scale is not None), self.hidden, 1, activation).to(torch.float64)
         init_mlp(self.net, torch.Generator().manual_seed(int(seed)), output_gain=1.0)
+        self.net.to(DTYPES[dtype])  # initialised in float64, so both types start from the same (rounded) weights
         self.mu, self.sigma = 0.0, 1.0
 
     # --- state ----------------------------------------------------------------------------------------------------
 
     def state_arrays(self) -> dict[str, NDArray[np.float64]]:
         """The weights (flat, in the module's parameter order) and (μ, σ): what a checkpoint keeps."""
-        flat = np.concatenate([p.detach().numpy().ravel() for p in self.net.parameters()])
+        flat = np.concatenate([p.detach().double().numpy().ravel() for p in self.net.parameters()])
         return {"weights": flat, "normalisation": np.array([self.mu, self.sigma])}
 
     def load_state_arrays(self, arrays: dict[str, NDArray[np.float64]]) -> None:
@@ -150,7 +155,7 @@ class NetworkValue:
 
     def _raw(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
         with self._torch.no_grad():
-            return self.net(self._torch.from_numpy(x)).numpy()[:, 0]
+            return self.net(self._torch.from_numpy(x.astype(self._np_dtype, copy=False))).double().numpy()[:, 0]
 
     def loss_gradient(self, x: Any, y: Any) -> list[Any]:
         """∇ of the mean squared error mean_i (f(x_i) − y_i)² over the network's parameters (in their order): the
@@ -195,11 +200,12 @@ class NetworkValue:
         new = (float(y.mean()), max(float(y.std()), _SIGMA_FLOOR))
         last = self.net.layers[-1]
         with torch.no_grad():
-            w, b = popart_rescale(last.weight.numpy(), last.bias.numpy(), (self.mu, self.sigma), new)
-            last.weight.copy_(torch.from_numpy(w.copy()))
-            last.bias.copy_(torch.from_numpy(b.copy()))
+            w, b = popart_rescale(last.weight.double().numpy(), last.bias.double().numpy(), (self.mu, self.sigma), new)
+            last.weight.copy_(torch.from_numpy(w))  # copy_ casts to the network's dtype
+            last.bias.copy_(torch.from_numpy(b))
         self.mu, self.sigma = new
-        xt, yt = torch.from_numpy(x), torch.from_numpy((y - self.mu) / self.sigma)
+        xt = torch.from_numpy(x.astype(self._np_dtype, copy=False))
+        yt = torch.from_numpy(((y - self.mu) / self.sigma).astype(self._np_dtype, copy=False))
         # One flat parameter vector with the layers as views into it: the backward product writes its gradient in
         # that layout (loss_gradient's), and Adam steps one tensor instead of one per layer (the same arithmetic
         # element by element, at a quarter of the per-step overhead on a 64-64 network).

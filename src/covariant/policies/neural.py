@@ -49,12 +49,13 @@ from torch.func import functional_call, grad, jvp, vjp, vmap
 from covariant.metric import DEFAULT_RTOL, MAX_DENSE_DIM, Metric, ScoreMatrixMetric, symmetric_pinv_solve
 from covariant.policies.base import Draw, FeaturePolicyBase, check_path_weights, check_theta, sample_from_probs
 
-__all__ = ["ACTIVATIONS", "CategoricalHead", "GaussNewtonMetric", "GaussianHead", "MLP", "PathMetric", "TorchPolicy",
-           "init_mlp", "kl_hessian_operator", "load_policy",
-           "make_mlp_policy", "parse_policy_spec", "save_policy"]
+__all__ = ["ACTIVATIONS", "DTYPES", "CategoricalHead", "GaussNewtonMetric", "GaussianHead", "MLP", "PathMetric",
+           "TorchPolicy", "init_mlp", "kl_hessian_operator", "load_policy", "make_mlp_policy", "parse_policy_spec",
+           "save_policy"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
-_DTYPES = {"float64": torch.float64, "float32": torch.float32}
+DTYPES = {"float64": torch.float64, "float32": torch.float32}
+"""The floating-point types a network computes in (``TorchPolicy(dtype=…)``, ``network-dtype``); θ is float64."""
 _CHUNK = 2**22
 """Per-step score arrays are built in chunks of about this many floats."""
 
@@ -407,12 +408,12 @@ class TorchPolicy(FeaturePolicyBase):
             raise TypeError(f"module: expected a torch.nn.Module, got {type(module).__name__}")
         if not isinstance(head, (CategoricalHead, GaussianHead)):
             raise TypeError(f"head: expected CategoricalHead or GaussianHead, got {type(head).__name__}")
-        if dtype not in _DTYPES:
-            raise ValueError(f"dtype: must be one of {', '.join(_DTYPES)}, got {dtype!r}")
+        if dtype not in DTYPES:
+            raise ValueError(f"dtype: must be one of {', '.join(DTYPES)}, got {dtype!r}")
         if isinstance(n_features, bool) or int(n_features) != n_features or n_features < 1:
             raise ValueError(f"n_features: must be an integer >= 1, got {n_features!r}")
         self._k, self.head, self.dtype = int(n_features), head, dtype
-        self._torch_dtype = _DTYPES[dtype]
+        self._torch_dtype = DTYPES[dtype]
         self.module = copy.deepcopy(module).to(self._torch_dtype).requires_grad_(False)
         named = list(self.module.named_parameters())
         if not named:
@@ -522,10 +523,11 @@ class TorchPolicy(FeaturePolicyBase):
 
     def named_arrays(self, theta: ArrayLike) -> dict[str, NDArray[np.float64]]:
         """θ as the module's named parameters (and ``head.log_std``): what :func:`save_policy` writes."""
-        params, extra = self._unflatten(self._theta(theta))
-        out = {n: p.double().numpy().copy() for n, p in params.items()}
+        flat = check_theta(theta, self.n_params)  # float64, whatever the network computes in: saved as it is
+        parts = np.split(flat[:self.n_network_params], np.cumsum(self._sizes)[:-1])
+        out = {n: p.reshape(s).copy() for n, p, s in zip(self._names, parts, self._shapes)}
         if self.head.n_extra:
-            out["head.log_std"] = extra.double().numpy().copy()
+            out["head.log_std"] = flat[self.n_network_params:].copy()
         return out
 
     # sampling
