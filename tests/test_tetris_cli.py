@@ -67,6 +67,26 @@ def test_train_play_round_trip(tmp_path, capsys):
     assert res["stderr_lines"] == pytest.approx(lines.std(ddof=1) / np.sqrt(5))
 
 
+def test_play_draws_its_games_from_the_keyed_stream_of_its_seed(capsys):
+    """``tetris play --seed s``: game i is the game of seed word i of the stream (s, (PLAY,)) — any prefix of the
+    games is the shorter command's, another seed gives other games, and a negative seed is refused by name."""
+    from covariant.samplers.streams import PLAY, StreamKey, path_words
+    from covariant.tetris.simulator import play_games
+    weights = np.array(load_weights("bt22")["weights"])
+    flags = ["tetris", "play", "--weights", "bt22", "--max-pieces", "200", "--json"]
+    code, stdout, _ = run(capsys, *flags, "--episodes", "6", "--seed", "3")
+    assert code == 0
+    expected = play_games(weights, "bt22", board=(10, 20), greedy=False, max_pieces=200,
+                          seeds=path_words(StreamKey(3, (PLAY,)), 0, 6))
+    assert json.loads(stdout)["lines"] == expected.lines.tolist()
+    code, stdout, _ = run(capsys, *flags, "--episodes", "4", "--seed", "3")
+    assert json.loads(stdout)["lines"] == expected.lines.tolist()[:4]
+    code, stdout, _ = run(capsys, *flags, "--episodes", "6", "--seed", "4")
+    assert json.loads(stdout)["lines"] != expected.lines.tolist()
+    code, _, err = run(capsys, *flags, "--episodes", "2", "--seed", "-1")
+    assert code == 2 and "seed" in err and len(err.strip().splitlines()) == 1
+
+
 @pytest.mark.parametrize("name", sorted(p.stem for p in WEIGHTS_DIR.glob("*.json")))
 def test_committed_weights_load_and_play(name, capsys):
     doc = load_weights(name)

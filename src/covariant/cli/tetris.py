@@ -89,7 +89,8 @@ def _cmd_play(args: argparse.Namespace, console: Any) -> int:
 
     from covariant.tetris.board import parse_board_size
     from covariant.tetris.features import n_features
-    from covariant.tetris.simulator import GameBatch, game_seeds, play_games, set_threads
+    from covariant.samplers.streams import PLAY, StreamKey, check_count, path_words
+    from covariant.tetris.simulator import GameBatch, play_games, set_threads
     doc = load_weights(args.weights)
     width, height = parse_board_size(args.board)
     need = n_features(doc["features"], width)
@@ -102,7 +103,8 @@ def _cmd_play(args: argparse.Namespace, console: Any) -> int:
         raise ValueError(f"threads: must be an integer >= 1, got {args.threads}")
     threads = set_threads(args.threads)
     started = time.perf_counter()
-    seeds = game_seeds(np.random.default_rng(args.seed), args.episodes)  # game i depends on seeds[i] alone
+    # game i depends on seeds[i] alone: word i of the command's keyed stream, as a training batch's games
+    seeds = path_words(StreamKey(check_count(args.seed, "seed", 0), (PLAY,)), 0, args.episodes)
     # On a terminal the games are played a few at a time (one per thread) to show progress; the numbers are the
     # same as in one call, since each game reads only its own seed.
     chunk = threads if progress_shown(args.json) else args.episodes

@@ -17,7 +17,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["EVALUATION", "FEATURES", "NETWORK", "OBSERVATION_PILOT", "VALUE_FIT", "VALUE_NETWORK", "StreamKey", "UniformStream", "check_count", "path_words"]
+__all__ = ["EVALUATION", "FEATURES", "NETWORK", "OBSERVATION_PILOT", "PLAY", "VALUE_FIT", "VALUE_NETWORK", "StreamKey",
+           "UniformStream", "check_count", "path_words"]
 
 EVALUATION = 1
 """Second key entry of the evaluation streams: evaluation after iteration k reads (seed, (k, EVALUATION))."""
@@ -33,6 +34,8 @@ VALUE_NETWORK = 2**31 - 3
 OBSERVATION_PILOT = 2**31 - 4
 """Key of the stream of the pilot episodes that measure observation scales for feature bandwidths:
 (seed, (OBSERVATION_PILOT,)) (:func:`covariant.samplers.gym.observation_scales`)."""
+PLAY = 2**31 - 5
+"""Key of the games of ``covariant tetris play --seed s``: game i's 64-bit seed is word i of (s, (PLAY,))."""
 
 _SEEKABLE = (np.random.PCG64, np.random.PCG64DXSM)
 """Bit generators whose ``advance(k)`` skips exactly k doubles of ``Generator.random``."""
