@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from covariant.metric import BlockDiagonalMetric, DenseMetric, ScoreMatrixMetric
+from covariant.metric import BlockDiagonalMetric, DenseMetric, Metric, RowsMetric, ScoreMatrixMetric
 from covariant.solvers import SOLVER_METHODS, SolveResult, choose_method, solve
 
 
@@ -170,6 +170,75 @@ def test_auto_rule():
     assert choose_method(ScoreMatrixMetric(rng.standard_normal((11, 10)))) == "pinv"
     assert choose_method(ScoreMatrixMetric(np.zeros((2, 4001)) + 1.0)) == "woodbury"
     assert choose_method(ScoreMatrixMetric(np.ones((4002, 4001)))) == "cg"
+
+
+class _Rows(RowsMetric):
+    """A matrix-free c·ZᵀZ/N that gives its rows on demand (as a network's path metric does)."""
+
+    matrix_free = True
+
+    def __init__(self, Z):
+        self._explicit = ScoreMatrixMetric(Z)
+        self.n_samples = Z.shape[0]
+
+    @property
+    def dim(self):
+        return self._explicit.dim
+
+    def matvec(self, v):
+        return self._explicit.matvec(v)
+
+    def to_dense(self):
+        raise AssertionError("a matrix-free metric is never made dense here")
+
+    def solve(self, g, damping=0.0, rtol=1e-12):
+        return self._explicit.solve(g, damping, rtol)
+
+    def scaled(self, factor):
+        raise NotImplementedError
+
+    def score_matrix(self):
+        return self._explicit
+
+
+class _LooksLikeRows(Metric):
+    """A matrix-free Metric with a ``score_matrix`` attribute, but not a RowsMetric."""
+
+    matrix_free = True
+
+    def __init__(self, Z):
+        self._rows = _Rows(Z)
+        self.n_samples = Z.shape[0]
+        self.score_matrix = self._rows.score_matrix
+
+    @property
+    def dim(self):
+        return self._rows.dim
+
+    def matvec(self, v):
+        return self._rows.matvec(v)
+
+    def to_dense(self):
+        return self._rows._explicit.to_dense()
+
+    def solve(self, g, damping=0.0, rtol=1e-12):
+        return self._rows.solve(g, damping, rtol)
+
+    def scaled(self, factor):
+        raise NotImplementedError
+
+
+def test_a_rows_metric_is_solved_in_its_dual_and_attribute_names_do_not_dispatch():
+    """A :class:`RowsMetric` (matrix-free, rows on demand) goes to the Woodbury dual solve, which equals the dense
+    pseudo-inverse; a matrix-free metric that merely has a ``score_matrix`` attribute goes to CG."""
+    rng = np.random.default_rng(3)
+    Z, g = rng.standard_normal((4, 9)), rng.standard_normal(9)
+    rows = _Rows(Z)
+    assert choose_method(rows) == "woodbury" and choose_method(_LooksLikeRows(Z)) == "cg"
+    result = solve(rows, g, damping=0.1)
+    np.testing.assert_allclose(result.x, np.linalg.solve(Z.T @ Z / 4 + 0.1 * np.eye(9), g), rtol=1e-10)
+    exact = solve(rows, g)
+    np.testing.assert_allclose(exact.x, np.linalg.pinv(Z.T @ Z / 4, rcond=1e-12, hermitian=True) @ g, atol=1e-10)
 
 
 def test_input_validation():

@@ -22,8 +22,8 @@ from abc import ABC, abstractmethod
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["DEFAULT_RTOL", "BlockDiagonalMetric", "DenseMetric", "MAX_DENSE_DIM", "Metric", "ScoreMatrixMetric",
-           "natural_gradient", "symmetric_pinv_solve"]
+__all__ = ["DEFAULT_RTOL", "BlockDiagonalMetric", "DenseMetric", "MAX_DENSE_DIM", "Metric", "RowsMetric",
+           "ScoreMatrixMetric", "natural_gradient", "symmetric_pinv_solve"]
 
 DEFAULT_RTOL = 1e-12
 """Eigenvalues at or below ``rtol`` times the largest are treated as zero by the pseudo-inverse."""
@@ -252,6 +252,18 @@ class ScoreMatrixMetric(Metric):
 
     def __repr__(self) -> str:
         return f"ScoreMatrixMetric(samples={self.n_samples}, dim={self.dim}, scale={self.scale:g})"
+
+
+class RowsMetric(Metric):
+    """G = c·ZᵀZ/N held matrix-free (products only) whose N rows z_i can be made explicit on demand: what the dual
+    (Woodbury) solve of §2.4 needs. :class:`covariant.policies.neural.PathMetric` is one (Algorithm 1's metric of a
+    network policy); the solvers dispatch on this class, not on attribute names."""
+
+    n_samples: int
+
+    @abstractmethod
+    def score_matrix(self) -> ScoreMatrixMetric:
+        """The same metric with its rows explicit."""
 
 
 def natural_gradient(metric: Metric, gradient: ArrayLike, damping: float = 0.0,

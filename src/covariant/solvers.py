@@ -26,7 +26,8 @@ import scipy.linalg
 import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
 
-from covariant.metric import DEFAULT_RTOL, MAX_DENSE_DIM, BlockDiagonalMetric, DenseMetric, Metric, ScoreMatrixMetric
+from covariant.metric import (DEFAULT_RTOL, MAX_DENSE_DIM, BlockDiagonalMetric, DenseMetric, Metric, RowsMetric,
+                              ScoreMatrixMetric)
 
 __all__ = ["AUTO_DENSE_MAX_DIM", "AUTO_WOODBURY_MAX_SAMPLES", "CG_MAX_ITER_CAP", "DEFAULT_RTOL",
            "DIRECT_RESIDUAL_LIMIT", "SOLVER_METHODS", "SolveResult", "choose_method", "default_cg_max_iter",
@@ -178,7 +179,7 @@ def solve_woodbury(metric: Metric, g: NDArray[np.float64], damping: float = 0.0,
     eigendecomposition in ``metric.solve``. Cost O(N²n + N³); never forms an n×n matrix. The subtraction loses about
     log10(‖G‖/ε) digits, which shows in the residual when ε is tiny relative to the metric's scale.
     """
-    if hasattr(metric, "score_matrix"):  # a matrix-free path metric: the dual problem needs its rows
+    if isinstance(metric, RowsMetric):  # a matrix-free path metric: the dual problem needs its rows
         metric = metric.score_matrix()
     if not isinstance(metric, ScoreMatrixMetric):
         raise ValueError(f"method: 'woodbury' needs a ScoreMatrixMetric (G = c·SᵀS/N), got {type(metric).__name__}; "
@@ -209,7 +210,7 @@ def choose_method(metric: Metric) -> str:
     if isinstance(metric, BlockDiagonalMetric):
         return "pinv"
     if getattr(metric, "matrix_free", False):  # a Fisher-vector product (covariant.policies.neural): no dense form
-        return "woodbury" if hasattr(metric, "score_matrix") and metric.n_samples <= min(n, AUTO_WOODBURY_MAX_SAMPLES) \
+        return "woodbury" if isinstance(metric, RowsMetric) and metric.n_samples <= min(n, AUTO_WOODBURY_MAX_SAMPLES) \
             else "cg"
     if isinstance(metric, ScoreMatrixMetric) and metric.n_samples <= min(n, AUTO_WOODBURY_MAX_SAMPLES):
         return "woodbury"

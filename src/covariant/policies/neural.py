@@ -46,7 +46,7 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 from torch.func import functional_call, grad, jvp, vjp, vmap
 
-from covariant.metric import DEFAULT_RTOL, MAX_DENSE_DIM, Metric, ScoreMatrixMetric, symmetric_pinv_solve
+from covariant.metric import DEFAULT_RTOL, MAX_DENSE_DIM, Metric, RowsMetric, ScoreMatrixMetric, symmetric_pinv_solve
 from covariant.policies.base import Draw, FeaturePolicyBase, check_path_weights, check_theta, sample_from_probs
 
 __all__ = ["ACTIVATIONS", "DTYPES", "CategoricalHead", "GaussNewtonMetric", "GaussianHead", "MLP", "PathMetric",
@@ -702,7 +702,7 @@ class GaussNewtonMetric(_LinearizedMetric):
         return f"GaussNewtonMetric(dim={self.dim}, rows={self._w.shape[0]})"
 
 
-class PathMetric(_LinearizedMetric):
+class PathMetric(_LinearizedMetric, RowsMetric):
     """G = scale·ZᵀZ/N (Algorithm 1), Gv = scale·Zᵀ(Zv)/N with Zv and Zᵀu from one forward-mode and one backward
     product over the batch (module docstring). Its exact minimum-norm solve (:meth:`solve`) is the N×N dual problem of
     :meth:`covariant.metric.ScoreMatrixMetric.solve` on the explicit rows, with no CG truncation."""
