@@ -65,6 +65,10 @@ def test_the_log_std_trace_is_the_policys_own_log_sigma(learner):
         else policy.log_std(result.theta)
     assert run["log_std"][-1][1] == pytest.approx(float(np.mean(own)), abs=1e-12)
     assert run["log_std"][0][1] != run["log_std"][-1][1]  # σ is learned
+    # the explained-variance trace is each batch's record of the V fitted before it (the first: V's initial weights)
+    expected = [[h["total_steps"], h["value_explained_variance"]] for h in result.history
+                if h.get("value_explained_variance") is not None]
+    assert run["explained_variance"] == expected and [s for s, _ in expected] == [2000, 4000, 6000]
 
 
 def test_the_step_is_the_tasks_own_unless_the_command_line_gives_one():

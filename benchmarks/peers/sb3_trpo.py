@@ -8,7 +8,9 @@ Run with the benchmark's own venv (see setup_sb3.sh), never the project's:
 The curve has one point per rollout (TRPO's default n_steps = 2048 env-steps): the env-steps so far, the mean return
 of the training episodes that finished in that rollout (null if none did) and how many finished. On a Box action
 space ``log_std`` has one point per rollout too: the env-steps so far and the mean over the action dimensions of the
-policy's log σ that collected it. Prints one JSON object; ``seconds`` is the wall time of ``learn`` alone (imports
+policy's log σ that collected it, and ``explained_variance`` one point per rollout: the env-steps so far and
+1 − Var(R − V)/Var(R) of the rollout's λ-returns R by the values V its critic gave them when it was collected (fitted
+on the earlier rollouts; sb3's own ``explained_variance``). Prints one JSON object; ``seconds`` is the wall time of ``learn`` alone (imports
 and the model's construction excluded).
 """
 import argparse
@@ -23,6 +25,7 @@ import stable_baselines3
 import torch
 from sb3_contrib import TRPO
 from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.utils import explained_variance
 
 
 class CurveCallback(BaseCallback):
@@ -34,6 +37,7 @@ class CurveCallback(BaseCallback):
         super().__init__()
         self.curve = []
         self.log_std = []
+        self.explained_variance = []
         self._returns = []
 
     def _on_step(self):
@@ -49,6 +53,9 @@ class CurveCallback(BaseCallback):
         log_std = getattr(self.model.policy, "log_std", None)  # DiagGaussianDistribution's parameter
         if log_std is not None:
             self.log_std.append([int(self.num_timesteps), float(log_std.detach().mean())])
+        buffer = self.model.rollout_buffer  # its returns are computed before this callback runs
+        ev = explained_variance(buffer.values.flatten(), buffer.returns.flatten())
+        self.explained_variance.append([int(self.num_timesteps), None if not np.isfinite(ev) else float(ev)])
 
 
 def main(argv=None):
@@ -70,6 +77,7 @@ def main(argv=None):
                       "gymnasium": gymnasium.__version__, "algorithm": "TRPO", "policy": "MlpPolicy (defaults)",
                       "env": args.env, "seed": args.seed, "train_steps": int(model.num_timesteps),
                       "seconds": seconds, "curve": cb.curve, **({"log_std": cb.log_std} if cb.log_std else {}),
+                      "explained_variance": cb.explained_variance,
                       "torch_threads": torch.get_num_threads(),
                       "python": sys.version.split()[0]}))
 
