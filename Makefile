@@ -61,6 +61,7 @@ figures: $(TEST_STAMP) peers
 	$(BIN)/python benchmarks/bench_fvp.py --repeats 9 --products 15
 	$(BIN)/python -m pip install --quiet -e '.[mujoco]'  # the MuJoCo tasks of the env floor
 	OMP_NUM_THREADS=1 $(BIN)/python benchmarks/bench_env_floor.py
+	$(BIN)/python benchmarks/bench_network_dtype.py --tasks HalfCheetah-v5 Walker2d-v5 --budget 100000 --repeats 3
 	$(BIN)/python benchmarks/bench_reproduce.py memory -- --starts 6
 	$(BIN)/python benchmarks/bench_startup.py --repeats 10
 	$(BIN)/python benchmarks/bench_defaults.py --sizes 0.02,0.05,0.1 --kl-multiples 1,4 --seeds 3

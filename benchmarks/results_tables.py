@@ -122,6 +122,19 @@ _DEEPRL_COLUMNS = (
 )
 """The columns of bench_deeprl.py's records."""
 
+_NETWORK_DTYPE_COLUMNS = (
+    Column("task", lambda r: r["task"], align="left"),
+    Column("network-dtype", lambda r: r["dtype"], align="left"),
+    Column("env-steps", lambda r: r["budget"], lambda v: f"{v:,}".replace(",", " ")),
+    Column("repeats", lambda r: r["repeats"]),
+    Column("median wall [s]", lambda r: r["wall_median"], _num(".1f")),
+    Column("wall / float64: median (range)", lambda r: r["ratios_over_float64"],
+           lambda v: "–" if v is None else _spread(v)),
+    Column("final return per repeat", lambda r: r["final_returns"], _seq(".1f", "–")),
+    Column("CG products per update (median)", lambda r: r["cg_iterations_median"], _num(".0f")),
+)
+"""The columns of bench_network_dtype.py's records."""
+
 TABLES: dict[str, TableSpec] = {
     "exact": TableSpec("exact.json", (
         Column("S", lambda r: r["S"]),
@@ -349,6 +362,9 @@ TABLES: dict[str, TableSpec] = {
     "deeprl": TableSpec("deeprl.json", _DEEPRL_COLUMNS),
     "deeprl-quiet": TableSpec("deeprl_quiet.json", _DEEPRL_COLUMNS),
     "deeprl-amd": TableSpec("deeprl_amd.json", _DEEPRL_COLUMNS),
+    "deeprl-amd-float32": TableSpec("deeprl_amd_float32.json", _DEEPRL_COLUMNS),
+    "network-dtype": TableSpec("network_dtype.json", _NETWORK_DTYPE_COLUMNS),
+    "network-dtype-1m": TableSpec("network_dtype_1m.json", _NETWORK_DTYPE_COLUMNS),
 }
 
 
