@@ -208,6 +208,8 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
         common["value_function"] = args.value_function
     if args.network_dtype != "float64" and (learner == "covariant-mlp" or args.value_function.startswith("mlp")):
         common["network_dtype"] = args.network_dtype  # kept out of float64 runs' settings, as the records had them
+    if args.value_lr is not None and args.baseline == "value":
+        common["value_lr"] = args.value_lr
     if learner == "covariant-mlp":
         return {**common, "policy": "mlp:64,64", "damping": task_damping(task, args)}
     if learner == "covariant-linear":
@@ -286,6 +288,8 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
             passed += ["--truncation", args.truncation]
         if args.network_dtype != "float64":
             passed += ["--network-dtype", args.network_dtype]
+        if args.value_lr is not None:
+            passed += ["--value-lr", str(args.value_lr)]
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
         data = child([sys.executable, str(Path(__file__).resolve()), "--one", learner, task, str(seed), str(budget),
                       *threads, *passed], args.threads, env)
@@ -435,6 +439,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--baseline", default="value", help="ours: value (a learned V, GAE) or mean (per time step)")
     ap.add_argument("--value-function", default="mlp:64,64", help="ours, baseline value: V's model (linear or mlp:…)")
     ap.add_argument("--gae-lambda", type=float, default=0.95, help="ours, baseline value: GAE's λ")
+    ap.add_argument("--value-lr", type=float, default=None,
+                    help="ours, value-function mlp: Adam's learning rate (default: covariant's, 1e-3)")
     ap.add_argument("--beta", type=float, default=0.99, help="ours: GPOMDP's trace β (TRPO's γ)")
     ap.add_argument("--rbf", default="256:8:std",
                     help="covariant-rbf: COUNT:BANDWIDTH[:std] of the Fourier features (fourier:… of --features)")

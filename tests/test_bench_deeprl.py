@@ -71,6 +71,16 @@ def test_the_log_std_trace_is_the_policys_own_log_sigma(learner):
     assert run["explained_variance"] == expected and [s for s, _ in expected] == [2000, 4000, 6000]
 
 
+def test_options_that_default_to_covariants_own_stay_out_of_the_settings_unless_given():
+    """``--network-dtype`` and ``--value-lr`` reach ours' settings only when given, so the records' settings of runs
+    made before them still match a rerun's (bench_deeprl's --from refuses rows of mixed settings)."""
+    default = bench_deeprl.ours_settings("covariant-mlp", "Walker2d-v5", bench_deeprl.parser().parse_args([]))
+    assert "network_dtype" not in default and "value_lr" not in default
+    given = bench_deeprl.ours_settings("covariant-mlp", "Walker2d-v5", bench_deeprl.parser().parse_args(
+        ["--network-dtype", "float32", "--value-lr", "3e-4"]))
+    assert given == {**default, "network_dtype": "float32", "value_lr": 3e-4}
+
+
 def test_the_step_is_the_tasks_own_unless_the_command_line_gives_one():
     default = bench_deeprl.parser().parse_args([])
     assert bench_deeprl.task_step("CartPole-v1", default) == (bench_deeprl.DEFAULT_STEP, None)
