@@ -222,8 +222,9 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
     if settings["objective"] == "discounted" and settings["termination"] == "geometric":
         # the sampler runs each episode to its end; it cannot stop paths with probability 1 − γ
         raise ValueError("termination: environments end episodes themselves; use 'horizon'")
+    from covariant.value import parse_value_function
     if settings["network-dtype"] != "float64" and str(settings.get("policy") or "linear") == "linear" \
-            and not str(settings["value-function"]).startswith("mlp"):
+            and parse_value_function(settings["value-function"])[0] == "linear":
         raise ValueError(f"network-dtype: '{settings['network-dtype']}' sets the type of an mlp policy or value "
                          "function; this run has neither (policy linear, value-function "
                          f"{settings['value-function']})")
