@@ -197,6 +197,8 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
         common["batch_steps"] = batch_steps
     if centre:
         common["centre_advantages"] = True
+    if args.batch_cut and batch_steps is not None:  # kept out of the settings unless given, as the records had them
+        common["batch_cut"] = True
     truncation = args.truncation or TASKS[task].truncation
     if truncation != "end":
         common["truncation"] = truncation
@@ -239,8 +241,9 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
     result = train(seed=seed, callbacks=callbacks, **options)
     seconds = time.perf_counter() - t0
     history = result.history
-    curve = [[int(h["total_steps"]), float(h["J"]) if h.get("J") is not None else None, int(h.get("episodes", 0))]
-             for h in history]
+    # a batch cut at its steps (batch-cut) has J over its whole episodes: weigh it by those
+    curve = [[int(h["total_steps"]), float(h["J"]) if h.get("J") is not None else None,
+              int(h.get("complete_episodes", h.get("episodes", 0)))] for h in history]
     log_std = [[int(h["total_steps"]), h["mean_log_std"]] for h in history if "mean_log_std" in h]
     # the V used on each batch, measured on that batch (fitted on the earlier ones): 1 − Var(R − V)/Var(R)
     explained = [[int(h["total_steps"]), h["value_explained_variance"]] for h in history
@@ -425,6 +428,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--episodes", type=int, default=None, help="ours: episodes per update (default: per task)")
     ap.add_argument("--batch-steps", type=int, default=None,
                     help="ours: a batch of at least N env-steps instead of --episodes (0: episodes; default: per task)")
+    ap.add_argument("--batch-cut", action="store_true",
+                    help="ours, with a batch in env-steps: exactly N steps, the last episode cut (covariant's "
+                         "batch-cut; needs truncation bootstrap)")
     ap.add_argument("--centre-advantages", choices=("yes", "no"), default=None,
                     help="ours: centre the advantages per batch (default: per task)")
     ap.add_argument("--truncation", choices=("end", "bootstrap"), default=None,

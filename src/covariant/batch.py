@@ -156,6 +156,42 @@ class StepBatch(_Counts):
                          summary=dict(self.summary),
                          final_observations=None if self.final_observations is None else self.final_observations[:n])
 
+    def first_steps(self, n_steps: int) -> StepBatch:
+        """The batch's first ``n_steps`` steps, paths in order: the paths before the one that reaches ``n_steps``
+        whole, that one cut after its step ``n_steps − (steps before it) − 1``. A path cut short of its end is not
+        terminated, and its final observation is the one its last kept step led to (row ``[i, kept]`` of the
+        observations), so ``truncation = bootstrap`` continues it by V there, as a path cut at the time limit. A
+        ValueError unless the batch has at least ``n_steps`` steps and final observations."""
+        n = int(n_steps)
+        total = self.n_steps
+        if not 1 <= n <= total:
+            raise ValueError(f"n_steps: must lie in [1, {total}] (the batch's steps), got {n_steps!r}")
+        if self.final_observations is None:
+            raise ValueError("final_observations: cutting a path needs the observation it is cut at")
+        before = np.concatenate([[0], np.cumsum(self.lengths)[:-1]])
+        last = int(np.flatnonzero(before + self.lengths >= n)[0])
+        kept = n - int(before[last])
+        head = self.head(last + 1)
+        if kept == int(self.lengths[last]):
+            return head
+        lengths, terminated = head.lengths.copy(), head.terminated.copy()
+        lengths[last], terminated[last] = kept, False
+        final = head.final_observations.copy()  # type: ignore[union-attr]  # checked above
+        final[last] = self.observations[last, kept]
+        width = max(1, int(lengths.max()))
+        valid = np.arange(width)[None, :] < lengths[:, None]
+
+        def trim(value: NDArray[Any] | None) -> NDArray[Any] | None:
+            if value is None:
+                return None
+            out = np.array(value[:, :width])
+            out[~valid] = 0
+            return out
+
+        return StepBatch(observations=trim(head.observations), actions=trim(head.actions), rewards=trim(head.rewards),
+                         lengths=lengths, terminated=terminated, states=trim(head.states), summary=dict(self.summary),
+                         final_observations=final)
+
     @staticmethod
     def concatenate(parts: list[StepBatch]) -> StepBatch:
         """Consecutive ranges of one batch as one batch, padded to the longest path of all."""

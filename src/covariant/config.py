@@ -80,6 +80,9 @@ OPTIONS: tuple[Option, ...] = (
     _o("batch-steps", "int", "environment: each iteration's batch is the fewest episodes, in order, with at least "
        "this many env-steps in all (and at least 2), instead of a fixed number (default: none, episodes)", minimum=2,
        problems=("env",), metavar="N"),
+    _o("batch-cut", "bool", "batch-steps: make each batch exactly N env-steps, as TRPO's fixed rollouts, cutting the "
+       "episode that reaches N there; it continues by V at the observation it is cut at (needs truncation bootstrap) "
+       "(default: whole episodes)", False, problems=("env",)),
     _o("step", "step", "step rule backtracking, constant or metric-length with its size α or ε "
        "(e.g. backtracking:0.05, or a bare size)",
        {"model": "backtracking:0.02", "env": "backtracking:0.05", "tetris": "metric-length:0.2"},

@@ -37,8 +37,8 @@ from numpy.typing import ArrayLike, NDArray
 
 from covariant.batch import PathSums, StepBatch
 from covariant.critics import CriticFit, enac_from_sums, lstdq_fit, lstdq_from_terms
-from covariant.estimators import (Estimate, Reduction, estimate, exact_fisher_rows, step_trial, trial_outcomes,
-                                  trial_terms)
+from covariant.estimators import (Estimate, Reduction, estimate, exact_fisher_rows, standard_errors, step_trial,
+                                  trial_outcomes, trial_terms)
 from covariant.metric import Metric
 from covariant.policies.base import check_theta
 from covariant.samplers.streams import VALUE_FIT, StreamKey
@@ -155,7 +155,18 @@ class SampledSource:
     the key and θ alone, as every path does, so not on how many are sampled at once. They are sampled in pieces
     (``sampler.sample(…, first_path=…)``): two paths, then as many as their mean length says still fit; the steps
     of paths sampled beyond the batch are counted (:attr:`Evidence.discarded_steps`) but not used. Such batches
-    keep their paths (the ``paths`` gather)."""
+    keep their paths (the ``paths`` gather).
+
+    With ``batch_cut`` as well, the batch is exactly the first ``batch_steps`` steps of those paths
+    (:meth:`StepBatch.first_steps`), as TRPO's fixed rollouts of 2048 steps are: the path that reaches the count
+    is cut there, not terminated, and continues by V at the observation it is cut at (so it needs ``truncation =
+    bootstrap``). Its pieces are as many paths as the longest so far says fit in what is missing, each stopped at
+    the steps still missing (``max_length``), so the rest of a cut path is not stepped; what a piece did step
+    beyond the cut (a path longer than any before it) is counted as discarded. Every
+    batch then costs ``batch_steps`` env-steps, where whole episodes overshoot by half an episode on average. J is
+    the mean return of the batch's whole episodes (figure ``complete_episodes``), the cut path's partial return
+    left out; ``horizon`` is the sampler's episode cap, which tells a path cut by the batch from one ended by the
+    time limit."""
 
     sampler: Any
     reduction: Reduction
@@ -163,6 +174,7 @@ class SampledSource:
     seed: int
     gather: str = "auto"
     batch_steps: int | None = None
+    batch_cut: bool = False
 
     _resolved: list[tuple[Any, str]] = field(default_factory=list, init=False, repr=False, compare=False)
 
@@ -186,26 +198,61 @@ class SampledSource:
             if self.gather == "statistics":
                 raise ValueError("gather: a batch measured in steps (batch-steps) keeps its paths; use 'paths' or "
                                  "'auto'")
+        if self.batch_cut:
+            if self.batch_steps is None:
+                raise ValueError("batch-cut: cuts a batch measured in steps; give batch-steps")
+            if self.reduction.settings.truncation != "bootstrap":
+                raise ValueError("batch-cut: the cut path continues by V at the observation it is cut at; needs "
+                                 "truncation 'bootstrap'")
+            horizon = getattr(self.sampler, "horizon", None)
+            if horizon is None:
+                raise ValueError("batch-cut: needs a sampler with an episode cap (horizon)")
+            if self.batch_steps <= horizon:
+                raise ValueError(f"batch-cut: batch-steps ({self.batch_steps}) must exceed the horizon ({horizon}), "
+                                 "so that every batch holds a whole episode")
         if self.gather == "statistics":
             self.reduction.check_sums()
 
     def _sample_steps(self, policy: Any, theta: NDArray[np.float64], key: StreamKey) -> tuple[StepBatch, int]:
-        """The batch of at least ``batch_steps`` steps (class docstring) and the steps sampled beyond it."""
+        """The batch of at least ``batch_steps`` steps (exactly that many with ``batch_cut``; class docstring) and
+        the steps sampled beyond it."""
         assert self.batch_steps is not None
         parts: list[StepBatch] = []
         lengths = np.zeros(0, dtype=np.int64)
-        while (keep := steps_prefix(lengths, self.batch_steps)) is None:
+
+        def enough() -> bool:
+            if self.batch_cut:
+                return int(lengths.sum()) >= self.batch_steps
+            return steps_prefix(lengths, self.batch_steps) is not None
+
+        while not enough():
             # first two paths, then as many as their mean length says fit in what is missing (the last piece is
             # then mostly one path): the pieces, like the paths, depend on this iteration alone, so a resumed run
-            # discards the same steps
-            need = 2 if not lengths.size else math.floor((self.batch_steps - int(lengths.sum()))
-                                                          / max(float(lengths.mean()), 1.0))
-            part = self.sampler.sample(policy, theta, max(need, 1), key, first_path=lengths.size)
+            # discards the same steps. A cut batch sizes its pieces by the longest path so far, so that a piece
+            # seldom steps paths beyond the cut: the last piece is one path, stopped where the batch ends.
+            missing = self.batch_steps - int(lengths.sum())
+            per_path = float(2 * lengths.max() if self.batch_cut else lengths.mean()) if lengths.size else 1.0
+            need = 2 if not lengths.size else math.floor(missing / max(per_path, 1.0))
+            options = {"max_length": missing} if self.batch_cut else {}
+            part = self.sampler.sample(policy, theta, max(need, 1), key, first_path=lengths.size, **options)
             parts.append(part)
             lengths = np.concatenate([lengths, part.lengths.astype(np.int64)])
         whole = parts[0] if len(parts) == 1 else StepBatch.concatenate(parts)
+        if self.batch_cut:
+            batch = whole.first_steps(self.batch_steps)
+            return batch, int(lengths.sum()) - batch.n_steps
+        keep = steps_prefix(lengths, self.batch_steps)
+        assert keep is not None
         batch = whole if keep == whole.n_paths else whole.head(keep)
         return batch, int(lengths[keep:].sum())
+
+    def _complete(self, batch: StepBatch) -> NDArray[np.bool_]:
+        """(N,) which paths of a cut batch are whole episodes: all but a last one that stopped before both its
+        termination and the horizon (the one the batch cut)."""
+        complete = np.ones(batch.n_paths, dtype=bool)
+        last = batch.n_paths - 1
+        complete[last] = bool(batch.terminated[last]) or int(batch.lengths[last]) >= int(self.sampler.horizon)
+        return complete
 
     def evidence(self, policy: Any, theta: NDArray[np.float64], iteration: int) -> Evidence:
         key = StreamKey.for_iteration(self.seed, iteration)
@@ -220,6 +267,9 @@ class SampledSource:
         figures: dict[str, Any] = {"mean_length": float(batch.lengths.mean()), **batch.summary}
         if self.batch_steps is not None:
             figures["discarded_steps"] = discarded
+        complete = self._complete(batch) if self.batch_cut and isinstance(batch, StepBatch) else None
+        if complete is not None:
+            figures["complete_episodes"] = int(complete.sum())
         values = batch.rewards if isinstance(batch, StepBatch) else batch.values
         if not np.all(np.isfinite(values)) or (isinstance(batch, StepBatch) and batch.observations.dtype.kind == "f"
                                                 and not np.all(np.isfinite(batch.observations))):
@@ -251,7 +301,12 @@ class SampledSource:
             return lstdq_from_terms(matrix.sum(axis=0), vector.sum(axis=0), int(rows.sum()), policy.n_params,
                                     reduction.objective)
 
-        return Evidence(J=g.value, J_stderr=_finite(g.value_stderr), gradient=g.gradient, gradient_stderr=g.stderr,
+        J, J_stderr = g.value, _finite(g.value_stderr)
+        if complete is not None:  # the cut path's return is a part of one: J over the whole episodes
+            whole = est.sums.values[complete]
+            J = float(whole.mean())
+            J_stderr = _finite(float(standard_errors(whole[:, None])[0])) if whole.size > 1 else None
+        return Evidence(J=J, J_stderr=J_stderr, gradient=g.gradient, gradient_stderr=g.stderr,
                         metric=est.metric, n_paths=batch.n_paths, n_steps=batch.n_steps, trial=trial, critic=critic,
                         cheap_trial=keeps, figures=figures, discarded_steps=discarded)
 

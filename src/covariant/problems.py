@@ -121,7 +121,7 @@ def _source(sampler: Any, settings: dict[str, Any], reduction: Reduction) -> Sam
 
         sampler = RaySampler(sampler, workers=settings["workers"], address=settings["ray-address"])
     return SampledSource(sampler, reduction, settings["episodes"], settings["seed"], settings["gather"],
-                         settings.get("batch-steps"))
+                         settings.get("batch-steps"), bool(settings.get("batch-cut", False)))
 
 
 def _or_none(value: Callable[[NDArray[np.float64]], float]) -> Callable[[NDArray[np.float64]], float | None]:

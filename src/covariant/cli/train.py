@@ -176,8 +176,11 @@ def _train_into(args: argparse.Namespace, console: Any, folder: Any, settings: d
                                        "files": {k: str(v) for k, v in paths.items()}}))
         return 0
     accepted = sum(bool(h.get("accepted")) for h in result.history)
-    batch = (f"batches of ≥ {settings['batch-steps']} steps" if settings.get("batch-steps") is not None
-             else f"{settings['episodes']} episodes")
+    if settings.get("batch-steps") is None:
+        batch = f"{settings['episodes']} episodes"
+    else:
+        batch = (f"batches of {settings['batch-steps']} steps (the last episode cut)" if settings.get("batch-cut")
+                 else f"batches of ≥ {settings['batch-steps']} steps")
     console.print(f"[bold]{shown(label)}[/bold]: {settings['method']} gradient, step {settings['step']}, "
                   f"{len(result.history)} iterations × {batch} "
                   f"({last.get('total_steps', 0)} steps), {accepted} steps accepted")

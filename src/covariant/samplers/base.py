@@ -80,9 +80,13 @@ class SamplerBase:
     def __getstate__(self) -> dict[str, Any]:
         return {**self.__dict__, "_kept": None}  # kept paths stay where they were sampled
 
-    def sample_packed(self, policy: Any, theta: ArrayLike, n_paths: int, rng: StreamKey, first_path: int = 0) -> Any:
-        """What a worker sends back for a range of paths (:meth:`unpack` restores the batch)."""
-        return self.sample(policy, theta, n_paths, rng, first_path)
+    def sample_packed(self, policy: Any, theta: ArrayLike, n_paths: int, rng: StreamKey, first_path: int = 0,
+                      max_length: int | None = None) -> Any:
+        """What a worker sends back for a range of paths (:meth:`unpack` restores the batch); ``max_length`` as the
+        sampler's ``sample`` takes it (given only when set: not every sampler stops paths early)."""
+        if max_length is None:
+            return self.sample(policy, theta, n_paths, rng, first_path)
+        return self.sample(policy, theta, n_paths, rng, first_path, max_length=max_length)
 
     def unpack(self, packed: Any) -> StepBatch:
         return packed  # type: ignore[no-any-return]

@@ -165,6 +165,11 @@ class RaySampler:
         """Whether the workers keep their ranges' paths for the step checks (as the wrapped sampler does)."""
         return bool(getattr(self.inner, "keeps_paths", False))
 
+    @property
+    def horizon(self) -> int | None:
+        """The wrapped sampler's episode cap (None when it has none)."""
+        return getattr(self.inner, "horizon", None)
+
     def check_policy(self, policy: Any) -> None:
         self.inner.check_policy(policy)
 
@@ -202,9 +207,11 @@ class RaySampler:
             detail = re.sub(r"\x1b\[[0-9;]*m", "", " ".join(str(cause).split()))[:300]
             raise ValueError(f"backend: the Ray sampling tasks failed ({type(cause).__name__}: {detail})") from None
 
-    def sample(self, policy: Any, theta: ArrayLike, n_paths: int, rng: StreamKey, first_path: int = 0) -> StepBatch:
+    def sample(self, policy: Any, theta: ArrayLike, n_paths: int, rng: StreamKey, first_path: int = 0,
+               max_length: int | None = None) -> StepBatch:
         """As the wrapped sampler's ``sample``; ``rng`` must be a :class:`StreamKey` (a generator cannot be split)."""
-        parts = self._map("sample_packed", policy, theta, n_paths, rng, first_path)
+        options = {} if max_length is None else {"max_length": max_length}
+        parts = self._map("sample_packed", policy, theta, n_paths, rng, first_path, **options)
         return StepBatch.concatenate([self.inner.unpack(p) for p in parts])
 
     def sample_sums(self, policy: Any, theta: ArrayLike, n_paths: int, rng: StreamKey, reduction: Reduction,

@@ -269,11 +269,16 @@ class VectorEnvSampler(SamplerBase):
         return N, first
 
     def sample(self, policy: Any, theta: ArrayLike, n_paths: int, rng: np.random.Generator | StreamKey,
-               first_path: int = 0, greedy: bool = False) -> StepBatch:
-        """Episodes first_path … first_path + n_paths − 1 of the keyed batch under π_θ (its mode with ``greedy``)."""
+               first_path: int = 0, greedy: bool = False, max_length: int | None = None) -> StepBatch:
+        """Episodes first_path … first_path + n_paths − 1 of the keyed batch under π_θ (its mode with ``greedy``).
+
+        ``max_length`` stops each one after that many steps (not terminated; the uniforms keep the horizon's layout,
+        so the steps it keeps are the episode's first ones): a batch cut at a number of steps
+        (:class:`covariant.loop.SampledSource`) need not step the rest of its last episode."""
         N, first = self._request(policy, n_paths, rng, first_path)
         draw = policy.bind_sampler(check_theta(theta, policy.n_params), greedy)
         T, E, m = self.horizon, self.num_envs, self.uniforms_per_step
+        stop = T if max_length is None else min(T, check_count(max_length, "max_length"))
         L = 1 + T * m
         stream = UniformStream(rng)
         stream.preload(N * L)
@@ -317,7 +322,7 @@ class VectorEnvSampler(SamplerBase):
                                               active)
             rew_buf[ep, ts] = reward if lockstep else reward[active]
             step[active] += 1
-            ended = term | trunc | (step >= T)  # an idle copy that is not stepped keeps step 0 and no end
+            ended = term | trunc | (step >= stop)  # an idle copy that is not stepped keeps step 0 and no end
             if not ended.any():
                 continue
             reset_seeds = [0] * E
@@ -336,7 +341,7 @@ class VectorEnvSampler(SamplerBase):
         width = max(1, int(lengths.max()))
         return StepBatch(observations=feat_buf[:, :width], actions=act_buf[:, :width], rewards=rew_buf[:, :width],
                          lengths=lengths, terminated=terminated,
-                         summary={"truncated_episodes": int((~terminated & (lengths < T)).sum())},
+                         summary={"truncated_episodes": int((~terminated & (lengths < stop)).sum())},
                          final_observations=final_buf)
 
 

@@ -55,10 +55,11 @@ class LQRSampler(VectorEnvSampler):
                 and self._clip is None and max(self.obs_dim, self.n_actions, self.features.n_features) <= _MAX_COMPILED)
 
     def sample(self, policy: Any, theta: ArrayLike, n_paths: int, rng: np.random.Generator | StreamKey,
-               first_path: int = 0, greedy: bool = False) -> StepBatch:
-        """Episodes first_path … first_path + n_paths − 1 of the keyed batch under π_θ (its mode with ``greedy``)."""
-        if not self.compiled_for(policy):
-            return super().sample(policy, theta, n_paths, rng, first_path, greedy)
+               first_path: int = 0, greedy: bool = False, max_length: int | None = None) -> StepBatch:
+        """Episodes first_path … first_path + n_paths − 1 of the keyed batch under π_θ (its mode with ``greedy``);
+        episodes stopped at ``max_length`` are stepped through the parent (the same episodes, their first steps)."""
+        if not self.compiled_for(policy) or (max_length is not None and max_length < self.horizon):
+            return super().sample(policy, theta, n_paths, rng, first_path, greedy, max_length)
         from covariant.samplers._lqr_kernel import lqr_episodes
         N, first = self._request(policy, n_paths, rng, first_path)
         theta = check_theta(theta, policy.n_params)
