@@ -270,29 +270,37 @@ def child(command: list[str], threads: int, env: dict[str, str] | None = None) -
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
+def ours_child_options(args: argparse.Namespace) -> list[str]:
+    """The command-line options that give a child process (``--one``) the parent's settings for ours' learners."""
+    passed = ["--tol", str(args.tol), "--baseline", args.baseline,
+              "--gae-lambda", str(args.gae_lambda), "--beta", str(args.beta), "--value-function",
+              args.value_function, "--rbf", args.rbf]
+    if args.step is not None:
+        passed += ["--step", str(args.step)]
+    if args.damping is not None:
+        passed += ["--damping", str(args.damping)]
+    if args.episodes:
+        passed += ["--episodes", str(args.episodes)]
+    if args.batch_steps is not None:
+        passed += ["--batch-steps", str(args.batch_steps)]
+    if args.centre_advantages is not None:
+        passed += ["--centre-advantages", args.centre_advantages]
+    if args.truncation is not None:
+        passed += ["--truncation", args.truncation]
+    if args.network_dtype != "float64":
+        passed += ["--network-dtype", args.network_dtype]
+    if args.value_lr is not None:
+        passed += ["--value-lr", str(args.value_lr)]
+    if args.batch_cut:
+        passed += ["--batch-cut"]
+    return passed
+
+
 def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Namespace) -> dict[str, Any]:
     """One run of ``learner`` in its own process; the row of the record."""
     threads = ["--threads", str(args.threads)]
     if learner.startswith("covariant-"):
-        passed = ["--tol", str(args.tol), "--baseline", args.baseline,
-                  "--gae-lambda", str(args.gae_lambda), "--beta", str(args.beta), "--value-function",
-                  args.value_function, "--rbf", args.rbf]
-        if args.step is not None:
-            passed += ["--step", str(args.step)]
-        if args.damping is not None:
-            passed += ["--damping", str(args.damping)]
-        if args.episodes:
-            passed += ["--episodes", str(args.episodes)]
-        if args.batch_steps is not None:
-            passed += ["--batch-steps", str(args.batch_steps)]
-        if args.centre_advantages is not None:
-            passed += ["--centre-advantages", args.centre_advantages]
-        if args.truncation is not None:
-            passed += ["--truncation", args.truncation]
-        if args.network_dtype != "float64":
-            passed += ["--network-dtype", args.network_dtype]
-        if args.value_lr is not None:
-            passed += ["--value-lr", str(args.value_lr)]
+        passed = ours_child_options(args)
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
         data = child([sys.executable, str(Path(__file__).resolve()), "--one", learner, task, str(seed), str(budget),
                       *threads, *passed], args.threads, env)

@@ -155,3 +155,30 @@ def test_gathering_pieces_refuses_mixed_settings_unless_the_superseded_runs_are_
     for bad in (f"{again}:CartPole-v1:covariant-rbf", f"{old}:Nope-v0:covariant-rbf", "covariant-rbf"):
         with pytest.raises(ValueError, match="--skip"):
             bench_deeprl.parse_skip([bad], [old, new])
+
+
+@pytest.mark.parametrize("argv", [
+    [],
+    ["--batch-steps", "2048", "--batch-cut", "--network-dtype", "float32", "--value-lr", "3e-4"],
+    ["--step", "0.05", "--damping", "0.3", "--episodes", "4", "--centre-advantages", "no", "--truncation", "end",
+     "--tol", "0.01", "--gae-lambda", "0.9", "--beta", "0.98", "--rbf", "64:2"],
+])
+def test_a_child_run_gets_every_setting_of_the_parent(argv):
+    """The options passed to a child process (``--one``) rebuild the parent's settings for every learner and task:
+    an option the parent reads but does not pass on would silently run the child with its default."""
+    parent = bench_deeprl.parser().parse_args(argv)
+    child = bench_deeprl.parser().parse_args(bench_deeprl.ours_child_options(parent))
+    for learner in ("covariant-mlp", "covariant-linear", "covariant-rbf"):
+        for task in ("Walker2d-v5", "Pendulum-v1"):
+            assert bench_deeprl.ours_settings(learner, task, child) == bench_deeprl.ours_settings(learner, task, parent)
+
+
+def test_batch_cut_is_kept_out_of_the_settings_unless_given():
+    default = bench_deeprl.parser().parse_args([])
+    assert "batch_cut" not in bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", default)
+    cut = bench_deeprl.parser().parse_args(["--batch-steps", "2048", "--batch-cut"])
+    options = bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", cut)
+    assert options["batch_cut"] and options["batch_steps"] == 2048
+    alone = bench_deeprl.parser().parse_args(["--batch-cut"])  # classic control's batches are episodes: no cut
+    assert "batch_cut" not in bench_deeprl.ours_settings("covariant-mlp", "Pendulum-v1", alone)
+    assert bench_deeprl.ours_settings("covariant-mlp", "Walker2d-v5", alone)["batch_cut"]
