@@ -212,6 +212,9 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
         common["network_dtype"] = args.network_dtype  # kept out of float64 runs' settings, as the records had them
     if args.value_lr is not None and args.baseline == "value":
         common["value_lr"] = args.value_lr
+    for name in ("value_targets", "value_adam"):  # kept out of the settings unless given, as the records had them
+        if getattr(args, name) is not None and args.baseline == "value":
+            common[name] = getattr(args, name)
     if learner == "covariant-mlp":
         return {**common, "policy": "mlp:64,64", "damping": task_damping(task, args)}
     if learner == "covariant-linear":
@@ -293,6 +296,10 @@ def ours_child_options(args: argparse.Namespace) -> list[str]:
         passed += ["--value-lr", str(args.value_lr)]
     if args.batch_cut:
         passed += ["--batch-cut"]
+    if args.value_targets is not None:
+        passed += ["--value-targets", args.value_targets]
+    if args.value_adam is not None:
+        passed += ["--value-adam", args.value_adam]
     return passed
 
 
@@ -455,6 +462,11 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--gae-lambda", type=float, default=0.95, help="ours, baseline value: GAE's λ")
     ap.add_argument("--value-lr", type=float, default=None,
                     help="ours, value-function mlp: Adam's learning rate (default: covariant's, 1e-3)")
+    ap.add_argument("--value-targets", choices=("popart", "raw"), default=None,
+                    help="ours, value-function mlp: V's targets PopArt-normalised or raw (default: covariant's, popart)")
+    ap.add_argument("--value-adam", choices=("reset", "keep"), default=None,
+                    help="ours, value-function mlp: a fresh Adam per fit or one for the run (default: covariant's, "
+                         "reset)")
     ap.add_argument("--beta", type=float, default=0.99, help="ours: GPOMDP's trace β (TRPO's γ)")
     ap.add_argument("--rbf", default="256:8:std",
                     help="covariant-rbf: COUNT:BANDWIDTH[:std] of the Fourier features (fourier:… of --features)")

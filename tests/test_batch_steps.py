@@ -158,3 +158,155 @@ def test_cli_says_why_steps_were_refused(tmp_path, capsys):
     rc = main(["train", "--env", "CartPole-v1", "--policy", "mlp:8", "--episodes", "2", "--iterations", "2",
                "--out", str(tmp_path / "y")])
     assert rc == 0 and "refused" not in capsys.readouterr().out
+
+
+# ---- batch-cut: exactly batch-steps env-steps, the last episode cut (TRPO's fixed rollouts) -------------------------
+
+CUT = dict(CARTPOLE, truncation="bootstrap", rollout="gymnasium", batch_cut=True, horizon=100)
+
+
+def test_first_steps_cuts_the_path_that_reaches_the_count():
+    """By hand on a batch of three paths (lengths 3, 4, 2): the first 5 steps are path 0 whole and path 1's first
+    2, which is not terminated and ends at its observation 2 (the one its step 1 led to); padding is zero."""
+    from covariant.batch import StepBatch
+
+    obs = np.arange(3 * 4 * 2, dtype=float).reshape(3, 4, 2) + 1.0
+    lengths = np.array([3, 4, 2])
+    mask = np.arange(4)[None, :] < lengths[:, None]
+    obs[~mask] = 0.0
+    batch = StepBatch(observations=obs, actions=np.ones((3, 4, 1)) * mask[..., None], rewards=mask * 1.0,
+                      lengths=lengths, terminated=np.array([True, True, False]),
+                      final_observations=np.full((3, 2), -1.0))
+    cut = batch.first_steps(5)
+    assert cut.n_steps == 5 and cut.lengths.tolist() == [3, 2] and cut.terminated.tolist() == [True, False]
+    np.testing.assert_array_equal(cut.final_observations, [[-1.0, -1.0], obs[1, 2]])
+    np.testing.assert_array_equal(cut.observations[1, :2], obs[1, :2])
+    assert cut.horizon == 3 and not cut.observations[1, 2:].any() and not cut.rewards[1, 2:].any()
+    exact = batch.first_steps(7)  # path 1 ends exactly at the count: whole, still terminated
+    assert exact.lengths.tolist() == [3, 4] and exact.terminated.tolist() == [True, True]
+    np.testing.assert_array_equal(exact.final_observations, [[-1.0, -1.0], [-1.0, -1.0]])
+    for bad in (0, 10):
+        with pytest.raises(ValueError, match="n_steps"):
+            batch.first_steps(bad)
+
+
+def test_a_path_stopped_at_max_length_is_the_first_steps_of_the_whole_one():
+    """The sampler's ``max_length`` keeps each episode's first steps: the same observations, actions and rewards as
+    the whole episode's, not terminated, ending at the observation after its last step; the compiled CartPole
+    rollout gives the same through its parent."""
+    from covariant.samplers.cartpole import CartPoleSampler
+
+    run = train(**{**CUT, "batch_steps": 600}, iterations=0)
+    sampler, policy, theta = run.parts.source.sampler, run.parts.policy, run.parts.theta0
+    key = StreamKey.for_iteration(4, 0)
+    whole = sampler.sample(policy, theta, 6, key)
+    stopped = sampler.sample(policy, theta, 6, key, max_length=9)
+    assert np.all(stopped.lengths == np.minimum(whole.lengths, 9))
+    long = whole.lengths > 9
+    assert long.any() and not stopped.terminated[long].any()
+    np.testing.assert_array_equal(stopped.final_observations[long], whole.observations[long, 9])
+    np.testing.assert_array_equal(stopped.observations, whole.observations[:, :9])
+    np.testing.assert_array_equal(stopped.rewards, whole.rewards[:, :9])
+    linear = train(env="CartPole-v1", seed=4, iterations=0).parts
+    compiled = linear.source.sampler
+    assert isinstance(compiled, CartPoleSampler) and compiled.compiled_for(linear.policy)
+    full = compiled.sample(linear.policy, linear.theta0 + 0.1, 5, key)
+    short = compiled.sample(linear.policy, linear.theta0 + 0.1, 5, key, max_length=7)
+    assert np.all(short.lengths == np.minimum(full.lengths, 7))
+    np.testing.assert_array_equal(short.actions, full.actions[:, :7])
+
+
+@pytest.mark.parametrize("num_envs", [1, 3])
+def test_a_cut_batch_is_the_first_steps_of_the_keyed_episodes(num_envs):
+    """Iteration 0 by hand: 60 episodes of the stream sampled at once and cut to their first 300 steps give the
+    batch's gradient, whatever the copies; J is the mean return of its whole episodes; no step is discarded."""
+    from covariant.estimators import estimate
+
+    options = dict(CUT, batch_steps=300, num_envs=num_envs)
+    run = train(**options, iterations=0)
+    source, policy, theta = run.parts.source, run.parts.policy, run.parts.theta0
+    many = source.sampler.sample(policy, theta, 60, StreamKey.for_iteration(options["seed"], 0))
+    expected = many.first_steps(300)
+    est = estimate(policy, theta, expected, source.reduction)  # with V as it is before the batch's fit
+    evidence = source.evidence(policy, theta, 0)
+    assert evidence.n_steps == 300 and evidence.n_paths == expected.n_paths
+    assert expected.lengths[-1] < many.lengths[expected.n_paths - 1]  # this seed's batch does cut a path
+    assert evidence.figures["complete_episodes"] == expected.n_paths - 1 and evidence.discarded_steps == 0
+    np.testing.assert_array_equal(evidence.gradient, est.gradient.gradient)
+    assert evidence.J == pytest.approx(float(many.returns()[:expected.n_paths - 1].mean()), rel=1e-12)
+
+
+def test_the_cut_path_continues_by_v_at_the_observation_it_is_cut_at():
+    """The cut path's last λ-return target is r + β·V(o_cut) where the same path ended there would give r alone: the
+    difference is β·V at its final observation, whatever λ."""
+    from dataclasses import replace
+
+    from covariant.estimators import estimate
+
+    run = train(**{**CUT, "batch_steps": 300, "beta": 0.99}, iterations=0)
+    source, policy, theta = run.parts.source, run.parts.policy, run.parts.theta0
+    batch = source.sampler.sample(policy, theta, 60, StreamKey.for_iteration(4, 0)).first_steps(300)
+    last, kept = batch.n_paths - 1, int(batch.lengths[-1])
+    ended = replace(batch, terminated=np.concatenate([batch.terminated[:-1], [True]]))
+    cut_est, ended_est = (estimate(policy, theta, b, source.reduction) for b in (batch, ended))
+    V = source.reduction.value_function
+    v_cut = float(V.predict_rows(batch.final_observations[-1:], batch.lengths[-1:])[0])
+    difference = cut_est.value_targets[last, kept - 1] - ended_est.value_targets[last, kept - 1]
+    assert abs(v_cut) > 1e-6 and difference == pytest.approx(0.99 * v_cut, rel=1e-9)
+
+
+def test_a_cut_run_is_the_same_for_any_number_of_copies_resumed_and_on_ray(tmp_path):
+    from covariant.training import resume
+
+    options = dict(CUT, batch_steps=250, iterations=4)
+    runs = [train(**options, num_envs=n) for n in (1, 4)]
+    assert runs[0].theta.tobytes() == runs[1].theta.tobytes()
+    assert comparable(runs[0].history) == comparable(runs[1].history)
+    history = runs[0].history
+    assert all(h["steps"] == 250 for h in history)
+    assert history[-1]["total_steps"] == sum(h["steps"] + h["discarded_steps"] for h in history)
+
+    class Crash(Exception):
+        pass
+
+    def crash(state):
+        if state.iteration == 1:
+            raise Crash
+
+    with pytest.raises(Crash):
+        train(**options, num_envs=2, out=str(tmp_path / "run"), checkpoint_every=1, callbacks=[crash])
+    resumed, _ = resume(tmp_path / "run")
+    assert resumed.theta.tobytes() == runs[0].theta.tobytes()
+    assert comparable(resumed.history) == comparable(history)
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
+    try:
+        remote = train(**options, num_envs=2, backend="ray", workers=2)
+    finally:
+        ray.shutdown()
+    assert remote.theta.tobytes() == runs[0].theta.tobytes()
+    assert comparable(remote.history) == comparable(history)
+
+
+@pytest.mark.parametrize("extra,message", [
+    (["--batch-cut"], "batch-cut: cuts a batch measured in steps; give batch-steps"),
+    (["--batch-cut", "--batch-steps", "800", "--baseline", "value", "--value-function", "mlp:8"],
+     "batch-cut: the cut path continues by V at the observation it is cut at; needs truncation 'bootstrap'"),
+    (["--batch-cut", "--batch-steps", "500", "--baseline", "value", "--value-function", "mlp:8", "--truncation",
+      "bootstrap", "--rollout", "gymnasium"], "batch-cut: batch-steps (500) must exceed the horizon (500)"),
+])
+def test_batch_cut_errors(tmp_path, capsys, extra, message):
+    rc = main(["train", "--env", "CartPole-v1", *extra, "--iterations", "1", "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert rc == 2 and message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()
+
+
+def test_cli_summary_names_the_cut_batch(tmp_path, capsys):
+    rc = main(["train", "--env", "CartPole-v1", "--policy", "mlp:8", "--baseline", "value", "--value-function",
+               "mlp:8", "--truncation", "bootstrap", "--rollout", "gymnasium", "--batch-steps", "600", "--batch-cut",
+               "--iterations", "2", "--out", str(tmp_path / "x")])
+    out = " ".join(capsys.readouterr().out.split())
+    assert rc == 0 and "2 iterations × batches of 600 steps (the last episode cut) (1200 steps)" in out
+    rows = [json.loads(line) for line in (tmp_path / "x" / "history.jsonl").read_text().splitlines()]
+    assert [r["steps"] for r in rows] == [600, 600] and all(r["complete_episodes"] < r["episodes"] for r in rows)

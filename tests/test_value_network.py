@@ -256,3 +256,106 @@ def test_cli_errors(tmp_path, capsys, extra, message):
 def test_parse_value_function():
     assert parse_value_function("linear") == ("linear", ())
     assert parse_value_function("mlp:64,32") == ("mlp", (64, 32))
+
+
+# ---- TRPO's critic: raw targets and one Adam for the run ------------------------------------------------------------
+
+def _fit_by_hand(value, batches, seeds):
+    """An independent fit of ``value``'s network to raw targets: one torch Adam over the flat weights for all the
+    batches, each step on the mean squared error of a minibatch (autograd), the orders drawn as the fit draws them."""
+    import torch
+
+    params = list(value.net.parameters())
+    flat = torch.cat([p.detach().reshape(-1) for p in params]).clone().requires_grad_(True)
+    optimizer = torch.optim.Adam([flat], lr=value.learning_rate)
+    sizes = [p.numel() for p in params]
+
+    def forward(x):
+        named = {name: piece.view(p.shape) for (name, p), piece in
+                 zip(value.net.named_parameters(), torch.split(flat, sizes))}
+        return torch.func.functional_call(value.net, named, (x,))[:, 0]
+
+    for (obs, targets, mask), seed in zip(batches, seeds):
+        rng = np.random.default_rng(seed)
+        x = torch.from_numpy(value._inputs(obs, mask))
+        y = torch.from_numpy(targets[mask])
+        for _ in range(value.epochs):
+            order = torch.from_numpy(rng.permutation(y.numel()))
+            xs, ys = x[order], y[order]
+            for start in range(0, y.numel(), value.minibatch):
+                optimizer.zero_grad()
+                loss = ((forward(xs[start:start + value.minibatch]) - ys[start:start + value.minibatch]) ** 2).mean()
+                loss.backward()
+                optimizer.step()
+    return flat.detach().numpy()
+
+
+def _raw_batches(n):
+    out = []
+    for k in range(n):
+        obs, mask = _observations(300 + k, N=12)
+        out.append((obs, _known_value(obs, mask) / 1000.0, mask))
+    return out
+
+
+def test_keep_is_one_adam_over_every_fit_and_raw_fits_the_targets_as_they_are():
+    """Three fits with ``targets = raw`` and ``adam = keep`` give the weights of one Adam stepped through all their
+    minibatches (autograd, built here), to rounding; (μ, σ) stay (0, 1). With ``adam = reset`` the later fits
+    differ from it: each restarts Adam's moments."""
+    batches, seeds = _raw_batches(3), (11, 12, 13)
+    kept = NetworkValue(3, (16,), epochs=2, learning_rate=1e-2, minibatch=32, seed=3, targets="raw", adam="keep")
+    reset = NetworkValue(3, (16,), epochs=2, learning_rate=1e-2, minibatch=32, seed=3, targets="raw")
+    expected = _fit_by_hand(NetworkValue(3, (16,), epochs=2, learning_rate=1e-2, minibatch=32, seed=3), batches, seeds)
+    for (obs, targets, mask), seed in zip(batches, seeds):
+        for value in (kept, reset):
+            value.fit(obs, targets, mask, np.random.default_rng(seed))
+    assert (kept.mu, kept.sigma) == (0.0, 1.0)
+    np.testing.assert_allclose(kept.state_arrays()["weights"], expected, rtol=1e-9, atol=1e-12)
+    assert np.abs(reset.state_arrays()["weights"] - expected).max() > 1e-4
+    minibatches = sum(2 * -(-int(mask.sum()) // 32) for _, _, mask in batches)  # 2 passes of ⌈n/32⌉ each
+    assert kept.state_arrays()["adam_steps"][0] == minibatches
+
+
+def test_kept_moments_round_trip_through_the_state_arrays_and_refuse_what_does_not_fit():
+    batches = _raw_batches(2)
+    make = lambda: NetworkValue(3, (16,), epochs=2, learning_rate=1e-2, minibatch=32, seed=3, adam="keep")  # noqa: E731
+    whole, first = make(), make()
+    assert set(whole.state_arrays()) == {"weights", "normalisation", "adam_moments", "adam_steps"}
+    for value in (whole, first):
+        value.fit(*batches[0], rng=np.random.default_rng(1))
+    second = make()
+    second.load_state_arrays(first.state_arrays())
+    for value in (whole, second):
+        value.fit(*batches[1], rng=np.random.default_rng(2))
+    assert whole.state_arrays()["weights"].tobytes() == second.state_arrays()["weights"].tobytes()
+    state = whole.state_arrays()
+    for name, bad, message in (("adam_moments", state["adam_moments"][:, :3], "adam_moments"),
+                               ("adam_steps", np.array([1.5]), "adam_steps"),
+                               ("adam_moments", -np.abs(state["adam_moments"]) - 1, "adam_moments")):
+        with pytest.raises(ValueError, match=message):
+            make().load_state_arrays({**state, name: bad})
+    with pytest.raises(ValueError, match="adam_moments"):
+        make().load_state_arrays({k: v for k, v in state.items() if not k.startswith("adam")})
+    for option, message in (({"targets": "scaled"}, "value-targets"), ({"adam": "always"}, "value-adam")):
+        with pytest.raises(ValueError, match=message):
+            NetworkValue(3, (16,), **option)
+
+
+def test_a_run_with_trpos_critic_resumes_bit_identical(tmp_path):
+    options = dict(CARTPOLE, iterations=3, gae_lambda=0.95, value_targets="raw", value_adam="keep")
+    local = train(**options)
+    assert not np.array_equal(local.theta, train(**dict(CARTPOLE, iterations=3, gae_lambda=0.95)).theta)
+    out = tmp_path / "run"
+
+    class Crash(Exception):
+        pass
+
+    def crash(state):
+        if state.iteration == 1:
+            raise Crash
+
+    with pytest.raises(Crash):
+        train(**options, out=str(out), checkpoint_every=1, callbacks=[crash])
+    resumed, _ = resume(out)
+    assert resumed.theta.tobytes() == local.theta.tobytes()
+    assert comparable(resumed.history) == comparable(local.history)

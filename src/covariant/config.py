@@ -108,6 +108,10 @@ OPTIONS: tuple[Option, ...] = (
     _o("value-lr", "float", "value-function mlp: Adam's learning rate", 1e-3, minimum=0.0, exclusive=True,
        problems=("env",)),
     _o("value-minibatch", "int", "value-function mlp: steps per Adam minibatch", 128, minimum=1, problems=("env",)),
+    _o("value-targets", "str", "value-function mlp: fit the λ-returns PopArt-normalised (popart) or as they are "
+       "(raw, TRPO's critic)", "popart", choices=("popart", "raw"), problems=("env",)),
+    _o("value-adam", "str", "value-function mlp: a fresh Adam for each fit (reset) or one Adam for the run, its "
+       "moments carried from fit to fit (keep, TRPO's critic)", "reset", choices=("reset", "keep"), problems=("env",)),
     _o("metric", "str", "metric estimator", "per-step", choices=("per-step", "algorithm1")),
     _o("metric-scale", "str", "path: the path metric; step: normalised per visited step (TRPO's mean KL)",
        {"model": "path", "env": "path", "tetris": "step"}, choices=("path", "step")),

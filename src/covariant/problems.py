@@ -308,7 +308,8 @@ def _with_value_function(reduction: Reduction, settings: dict[str, Any], n_featu
     # continued past the time limit (truncation bootstrap) the value is the state's alone: no time input
     time_scale = None if settings["truncation"] == "bootstrap" else horizon
     value = NetworkValue(n_features, hidden, settings["activation"], settings["value-epochs"], settings["value-lr"],
-                         settings["value-minibatch"], seed=seed, time_scale=time_scale, dtype=settings["network-dtype"])
+                         settings["value-minibatch"], seed=seed, time_scale=time_scale, dtype=settings["network-dtype"],
+                         targets=settings["value-targets"], adam=settings["value-adam"])
     return dataclasses.replace(reduction, value_function=value)
 
 

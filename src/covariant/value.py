@@ -23,8 +23,16 @@ V = μ + σ·f(x). Before each fit μ and σ become the targets' mean and standa
 rescaled so that V does not change (PopArt, van Hasselt et al. 2016), so returns of any scale are fitted at the
 same learning rate.
 
-The weights and (μ, σ) are the run's only state beyond θ and the iteration; :meth:`NetworkValue.state_arrays` gives
-them to checkpoints (:mod:`covariant.checkpoint`), so a resumed run ends bit-identical to an unbroken one.
+Two choices bring the fit to TRPO's critic (sb3-contrib's, and the original's): ``targets = "raw"`` fits the
+λ-returns as they are (μ = 0 and σ = 1 throughout, no PopArt), and ``adam = "keep"`` keeps one Adam for the run, its
+moment estimates and step count carried from each fit to the next, where the default (``"reset"``) starts a fresh
+Adam each fit, whose first steps, with both moments estimated from a single minibatch, move every weight by about
+the learning rate whatever its gradient (Kingma & Ba 2015, §3: the effective step is bounded by the rate, and
+reaches it when the gradient is steady).
+
+The weights and (μ, σ), and with ``adam = "keep"`` Adam's moments and step count, are the run's only state beyond θ
+and the iteration; :meth:`NetworkValue.state_arrays` gives them to checkpoints (:mod:`covariant.checkpoint`), so a
+resumed run ends bit-identical to an unbroken one.
 """
 
 from __future__ import annotations
@@ -36,13 +44,18 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["TIME_SCALE", "NetworkValue", "explained_variance", "parse_value_function", "popart_rescale"]
+__all__ = ["ADAM_STATES", "TIME_SCALE", "VALUE_TARGETS", "NetworkValue", "explained_variance", "parse_value_function",
+           "popart_rescale"]
 
 TIME_SCALE = 100.0
 """The default time scale of V's input t / time_scale when no horizon is given (that of the linear feature baseline,
 :func:`covariant.estimators.value_features`); the pipeline gives the episode cap (module docstring)."""
 
 _SIGMA_FLOOR = 1e-6
+VALUE_TARGETS = ("popart", "raw")
+"""How V's targets are scaled for the fit: PopArt-normalised (the default), or as they are (TRPO's critic)."""
+ADAM_STATES = ("reset", "keep")
+"""Whether each fit starts a fresh Adam (the default) or continues the run's one (TRPO's critic)."""
 
 
 def parse_value_function(spec: str) -> tuple[str, tuple[int, ...]]:
@@ -85,16 +98,23 @@ class NetworkValue:
     without a time input (``truncation = bootstrap``: with the cut paths continued past the time limit the value
     is a function of the state alone); the weights are initialised orthogonally (output gain 1) from a torch
     generator seeded by ``seed``. ``dtype`` ("float64" or "float32") is the type the network computes and is fitted
-    in; its inputs, predictions, (μ, σ) and :meth:`state_arrays` are float64 either way."""
+    in; its inputs, predictions, (μ, σ) and :meth:`state_arrays` are float64 either way. ``targets`` (one of
+    :data:`VALUE_TARGETS`) and ``adam`` (one of :data:`ADAM_STATES`): the module docstring."""
 
     def __init__(self, n_inputs: int, hidden: Sequence[int], activation: str = "tanh", epochs: int = 10,
                  learning_rate: float = 1e-3, minibatch: int = 128, seed: int = 0,
-                 time_scale: float | None = TIME_SCALE, dtype: str = "float64") -> None:
+                 time_scale: float | None = TIME_SCALE, dtype: str = "float64", targets: str = "popart",
+                 adam: str = "reset") -> None:
         import torch
 
         from covariant.policies.neural import DTYPES, MLP, init_mlp
         if dtype not in DTYPES:
             raise ValueError(f"network-dtype: must be one of {', '.join(DTYPES)}, got {dtype!r}")
+        if targets not in VALUE_TARGETS:
+            raise ValueError(f"value-targets: must be one of {', '.join(VALUE_TARGETS)}, got {targets!r}")
+        if adam not in ADAM_STATES:
+            raise ValueError(f"value-adam: must be one of {', '.join(ADAM_STATES)}, got {adam!r}")
+        self.targets, self.adam = targets, adam
         for name, value, low in (("value-epochs", epochs, 0), ("value-minibatch", minibatch, 1),
                                  ("n_inputs", n_inputs, 1)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
@@ -114,13 +134,20 @@ class NetworkValue:
         init_mlp(self.net, torch.Generator().manual_seed(int(seed)), output_gain=1.0)
         self.net.to(DTYPES[dtype])  # initialised in float64, so both types start from the same (rounded) weights
         self.mu, self.sigma = 0.0, 1.0
+        size = sum(p.numel() for p in self.net.parameters())
+        # adam = "keep": Adam's first and second moment estimates (flat, in the parameters' order) and its step count
+        self._moments = (np.zeros(size), np.zeros(size), 0)
 
     # --- state ----------------------------------------------------------------------------------------------------
 
     def state_arrays(self) -> dict[str, NDArray[np.float64]]:
         """The weights (flat, in the module's parameter order) and (μ, σ): what a checkpoint keeps."""
         flat = np.concatenate([p.detach().double().numpy().ravel() for p in self.net.parameters()])
-        return {"weights": flat, "normalisation": np.array([self.mu, self.sigma])}
+        arrays = {"weights": flat, "normalisation": np.array([self.mu, self.sigma])}
+        if self.adam == "keep":
+            first, second, steps = self._moments
+            arrays.update(adam_moments=np.stack([first, second]), adam_steps=np.array([float(steps)]))
+        return arrays
 
     def load_state_arrays(self, arrays: dict[str, NDArray[np.float64]]) -> None:
         """Restore :meth:`state_arrays`; a ValueError naming the array if a size or value is wrong."""
@@ -131,12 +158,21 @@ class NetworkValue:
             raise ValueError(f"value weights: expected {size} finite values for V's network, got shape {flat.shape}")
         if norm.shape != (2,) or not np.all(np.isfinite(norm)) or not norm[1] > 0:
             raise ValueError("value normalisation: expected (μ, σ) with σ > 0")
+        if self.adam == "keep":
+            moments, steps = np.asarray(arrays.get("adam_moments")), np.asarray(arrays.get("adam_steps"))
+            if moments.shape != (2, size) or not np.all(np.isfinite(moments)) or np.any(moments[1] < 0):
+                raise ValueError(f"value adam_moments: expected Adam's two moment estimates of {size} finite values "
+                                 f"(value-adam keep), got shape {moments.shape}")
+            if steps.shape != (1,) or not (steps[0] >= 0 and float(steps[0]).is_integer()):
+                raise ValueError("value adam_steps: expected Adam's step count, one integer >= 0 (value-adam keep)")
         with self._torch.no_grad():
             offset = 0
             for p in params:
                 p.copy_(self._torch.from_numpy(flat[offset:offset + p.numel()].reshape(p.shape).copy()))
                 offset += p.numel()
         self.mu, self.sigma = float(norm[0]), float(norm[1])
+        if self.adam == "keep":
+            self._moments = (moments[0].copy(), moments[1].copy(), int(steps[0]))
 
     # --- prediction and fit ---------------------------------------------------------------------------------------
 
@@ -197,13 +233,15 @@ class NetworkValue:
             return {"value_loss": None}
         if not np.all(np.isfinite(y)):
             raise ValueError("value-function: the λ-return targets are not finite")
-        new = (float(y.mean()), max(float(y.std()), _SIGMA_FLOOR))
-        last = self.net.layers[-1]
-        with torch.no_grad():
-            w, b = popart_rescale(last.weight.double().numpy(), last.bias.double().numpy(), (self.mu, self.sigma), new)
-            last.weight.copy_(torch.from_numpy(w))  # copy_ casts to the network's dtype
-            last.bias.copy_(torch.from_numpy(b))
-        self.mu, self.sigma = new
+        if self.targets == "popart":
+            new = (float(y.mean()), max(float(y.std()), _SIGMA_FLOOR))
+            last = self.net.layers[-1]
+            with torch.no_grad():
+                w, b = popart_rescale(last.weight.double().numpy(), last.bias.double().numpy(), (self.mu, self.sigma),
+                                      new)
+                last.weight.copy_(torch.from_numpy(w))  # copy_ casts to the network's dtype
+                last.bias.copy_(torch.from_numpy(b))
+            self.mu, self.sigma = new
         xt = torch.from_numpy(x.astype(self._np_dtype, copy=False))
         yt = torch.from_numpy(((y - self.mu) / self.sigma).astype(self._np_dtype, copy=False))
         # One flat parameter vector with the layers as views into it: the backward product writes its gradient in
@@ -216,6 +254,11 @@ class NetworkValue:
             views[name] = flat[offset:offset + p.numel()].view(p.shape)
             offset += p.numel()
         optimizer = torch.optim.Adam([flat], lr=self.learning_rate, fused=True)
+        if self.adam == "keep" and self._moments[2] > 0:  # continue the run's Adam where the last fit left it
+            first, second, steps = self._moments
+            optimizer.state[flat] = {"step": torch.tensor(float(steps), dtype=torch.float32),
+                                     "exp_avg": torch.from_numpy(first.astype(self._np_dtype)),
+                                     "exp_avg_sq": torch.from_numpy(second.astype(self._np_dtype))}
         n = y.size
         with torch.no_grad():
             for _ in range(self.epochs):
@@ -227,5 +270,9 @@ class NetworkValue:
                     optimizer.step()
             for name, p in named.items():
                 p.copy_(views[name])
+        if self.adam == "keep" and flat in optimizer.state:
+            state = optimizer.state[flat]
+            self._moments = (state["exp_avg"].double().numpy().copy(), state["exp_avg_sq"].double().numpy().copy(),
+                             int(state["step"].item()))
         residual = self.mu + self.sigma * self._raw(x) - y
         return {"value_loss": float(np.mean(residual ** 2))}
