@@ -199,6 +199,8 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
         common["centre_advantages"] = True
     if args.batch_cut and batch_steps is not None:  # kept out of the settings unless given, as the records had them
         common["batch_cut"] = True
+    if args.damped_length:
+        common["damped_length"] = True
     truncation = args.truncation or TASKS[task].truncation
     if truncation != "end":
         common["truncation"] = truncation
@@ -296,6 +298,8 @@ def ours_child_options(args: argparse.Namespace) -> list[str]:
         passed += ["--value-lr", str(args.value_lr)]
     if args.batch_cut:
         passed += ["--batch-cut"]
+    if args.damped_length:
+        passed += ["--damped-length"]
     if args.value_targets is not None:
         passed += ["--value-targets", args.value_targets]
     if args.value_adam is not None:
@@ -453,6 +457,8 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--damping", type=float, default=None,
                     help="covariant-mlp: CG damping (default: per task, TRPO's in ours' units)")
     ap.add_argument("--tol", type=float, default=1e-3, help="ours: CG relative tolerance")
+    ap.add_argument("--damped-length", action="store_true",
+                    help="ours: measure the step in the damped metric G + δI, as TRPO's step size (damped-length)")
     ap.add_argument("--network-dtype", choices=("float64", "float32"), default="float64",
                     help="ours: the floating-point type of the policy network and V (covariant's network-dtype)")
     ap.add_argument("--step", type=float, default=None,

@@ -108,3 +108,44 @@ def test_step_rule_values_are_the_step_functions():
         make_step_rule("huge", 0.5)
     with pytest.raises(ValueError, match="step: must be a finite number > 0"):
         Constant(0.0)
+
+
+def test_damped_metric_is_g_plus_delta_i_in_every_operation():
+    """Against the dense G + δI built here: products, squared lengths, solves (with extra damping), scaling."""
+    from covariant.metric import DampedMetric
+
+    base = BlockDiagonalMetric(random_blocks(rank=2, seed=4))
+    dense = base.to_dense() + 0.3 * np.eye(base.dim)
+    m = DampedMetric(base, 0.3)
+    v = np.random.default_rng(5).standard_normal(m.dim)
+    np.testing.assert_allclose(m.to_dense(), dense, atol=1e-14)
+    np.testing.assert_allclose(m.matvec(v), dense @ v, atol=1e-12)
+    assert m.quadratic(v) == pytest.approx(v @ dense @ v, rel=1e-12)
+    np.testing.assert_allclose(m.solve(v), np.linalg.solve(dense, v), rtol=1e-9)
+    np.testing.assert_allclose(m.solve(v, damping=0.2), np.linalg.solve(dense + 0.2 * np.eye(m.dim), v), rtol=1e-9)
+    np.testing.assert_allclose(m.scaled(2.0).to_dense(), 2.0 * dense, atol=1e-13)
+    for bad in (-1.0, math.nan):
+        with pytest.raises(ValueError, match="damping"):
+            DampedMetric(base, bad)
+
+
+def test_damped_length_measures_the_step_in_the_solved_metric():
+    """With ``damped-length`` the proposed step has Δᵀ(G + δI)Δ = ε² (TRPO's step size), δ the solve's damping, and
+    is shorter than the step of the same direction measured in G; without damping the two are the same."""
+    from covariant.training import train
+
+    options = dict(env="CartPole-v1", policy="mlp:8", episodes=4, iterations=0, damping=0.5, step="metric-length:0.05")
+    parts = train(**options).parts
+    evidence = parts.source.evidence(parts.policy, parts.theta0, 0)
+    plain, damped = (train(**options, damped_length=flag).parts.update for flag in (False, True))
+    step, solved, _, _ = damped(evidence)
+    step_g, _, _, _ = plain(evidence)
+    assert solved.damping == 0.5 and step.accepted and step_g.accepted
+    G = evidence.metric
+    length = G.quadratic(step.delta) + 0.5 * float(step.delta @ step.delta)
+    assert length == pytest.approx(0.05 ** 2, rel=1e-9) and G.quadratic(step_g.delta) == pytest.approx(0.05 ** 2)
+    np.testing.assert_allclose(step.delta / np.linalg.norm(step.delta), step_g.delta / np.linalg.norm(step_g.delta))
+    assert np.linalg.norm(step.delta) < np.linalg.norm(step_g.delta)
+    undamped = train(**{**options, "damping": 0.0, "relative_damping": 0.0}, damped_length=True).parts.update
+    again = train(**{**options, "damping": 0.0, "relative_damping": 0.0}).parts.update
+    np.testing.assert_array_equal(undamped(evidence)[0].delta, again(evidence)[0].delta)

@@ -119,6 +119,8 @@ OPTIONS: tuple[Option, ...] = (
        minimum=0.0, maximum=1.0),
     _o("solver", "str", "linear solver for G⁺g", "auto", choices=("auto", "pinv", "cholesky", "cg", "woodbury")),
     _o("damping", "float", "metric damping δ: solve (G + δI)x = g", 0.0, minimum=0.0),
+    _o("damped-length", "bool", "measure the step's metric length (and the backtracking's) in G + δI, the damped "
+       "metric the direction is solved with, as TRPO's step size does, not in G (§2.4)", False),
     _o("relative-damping", "float", "add ρ·λ_max(G) to the damping (λ_max by Lanczos, each iteration) (default: "
        "1e-4 for a network policy's per-step metric with --damping 0, else 0)", minimum=0.0, metavar="RHO"),
     _o("tol", "float", "CG relative tolerance (default: 1e-10, or 1e-4 with network-dtype float32)", minimum=0.0,

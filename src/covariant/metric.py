@@ -22,7 +22,7 @@ from abc import ABC, abstractmethod
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["DEFAULT_RTOL", "BlockDiagonalMetric", "DenseMetric", "MAX_DENSE_DIM", "Metric", "RowsMetric",
+__all__ = ["DEFAULT_RTOL", "BlockDiagonalMetric", "DampedMetric", "DenseMetric", "MAX_DENSE_DIM", "Metric", "RowsMetric",
            "ScoreMatrixMetric", "natural_gradient", "symmetric_pinv_solve"]
 
 DEFAULT_RTOL = 1e-12
@@ -264,6 +264,42 @@ class RowsMetric(Metric):
     @abstractmethod
     def score_matrix(self) -> ScoreMatrixMetric:
         """The same metric with its rows explicit."""
+
+
+class DampedMetric(Metric):
+    """G + δI of a metric G held in any representation (products through G's own): the matrix a damped natural
+    direction (G + δI)⁻¹∇J is solved with. Measuring a step's length in it, as TRPO does (its step size
+    √(2δ_KL / sᵀ(H + δI)s) uses the damped product), makes a step shorter along the directions where G is small
+    against δ, where the damping also shortened the direction itself."""
+
+    def __init__(self, metric: Metric, damping: float) -> None:
+        if not (np.isfinite(damping) and damping >= 0):
+            raise ValueError(f"damping: must be a finite number >= 0, got {damping!r}")
+        self.metric, self.damping = metric, float(damping)
+
+    @property
+    def dim(self) -> int:
+        return self.metric.dim
+
+    def matvec(self, v: ArrayLike) -> NDArray[np.float64]:
+        v = self._check_vector(v, "v")
+        return self.metric.matvec(v) + self.damping * v
+
+    def quadratic(self, v: ArrayLike) -> float:
+        v = self._check_vector(v, "v")
+        return self.metric.quadratic(v) + self.damping * float(v @ v)
+
+    def to_dense(self) -> NDArray[np.float64]:
+        return self.metric.to_dense() + self.damping * np.eye(self.dim)
+
+    def solve(self, g: ArrayLike, damping: float = 0.0, rtol: float = DEFAULT_RTOL) -> NDArray[np.float64]:
+        return self.metric.solve(g, damping=self.damping + damping, rtol=rtol)
+
+    def scaled(self, factor: float) -> DampedMetric:
+        return DampedMetric(self.metric.scaled(factor), factor * self.damping)
+
+    def __repr__(self) -> str:
+        return f"DampedMetric({self.metric!r}, damping={self.damping:g})"
 
 
 def natural_gradient(metric: Metric, gradient: ArrayLike, damping: float = 0.0,

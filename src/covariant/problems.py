@@ -188,7 +188,8 @@ def _common(settings: dict[str, Any]) -> tuple[Objective, Reduction, Update]:
         make_direction(method, settings["solver"], settings["damping"], cg_tolerance(settings), settings["max-iter"],
                        relative_damping(settings)),
         make_step_rule(rule or default_rule, size or default_size, settings["max-kl"],  # type: ignore
-                       settings["max-backtracks"], settings["shrink"]))
+                       settings["max-backtracks"], settings["shrink"]),
+        damped_length=bool(settings.get("damped-length", False)))
 
 
 def _model_run(settings: dict[str, Any]) -> RunParts:

@@ -26,7 +26,7 @@ from typing import Any, Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from covariant.metric import Metric
+from covariant.metric import DampedMetric, Metric
 from covariant.solvers import SOLVER_METHODS, SolveResult, largest_eigenvalue, solve
 
 __all__ = ["DIRECTIONS", "STEP_RULES", "Backtracking", "Constant", "Critic", "MetricLength", "Natural", "Step",
@@ -295,17 +295,23 @@ class Update:
 
     A natural or critic direction whose solve failed is refused (θ stays put, the reason recorded). The sampled
     KL and surrogate of an accepted step are measured when the rule did not already trial it and the evidence
-    can do so cheaply (from stored steps, or exactly)."""
+    can do so cheaply (from stored steps, or exactly).
+
+    With ``damped_length`` the rule measures the step in G + δI (:class:`~covariant.metric.DampedMetric`), δ the
+    damping the direction was solved with, as TRPO's step size does; by default in G itself (§2.4's constraint)."""
 
     direction: Vanilla | Critic
     rule: StepRule
+    damped_length: bool = False
 
     def __call__(self, evidence: Any) -> tuple[Step, SolveResult, float, float]:
         d, solved = self.direction(evidence)
         if self.direction.name != "vanilla" and not solved.converged:
             step = _reject(d.size, f"solver {solved.method}: {solved.message or 'did not converge'}")
         else:
-            step = self.rule(d, evidence.metric, evidence.trial)
+            damping = float(getattr(solved, "damping", 0.0))
+            metric = DampedMetric(evidence.metric, damping) if self.damped_length and damping > 0 else evidence.metric
+            step = self.rule(d, metric, evidence.trial)
         kl, surrogate = step.kl, step.surrogate_improvement
         if step.accepted and not math.isfinite(kl) and evidence.cheap_trial:
             outcome = evidence.trial(step.delta)
