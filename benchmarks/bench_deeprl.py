@@ -63,7 +63,8 @@ and range of the final return and the wall time over seeds, the wall time over s
 ratios), and every run with its curve (on Box actions also ``log_std``, the policy's mean log σ over the action
 dimensions: ours' after each update, TRPO's of the policy that collected each rollout; with a learned V
 ``explained_variance``, 1 − Var(R − V)/Var(R) of the λ-returns R of each batch by the V fitted before it: ours'
-``value_explained_variance``, TRPO's from its rollout buffer); and one figure per task
+``value_explained_variance``, TRPO's from its rollout buffer; for ours ``kl``, each accepted step's sampled KL);
+and one figure per task
 (median and min–max band over seeds of the return against env-steps) under ``--figures`` (default
 docs/deeprl/TASK.png).
 
@@ -253,6 +254,8 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
     # the V used on each batch, measured on that batch (fitted on the earlier ones): 1 − Var(R − V)/Var(R)
     explained = [[int(h["total_steps"]), h["value_explained_variance"]] for h in history
                  if h.get("value_explained_variance") is not None]
+    # each accepted step's sampled KL (ours' units: the per-step KL of the whole action distribution)
+    kl = [[int(h["total_steps"]), h["kl"]] for h in history if h.get("accepted") and h.get("kl") is not None]
     torch = sys.modules.get("torch")  # imported by the network policy only
     return {"train_steps": int(history[-1]["total_steps"]) if history else 0, "seconds": seconds, "curve": curve,
             "updates": len(history), "accepted": sum(bool(h.get("accepted")) for h in history),
@@ -260,6 +263,7 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
             "cg_iterations_median": st.median(h.get("solver_iterations") or 0 for h in history) if history else None,
             **({"log_std": log_std} if log_std else {}),
             **({"explained_variance": explained} if explained else {}),
+            **({"kl": kl} if kl else {}),
             "settings": {k: v for k, v in options.items() if k not in ("env", "iterations")},
             "torch_threads": torch.get_num_threads() if torch is not None else None}
 
@@ -322,7 +326,7 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
         data = child([args.tianshou_python, str(PEERS / "tianshou_npg.py"), "--env", task, "--seed", str(seed),
                       "--budget", str(budget), *threads], args.threads)
     keep = ("train_steps", "seconds", "curve", "updates", "accepted", "diverged", "cg_iterations_median", "log_std",
-            "explained_variance", "settings", "torch_threads", "version")
+            "explained_variance", "kl", "settings", "torch_threads", "version")
     return {"task": task, "learner": learner, "seed": seed, "budget": budget,
             "final_return": final_return(data["curve"], budget), **{k: data[k] for k in keep if k in data}}
 

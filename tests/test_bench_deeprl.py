@@ -69,6 +69,7 @@ def test_the_log_std_trace_is_the_policys_own_log_sigma(learner):
     expected = [[h["total_steps"], h["value_explained_variance"]] for h in result.history
                 if h.get("value_explained_variance") is not None]
     assert run["explained_variance"] == expected and [s for s, _ in expected] == [2000, 4000, 6000]
+    assert run["kl"] == [[h["total_steps"], h["kl"]] for h in result.history if h["accepted"]] and run["kl"]
 
 
 def test_options_that_default_to_covariants_own_stay_out_of_the_settings_unless_given():
