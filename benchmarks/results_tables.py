@@ -135,6 +135,17 @@ _NETWORK_DTYPE_COLUMNS = (
 )
 """The columns of bench_network_dtype.py's records."""
 
+_STEP_LENGTH_COLUMNS = (
+    Column("task", lambda r: r["task"], align="left"),
+    Column("step measured in", lambda r: r["measure"], align="left"),
+    Column("updates", lambda r: r["updates"]),
+    Column("dᵀGd / dᵀ(G + δI)d (median)", lambda r: r["share_median"], _num(".3f")),
+    Column("sampled KL of the steps (median)", lambda r: r["kl_median"], _num(".4f")),
+    Column("backtracks (mean)", lambda r: r["backtracks_mean"], _num(".2f")),
+    Column("accepted", lambda r: r["accepted"]),
+)
+"""The columns of bench_step_length.py's records."""
+
 TABLES: dict[str, TableSpec] = {
     "exact": TableSpec("exact.json", (
         Column("S", lambda r: r["S"]),
@@ -365,6 +376,7 @@ TABLES: dict[str, TableSpec] = {
     "deeprl-amd-float32": TableSpec("deeprl_amd_float32.json", _DEEPRL_COLUMNS),
     "network-dtype": TableSpec("network_dtype.json", _NETWORK_DTYPE_COLUMNS),
     "network-dtype-1m": TableSpec("network_dtype_1m.json", _NETWORK_DTYPE_COLUMNS),
+    "step-length": TableSpec("step_length.json", _STEP_LENGTH_COLUMNS),
 }
 
 
