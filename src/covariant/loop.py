@@ -17,7 +17,8 @@ the exact J when the source is exact); ``exact_J`` when an exact value is known;
 the accepted step, None where not measured); ``expected_improvement`` (gᵀΔθ); ``solver``, ``solver_residual``,
 ``solver_iterations``, ``solver_converged``, ``solver_damping`` (the δ solved with); ``accepted``, ``reason``,
 ``backtracks``; ``episodes``, ``steps``, ``total_steps`` (every env-step sampled so far, those of episodes a
-batch measured in steps left out included), ``mean_length``, ``discarded_steps`` (such a batch only);
+batch measured in steps left out included), ``mean_length``, ``discarded_steps`` (such a batch only),
+``complete_episodes`` (a batch cut at its steps only: its whole episodes, over which J is taken);
 ``wall_time_iteration`` and ``wall_time_total`` (seconds, the total since the run began, resumed segments
 included); the sampler's own figures (e.g. Tetris' ``pieces``, an environment's ``truncated_episodes``: these
 count every path the sampler ran, so in a batch measured in steps the left-out ones too); and what callbacks add
