@@ -122,6 +122,12 @@ _DEEPRL_COLUMNS = (
 )
 """The columns of bench_deeprl.py's records."""
 
+_DEEPRL_RETURN_COLUMNS = _DEEPRL_COLUMNS[:5] + (
+    Column("final return per seed (seed: return)", lambda r: sorted((x["seed"], x["final_return"]) for x in r["runs"]),
+           lambda v: ", ".join(f"{seed}: {ret:.1f}" for seed, ret in v)),
+)
+"""bench_deeprl.py's records whose learners ran on different machines or loads: the returns only, per seed."""
+
 _NETWORK_DTYPE_COLUMNS = (
     Column("task", lambda r: r["task"], align="left"),
     Column("network-dtype", lambda r: r["dtype"], align="left"),
@@ -377,6 +383,7 @@ TABLES: dict[str, TableSpec] = {
     "network-dtype": TableSpec("network_dtype.json", _NETWORK_DTYPE_COLUMNS),
     "network-dtype-1m": TableSpec("network_dtype_1m.json", _NETWORK_DTYPE_COLUMNS),
     "step-length": TableSpec("step_length.json", _STEP_LENGTH_COLUMNS),
+    "deeprl-cut": TableSpec("deeprl_cut.json", _DEEPRL_RETURN_COLUMNS),
 }
 
 
