@@ -50,11 +50,11 @@ def measured_run(seed: int, iterations: int, options: dict[str, Any]) -> list[di
     rows: list[dict[str, float]] = []
 
     def measured(evidence: Any) -> Any:
-        d, solved = update.direction(evidence)
+        out = update(evidence)
+        step, solved = out[0], out[1]
+        d = solved.x  # the natural direction the step was taken along
         plain = evidence.metric.quadratic(d)
         damped = plain + float(getattr(solved, "damping", 0.0)) * float(d @ d)
-        out = update(evidence)  # solves again: the same direction, the step the run takes
-        step = out[0]
         rows.append({"share": plain / damped if damped > 0 else float("nan"),
                      "kl": float(out[2]) if step.accepted else float("nan"), "backtracks": float(step.backtracks),
                      "accepted": float(step.accepted)})

@@ -161,10 +161,9 @@ class SampledSource:
     With ``batch_cut`` as well, the batch is exactly the first ``batch_steps`` steps of those paths
     (:meth:`StepBatch.first_steps`), as TRPO's fixed rollouts of 2048 steps are: the path that reaches the count
     is cut there, not terminated, and continues by V at the observation it is cut at (so it needs ``truncation =
-    bootstrap``). Its pieces are as many paths as the longest so far says fit in what is missing, each stopped at
-    the steps still missing (``max_length``), so the rest of a cut path is not stepped; what a piece did step
-    beyond the cut (a path longer than any before it) is counted as discarded. Every
-    batch then costs ``batch_steps`` env-steps, where whole episodes overshoot by half an episode on average. J is
+    bootstrap``). Its pieces are as many paths as twice the longest so far says fit in what is missing, each
+    stopped at the steps still missing (``max_length``), so the rest of a cut path is not stepped; what a piece
+    did step beyond the cut (paths longer than any before them) is counted as discarded. Every batch then costs ``batch_steps`` env-steps, where whole episodes overshoot by half an episode on average. J is
     the mean return of the batch's whole episodes (figure ``complete_episodes``), the cut path's partial return
     left out; ``horizon`` is the sampler's episode cap, which tells a path cut by the batch from one ended by the
     time limit."""
@@ -229,7 +228,7 @@ class SampledSource:
         while not enough():
             # first two paths, then as many as their mean length says fit in what is missing (the last piece is
             # then mostly one path): the pieces, like the paths, depend on this iteration alone, so a resumed run
-            # discards the same steps. A cut batch sizes its pieces by the longest path so far, so that a piece
+            # discards the same steps. A cut batch sizes its pieces by twice the longest path so far, so that a piece
             # seldom steps paths beyond the cut: the last piece is one path, stopped where the batch ends.
             missing = self.batch_steps - int(lengths.sum())
             per_path = float(2 * lengths.max() if self.batch_cut else lengths.mean()) if lengths.size else 1.0
