@@ -219,7 +219,10 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
         if getattr(args, name) is not None and args.baseline == "value":
             common[name] = getattr(args, name)
     if learner == "covariant-mlp":
-        return {**common, "policy": "mlp:64,64", "damping": task_damping(task, args)}
+        cg = {"max_iter": args.max_iter} if args.max_iter is not None else {}  # kept out unless given, as records had
+        if args.cg_truncated:
+            cg["cg_truncated"] = True
+        return {**common, "policy": "mlp:64,64", "damping": task_damping(task, args), **cg}
     if learner == "covariant-linear":
         return {**common, "features": "identity", "bias": True}
     return {**common, "features": f"fourier:{args.rbf}", "bias": True}
@@ -304,6 +307,10 @@ def ours_child_options(args: argparse.Namespace) -> list[str]:
         passed += ["--batch-cut"]
     if args.damped_length:
         passed += ["--damped-length"]
+    if args.max_iter is not None:
+        passed += ["--max-iter", str(args.max_iter)]
+    if args.cg_truncated:
+        passed += ["--cg-truncated"]
     if args.value_targets is not None:
         passed += ["--value-targets", args.value_targets]
     if args.value_adam is not None:
@@ -461,6 +468,11 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--damping", type=float, default=None,
                     help="covariant-mlp: CG damping (default: per task, TRPO's in ours' units)")
     ap.add_argument("--tol", type=float, default=1e-3, help="ours: CG relative tolerance")
+    ap.add_argument("--max-iter", type=int, default=None,
+                    help="covariant-mlp: CG's iteration limit (default: covariant's, min(10n, 1000))")
+    ap.add_argument("--cg-truncated", action="store_true",
+                    help="covariant-mlp: take CG's iterate at --max-iter as the direction, TRPO's truncated CG "
+                         "(covariant's cg-truncated)")
     ap.add_argument("--damped-length", action="store_true",
                     help="ours: measure the step in the damped metric G + δI, as TRPO's step size (damped-length)")
     ap.add_argument("--network-dtype", choices=("float64", "float32"), default="float64",

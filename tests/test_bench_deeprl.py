@@ -161,7 +161,7 @@ def test_gathering_pieces_refuses_mixed_settings_unless_the_superseded_runs_are_
 @pytest.mark.parametrize("argv", [
     [],
     ["--batch-steps", "2048", "--batch-cut", "--network-dtype", "float32", "--value-lr", "3e-4", "--value-targets",
-     "raw", "--value-adam", "keep", "--damped-length"],
+     "raw", "--value-adam", "keep", "--damped-length", "--max-iter", "15", "--cg-truncated"],
     ["--step", "0.05", "--damping", "0.3", "--episodes", "4", "--centre-advantages", "no", "--truncation", "end",
      "--tol", "0.01", "--gae-lambda", "0.9", "--beta", "0.98", "--rbf", "64:2"],
 ])

@@ -149,3 +149,27 @@ def test_damped_length_measures_the_step_in_the_solved_metric():
     undamped = train(**{**options, "damping": 0.0, "relative_damping": 0.0}, damped_length=True).parts.update
     again = train(**{**options, "damping": 0.0, "relative_damping": 0.0}).parts.update
     np.testing.assert_array_equal(undamped(evidence)[0].delta, again(evidence)[0].delta)
+
+
+def test_cg_truncated_takes_the_iterate_at_max_iter_and_says_so():
+    """With ``cg-truncated`` a natural solve stopped at ``max-iter`` gives the step (TRPO's truncated CG): the step's
+    direction is CG's K-th iterate, the solve is recorded as not converged; without it the same solve refuses the
+    step; and the option is refused where no CG runs."""
+    from covariant.solvers import solve
+    from covariant.training import train
+
+    options = dict(env="CartPole-v1", policy="mlp:8", episodes=4, iterations=0, damping=0.01, solver="cg",
+                   max_iter=2, tol=1e-12, step="metric-length:0.05")
+    parts = train(**options).parts
+    evidence = parts.source.evidence(parts.policy, parts.theta0, 0)
+    refused, _, _, _ = parts.update(evidence)
+    step, solved, _, _ = train(**options, cg_truncated=True).parts.update(evidence)
+    assert not refused.accepted and "did not converge" in refused.reason
+    assert step.accepted and solved.truncated and not solved.converged and solved.iterations == 2
+    direct = solve(evidence.metric, evidence.gradient, method="cg", damping=0.01, tol=1e-12, max_iter=2).x
+    cosine = float(step.delta @ direct) / (np.linalg.norm(step.delta) * np.linalg.norm(direct))
+    assert cosine == pytest.approx(1.0, abs=1e-9)
+    assert evidence.metric.quadratic(step.delta) == pytest.approx(0.05 ** 2, rel=1e-9)
+    for bad in (dict(solver="pinv"), dict(method="vanilla")):
+        with pytest.raises(ValueError, match="cg-truncated"):
+            train(**{**options, **bad}, cg_truncated=True)

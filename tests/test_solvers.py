@@ -118,6 +118,28 @@ def test_cg_reports_non_convergence_honestly():
     np.testing.assert_allclose(full.x, np.linalg.solve(G, g), rtol=1e-5)
 
 
+def test_truncated_cg_is_the_krylov_minimiser():
+    """CG stopped at K iterations (``truncated``) gives the minimiser of ½xᵀ(G + δI)x − gᵀx over the Krylov space
+    span{g, Ag, …, A^(K−1)g}, A = G + δI (Hestenes & Stiefel) — computed here from an orthonormal basis of that space,
+    independently of CG's recurrences."""
+    rng = np.random.default_rng(11)
+    n, damping = 40, 0.3
+    Q, _ = np.linalg.qr(rng.standard_normal((n, n)))
+    G = (Q * np.logspace(-2, 3, n)) @ Q.T
+    g = rng.standard_normal(n)
+    A = G + damping * np.eye(n)
+    for K in (1, 3, 6):
+        result = solve(DenseMetric(G), g, method="cg", damping=damping, max_iter=K)
+        assert result.truncated and not result.converged and result.iterations == K
+        krylov = np.column_stack([np.linalg.matrix_power(A, j) @ g for j in range(K)])
+        V, _ = np.linalg.qr(krylov)
+        expected = V @ np.linalg.solve(V.T @ A @ V, V.T @ g)
+        np.testing.assert_allclose(result.x, expected, rtol=1e-7, atol=1e-10)
+    done = solve(DenseMetric(G), g, method="cg", damping=damping, tol=1e-10, max_iter=5000)
+    assert done.converged and not done.truncated
+    assert not solve(DenseMetric(G), g, method="pinv", damping=damping).truncated
+
+
 def test_cg_converges_to_min_norm_on_consistent_singular_system():
     rng = np.random.default_rng(9)
     S = rng.standard_normal((10, 50))

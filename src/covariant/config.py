@@ -126,6 +126,8 @@ OPTIONS: tuple[Option, ...] = (
     _o("tol", "float", "CG relative tolerance (default: 1e-10, or 1e-4 with network-dtype float32)", minimum=0.0,
        exclusive=True),
     _o("max-iter", "int", "CG iteration limit (default min(10n, 1000))", minimum=1),
+    _o("cg-truncated", "bool", "natural: a CG solve stopped at --max-iter still gives the direction (truncated CG, "
+       "TRPO's at its 15 iterations), recorded as not converged; without it the step is refused", False),
     _o("critic-lambda", "float", "nac: the critic's trace λ in [0, 1]", 0.0, minimum=0.0, maximum=1.0),
     _o("enac-start-features", "str", "enac: critic of the start, constant or start-state", "constant",
        choices=("constant", "start-state")), _o("scale", "float", "softmax scale λ", 1.0, problems=("model", "env")),

@@ -163,6 +163,9 @@ def _common(settings: dict[str, Any]) -> tuple[Objective, Reduction, Update]:
     if problem != "model" and (method == "nac" or settings["enac-start-features"] != "constant"):
         raise ValueError(f"method: {'environments have' if problem == 'env' else 'Tetris has'} no finite observations "
                          "for a state-value critic; use 'enac' with constant start features")
+    if settings.get("cg-truncated") and (method != "natural" or settings["solver"] not in ("auto", "cg")):
+        raise ValueError("cg-truncated: takes CG's iterate at max-iter for the natural direction; needs method "
+                         f"natural and solver auto or cg, got method {method!r} and solver {settings['solver']!r}")
     if problem != "model" and settings["target-return"] is not None and not settings["eval-episodes"]:
         raise ValueError("target-return: needs evaluations; set eval-episodes >= 1")
     if problem == "tetris":
@@ -186,7 +189,7 @@ def _common(settings: dict[str, Any]) -> tuple[Objective, Reduction, Update]:
     default_rule, default_size = parse_step(next(o for o in OPTIONS if o.name == "step").default_for(problem))
     return objective, reduction, Update(
         make_direction(method, settings["solver"], settings["damping"], cg_tolerance(settings), settings["max-iter"],
-                       relative_damping(settings)),
+                       relative_damping(settings), bool(settings.get("cg-truncated", False))),
         make_step_rule(rule or default_rule, size or default_size, settings["max-kl"],  # type: ignore
                        settings["max-backtracks"], settings["shrink"]),
         damped_length=bool(settings.get("damped-length", False)))

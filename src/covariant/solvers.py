@@ -64,6 +64,8 @@ class SolveResult:
         converged: whether the method succeeded (see the module docstring for direct methods).
         message: empty when fine, otherwise what went wrong.
         damping: the δ of the system solved, (G + δI)x = g (0: the minimum-norm G⁺g).
+        truncated: CG reached its iteration limit with a finite iterate (``converged`` is then False): x is the
+            truncated-CG direction, the minimiser of the quadratic over the Krylov space of that many iterations.
     """
 
     x: NDArray[np.float64]
@@ -73,6 +75,7 @@ class SolveResult:
     converged: bool
     message: str = ""
     damping: float = 0.0
+    truncated: bool = False
 
 
 def relative_residual(metric: Metric, x: NDArray[np.float64], g: NDArray[np.float64], damping: float) -> float:
@@ -139,6 +142,10 @@ def solve_cholesky(metric: Metric, g: NDArray[np.float64], damping: float = 0.0,
     return x, None, ""
 
 
+CG_LIMIT_REACHED = "CG did not converge"
+"""The start of CG's message when it stopped at its iteration limit (:attr:`SolveResult.truncated`)."""
+
+
 def default_cg_max_iter(n: int) -> int:
     """The default CG iteration limit: min(10·n, CG_MAX_ITER_CAP), at least 1."""
     return max(1, min(10 * n, CG_MAX_ITER_CAP))
@@ -167,7 +174,7 @@ def solve_cg(metric: Metric, g: NDArray[np.float64], damping: float = 0.0, tol: 
     x, k = np.asarray(x, dtype=np.float64).reshape(-1), len(count) - 1
     if not np.all(np.isfinite(x)):
         return np.zeros_like(g), k, f"CG broke down after {k} iterations (non-finite iterate)"
-    return x, k, "" if info == 0 else f"CG did not converge in {k} iterations"
+    return x, k, "" if info == 0 else f"{CG_LIMIT_REACHED} in {k} iterations"
 
 
 def solve_woodbury(metric: Metric, g: NDArray[np.float64], damping: float = 0.0,
@@ -268,6 +275,7 @@ def solve(metric: Metric, gradient: ArrayLike, method: str = "auto", damping: fl
         direct = {"pinv": solve_pinv, "cholesky": solve_cholesky, "woodbury": solve_woodbury}[used]
         x, iterations, message = direct(metric, g, damping, rtol)
     residual = relative_residual(metric, x, g, damping)
+    truncated = used == "cg" and message.startswith(CG_LIMIT_REACHED)
     if used == "cg":  # a method failed iff its message is not empty
         if not message and residual > 10 * tol:
             message = f"CG stopped after {iterations} iterations with a true residual above 10·tol"
@@ -277,7 +285,7 @@ def solve(metric: Metric, gradient: ArrayLike, method: str = "auto", damping: fl
         message = (f"{used}: relative residual {residual:.1e} exceeds {DIRECT_RESIDUAL_LIMIT:g}; precision was lost "
                    "(damping is tiny relative to the metric's scale); try method='pinv'")
     return SolveResult(x=x, method=used, residual=residual, iterations=iterations, converged=not message,
-                       message=message, damping=damping)
+                       message=message, damping=damping, truncated=truncated)
 
 
 def largest_eigenvalue(metric: Metric, start: ArrayLike | None = None, rtol: float = 1e-3) -> float:

@@ -226,13 +226,19 @@ class Vanilla:
 
     The system solved is (G + δI)x = g with δ = ``damping`` + ``relative_damping``·λ_max(G) (λ_max by Lanczos from
     the metric's products, :func:`covariant.solvers.largest_eigenvalue`, started from g); δ is in the
-    :class:`SolveResult` (the record's ``solver_damping``)."""
+    :class:`SolveResult` (the record's ``solver_damping``).
+
+    With ``accept_truncated`` a CG solve stopped at ``max_iter`` (:attr:`SolveResult.truncated`) still gives the
+    direction: the truncated-CG step of TRPO (Schulman et al. 2015, which stops CG at a fixed count), whose Krylov
+    space holds the metric's largest-curvature directions first. The record still says the solve did not
+    converge. Without it, such a natural step is refused."""
 
     solver: str = "auto"
     damping: float = 0.0
     tol: float = 1e-10
     max_iter: int | None = None
     relative_damping: float = 0.0
+    accept_truncated: bool = False
     name: str = "vanilla"
 
     def __post_init__(self) -> None:
@@ -279,14 +285,16 @@ class Critic:
 
 
 def make_direction(method: str, solver: str = "auto", damping: float = 0.0, tol: float = 1e-10,
-                   max_iter: int | None = None, relative_damping: float = 0.0) -> Vanilla | Critic:
+                   max_iter: int | None = None, relative_damping: float = 0.0,
+                   accept_truncated: bool = False) -> Vanilla | Critic:
     """The direction named ``method`` (one of :data:`DIRECTIONS`)."""
     if method not in DIRECTIONS:
         raise ValueError(f"method: unknown '{method}' (choose from {', '.join(DIRECTIONS)})")
     if method in ("enac", "nac"):
         return Critic(method)
     return (Natural if method == "natural" else Vanilla)(solver=solver, damping=damping, tol=tol, max_iter=max_iter,
-                                                         relative_damping=relative_damping)
+                                                         relative_damping=relative_damping,
+                                                         accept_truncated=accept_truncated)
 
 
 @dataclass(frozen=True)
@@ -306,7 +314,8 @@ class Update:
 
     def __call__(self, evidence: Any) -> tuple[Step, SolveResult, float, float]:
         d, solved = self.direction(evidence)
-        if self.direction.name != "vanilla" and not solved.converged:
+        usable = solved.converged or (getattr(self.direction, "accept_truncated", False) and solved.truncated)
+        if self.direction.name != "vanilla" and not usable:
             step = _reject(d.size, f"solver {solved.method}: {solved.message or 'did not converge'}")
         else:
             damping = float(getattr(solved, "damping", 0.0))
