@@ -22,11 +22,12 @@ Learners (``--learners``):
 
 * ``covariant-mlp`` — ``covariant.training.train(env=…, policy="mlp:64,64")``: the natural gradient with the per-step
   metric normalised per visited step (TRPO's mean KL) as the exact Gauss–Newton product, CG with TRPO's damping to
-  relative tolerance 1e-3, the backtracking step (below), GPOMDP with GAE(λ = 0.95) advantages from a learned 64-64
-  tanh V(o, t/T), T the time limit (``value-function mlp:64,64``: fitted on each batch by 10 passes of Adam, learning
-  rate 1e-3, minibatches of 128 steps — TRPO's critic — and used on the next) and trace β = 0.99 (TRPO's γ), the
-  finite objective, the env's own time limit; weights from the run's seed. On MuJoCo an episode cut at the time limit
-  continues by β·V of its last observation instead (``truncation bootstrap``, V(o) without the time input;
+  relative tolerance 1e-3, the backtracking step (below), GPOMDP with
+  GAE(λ = 0.95) advantages from a learned 64-64 tanh V(o, t/T), T the time limit (``value-function mlp:64,64``:
+  fitted on each batch by 10 passes of Adam, learning rate 1e-3, minibatches of 128 steps — TRPO's critic — and used
+  on the next) and trace β = 0.99 (TRPO's γ), the finite objective, the env's own time limit; weights from the run's
+  seed. On MuJoCo an episode cut at the time limit continues by β·V of its last observation instead (``truncation
+  bootstrap``, V(o) without the time input;
   ``--truncation end`` gives the finite V(o, t/T) of the record until 2026-12-17, HISTORY.md). ``--baseline mean
   --beta 1 --gae-lambda 1`` gives the per-time mean baseline of the earlier record (HISTORY.md).
 * ``covariant-linear`` — a linear policy over the raw observations with a constant feature (softmax for Discrete,
@@ -139,8 +140,9 @@ MUJOCO = Task(1_000_000, 2, shrink=0.8, batch_steps=2000, centre=True, trpo_regi
 its trust region and damping (:func:`trpo_region`), its line-search factor (0.8), its normalised advantages
 (centred: their scale does not change a step of fixed KL) and its bootstrap at the time limit (``truncation
 bootstrap``: an episode cut at 1000 steps continues by β·V(o) of its last observation, V without a time input, as
-sb3's rollout buffer adds γ·V(terminal observation) on a truncation). CG is solved to relative residual 1e-3, not
-stopped at TRPO's 15 iterations: stopping it at 0.1 (``--tol 0.1``) was measured and not taken (HISTORY.md)."""
+sb3's rollout buffer adds γ·V(terminal observation) on a truncation). CG is solved to relative residual 1e-3 (a
+median of 39–83 iterations), not stopped at TRPO's 15 iterations: stopping it at residual 0.1 (``--tol 0.1``) and
+TRPO's truncated CG (``--max-iter 15 --cg-truncated``) were measured and not taken (HISTORY.md, RESULTS.md)."""
 
 TASKS: dict[str, Task] = {
     "CartPole-v1": Task(100_000, 10), "Acrobot-v1": Task(100_000, 10), "Pendulum-v1": Task(200_000, 10),
@@ -219,7 +221,7 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
         if getattr(args, name) is not None and args.baseline == "value":
             common[name] = getattr(args, name)
     if learner == "covariant-mlp":
-        cg = {"max_iter": args.max_iter} if args.max_iter is not None else {}  # kept out unless given, as records had
+        cg: dict[str, Any] = {"max_iter": args.max_iter} if args.max_iter is not None else {}  # out unless given
         if args.cg_truncated:
             cg["cg_truncated"] = True
         return {**common, "policy": "mlp:64,64", "damping": task_damping(task, args), **cg}
@@ -334,23 +336,25 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
                       "--budget", str(budget), *threads], args.threads)
     keep = ("train_steps", "seconds", "curve", "updates", "accepted", "diverged", "cg_iterations_median", "log_std",
             "explained_variance", "kl", "settings", "torch_threads", "version")
-    return {"task": task, "learner": learner, "seed": seed, "budget": budget,
+    return {"task": task, "learner": learner, "seed": seed, "budget": budget, "cpu": machine_meta()["cpu"],
             "final_return": final_return(data["curve"], budget), **{k: data[k] for k in keep if k in data}}
 
 
 def summarize(runs: list[dict[str, Any]], tasks: list[str], learners: list[str]) -> list[dict[str, Any]]:
     """One row per task and learner: median and range of the final return and of the wall time over seeds, and the
-    median over seeds of the wall time / sb3 TRPO's on the same seed."""
+    median over seeds of the wall time / sb3 TRPO's on the same seed and the same machine (a run's ``cpu``; None,
+    the runs of records older than that field, matches None); None where no seed has such a pair."""
     rows = []
     for task in tasks:
-        trpo = {r["seed"]: r["seconds"] for r in runs if r["task"] == task and r["learner"] == "sb3-trpo"}
+        trpo = {(r["seed"], r.get("cpu")): r["seconds"] for r in runs
+                if r["task"] == task and r["learner"] == "sb3-trpo"}
         for learner in learners:
             mine = [r for r in runs if r["task"] == task and r["learner"] == learner]
             if not mine:
                 continue
             finals = [r["final_return"] for r in mine if r["final_return"] is not None]
             walls = [r["seconds"] for r in mine]
-            ratios = [r["seconds"] / trpo[r["seed"]] for r in mine if r["seed"] in trpo]
+            ratios = [r["seconds"] / trpo[r["seed"], r.get("cpu")] for r in mine if (r["seed"], r.get("cpu")) in trpo]
             rows.append({"task": task, "learner": learner, "seeds": len(mine), "budget": mine[0]["budget"],
                          "final_median": statistics.median(finals) if finals else None,
                          "final_min": min(finals) if finals else None, "final_max": max(finals) if finals else None,
@@ -429,6 +433,15 @@ def check_gathered(runs: list[dict[str, Any]]) -> None:
         seen.setdefault(key, run)
 
 
+def source_cpu(meta: dict[str, Any]) -> str | None:
+    """The machine of a record's runs that lack their own ``cpu``: its meta's, or for a gathered record (whose
+    meta's ``cpu`` is the gathering machine) its sources' when they all agree; None when they do not."""
+    if "sources" not in meta:
+        return meta.get("cpu")
+    cpus = {source_cpu(m) for m in meta["sources"]}
+    return cpus.pop() if len(cpus) == 1 else None
+
+
 def gather(args: argparse.Namespace) -> None:
     """``--from``: the runs of several records of this script as one record (its meta lists theirs) and figures."""
     metas, runs = [], []
@@ -437,7 +450,9 @@ def gather(args: argparse.Namespace) -> None:
         data = json.loads(Path(source).read_text(encoding="utf-8"))
         left_out = skip.get(source, set())
         metas.append({**data["meta"], **({"left_out": sorted(f"{t}:{ln}" for t, ln in left_out)} if left_out else {})})
-        runs += [run for row in data["rows"] for run in row["runs"] if (run["task"], run["learner"]) not in left_out]
+        cpu = source_cpu(data["meta"])
+        runs += [{**run, "cpu": run.get("cpu", cpu)} for row in data["rows"] for run in row["runs"]
+                 if (run["task"], run["learner"]) not in left_out]
     check_gathered(runs)
     tasks = [t for t in TASKS if any(r["task"] == t for r in runs)]
     learners = [name for name in LEARNERS if any(r["learner"] == name for r in runs)]

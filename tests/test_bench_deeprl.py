@@ -37,6 +37,33 @@ def test_summary_ratios_are_per_seed_against_trpo():
     assert trpo["wall_over_trpo"] is None and trpo["wall_median"] == 20.0
 
 
+def test_wall_ratios_pair_runs_of_the_same_machine_only():
+    """A wall ratio pairs ours and TRPO's runs of one seed on one machine (``cpu``); runs of two machines are not
+    paired, and a record's runs take its machine, a gathered record's its sources' when they agree."""
+    runs = [{"task": "T", "learner": "sb3-trpo", "seed": s, "budget": 10, "final_return": 1.0, "seconds": 10.0,
+             "cpu": "A"} for s in (0, 1)]
+    runs += [{"task": "T", "learner": "covariant-mlp", "seed": s, "budget": 10, "final_return": 1.0, "seconds": w,
+              "cpu": c} for s, w, c in ((0, 3.0, "A"), (1, 1.0, "B"))]
+    assert bench_deeprl.summarize(runs, ["T"], ["covariant-mlp"])[0]["wall_over_trpo"] == pytest.approx(0.3)
+    assert bench_deeprl.summarize(runs[1:], ["T"], ["covariant-mlp"])[0]["wall_over_trpo"] is None
+    assert bench_deeprl.source_cpu({"cpu": "A"}) == "A"
+    assert bench_deeprl.source_cpu({"cpu": "G", "sources": [{"cpu": "A"}, {"cpu": "A", "sources": [{"cpu": "A"}]}]}) \
+        == "A"
+    assert bench_deeprl.source_cpu({"cpu": "G", "sources": [{"cpu": "A"}, {"cpu": "B"}]}) is None
+
+
+def test_truncated_cg_is_kept_out_of_the_settings_unless_given():
+    """``--max-iter`` and ``--cg-truncated`` reach covariant-mlp's settings only when given (the records' runs before
+    them still match a rerun's), and never the linear policies' (solved exactly)."""
+    parse = bench_deeprl.parser().parse_args
+    default = bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", parse([]))
+    assert "max_iter" not in default and "cg_truncated" not in default
+    given = bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", parse(["--max-iter", "15", "--cg-truncated"]))
+    assert given == {**default, "max_iter": 15, "cg_truncated": True}
+    linear = bench_deeprl.ours_settings("covariant-linear", "Hopper-v5", parse(["--max-iter", "15", "--cg-truncated"]))
+    assert "max_iter" not in linear and "cg_truncated" not in linear
+
+
 def test_one_run_of_ours_logs_its_curve_from_the_real_environment():
     args = bench_deeprl.parser().parse_args(["--learners", "covariant-linear", "--episodes", "4"])
     row = bench_deeprl.run_one("covariant-linear", "CartPole-v1", 0, 300, args)

@@ -173,3 +173,13 @@ def test_cg_truncated_takes_the_iterate_at_max_iter_and_says_so():
     for bad in (dict(solver="pinv"), dict(method="vanilla")):
         with pytest.raises(ValueError, match="cg-truncated"):
             train(**{**options, **bad}, cg_truncated=True)
+
+
+def test_cli_refuses_cg_truncated_where_no_cg_runs(tmp_path, capsys):
+    from covariant.cli import main
+
+    rc = main(["train", "--env", "CartPole-v1", "--cg-truncated", "--solver", "pinv", "--iterations", "1",
+               "--episodes", "2", "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "cg-truncated: " in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert not (tmp_path / "x").exists()
