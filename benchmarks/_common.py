@@ -41,9 +41,14 @@ def provenance() -> dict[str, Any]:
 
 
 def machine_meta(**extra: Any) -> dict[str, Any]:
-    """Date (UTC), CPU model, visible CPUs and library versions, plus ``extra``."""
+    """Date (UTC), CPU model, visible CPUs and library versions (scipy's None where it is not installed, as in the
+    peers' venvs), plus ``extra``."""
     import numpy as np
-    import scipy
+    try:
+        import scipy
+        scipy_version: str | None = scipy.__version__
+    except ImportError:
+        scipy_version = None
 
     cpu = platform.processor() or platform.machine()
     try:
@@ -54,7 +59,7 @@ def machine_meta(**extra: Any) -> dict[str, Any]:
     except OSError:
         pass
     return {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d"), "cpu": cpu, "cpus_visible": os.cpu_count(),
-            "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy.__version__,
+            "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy_version,
             **provenance(), **extra}
 
 
