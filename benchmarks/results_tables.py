@@ -152,6 +152,16 @@ _STEP_LENGTH_COLUMNS = (
 )
 """The columns of bench_step_length.py's records."""
 
+_TRPO_STEPS_COLUMNS = (
+    Column("task", lambda r: r["task"], align="left"),
+    Column("updates", lambda r: r["updates"]),
+    Column("sᵀHs / sᵀ(H + δI)s (median)", lambda r: r["share"], _num(".3f")),
+    Column("cosine with the converged solve (median)", lambda r: r["cosine"], _num(".4f")),
+    Column("KL per dimension, sb3's (median)", lambda r: r["mean_per_dimension"], _num(".4f")),
+    Column("KL per step, ours' units (median)", lambda r: r["per_step"], _num(".4f")),
+)
+"""The columns of peers/sb3_trpo_kl.py's records: sb3-contrib TRPO's own steps."""
+
 TABLES: dict[str, TableSpec] = {
     "exact": TableSpec("exact.json", (
         Column("S", lambda r: r["S"]),
@@ -384,6 +394,9 @@ TABLES: dict[str, TableSpec] = {
     "network-dtype-1m": TableSpec("network_dtype_1m.json", _NETWORK_DTYPE_COLUMNS),
     "step-length": TableSpec("step_length.json", _STEP_LENGTH_COLUMNS),
     "deeprl-cut": TableSpec("deeprl_cut.json", _DEEPRL_RETURN_COLUMNS),
+    "deeprl-cg": TableSpec("deeprl_cg.json", _DEEPRL_RETURN_COLUMNS),
+    "step-length-cg": TableSpec("step_length_cg.json", _STEP_LENGTH_COLUMNS),
+    "trpo-steps": TableSpec("trpo_steps.json", _TRPO_STEPS_COLUMNS),
 }
 
 
