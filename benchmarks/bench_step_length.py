@@ -12,8 +12,8 @@ records per update:
 - the accepted step's sampled KL (``kl``, the per-step KL of the whole action distribution, ours' units) and its
   backtracks.
 
-It prints and records their medians over stretches of ``--stretch`` updates. sb3-contrib TRPO's own steps on
-Walker2d-v5 averaged 0.0069 by its measure, 0.042 in ours' units (``benchmarks/peers/sb3_trpo_kl.py``; README).
+It prints and records their medians over stretches of ``--stretch`` updates. ``benchmarks/peers/sb3_trpo_kl.py``
+records the same share and KL for sb3-contrib TRPO's own steps (RESULTS.md's ``trpo-steps``).
 
 Usage:
     python benchmarks/bench_step_length.py --task Walker2d-v5 --iterations 80 -- --network-dtype float32 \
