@@ -40,6 +40,17 @@ def provenance() -> dict[str, Any]:
                               ":!benchmarks/results", ":!benchmarks/*.md", ":!src/covariant/tetris/weights"))}
 
 
+def cpu_model() -> str:
+    """The CPU's model name (``/proc/cpuinfo``), else what ``platform`` says."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def machine_meta(**extra: Any) -> dict[str, Any]:
     """Date (UTC), CPU model, visible CPUs and library versions (scipy's None where it is not installed, as in the
     peers' venvs), plus ``extra``."""
@@ -50,15 +61,7 @@ def machine_meta(**extra: Any) -> dict[str, Any]:
     except ImportError:
         scipy_version = None
 
-    cpu = platform.processor() or platform.machine()
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                cpu = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d"), "cpu": cpu, "cpus_visible": os.cpu_count(),
+    return {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d"), "cpu": cpu_model(), "cpus_visible": os.cpu_count(),
             "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy_version,
             **provenance(), **extra}
 

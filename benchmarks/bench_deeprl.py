@@ -22,12 +22,11 @@ Learners (``--learners``):
 
 * ``covariant-mlp`` — ``covariant.training.train(env=…, policy="mlp:64,64")``: the natural gradient with the per-step
   metric normalised per visited step (TRPO's mean KL) as the exact Gauss–Newton product, CG with TRPO's damping to
-  relative tolerance 1e-3, the backtracking step (below), GPOMDP with
-  GAE(λ = 0.95) advantages from a learned 64-64 tanh V(o, t/T), T the time limit (``value-function mlp:64,64``:
-  fitted on each batch by 10 passes of Adam, learning rate 1e-3, minibatches of 128 steps — TRPO's critic — and used
-  on the next) and trace β = 0.99 (TRPO's γ), the finite objective, the env's own time limit; weights from the run's
-  seed. On MuJoCo an episode cut at the time limit continues by β·V of its last observation instead (``truncation
-  bootstrap``, V(o) without the time input;
+  relative tolerance 1e-3, the backtracking step (below), GPOMDP with GAE(λ = 0.95) advantages from a learned 64-64
+  tanh V(o, t/T), T the time limit (``value-function mlp:64,64``: fitted on each batch by 10 passes of Adam, learning
+  rate 1e-3, minibatches of 128 steps — TRPO's critic — and used on the next) and trace β = 0.99 (TRPO's γ), the
+  finite objective, the env's own time limit; weights from the run's seed. On MuJoCo an episode cut at the time limit
+  continues by β·V of its last observation instead (``truncation bootstrap``, V(o) without the time input;
   ``--truncation end`` gives the finite V(o, t/T) of the record until 2026-12-17, HISTORY.md). ``--baseline mean
   --beta 1 --gae-lambda 1`` gives the per-time mean baseline of the earlier record (HISTORY.md).
 * ``covariant-linear`` — a linear policy over the raw observations with a constant feature (softmax for Discrete,
@@ -91,7 +90,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, machine_meta, write_results  # noqa: E402
+from _common import ROOT, cpu_model, machine_meta, write_results  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 PEERS = HERE / "peers"
@@ -336,7 +335,7 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
                       "--budget", str(budget), *threads], args.threads)
     keep = ("train_steps", "seconds", "curve", "updates", "accepted", "diverged", "cg_iterations_median", "log_std",
             "explained_variance", "kl", "settings", "torch_threads", "version")
-    return {"task": task, "learner": learner, "seed": seed, "budget": budget, "cpu": machine_meta()["cpu"],
+    return {"task": task, "learner": learner, "seed": seed, "budget": budget, "cpu": cpu_model(),
             "final_return": final_return(data["curve"], budget), **{k: data[k] for k in keep if k in data}}
 
 
