@@ -244,6 +244,13 @@ def test_a_learned_value_explains_pendulums_returns_after_a_few_iterations():
     (["--baseline", "value", "--value-function", "mlp:0"], "value-function: expected mlp:H1,H2,..."),
     (["--baseline", "value", "--value-function", "tree"], "value-function: unknown 'tree'"),
     (["--baseline", "value", "--value-function", "mlp:8", "--value-lr", "0"], "value-lr"),
+    # a network-V option with no network V is refused by name, not ignored
+    (["--baseline", "value", "--value-lr", "3e-4"],
+     "value-lr: sets the network V of value-function mlp:…, and value-function is 'linear'"),
+    (["--value-targets", "raw"], "value-targets: sets the network V of value-function mlp:…"),
+    (["--baseline", "value", "--value-adam", "keep"], "value-adam: sets the network V"),
+    (["--baseline", "value", "--value-epochs", "3"], "value-epochs: sets the network V"),
+    (["--value-minibatch", "64"], "value-minibatch: sets the network V"),
 ])
 def test_cli_errors(tmp_path, capsys, extra, message):
     rc = main(["train", "--env", "CartPole-v1", *extra, "--iterations", "1", "--episodes", "2",
@@ -251,6 +258,16 @@ def test_cli_errors(tmp_path, capsys, extra, message):
     err = capsys.readouterr().err
     assert rc == 2 and message in err and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert not (tmp_path / "x").exists()
+
+
+def test_network_value_settings_at_their_defaults_pass_with_a_linear_v(tmp_path):
+    """A run's saved settings carry every option, the network V's at their defaults among them: with a linear V
+    they are accepted back (only a value away from the default is refused)."""
+    rc = main(["train", "--env", "CartPole-v1", "--baseline", "value", "--value-lr", "1e-3", "--value-adam", "reset",
+               "--iterations", "1", "--episodes", "2", "--out", str(tmp_path / "x")])
+    assert rc == 0
+    rc = main(["train", "--config", str(tmp_path / "x" / "config.toml"), "--out", str(tmp_path / "y")])
+    assert rc == 0
 
 
 def test_parse_value_function():

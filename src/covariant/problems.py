@@ -300,6 +300,7 @@ def _with_value_function(reduction: Reduction, settings: dict[str, Any], n_featu
         raise ValueError("truncation: 'bootstrap' reads a learned V at the final observations; the linear V is "
                          "fitted on each batch's own paths only; use value-function mlp:…")
     if kind == "linear":
+        _refuse_network_value_settings(settings, "value-function is 'linear'")
         return reduction
     if settings["baseline"] != "value":
         raise ValueError(f"value-function: '{spec}' is the model of baseline 'value'; the baseline is "
@@ -315,6 +316,22 @@ def _with_value_function(reduction: Reduction, settings: dict[str, Any], n_featu
                          settings["value-minibatch"], seed=seed, time_scale=time_scale, dtype=settings["network-dtype"],
                          targets=settings["value-targets"], adam=settings["value-adam"])
     return dataclasses.replace(reduction, value_function=value)
+
+
+NETWORK_VALUE_SETTINGS = ("value-epochs", "value-lr", "value-minibatch", "value-targets", "value-adam")
+"""The options that set the network V of ``value-function mlp:…`` and nothing else (README, "Neural-network
+policies")."""
+
+
+def _refuse_network_value_settings(settings: dict[str, Any], reason: str) -> None:
+    """Refuse, by name, a network-V option set away from its default where no network V is fitted (``reason``
+    says why): the setting would otherwise be ignored without a word. A default value passes, so a run's saved
+    settings (every option written out) are accepted back."""
+    for name in NETWORK_VALUE_SETTINGS:
+        default = next(o for o in OPTIONS if o.name == name).default_for("env")
+        if settings.get(name, default) != default:
+            raise ValueError(f"{name}: sets the network V of value-function mlp:…, and {reason}; "
+                             "drop it or use value-function mlp:…")
 
 
 def _policy_kind(settings: dict[str, Any]) -> tuple[str, tuple[int, ...]]:
