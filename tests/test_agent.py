@@ -43,3 +43,31 @@ def test_predict_and_save_load(tmp_path):
     np.testing.assert_array_equal(loaded.predict(obs, deterministic=True)[0], greedy)
     with pytest.raises(ValueError, match="total_timesteps"):
         loaded.learn(0)
+
+
+@pytest.mark.parametrize("policy", ["linear", "mlp:8"])
+def test_save_writes_theta_once(tmp_path, policy):
+    """θ is written once: in agent.npz for the linear policy, as policy.npz's named weights for a network (agent.json
+    names the file). An agent saved by version 1 (θ in agent.npz beside the weights) loads to the same θ, and a
+    policy.npz that no longer matches its SHA-256 is refused by name."""
+    if policy != "linear":
+        pytest.importorskip("torch")
+    agent = Agent("CartPole-v1", policy=policy, seed=3, **OPTIONS).learn(80)
+    folder = agent.save(tmp_path / "agent")
+    with np.load(folder / "agent.npz") as arrays:
+        assert ("theta" in arrays.files) == (policy == "linear")
+    doc = __import__("json").loads((folder / "agent.json").read_text())
+    assert doc["version"] == 2 and doc["theta"] == ("agent.npz" if policy == "linear" else "policy.npz")
+    assert Agent.load(folder).theta.tobytes() == agent.theta.tobytes()
+    if policy == "linear":
+        return
+    with np.load(folder / "agent.npz") as arrays:  # version 1: θ in agent.npz as well
+        np.savez(folder / "agent.npz", theta=agent.theta, **{k: arrays[k] for k in arrays.files})
+    assert Agent.load(folder).theta.tobytes() == agent.theta.tobytes()
+    with np.load(folder / "agent.npz") as arrays:  # version 2 again, then a policy.npz changed after it was saved
+        np.savez(folder / "agent.npz", **{k: arrays[k] for k in arrays.files if k != "theta"})
+    blob = bytearray((folder / "policy.npz").read_bytes())
+    blob[-30] ^= 1
+    (folder / "policy.npz").write_bytes(bytes(blob))
+    with pytest.raises(ValueError, match="policy.npz' does not match its SHA-256"):
+        Agent.load(folder)

@@ -11,8 +11,10 @@
 Options are the training settings of :mod:`covariant.config` (``max_kl`` or ``max-kl``). ``learn`` continues the run:
 its iterations go on numbering from the last call's, so each batch reads its own keyed stream, as in one run that was
 checkpointed and resumed (:class:`covariant.loop.TrainState`). Nothing is pickled: ``save`` writes the resolved
-settings (``config.toml``), θ, a learned value function's weights and the counters (``agent.npz``, ``agent.json``), and for a network its named weights
-(:func:`covariant.policies.neural.save_policy`)."""
+settings (``config.toml``), a learned value function's weights and the counters (``agent.npz``, ``agent.json``), and
+θ once: in ``agent.npz`` for the linear policy, as a network's named weights for a network
+(:func:`covariant.policies.neural.save_policy`; ``agent.json``'s ``theta`` names the file). An agent saved by
+version 1, θ in ``agent.npz`` beside the network's weights, loads as before."""
 
 from __future__ import annotations
 
@@ -80,15 +82,17 @@ class Agent:
         """Write the agent into the folder ``path`` (created); returns it."""
         folder = ensure_output_dir(path)
         atomic_write_text(folder / "config.toml", to_toml(self.settings))
-        buffer = io.BytesIO()
-        learned = {f"source.{k}": v for k, v in self._parts.source.state_arrays().items()}
-        np.savez(buffer, theta=self.theta, **learned)
-        atomic_write(folder / "agent.npz", lambda f: f.write(buffer.getvalue()))
-        atomic_write_json(folder / "agent.json", {"format": "covariant-agent", "version": 1,
-                                                  "num_timesteps": self.num_timesteps, "history": self.history})
-        if self.settings["policy"] != "linear":
+        network = self.settings["policy"] != "linear"
+        if network:  # θ once, as the network's named weights (policy.npz, its SHA-256 in policy.json)
             from covariant.policies.neural import save_policy
             save_policy(folder, self.policy, self.theta)
+        buffer = io.BytesIO()
+        learned = {f"source.{k}": v for k, v in self._parts.source.state_arrays().items()}
+        np.savez(buffer, **learned, **({} if network else {"theta": self.theta}))
+        atomic_write(folder / "agent.npz", lambda f: f.write(buffer.getvalue()))
+        atomic_write_json(folder / "agent.json", {"format": "covariant-agent", "version": 2,
+                                                  "theta": "policy.npz" if network else "agent.npz",
+                                                  "num_timesteps": self.num_timesteps, "history": self.history})
         return folder
 
     @classmethod
@@ -103,7 +107,12 @@ class Agent:
         if not isinstance(doc, dict) or doc.get("format") != "covariant-agent":
             raise ValueError(f"agent: '{folder / 'agent.json'}' is not a covariant agent file")
         with np.load(folder / "agent.npz", allow_pickle=False) as arrays:
-            agent.theta = check_theta(arrays["theta"], agent.policy.n_params).copy()
+            if "theta" in arrays.files:  # a linear policy's, or any agent of version 1
+                theta = arrays["theta"]
+            else:
+                from covariant.policies.neural import load_policy
+                theta = load_policy(folder)[1]
+            agent.theta = check_theta(theta, agent.policy.n_params).copy()
             agent._parts.source.load_state_arrays({k.removeprefix("source."): np.array(arrays[k])
                                                    for k in arrays.files if k.startswith("source.")})
         agent.history, agent.num_timesteps = list(doc["history"]), int(doc["num_timesteps"])
