@@ -52,4 +52,4 @@ def test_reproduce_memory_bad_settings(tmp_path, capsys):
     bad = tmp_path / "bad.toml"
     bad.write_text("stride = 3\n")
     assert main(["reproduce", "memory", "--config", str(bad), "--out", str(tmp_path / "y")]) == 2
-    assert "unknown setting 'stride'" in capsys.readouterr().err
+    assert "config: unknown setting 'stride' for reproduce memory (known: benchmarks," in capsys.readouterr().err

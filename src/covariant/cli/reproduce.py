@@ -76,13 +76,20 @@ def add_reproduce_parser(sub: Any, name: str, summary: str) -> None:
     r.set_defaults(handler=run_reproduce)
 
 
-def _config(args: argparse.Namespace, cls: type) -> tuple[Any, str]:
-    """The experiment's settings (its defaults < ``--config`` < the flags given) and their ``config.toml``."""
-    keys = ("iterations", "step") + (("sampled-iterations", "episodes", "seed") if args.experiment == "lqr" else ())
+def _config_file(args: argparse.Namespace, keys: tuple[str, ...]) -> dict[str, Any]:
+    """The settings of ``--config`` (none without it), each one of the experiment's ``keys``: an unknown one is an
+    error naming it."""
     given = load_config_file(args.config) if args.config else {}
     if unknown := sorted(set(given) - set(keys)):
         raise ValueError(f"config: unknown setting '{unknown[0]}' for reproduce {args.experiment} (known: "
                          f"{', '.join(keys)})")
+    return given
+
+
+def _config(args: argparse.Namespace, cls: type) -> tuple[Any, str]:
+    """The experiment's settings (its defaults < ``--config`` < the flags given) and their ``config.toml``."""
+    keys = ("iterations", "step") + (("sampled-iterations", "episodes", "seed") if args.experiment == "lqr" else ())
+    given = _config_file(args, keys)
     steps = given.pop("step", [])
     steps = [_step_list(x) for x in (steps if isinstance(steps, list) else [steps]) + (args.step or [])]
     given.update({k: v for k in keys if k != "step" and (v := getattr(args, k.replace("-", "_"))) is not None})
@@ -176,9 +183,7 @@ def _run_lqr(args: argparse.Namespace, console: Any) -> int:
 def _run_memory(args: argparse.Namespace, console: Any) -> int:
     from covariant.experiments.memory import MemoryConfig, n_runs, run_memory, write_memory
     keys = ("benchmarks", "iterations", "starts", "sampled-iterations", "episodes", "seed")
-    given = load_config_file(args.config) if args.config else {}
-    if unknown := sorted(set(given) - set(keys)):
-        raise ValueError(f"config: unknown setting '{unknown[0]}' for reproduce memory (known: {', '.join(keys)})")
+    given = _config_file(args, keys)
     given.update({k: v for k in keys if (v := getattr(args, k.replace("-", "_"))) is not None})
     if isinstance(given.get("benchmarks"), str):
         given["benchmarks"] = [b.strip() for b in given["benchmarks"].split(",")]
