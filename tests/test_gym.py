@@ -18,7 +18,7 @@ else:  # pragma: no cover
 
 import covariant  # noqa: F401
 from covariant.batch import StepBatch
-from covariant.config import to_toml
+from covariant.config import infer_problem, to_toml
 from covariant.critics import enac_fit
 from covariant.estimators import EstimatorSettings, Reduction, estimate
 from covariant.gym import IdentityFeatures, PolynomialFeatures, RandomFourierFeatures, make_features
@@ -496,6 +496,14 @@ def test_lqr_training_tracks_the_exact_value_and_improves():
     assert res.history[0]["exact_J"] == pytest.approx(lqr_value(kakade_lqr(), policy, [-0.8, -0.8]))
     assert res.final_exact_J == pytest.approx(lqr_value(kakade_lqr(), policy, res.theta))
     assert res.final_exact_J > res.history[0]["exact_J"] + 1.0
+
+
+def test_infer_problem():
+    """The one rule settings_from and a checkpoint's manifest share: the problem given, else env, else model."""
+    assert infer_problem({"env": "CartPole-v1"}) == "env"
+    assert infer_problem({"model": "two-state"}) == infer_problem({"env": None, "model": "x"}) == "model"
+    assert infer_problem({"problem": "tetris", "env": "CartPole-v1"}) == "tetris"
+    assert infer_problem({"problem": None, "env": "CartPole-v1"}) == "env"
 
 
 def test_config_defaults_and_errors():

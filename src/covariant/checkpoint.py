@@ -118,11 +118,10 @@ def checkpoint_dir(out_dir: str | Path) -> Path:
 def _checked_settings(settings: dict[str, Any], where: str) -> dict[str, Any]:
     """The manifest's settings checked by the one schema (:func:`covariant.config.resolve`), as a config file's
     would be: a wrong type or an unknown key is refused by name."""
-    from covariant.config import resolve
+    from covariant.config import infer_problem, resolve
     rest = {k: v for k, v in settings.items() if k != "problem"}
-    problem = settings["problem"] if "problem" in settings else "env" if settings.get("env") is not None else "model"
     try:
-        return resolve(problem, rest, {}, source="settings")
+        return resolve(infer_problem(settings), rest, {}, source="settings")
     except ValueError as exc:
         raise ValueError(f"{where}: {exc}") from None
 

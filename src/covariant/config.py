@@ -289,6 +289,14 @@ def load_config_file(path: str | Path) -> dict[str, Any]:
     return {str(k).replace("_", "-"): v for k, v in data.items()}
 
 
+def infer_problem(settings: dict[str, Any]) -> str:
+    """The problem ``settings`` (option names as keys) pose: their ``problem`` when given (Tetris says so), else a
+    Gymnasium environment when ``env`` is given, else a finite model."""
+    if settings.get("problem") is not None:
+        return str(settings["problem"])
+    return "env" if settings.get("env") is not None else "model"
+
+
 def resolve(problem: str, file_settings: dict[str, Any] | None, flags: dict[str, Any],
             source: str = "config") -> dict[str, Any]:
     """The settings of a run: defaults < the config file < the flags given (None means not given).

@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from covariant.checkpoint import Checkpoint, checkpoint_dir, load_checkpoint, save_checkpoint
-from covariant.config import resolve
+from covariant.config import infer_problem, resolve
 from covariant.loop import Callback, LoopState, TrainState, run
 from covariant.problems import RunParts, build_run
 
@@ -50,9 +50,7 @@ def settings_from(options: dict[str, Any], file_settings: dict[str, Any] | None 
     so, an environment when ``env`` is given, else the finite model ``model``."""
     given = {k.replace("_", "-"): v for k, v in options.items()}
     merged = {**{k.replace("_", "-"): v for k, v in (file_settings or {}).items()}, **given}
-    problem = merged.get("problem")
-    if problem is None:
-        problem = "env" if merged.get("env") is not None else "model"
+    problem = infer_problem(merged)
     if problem == "model" and merged.get("model") is None:
         raise ValueError("model: give MODEL on the command line or `model` in the config file")
     if problem == "model" and merged.get("objective") is None and isinstance(merged["model"], str):  # posed with γ
