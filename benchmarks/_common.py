@@ -66,9 +66,13 @@ def machine_meta(**extra: Any) -> dict[str, Any]:
             **provenance(), **extra}
 
 
-def write_results(path: str | Path, meta: dict[str, Any], rows: list[dict[str, Any]]) -> None:
-    """Write ``{"meta": …, "rows": …}`` to ``path`` (creating its folder) and print the meta line."""
+def write_results(path: str | Path, meta: dict[str, Any], rows: list[dict[str, Any]], quiet: bool = False) -> None:
+    """Write ``{"meta": …, "rows": …}`` to ``path`` (creating its folder; whole or not at all: a temporary file
+    beside it, then renamed) and print the meta line (not when ``quiet``)."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
-    print(json.dumps(meta))
+    partial = out.with_name(out.name + ".partial")
+    partial.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
+    os.replace(partial, out)
+    if not quiet:
+        print(json.dumps(meta))

@@ -58,7 +58,8 @@ d = 1; a categorical head's KL is one number per step). Until 2026-12-17 ours bo
 0.01 on MuJoCo — a sixth of TRPO's bound on Walker2d and HalfCheetah, a third on Hopper, half on Swimmer — and each
 task's variant was chosen on the evaluation seeds (HISTORY.md); one recipe on all four tasks replaces both.
 
-Writes the record (``--out``, default benchmarks/results/deeprl.json): one row per task and learner with the median
+Writes the record (``--out``, default benchmarks/results/deeprl.json; rewritten after every run, its meta's ``complete``
+false until the last, so a stopped invocation keeps its finished runs): one row per task and learner with the median
 and range of the final return and the wall time over seeds, the wall time over sb3 TRPO's (median of the per-seed
 ratios), and every run with its curve (on Box actions also ``log_std``, the policy's mean log σ over the action
 dimensions: ours' after each update, TRPO's of the policy that collected each rollout; with a learned V
@@ -542,11 +543,20 @@ def main(argv: list[str]) -> None:
                 row = run_one(learner, task, seed, budget, args)
                 runs.append(row)
                 print(json.dumps({k: v for k, v in row.items() if k != "curve"}), flush=True)
+                write_record(args, seeds, runs, complete=False)  # a stopped invocation keeps its finished runs
         plot(task, runs, budget, Path(args.figures) / f"{task}.png")
-    rows = summarize(runs, args.tasks, args.learners)
+    rows = write_record(args, seeds, runs, complete=True)
     for r in rows:
         print(f"{r['task']:15s} {r['learner']:17s} final {r['final_median']} [{r['final_min']}, {r['final_max']}] "
               f"wall {r['wall_median']:.1f} s  /TRPO {r['wall_over_trpo']}")
+
+
+def write_record(args: argparse.Namespace, seeds: list[int], runs: list[dict[str, Any]],
+                 complete: bool) -> list[dict[str, Any]]:
+    """Write the record of ``runs`` to ``--out`` and return its rows: after each run with ``complete`` false (the
+    meta still lists every task and seed asked for; the rows hold the runs made), once more at the end with it
+    true. ``--from`` gathers either kind."""
+    rows = summarize(runs, args.tasks, args.learners)
     write_results(args.out, machine_meta(tasks=args.tasks, seeds=seeds, learners=args.learners, threads=args.threads,
                                          budgets={t: args.budget or TASKS[t].budget for t in args.tasks},
                                          final_return=f"mean training-episode return over the last "
@@ -555,7 +565,9 @@ def main(argv: list[str]) -> None:
                                          tol=args.tol, baseline=args.baseline,
                                          steps={t: task_step(t, args) for t in args.tasks},
                                          value_function=args.value_function, gae_lambda=args.gae_lambda,
-                                         beta=args.beta, rbf=args.rbf, episodes=args.episodes), rows)
+                                         beta=args.beta, rbf=args.rbf, episodes=args.episodes, complete=complete),
+                  rows, quiet=not complete)
+    return rows
 
 
 if __name__ == "__main__":

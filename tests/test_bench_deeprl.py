@@ -211,3 +211,35 @@ def test_batch_cut_is_kept_out_of_the_settings_unless_given():
     alone = bench_deeprl.parser().parse_args(["--batch-cut"])  # classic control's batches are episodes: no cut
     assert "batch_cut" not in bench_deeprl.ours_settings("covariant-mlp", "Pendulum-v1", alone)
     assert bench_deeprl.ours_settings("covariant-mlp", "Walker2d-v5", alone)["batch_cut"]
+
+
+def test_a_stopped_invocation_keeps_its_finished_runs(tmp_path, monkeypatch):
+    """The record is rewritten after every run (meta ``complete`` false), so an invocation stopped after its first
+    run keeps that run, whole (written beside and renamed), and ``--from`` gathers it; the end rewrites it complete."""
+    argv = ["--tasks", "CartPole-v1", "--learners", "covariant-linear", "--seed-list", "0", "1", "--budget", "200",
+            "--episodes", "4", "--out", str(tmp_path / "r.json"), "--figures", str(tmp_path / "fig")]
+    real, calls = bench_deeprl.run_one, []
+
+    def stopped_at_the_second(*args):
+        if calls:
+            raise KeyboardInterrupt
+        calls.append(args)
+        return real(*args)
+
+    monkeypatch.setattr(bench_deeprl, "run_one", stopped_at_the_second)
+    with pytest.raises(KeyboardInterrupt):
+        bench_deeprl.main(argv)
+    data = json.loads((tmp_path / "r.json").read_text())
+    assert data["meta"]["complete"] is False and data["meta"]["seeds"] == [0, 1]
+    [row] = data["rows"]
+    assert row["seeds"] == 1 and [r["seed"] for r in row["runs"]] == [0]
+    assert not (tmp_path / "r.json.partial").exists()
+    bench_deeprl.main(["--from", str(tmp_path / "r.json"), "--out", str(tmp_path / "g.json"),
+                       "--figures", str(tmp_path / "fig")])
+    gathered = json.loads((tmp_path / "g.json").read_text())
+    assert gathered["rows"][0]["runs"][0]["final_return"] == row["runs"][0]["final_return"]
+    monkeypatch.setattr(bench_deeprl, "run_one", real)
+    bench_deeprl.main(argv)
+    data = json.loads((tmp_path / "r.json").read_text())
+    assert data["meta"]["complete"] is True and [r["seed"] for r in data["rows"][0]["runs"]] == [0, 1]
+    assert data["rows"][0]["runs"][0]["curve"] == row["runs"][0]["curve"]  # the same seed, the same run
