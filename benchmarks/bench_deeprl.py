@@ -38,7 +38,7 @@ Learners (``--learners``):
   was chosen on seed 0 of the classic-control tasks among 1, 2, 4, 8 and 16 (RESULTS.md); the earlier scalar
   bandwidth 1 (``--rbf 256:1.0``) is in HISTORY.md.
 * ``sb3-trpo`` — benchmarks/peers/sb3_trpo.py: sb3-contrib TRPO, default MlpPolicy (64-64 tanh actor and critic) and
-  hyperparameters (2048 env-steps per update).
+  hyperparameters (2048 env-steps per update); ``--trpo-gamma`` gives it another discount γ (its default 0.99).
 * ``tianshou-npg`` — benchmarks/peers/tianshou_npg.py: tianshou NPG, 64-64 tanh actor and critic, NPG's defaults,
   2048 env-steps per update.
 
@@ -329,8 +329,9 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
         data = child([sys.executable, str(Path(__file__).resolve()), "--one", learner, task, str(seed), str(budget),
                       *threads, *passed], args.threads, env)
     elif learner == "sb3-trpo":
+        gamma = [] if args.trpo_gamma is None else ["--gamma", str(args.trpo_gamma)]
         data = child([args.sb3_python, str(PEERS / "sb3_trpo.py"), "--env", task, "--seed", str(seed), "--budget",
-                      str(budget), *threads], args.threads)
+                      str(budget), *threads, *gamma], args.threads)
     else:
         data = child([args.tianshou_python, str(PEERS / "tianshou_npg.py"), "--env", task, "--seed", str(seed),
                       "--budget", str(budget), *threads], args.threads)
@@ -505,6 +506,8 @@ def parser() -> argparse.ArgumentParser:
                     help="ours, value-function mlp: a fresh Adam per fit or one for the run (default: covariant's, "
                          "reset)")
     ap.add_argument("--beta", type=float, default=0.99, help="ours: GPOMDP's trace β (TRPO's γ)")
+    ap.add_argument("--trpo-gamma", type=float, default=None,
+                    help="sb3-trpo: its discount γ (default: TRPO's own, 0.99)")
     ap.add_argument("--rbf", default="256:8:std",
                     help="covariant-rbf: COUNT:BANDWIDTH[:std] of the Fourier features (fourier:… of --features)")
     ap.add_argument("--sb3-python", default=str(HERE / ".venv-sb3" / "bin" / "python"))
@@ -565,7 +568,8 @@ def write_record(args: argparse.Namespace, seeds: list[int], runs: list[dict[str
                                          tol=args.tol, baseline=args.baseline,
                                          steps={t: task_step(t, args) for t in args.tasks},
                                          value_function=args.value_function, gae_lambda=args.gae_lambda,
-                                         beta=args.beta, rbf=args.rbf, episodes=args.episodes, complete=complete),
+                                         beta=args.beta, trpo_gamma=args.trpo_gamma, rbf=args.rbf,
+                                         episodes=args.episodes, complete=complete),
                   rows, quiet=not complete)
     return rows
 

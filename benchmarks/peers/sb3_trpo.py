@@ -1,5 +1,6 @@
 """Peer runner: sb3-contrib 2.9 TRPO (default MlpPolicy — 64-64 tanh actor and critic — and default
-hyperparameters) on any Gymnasium environment id, for a fixed env-step budget, logging its learning curve.
+hyperparameters; ``--gamma`` sets another discount) on any Gymnasium environment id, for a fixed env-step budget,
+logging its learning curve.
 
 Run with the benchmark's own venv (see setup_sb3.sh), never the project's:
 
@@ -64,10 +65,12 @@ def main(argv=None):
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--budget", type=int, required=True, help="env-steps of training")
     ap.add_argument("--threads", type=int, default=None, help="pin torch's threads (default: torch's own)")
+    ap.add_argument("--gamma", type=float, default=None, help="TRPO's discount γ (default: TRPO's own, 0.99)")
     args = ap.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
-    model = TRPO("MlpPolicy", args.env, seed=args.seed, device="cpu", verbose=0)
+    overrides = {} if args.gamma is None else {"gamma": args.gamma}
+    model = TRPO("MlpPolicy", args.env, seed=args.seed, device="cpu", verbose=0, **overrides)
     cb = CurveCallback()
     t0 = time.perf_counter()
     model.learn(total_timesteps=args.budget, callback=cb)
@@ -77,7 +80,7 @@ def main(argv=None):
                       "gymnasium": gymnasium.__version__, "algorithm": "TRPO", "policy": "MlpPolicy (defaults)",
                       "env": args.env, "seed": args.seed, "train_steps": int(model.num_timesteps),
                       "seconds": seconds, "curve": cb.curve, **({"log_std": cb.log_std} if cb.log_std else {}),
-                      "explained_variance": cb.explained_variance,
+                      "explained_variance": cb.explained_variance, "settings": {"gamma": float(model.gamma)},
                       "torch_threads": torch.get_num_threads(),
                       "python": sys.version.split()[0]}))
 
