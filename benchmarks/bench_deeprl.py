@@ -320,6 +320,18 @@ def ours_child_options(args: argparse.Namespace) -> list[str]:
     return passed
 
 
+def peer_command(learner: str, task: str, seed: int, budget: int, args: argparse.Namespace) -> list[str]:
+    """The command line of one run of a peer (``sb3-trpo`` or ``tianshou-npg``) in its own venv's Python; TRPO's
+    discount only when ``--trpo-gamma`` gives one (its own default otherwise, so earlier records' runs stand)."""
+    common = ["--env", task, "--seed", str(seed), "--budget", str(budget), "--threads", str(args.threads)]
+    if learner == "sb3-trpo":
+        gamma = [] if args.trpo_gamma is None else ["--gamma", str(args.trpo_gamma)]
+        return [args.sb3_python, str(PEERS / "sb3_trpo.py"), *common, *gamma]
+    if learner == "tianshou-npg":
+        return [args.tianshou_python, str(PEERS / "tianshou_npg.py"), *common]
+    raise ValueError(f"learner: {learner!r} is not a peer (sb3-trpo or tianshou-npg)")
+
+
 def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Namespace) -> dict[str, Any]:
     """One run of ``learner`` in its own process; the row of the record."""
     threads = ["--threads", str(args.threads)]
@@ -328,13 +340,8 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
         env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT / "src"), os.environ.get("PYTHONPATH", "")])}
         data = child([sys.executable, str(Path(__file__).resolve()), "--one", learner, task, str(seed), str(budget),
                       *threads, *passed], args.threads, env)
-    elif learner == "sb3-trpo":
-        gamma = [] if args.trpo_gamma is None else ["--gamma", str(args.trpo_gamma)]
-        data = child([args.sb3_python, str(PEERS / "sb3_trpo.py"), "--env", task, "--seed", str(seed), "--budget",
-                      str(budget), *threads, *gamma], args.threads)
     else:
-        data = child([args.tianshou_python, str(PEERS / "tianshou_npg.py"), "--env", task, "--seed", str(seed),
-                      "--budget", str(budget), *threads], args.threads)
+        data = child(peer_command(learner, task, seed, budget, args), args.threads)
     keep = ("train_steps", "seconds", "curve", "updates", "accepted", "diverged", "cg_iterations_median", "log_std",
             "explained_variance", "kl", "settings", "torch_threads", "version")
     return {"task": task, "learner": learner, "seed": seed, "budget": budget, "cpu": cpu_model(),

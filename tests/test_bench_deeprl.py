@@ -243,3 +243,18 @@ def test_a_stopped_invocation_keeps_its_finished_runs(tmp_path, monkeypatch):
     data = json.loads((tmp_path / "r.json").read_text())
     assert data["meta"]["complete"] is True and [r["seed"] for r in data["rows"][0]["runs"]] == [0, 1]
     assert data["rows"][0]["runs"][0]["curve"] == row["runs"][0]["curve"]  # the same seed, the same run
+
+
+def test_trpos_discount_is_passed_only_when_given():
+    """The peer's command carries ``--gamma`` only with ``--trpo-gamma``: without it TRPO runs at its own default, as
+    every earlier record's runs did; ours' β is not TRPO's γ unless both are given."""
+    default = bench_deeprl.parser().parse_args(["--beta", "0.999"])
+    command = bench_deeprl.peer_command("sb3-trpo", "Hopper-v5", 3, 1000, default)
+    assert "--gamma" not in command
+    assert command[command.index("--seed") + 1] == "3" and command[command.index("--budget") + 1] == "1000"
+    given = bench_deeprl.parser().parse_args(["--trpo-gamma", "0.999"])
+    command = bench_deeprl.peer_command("sb3-trpo", "Hopper-v5", 3, 1000, given)
+    assert command[command.index("--gamma") + 1] == "0.999"
+    assert "--gamma" not in bench_deeprl.peer_command("tianshou-npg", "Hopper-v5", 3, 1000, given)
+    with pytest.raises(ValueError, match="learner: 'covariant-mlp' is not a peer"):
+        bench_deeprl.peer_command("covariant-mlp", "Hopper-v5", 3, 1000, given)
