@@ -539,6 +539,8 @@ def main(argv: list[str]) -> None:
     if args.sources:
         gather(args)
         return
+    if args.trpo_gamma is not None and "sb3-trpo" not in args.learners:
+        raise SystemExit("--trpo-gamma: sb3-trpo is not among --learners (ours' discount is --beta)")
     for learner, python in (("sb3-trpo", args.sb3_python), ("tianshou-npg", args.tianshou_python)):
         if learner in args.learners and not Path(python).exists():
             raise SystemExit(f"{learner}: no peer python at {python} (run benchmarks/peers/setup_*.sh, or give "

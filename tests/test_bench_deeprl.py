@@ -258,3 +258,5 @@ def test_trpos_discount_is_passed_only_when_given():
     assert "--gamma" not in bench_deeprl.peer_command("tianshou-npg", "Hopper-v5", 3, 1000, given)
     with pytest.raises(ValueError, match="learner: 'covariant-mlp' is not a peer"):
         bench_deeprl.peer_command("covariant-mlp", "Hopper-v5", 3, 1000, given)
+    with pytest.raises(SystemExit, match="--trpo-gamma: sb3-trpo is not among --learners"):
+        bench_deeprl.main(["--learners", "covariant-mlp", "--trpo-gamma", "0.999"])
