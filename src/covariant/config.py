@@ -193,6 +193,11 @@ OPTIONS: tuple[Option, ...] = (
 _BY_NAME = {o.name: o for o in OPTIONS}
 
 
+def option_default(name: str, problem: str) -> Any:
+    """The default of the option ``name`` (its option name, ``max-kl``) for ``problem``."""
+    return _BY_NAME[name].default_for(problem)
+
+
 def options_for(problem: str) -> tuple[Option, ...]:
     """The options that apply to ``problem``."""
     return tuple(o for o in OPTIONS if problem in o.problems)

@@ -22,7 +22,7 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from covariant.config import OPTIONS, parse_step
+from covariant.config import option_default, parse_step
 from covariant.estimators import EstimatorSettings, Reduction
 from covariant.io import read_json
 from covariant.loop import LoopState, SampledSource
@@ -186,7 +186,7 @@ def _common(settings: dict[str, Any]) -> tuple[Objective, Reduction, Update]:
     if method == "nac":
         objective.bellman_factor()  # refuses the finite horizon with the reason
     rule, size = parse_step(settings["step"])
-    default_rule, default_size = parse_step(next(o for o in OPTIONS if o.name == "step").default_for(problem))
+    default_rule, default_size = parse_step(option_default("step", problem))
     return objective, reduction, Update(
         make_direction(method, settings["solver"], settings["damping"], cg_tolerance(settings), settings["max-iter"],
                        relative_damping(settings), bool(settings.get("cg-truncated", False))),
@@ -328,8 +328,8 @@ def _refuse_network_value_settings(settings: dict[str, Any], reason: str) -> Non
     says why): the setting would otherwise be ignored without a word. A default value passes, so a run's saved
     settings (every option written out) are accepted back."""
     for name in NETWORK_VALUE_SETTINGS:
-        default = next(o for o in OPTIONS if o.name == name).default_for("env")
-        if settings.get(name, default) != default:
+        unset = option_default(name, "env")
+        if settings.get(name, unset) != unset:
             raise ValueError(f"{name}: sets the network V of value-function mlp:…, and {reason}; "
                              "drop it or use value-function mlp:…")
 
