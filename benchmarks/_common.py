@@ -66,13 +66,45 @@ def machine_meta(**extra: Any) -> dict[str, Any]:
             **provenance(), **extra}
 
 
-def write_results(path: str | Path, meta: dict[str, Any], rows: list[dict[str, Any]], quiet: bool = False) -> None:
-    """Write ``{"meta": …, "rows": …}`` to ``path`` (creating its folder; whole or not at all: a temporary file
-    beside it, then renamed) and print the meta line (not when ``quiet``)."""
+def _is_flat(value: Any) -> bool:
+    """Whether ``value`` is a scalar, or a list of scalars: what :func:`record_json` writes on one line."""
+    if isinstance(value, (list, tuple)):
+        return all(not isinstance(v, (list, tuple, dict)) for v in value)
+    return not isinstance(value, dict)
+
+
+def record_json(value: Any, indent: int = 2, _level: int = 0) -> str:
+    """``value`` as JSON, objects and lists of objects indented ``indent`` per level as ``json.dumps(indent=…)``
+    writes them, but a list of scalars, or of lists of scalars (a curve's ``[steps, return, episodes]`` points),
+    on one line: the same document as ``json.dumps`` (``json.loads`` reads back the same value) at a third of the
+    size of an indented record whose curves take a line per number."""
+    pad, inner = " " * (indent * _level), " " * (indent * (_level + 1))
+    if isinstance(value, dict):
+        if not value:
+            return "{}"
+        # keys as json.dumps writes them: strings as they are, numbers, booleans and None by their JSON text
+        items = [f"{inner}{json.dumps(k if isinstance(k, str) else json.dumps(k))}: "
+                 f"{record_json(v, indent, _level + 1)}" for k, v in value.items()]
+        return "{\n" + ",\n".join(items) + "\n" + pad + "}"
+    if isinstance(value, (list, tuple)) and value and not all(_is_flat(v) for v in value):
+        items = [inner + record_json(v, indent, _level + 1) for v in value]
+        return "[\n" + ",\n".join(items) + "\n" + pad + "]"
+    return json.dumps(value, separators=(", ", ": "))
+
+
+def write_record(path: str | Path, document: dict[str, Any]) -> None:
+    """Write ``document`` to ``path`` in :func:`record_json`'s form, creating its folder; whole or not at all (a
+    temporary file beside it, then renamed), so a reader never sees half a record."""
     out = Path(path)
     out.parent.mkdir(parents=True, exist_ok=True)
     partial = out.with_name(out.name + ".partial")
-    partial.write_text(json.dumps({"meta": meta, "rows": rows}, indent=2) + "\n")
+    partial.write_text(record_json(document) + "\n")
     os.replace(partial, out)
+
+
+def write_results(path: str | Path, meta: dict[str, Any], rows: list[dict[str, Any]], quiet: bool = False) -> None:
+    """Write ``{"meta": …, "rows": …}`` to ``path`` (:func:`write_record`) and print the meta line (not when
+    ``quiet``)."""
+    write_record(path, {"meta": meta, "rows": rows})
     if not quiet:
         print(json.dumps(meta))

@@ -52,7 +52,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from _common import machine_meta
+from _common import machine_meta, write_record
 
 HERE = Path(__file__).resolve().parent
 THREAD_VARIABLES = ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS", "NUMBA_NUM_THREADS",
@@ -290,8 +290,7 @@ def main() -> None:
                                for side, tree in trees.items()},
                         started=started, finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
                         load_average_1_5_15=os.getloadavg(), keys=list(keys), fields=args.fields)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"meta": meta, "runs": runs, "comparison": table}, indent=2) + "\n")
+    write_record(out, {"meta": meta, "runs": runs, "comparison": table})
     print(f"wrote {out}")
 
 

@@ -33,7 +33,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 
-from _common import machine_meta  # noqa: E402
+from _common import machine_meta, write_record  # noqa: E402
 
 import covariant  # noqa: E402
 from covariant.tetris.simulator import play_games  # noqa: E402
@@ -100,8 +100,7 @@ def main() -> None:
         print(f"{method}: greedy means over {len(means)} seeds: median {statistics.median(means):.0f}, "
               f"range {min(means):.0f}–{max(means):.0f}, mean {statistics.fmean(means):.0f}", flush=True)
     meta = {**machine_meta(), **vars(args), "covariant_from": str(Path(covariant.__file__).parent)}
-    out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"meta": meta, "summary": summary, "rows": rows}, indent=1))
+    write_record(out, {"meta": meta, "summary": summary, "rows": rows})
     print(json.dumps(meta))
 
 

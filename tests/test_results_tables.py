@@ -59,3 +59,29 @@ def test_a_changed_record_makes_its_table_stale(tmp_path):
         {m["name"] for m in results_tables.BLOCK.finditer(text)})
     with pytest.raises(KeyError):
         results_tables.render("no-such-table")
+
+
+def test_record_json_reads_back_as_json_dumps_writes_it_with_curves_on_one_line():
+    from _common import record_json
+
+    value = {"meta": {"date": "2026-12-18", "tasks": ["A", "B"], "nested": {}, 3: None, True: 1.5, None: [],
+                      "nan": float("nan")},
+             "rows": [{"curve": [[0, 1.25, 3], [2000, None, 0]], "pairs": ({"a": 1}, {"b": [1, 2]}),
+                       "mixed": [1, [2, 3], {"c": 4}], "empty": []}]}
+    text = record_json(value)
+    assert text == record_json(json.loads(text))  # a fixed point: what it wrote, read back, writes the same
+    assert json.dumps(json.loads(text), sort_keys=True) == json.dumps(json.loads(json.dumps(value)), sort_keys=True)
+    lines = text.splitlines()
+    assert '      "curve": [[0, 1.25, 3], [2000, null, 0]],' in lines  # a curve is one line
+    assert '    "tasks": ["A", "B"],' in lines
+    assert any(line.strip() == '"a": 1' for line in lines)  # a list of objects is indented, as json.dumps does
+
+
+def test_records_are_written_compact():
+    """Every committed record is in record_json's form (results written by write_results since it was): curves on
+    one line, so the deep-RL record is a fraction of its indented size."""
+    from _common import record_json
+
+    for path in sorted((ROOT / "benchmarks" / "results").glob("*.json")):
+        text = path.read_text()
+        assert text == record_json(json.loads(text)) + "\n", f"{path.name}: not in record_json's form"
