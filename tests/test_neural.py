@@ -16,8 +16,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from covariant.policies.neural import (CategoricalHead, GaussianHead, GaussNewtonMetric, MLP, PathMetric,  # noqa: E402
-                                       TorchPolicy, kl_hessian_operator, load_policy, make_mlp_policy,
-                                       parse_policy_spec, save_policy)
+                                       TorchPolicy, kl_hessian_operator, load_policy, load_theta,
+                                       make_mlp_policy, parse_policy_spec, save_policy)
 from covariant.solvers import choose_method, solve  # noqa: E402
 
 
@@ -293,6 +293,23 @@ def test_save_and_load_round_trip_without_pickle(tmp_path):
     paths["policy_arrays"].write_bytes(bytes(blob))
     with pytest.raises(ValueError, match="does not match its SHA-256"):
         load_policy(tmp_path / "policy.json")
+
+
+def test_load_theta_reads_theta_into_a_policy_already_built_and_checks_its_shapes(tmp_path):
+    """load_theta (what Agent.load uses): the same θ as load_policy, into the given policy's layout; a policy of
+    other sizes or another head is refused naming the parameter."""
+    policy, theta = make_mlp_policy(4, False, 2, (6, 5), seed=1, init_log_std=-0.5)
+    theta = theta + 0.25
+    save_policy(tmp_path, policy, theta)
+    np.testing.assert_array_equal(load_theta(tmp_path, policy), theta)
+    np.testing.assert_array_equal(load_theta(tmp_path / "policy.json", policy), load_policy(tmp_path)[1])
+    wider, _ = make_mlp_policy(4, False, 2, (7, 5), seed=1)
+    with pytest.raises(ValueError, match=r"'layers.0.weight' has shape \(6, 4\)"):
+        load_theta(tmp_path, wider)
+    categorical, _ = make_mlp_policy(4, True, 2, (6, 5), seed=1)  # same layers but 2 logits and no log σ
+    save_policy(tmp_path / "c", categorical, categorical.initial_theta())
+    with pytest.raises(ValueError, match="'head.log_std' is not in"):
+        load_theta(tmp_path / "c", policy)
 
 
 def test_a_float32_policy_saves_its_dtype_and_its_float64_theta(tmp_path):

@@ -110,8 +110,8 @@ class Agent:
             if "theta" in arrays.files:  # a linear policy's, or any agent of version 1
                 theta = arrays["theta"]
             else:
-                from covariant.policies.neural import load_policy
-                theta = load_policy(folder)[1]
+                from covariant.policies.neural import load_theta
+                theta = load_theta(folder, agent.policy)
             agent.theta = check_theta(theta, agent.policy.n_params).copy()
             agent._parts.source.load_state_arrays({k.removeprefix("source."): np.array(arrays[k])
                                                    for k in arrays.files if k.startswith("source.")})

@@ -50,7 +50,7 @@ from covariant.metric import DEFAULT_RTOL, MAX_DENSE_DIM, Metric, RowsMetric, Sc
 from covariant.policies.base import Draw, FeaturePolicyBase, check_path_weights, check_theta, sample_from_probs
 
 __all__ = ["ACTIVATIONS", "DTYPES", "CategoricalHead", "GaussNewtonMetric", "GaussianHead", "MLP", "PathMetric",
-           "TorchPolicy", "init_mlp", "kl_hessian_operator", "load_policy", "make_mlp_policy", "parse_policy_spec",
+           "TorchPolicy", "init_mlp", "kl_hessian_operator", "load_policy", "load_theta", "make_mlp_policy", "parse_policy_spec",
            "save_policy"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
@@ -810,9 +810,9 @@ def save_policy(directory: str | Path, policy: TorchPolicy, theta: ArrayLike) ->
     return {"policy": atomic_write_json(folder / "policy.json", doc), "policy_arrays": arrays}
 
 
-def load_policy(path: str | Path, module: torch.nn.Module | None = None) -> tuple[TorchPolicy, NDArray[np.float64]]:
-    """The policy and θ saved by :func:`save_policy` in ``path`` (a folder or its ``policy.json``). An MLP is rebuilt
-    from the file; any other module must be given as ``module`` (same parameter names and shapes)."""
+def _read_saved(path: str | Path) -> tuple[Path, dict[str, Any], dict[str, NDArray[np.float64]]]:
+    """The ``policy.json`` of a :func:`save_policy` folder (or the file itself), its document and its named arrays,
+    their SHA-256 checked; a ValueError naming the file otherwise."""
     from covariant.io import read_json
     p = Path(path)
     p = p / "policy.json" if p.is_dir() else p
@@ -825,6 +825,32 @@ def load_policy(path: str | Path, module: torch.nn.Module | None = None) -> tupl
             raise ValueError(f"policy: '{p.parent / doc['arrays']}' does not match its SHA-256 in '{p}'")
         with np.load(io.BytesIO(blob), allow_pickle=False) as arrays:
             named = {name: np.asarray(arrays[name], dtype=np.float64) for name in doc["names"]}
+    except (KeyError, TypeError, OSError) as exc:
+        raise ValueError(f"policy: '{p}' is incomplete or unreadable ({type(exc).__name__}: {exc})") from None
+    return p, doc, named
+
+
+def _theta_of(policy: TorchPolicy, named: dict[str, NDArray[np.float64]], p: Path) -> NDArray[np.float64]:
+    """θ in ``policy``'s layout from the saved arrays (module parameters by name, then the head's log σ); a
+    ValueError naming the parameter whose shape differs or that is missing."""
+    for n, s in zip(policy._names, policy._shapes):
+        if n not in named:
+            raise ValueError(f"policy: '{n}' is not in '{p}'")
+        if named[n].shape != s:
+            raise ValueError(f"policy: '{n}' has shape {named[n].shape} in '{p}', the module needs {s}")
+    parts = [named[n].reshape(-1) for n in policy._names]
+    if policy.head.n_extra:
+        if "head.log_std" not in named:
+            raise ValueError(f"policy: 'head.log_std' is not in '{p}'")
+        parts.append(named["head.log_std"].reshape(-1))
+    return check_theta(np.concatenate(parts), policy.n_params)
+
+
+def load_policy(path: str | Path, module: torch.nn.Module | None = None) -> tuple[TorchPolicy, NDArray[np.float64]]:
+    """The policy and θ saved by :func:`save_policy` in ``path`` (a folder or its ``policy.json``). An MLP is rebuilt
+    from the file; any other module must be given as ``module`` (same parameter names and shapes)."""
+    p, doc, named = _read_saved(path)
+    try:
         head: Head = (CategoricalHead(doc["n_actions"]) if doc["head"] == "categorical" else
                       GaussianHead(doc["action_dim"], doc["learn_std"], doc["init_log_std"]))
         spec = doc["module"]
@@ -833,12 +859,13 @@ def load_policy(path: str | Path, module: torch.nn.Module | None = None) -> tupl
                 raise ValueError(f"policy: '{p}' holds a {spec.get('kind')} module; pass module= to rebuild it")
             module = MLP(doc["n_features"], spec["hidden"], head.n_outputs, spec["activation"])
         policy = TorchPolicy(module, head, doc["n_features"], doc["dtype"])
-        parts = [named[n].reshape(-1) for n in policy._names]
-        if head.n_extra:
-            parts.append(named["head.log_std"].reshape(-1))
-        for n, s in zip(policy._names, policy._shapes):
-            if named[n].shape != s:
-                raise ValueError(f"policy: '{n}' has shape {named[n].shape} in '{p}', the module needs {s}")
-    except (KeyError, TypeError, OSError) as exc:
+    except (KeyError, TypeError) as exc:
         raise ValueError(f"policy: '{p}' is incomplete or unreadable ({type(exc).__name__}: {exc})") from None
-    return policy, check_theta(np.concatenate(parts), policy.n_params)
+    return policy, _theta_of(policy, named, p)
+
+
+def load_theta(path: str | Path, policy: TorchPolicy) -> NDArray[np.float64]:
+    """θ saved by :func:`save_policy` in ``path``, for a ``policy`` already built (an agent's own, from its
+    settings): the file's arrays checked against its parameters' names and shapes, no module rebuilt."""
+    p, _, named = _read_saved(path)
+    return _theta_of(policy, named, p)
