@@ -53,6 +53,24 @@ def test_load_by_string_path(tmp_path):
     assert load_model(str(path)).n_states == 2
 
 
+def test_a_model_file_read_twice_is_parsed_once_until_its_bytes_change(tmp_path):
+    """``covariant train MODEL`` reads the file for γ and again to build the run: the second read gives the same
+    (immutable) model; bytes that changed, even at the same size, are parsed again."""
+    path = tmp_path / "model.json"
+    data = good_mapping()
+    path.write_text(json.dumps(data))
+    first = load_model(str(path))
+    assert load_model(str(path)) is first
+    assert not first.rewards.flags.writeable and not first.transitions.flags.writeable
+    data["rewards"] = data["rewards"][::-1]  # the rows swapped: the same number of bytes
+    before = path.stat().st_size
+    path.write_text(json.dumps(data))
+    assert path.stat().st_size == before
+    changed = load_model(str(path))
+    assert changed is not first
+    np.testing.assert_array_equal(changed.rewards, first.rewards[::-1])
+
+
 @pytest.mark.parametrize("mutate, message", [
     (lambda d: d.pop("transitions"), "missing required key 'transitions'"),
     (lambda d: d.pop("rewards"), "missing required key 'rewards'"),

@@ -14,8 +14,10 @@ optional ``observations`` and ``name``, or by built-in name (see :data:`BUILTIN_
 
 from __future__ import annotations
 
+import hashlib
 import json
 import sys
+from collections import OrderedDict
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -203,14 +205,35 @@ def model_from_mapping(data: Mapping[str, Any], source: str = "model") -> Finite
         raise ValueError(f"{source}: {exc}") from None
 
 
+_MODEL_FILES: OrderedDict[tuple[str, bytes], FiniteModel] = OrderedDict()
+"""The last few model files read, by the path as given and the SHA-256 of their bytes: a FiniteModel is immutable
+(frozen, its arrays read-only), so a file read twice in one process (``covariant train MODEL`` reads γ from it
+before building the run) is parsed once, and a file whose bytes changed is parsed again."""
+_MODEL_FILES_KEPT = 4
+
+
 def _read_model_file(path: Path) -> FiniteModel:
     suffix = path.suffix.lower()
-    if suffix == ".pomdp":
-        from covariant.pomdp import read_pomdp
-        return read_pomdp(path).to_model()
-    if suffix not in (".json", ".toml"):
+    if suffix not in (".json", ".toml", ".pomdp"):
         raise ValueError(f"{path}: unknown model file type '{suffix}' (use .json, .toml or .POMDP)")
     raw = read_input(path, "model")
+    key = (str(path), hashlib.sha256(raw).digest())
+    model = _MODEL_FILES.get(key)
+    if model is None:
+        model = _parse_model_file(path, suffix, raw)
+        _MODEL_FILES[key] = model
+        while len(_MODEL_FILES) > _MODEL_FILES_KEPT:
+            _MODEL_FILES.popitem(last=False)
+    else:
+        _MODEL_FILES.move_to_end(key)
+    return model
+
+
+def _parse_model_file(path: Path, suffix: str, raw: bytes) -> FiniteModel:
+    """The model in a file's bytes: a Cassandra POMDP through its exact augmentation, or a JSON/TOML mapping."""
+    if suffix == ".pomdp":
+        from covariant.pomdp import pomdp_from_bytes
+        return pomdp_from_bytes(raw, path).to_model()
     try:
         data = tomllib.loads(raw.decode("utf-8")) if suffix == ".toml" else strict_json_loads(raw.decode("utf-8"))
     except UnicodeDecodeError as exc:
@@ -270,7 +293,8 @@ def load_model(spec: str | Path) -> FiniteModel:
     through its exact augmentation), or by built-in name.
 
     A string that names an existing file, or ends in ``.json``/``.toml``/``.POMDP``, is read as a file; any other
-    string is looked up among the built-ins."""
+    string is looked up among the built-ins. A file read again with the same bytes gives the same (immutable)
+    model, parsed once."""
     path = Path(spec)
     if isinstance(spec, Path) or path.exists() or path.suffix.lower() in (".json", ".toml", ".pomdp"):
         return _read_model_file(path)

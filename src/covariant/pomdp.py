@@ -320,7 +320,11 @@ def read_pomdp(path: str | Path) -> POMDP:
     """:func:`parse_pomdp` of a file; errors name the file and the line."""
     from covariant.io import read_input
     path = Path(path)
-    raw = read_input(path, "model")
+    return pomdp_from_bytes(read_input(path, "model"), path)
+
+
+def pomdp_from_bytes(raw: bytes, path: str | Path) -> POMDP:
+    """:func:`parse_pomdp` of a file's bytes already read (:func:`read_pomdp`); errors name ``path`` and the line."""
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
