@@ -217,7 +217,7 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
         common["network_dtype"] = args.network_dtype  # kept out of float64 runs' settings, as the records had them
     if args.value_lr is not None and args.baseline == "value":
         common["value_lr"] = args.value_lr
-    for name in ("value_targets", "value_adam"):  # kept out of the settings unless given, as the records had them
+    for name in ("value_targets", "value_adam", "value_inputs"):  # out of the settings unless given, as records had
         if getattr(args, name) is not None and args.baseline == "value":
             common[name] = getattr(args, name)
     if learner == "covariant-mlp":
@@ -317,6 +317,8 @@ def ours_child_options(args: argparse.Namespace) -> list[str]:
         passed += ["--value-targets", args.value_targets]
     if args.value_adam is not None:
         passed += ["--value-adam", args.value_adam]
+    if args.value_inputs is not None:
+        passed += ["--value-inputs", args.value_inputs]
     return passed
 
 
@@ -512,6 +514,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--value-adam", choices=("reset", "keep"), default=None,
                     help="ours, value-function mlp: a fresh Adam per fit or one for the run (default: covariant's, "
                          "reset)")
+    ap.add_argument("--value-inputs", choices=("raw", "normalised"), default=None,
+                    help="ours, value-function mlp: V's inputs as they are or standardised by their running moments "
+                         "(default: covariant's, raw)")
     ap.add_argument("--beta", type=float, default=0.99, help="ours: GPOMDP's trace β (TRPO's γ)")
     ap.add_argument("--trpo-gamma", type=float, default=None,
                     help="sb3-trpo: its discount γ (default: TRPO's own, 0.99)")

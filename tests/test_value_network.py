@@ -10,7 +10,8 @@ pytest.importorskip("torch")
 from covariant.cli import main  # noqa: E402
 from covariant.samplers.streams import StreamKey  # noqa: E402
 from covariant.training import resume, train  # noqa: E402
-from covariant.value import NetworkValue, explained_variance, parse_value_function, popart_rescale  # noqa: E402
+from covariant.value import (NetworkValue, explained_variance, input_rescale, merge_moments,  # noqa: E402
+                             parse_value_function, popart_rescale)
 
 CARTPOLE = dict(env="CartPole-v1", policy="mlp:8,8", horizon=30, episodes=6, num_envs=3, seed=5, baseline="value",
                 value_function="mlp:16", damping=0.1, step="backtracking:0.1")
@@ -251,6 +252,8 @@ def test_a_learned_value_explains_pendulums_returns_after_a_few_iterations():
     (["--baseline", "value", "--value-adam", "keep"], "value-adam: sets the network V"),
     (["--baseline", "value", "--value-epochs", "3"], "value-epochs: sets the network V"),
     (["--value-minibatch", "64"], "value-minibatch: sets the network V"),
+    (["--baseline", "value", "--value-inputs", "normalised"], "value-inputs: sets the network V"),
+    (["--baseline", "value", "--value-function", "mlp:8", "--value-inputs", "whitened"], "value-inputs"),
 ])
 def test_cli_errors(tmp_path, capsys, extra, message):
     rc = main(["train", "--env", "CartPole-v1", *extra, "--iterations", "1", "--episodes", "2",
@@ -360,6 +363,109 @@ def test_kept_moments_round_trip_through_the_state_arrays_and_refuse_what_does_n
 
 def test_a_run_with_trpos_critic_resumes_bit_identical(tmp_path):
     options = dict(CARTPOLE, iterations=3, gae_lambda=0.95, value_targets="raw", value_adam="keep")
+    local = train(**options)
+    assert not np.array_equal(local.theta, train(**dict(CARTPOLE, iterations=3, gae_lambda=0.95)).theta)
+    out = tmp_path / "run"
+
+    class Crash(Exception):
+        pass
+
+    def crash(state):
+        if state.iteration == 1:
+            raise Crash
+
+    with pytest.raises(Crash):
+        train(**options, out=str(out), checkpoint_every=1, callbacks=[crash])
+    resumed, _ = resume(out)
+    assert resumed.theta.tobytes() == local.theta.tobytes()
+    assert comparable(resumed.history) == comparable(local.history)
+
+
+# --- value-inputs normalised --------------------------------------------------------------------------------------
+
+def test_merged_moments_are_the_moments_of_all_the_rows():
+    """Batch by batch (Chan et al.'s pairwise update) the count, mean and variance of every row so far, as numpy
+    computes them on the rows together; an empty batch changes nothing."""
+    rng = np.random.default_rng(0)
+    batches = [rng.normal(5.0, 3.0, (n, 4)) * [1.0, 100.0, 1e-3, 1.0] for n in (7, 1, 300, 0, 42)]
+    state = (0, np.zeros(4), np.zeros(4))
+    for rows in batches:
+        state = merge_moments(*state, rows)
+    everything = np.concatenate(batches)
+    assert state[0] == everything.shape[0]
+    np.testing.assert_allclose(state[1], everything.mean(axis=0), rtol=1e-13)
+    np.testing.assert_allclose(state[2] / state[0], everything.var(axis=0), rtol=1e-11)
+
+
+def test_input_rescale_keeps_the_first_layers_output_and_leaves_the_time_column():
+    rng = np.random.default_rng(1)
+    W, b = rng.standard_normal((6, 4)), rng.standard_normal(6)  # 3 observation entries and t/T
+    old = (rng.standard_normal(3), rng.uniform(0.5, 2.0, 3))
+    new = (rng.standard_normal(3) * 10, rng.uniform(5.0, 50.0, 3))
+    x, t = rng.standard_normal((20, 3)) * 30, rng.uniform(0, 1, (20, 1))
+    W2, b2 = input_rescale(W, b, old, new)
+    before = np.hstack([(x - old[0]) / old[1], t]) @ W.T + b
+    after = np.hstack([(x - new[0]) / new[1], t]) @ W2.T + b2
+    np.testing.assert_allclose(after, before, rtol=1e-12, atol=1e-10)
+    np.testing.assert_array_equal(W2[:, 3], W[:, 3])
+
+
+def _scaled(obs, mask, scale, shift):
+    return (obs * scale + shift) * mask[:, :, None]
+
+
+def test_normalised_inputs_make_the_fit_invariant_to_an_affine_change_of_the_observations():
+    """With ``inputs = "normalised"`` V fitted on the observations and on the same observations scaled entry by entry
+    (by 1e-2 to 1e3) and shifted predicts the same values (the networks see the same standardised inputs, to
+    rounding and the variance floor 1e-8); with raw inputs it does not. The known V is learned as well as with raw unit-scale inputs."""
+    scale, shift = np.array([1e3, 1e-2, 20.0]), np.array([-50.0, 0.01, 7.0])
+    make = lambda inputs: NetworkValue(3, (32, 32), epochs=10, learning_rate=3e-3, minibatch=64, seed=1,  # noqa: E731
+                                       inputs=inputs)
+    plain, moved, raw_moved = make("normalised"), make("normalised"), make("raw")
+    for k in range(12):
+        obs, mask = _observations(100 + k)
+        target = _known_value(obs, mask)
+        plain.fit(obs, target, mask, np.random.default_rng(k))
+        moved.fit(_scaled(obs, mask, scale, shift), target, mask, np.random.default_rng(k))
+        raw_moved.fit(_scaled(obs, mask, scale, shift), target, mask, np.random.default_rng(k))
+    obs, mask = _observations(7)
+    V, V_moved = plain.predict(obs, mask), moved.predict(_scaled(obs, mask, scale, shift), mask)
+    np.testing.assert_allclose(V_moved, V, rtol=1e-3)
+    assert explained_variance(V[mask], _known_value(obs, mask)[mask]) >= 0.8
+    V_raw = raw_moved.predict(_scaled(obs, mask, scale, shift), mask)
+    assert explained_variance(V_raw[mask], _known_value(obs, mask)[mask]) < \
+        explained_variance(V_moved[mask], _known_value(obs, mask)[mask]) - 0.1
+
+
+def test_the_input_moments_update_keeps_v_and_round_trips_through_the_state_arrays():
+    """A fit of no epochs after the first changes only the input moments and (μ, σ): V's predictions stay as they
+    were (the first layer rescaled with the moments, PopArt's last one with μ, σ); the state arrays carry the
+    moments, a fresh V loaded from them predicts the same to the bit, and malformed moments are refused by name."""
+    obs, mask = _observations(3)
+    value = NetworkValue(3, (8,), seed=2, inputs="normalised", time_scale=25.0)
+    value.fit(obs, _known_value(obs, mask), mask, np.random.default_rng(0))
+    later = _scaled(*_observations(4), np.array([3.0, 0.5, 2.0]), np.array([1.0, -1.0, 0.0]))
+    _, later_mask = _observations(4)
+    before = value.predict(obs, mask)
+    value.epochs = 0
+    value.fit(later, 5.0 * _known_value(later, later_mask), later_mask, np.random.default_rng(1))
+    assert value.state_arrays()["input_moments"][0] == mask.sum() + later_mask.sum()
+    np.testing.assert_allclose(value.predict(obs, mask), before, rtol=1e-10, atol=1e-8)
+    fresh = NetworkValue(3, (8,), seed=9, inputs="normalised", time_scale=25.0)
+    fresh.load_state_arrays(value.state_arrays())
+    assert fresh.predict(obs, mask).tobytes() == value.predict(obs, mask).tobytes()
+    state = value.state_arrays()
+    for bad in (state["input_moments"][:4], np.r_[1.5, state["input_moments"][1:]],
+                np.r_[state["input_moments"][:4], -np.ones(3)]):
+        with pytest.raises(ValueError, match="value input_moments"):
+            fresh.load_state_arrays({**state, "input_moments": bad})
+    assert set(NetworkValue(3, (8,)).state_arrays()) == {"weights", "normalisation"}  # raw: no moments kept
+    with pytest.raises(ValueError, match="value-inputs: must be one of raw, normalised"):
+        NetworkValue(3, (8,), inputs="whitened")
+
+
+def test_a_run_with_normalised_value_inputs_resumes_bit_identical(tmp_path):
+    options = dict(CARTPOLE, iterations=3, gae_lambda=0.95, value_inputs="normalised")
     local = train(**options)
     assert not np.array_equal(local.theta, train(**dict(CARTPOLE, iterations=3, gae_lambda=0.95)).theta)
     out = tmp_path / "run"

@@ -112,6 +112,9 @@ OPTIONS: tuple[Option, ...] = (
        "(raw, TRPO's critic)", "popart", choices=("popart", "raw"), problems=("env",)),
     _o("value-adam", "str", "value-function mlp: a fresh Adam for each fit (reset) or one Adam for the run, its "
        "moments carried from fit to fit (keep, TRPO's critic)", "reset", choices=("reset", "keep"), problems=("env",)),
+    _o("value-inputs", "str", "value-function mlp: the observations as they are (raw) or standardised by the "
+       "running mean and deviation of every batch fitted so far (normalised, as sb3's VecNormalize)", "raw",
+       choices=("raw", "normalised"), problems=("env",)),
     _o("metric", "str", "metric estimator", "per-step", choices=("per-step", "algorithm1")),
     _o("metric-scale", "str", "path: the path metric; step: normalised per visited step (TRPO's mean KL)",
        {"model": "path", "env": "path", "tetris": "step"}, choices=("path", "step")),

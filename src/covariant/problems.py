@@ -314,11 +314,13 @@ def _with_value_function(reduction: Reduction, settings: dict[str, Any], n_featu
     time_scale = None if settings["truncation"] == "bootstrap" else horizon
     value = NetworkValue(n_features, hidden, settings["activation"], settings["value-epochs"], settings["value-lr"],
                          settings["value-minibatch"], seed=seed, time_scale=time_scale, dtype=settings["network-dtype"],
-                         targets=settings["value-targets"], adam=settings["value-adam"])
+                         targets=settings["value-targets"], adam=settings["value-adam"],
+                         inputs=settings["value-inputs"])
     return dataclasses.replace(reduction, value_function=value)
 
 
-NETWORK_VALUE_SETTINGS = ("value-epochs", "value-lr", "value-minibatch", "value-targets", "value-adam")
+NETWORK_VALUE_SETTINGS = ("value-epochs", "value-lr", "value-minibatch", "value-targets", "value-adam",
+                          "value-inputs")
 """The options that set the network V of ``value-function mlp:…`` and nothing else (README, "Neural-network
 policies")."""
 

@@ -30,8 +30,17 @@ Adam each fit, whose first steps, with both moments estimated from a single mini
 the learning rate whatever its gradient (Kingma & Ba 2015, §3: the effective step is bounded by the rate, and
 reaches it when the gradient is steady).
 
-The weights and (μ, σ), and with ``adam = "keep"`` Adam's moments and step count, are the run's only state beyond θ
-and the iteration; :meth:`NetworkValue.state_arrays` gives them to checkpoints (:mod:`covariant.checkpoint`), so a
+With ``inputs = "normalised"`` the observation entries reach the network standardised, z = clip((o − m)/s, ±10),
+m and s² the mean and variance of every observation row fitted so far (merged batch by batch: Chan, Golub & LeVeque
+1979), updated before each fit; after the first fit the first layer is rescaled with them, W' = W·diag(s'/s) and
+b' = b + W(m' − m)/s, so that V does not change where no entry is clipped (the input side of PopArt's output
+rescaling). The policy's natural step does not need this: an affine change of its inputs is a reparameterisation of
+its first layer, under which the undamped step is invariant (§2.4); V is fitted by Adam, which is not invariant to
+it (sb3's VecNormalize standardises the observations for both). The default, ``"raw"``, passes the observations as
+they are.
+
+The weights and (μ, σ), the input statistics, and with ``adam = "keep"`` Adam's moments and step count, are the
+run's only state beyond θ and the iteration; :meth:`NetworkValue.state_arrays` gives them to checkpoints (:mod:`covariant.checkpoint`), so a
 resumed run ends bit-identical to an unbroken one.
 """
 
@@ -44,8 +53,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-__all__ = ["ADAM_STATES", "TIME_SCALE", "VALUE_TARGETS", "NetworkValue", "explained_variance", "parse_value_function",
-           "popart_rescale"]
+__all__ = ["ADAM_STATES", "TIME_SCALE", "VALUE_INPUTS", "VALUE_TARGETS", "NetworkValue", "explained_variance",
+           "input_rescale", "merge_moments", "parse_value_function", "popart_rescale"]
 
 TIME_SCALE = 100.0
 """The default time scale of V's input t / time_scale when no horizon is given (that of the linear feature baseline,
@@ -56,6 +65,12 @@ VALUE_TARGETS = ("popart", "raw")
 """How V's targets are scaled for the fit: PopArt-normalised (the default), or as they are (TRPO's critic)."""
 ADAM_STATES = ("reset", "keep")
 """Whether each fit starts a fresh Adam (the default) or continues the run's one (TRPO's critic)."""
+VALUE_INPUTS = ("raw", "normalised")
+"""Whether V's network takes the observations as they are (the default) or standardised by their running moments."""
+_INPUT_CLIP = 10.0
+"""The bound on a standardised input entry (that of sb3's VecNormalize)."""
+_INPUT_VARIANCE_FLOOR = 1e-8
+"""Added to each input entry's variance before its square root, so that a constant entry divides by 1e-4."""
 
 
 def parse_value_function(spec: str) -> tuple[str, tuple[int, ...]]:
@@ -92,6 +107,35 @@ def popart_rescale(weight: NDArray[np.float64], bias: NDArray[np.float64], old: 
     return weight * (sigma / sigma_new), (sigma * bias + mu - mu_new) / sigma_new
 
 
+def merge_moments(count: int, mean: NDArray[np.float64], m2: NDArray[np.float64],
+                  rows: NDArray[np.float64]) -> tuple[int, NDArray[np.float64], NDArray[np.float64]]:
+    """The count, mean and sum of squared deviations (per column) of the rows seen so far and ``rows`` (M, k)
+    together, from those of the rows seen so far: the pairwise update of Chan, Golub & LeVeque (1979), exact in
+    exact arithmetic and stable in floating point; the variance is ``m2 / count``."""
+    n = int(rows.shape[0])
+    if n == 0:
+        return count, mean, m2
+    batch_mean = rows.mean(axis=0)
+    batch_m2 = ((rows - batch_mean) ** 2).sum(axis=0)
+    total = count + n
+    delta = batch_mean - mean
+    return total, mean + delta * (n / total), m2 + batch_m2 + delta ** 2 * (count * n / total)
+
+
+def input_rescale(weight: NDArray[np.float64], bias: NDArray[np.float64],
+                  old: tuple[NDArray[np.float64], NDArray[np.float64]],
+                  new: tuple[NDArray[np.float64], NDArray[np.float64]]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The first layer (W, b) on inputs standardised by ``new`` = (m', s') that computes what (``weight``,
+    ``bias``) computed on inputs standardised by ``old`` = (m, s): W·(x − m)/s + b = W'·(x − m')/s' + b' for every x
+    with W' = W·diag(s'/s) and b' = b + W·(m' − m)/s (module docstring). Columns beyond len(m) (the time input)
+    are left as they are."""
+    (m, s), (m2, s2) = old, new
+    k = m.size
+    w = weight.copy()
+    w[:, :k] = weight[:, :k] * (s2 / s)[None, :]
+    return w, bias + weight[:, :k] @ ((m2 - m) / s)
+
+
 class NetworkValue:
     """V(o, t) = μ + σ·f([o, t/time_scale]) with f an MLP (module docstring). ``n_inputs`` is the width of the
     observation rows; ``time_scale`` the episode cap T (:data:`TIME_SCALE` by default), or None for V(o) = μ + σ·f(o)
@@ -99,12 +143,13 @@ class NetworkValue:
     is a function of the state alone); the weights are initialised orthogonally (output gain 1) from a torch
     generator seeded by ``seed``. ``dtype`` ("float64" or "float32") is the type the network computes and is fitted
     in; its inputs, predictions, (μ, σ) and :meth:`state_arrays` are float64 either way. ``targets`` (one of
-    :data:`VALUE_TARGETS`) and ``adam`` (one of :data:`ADAM_STATES`): the module docstring."""
+    :data:`VALUE_TARGETS`), ``adam`` (one of :data:`ADAM_STATES`) and ``inputs`` (one of :data:`VALUE_INPUTS`): the
+    module docstring."""
 
     def __init__(self, n_inputs: int, hidden: Sequence[int], activation: str = "tanh", epochs: int = 10,
                  learning_rate: float = 1e-3, minibatch: int = 128, seed: int = 0,
                  time_scale: float | None = TIME_SCALE, dtype: str = "float64", targets: str = "popart",
-                 adam: str = "reset") -> None:
+                 adam: str = "reset", inputs: str = "raw") -> None:
         import torch
 
         from covariant.policies.neural import DTYPES, MLP, init_mlp
@@ -114,7 +159,9 @@ class NetworkValue:
             raise ValueError(f"value-targets: must be one of {', '.join(VALUE_TARGETS)}, got {targets!r}")
         if adam not in ADAM_STATES:
             raise ValueError(f"value-adam: must be one of {', '.join(ADAM_STATES)}, got {adam!r}")
-        self.targets, self.adam = targets, adam
+        if inputs not in VALUE_INPUTS:
+            raise ValueError(f"value-inputs: must be one of {', '.join(VALUE_INPUTS)}, got {inputs!r}")
+        self.targets, self.adam, self.inputs = targets, adam, inputs
         for name, value, low in (("value-epochs", epochs, 0), ("value-minibatch", minibatch, 1),
                                  ("n_inputs", n_inputs, 1)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
@@ -134,6 +181,8 @@ class NetworkValue:
         init_mlp(self.net, torch.Generator().manual_seed(int(seed)), output_gain=1.0)
         self.net.to(DTYPES[dtype])  # initialised in float64, so both types start from the same (rounded) weights
         self.mu, self.sigma = 0.0, 1.0
+        # inputs = "normalised": the rows fitted so far, their per-entry mean and sum of squared deviations
+        self._input_moments = (0, np.zeros(self.n_inputs), np.zeros(self.n_inputs))
         size = sum(p.numel() for p in self.net.parameters())
         # adam = "keep": Adam's first and second moment estimates (flat, in the parameters' order) and its step count
         self._moments = (np.zeros(size), np.zeros(size), 0)
@@ -144,6 +193,9 @@ class NetworkValue:
         """The weights (flat, in the module's parameter order) and (μ, σ): what a checkpoint keeps."""
         flat = np.concatenate([p.detach().double().numpy().ravel() for p in self.net.parameters()])
         arrays = {"weights": flat, "normalisation": np.array([self.mu, self.sigma])}
+        if self.inputs == "normalised":
+            count, mean, m2 = self._input_moments
+            arrays["input_moments"] = np.concatenate([[float(count)], mean, m2])
         if self.adam == "keep":
             first, second, steps = self._moments
             arrays.update(adam_moments=np.stack([first, second]), adam_steps=np.array([float(steps)]))
@@ -158,6 +210,13 @@ class NetworkValue:
             raise ValueError(f"value weights: expected {size} finite values for V's network, got shape {flat.shape}")
         if norm.shape != (2,) or not np.all(np.isfinite(norm)) or not norm[1] > 0:
             raise ValueError("value normalisation: expected (μ, σ) with σ > 0")
+        if self.inputs == "normalised":
+            k = self.n_inputs
+            inputs = np.asarray(arrays.get("input_moments"))
+            if inputs.shape != (1 + 2 * k,) or not np.all(np.isfinite(inputs)) or not float(inputs[0]).is_integer() \
+                    or inputs[0] < 0 or np.any(inputs[1 + k:] < 0):
+                raise ValueError(f"value input_moments: expected the count, {k} means and {k} sums of squared "
+                                 f"deviations of V's inputs (value-inputs normalised), got shape {inputs.shape}")
         if self.adam == "keep":
             moments, steps = np.asarray(arrays.get("adam_moments")), np.asarray(arrays.get("adam_steps"))
             if moments.shape != (2, size) or not np.all(np.isfinite(moments)) or np.any(moments[1] < 0):
@@ -171,20 +230,38 @@ class NetworkValue:
                 p.copy_(self._torch.from_numpy(flat[offset:offset + p.numel()].reshape(p.shape).copy()))
                 offset += p.numel()
         self.mu, self.sigma = float(norm[0]), float(norm[1])
+        if self.inputs == "normalised":
+            self._input_moments = (int(inputs[0]), inputs[1:1 + k].copy(), inputs[1 + k:].copy())
         if self.adam == "keep":
             self._moments = (moments[0].copy(), moments[1].copy(), int(steps[0]))
 
     # --- prediction and fit ---------------------------------------------------------------------------------------
 
-    def _inputs(self, observations: NDArray[Any], mask: NDArray[np.bool_]) -> NDArray[np.float64]:
+    def _rows(self, observations: NDArray[Any], mask: NDArray[np.bool_]) -> tuple[NDArray[np.float64], NDArray[Any]]:
+        """The visited steps' feature rows (M, k) as they are, and their time steps t (M,)."""
         phi = np.asarray(observations)
         if phi.dtype.kind != "f" or phi.ndim != 3 or phi.shape[2] != self.n_inputs:
             raise ValueError(f"value-function: V's network takes (N, T, {self.n_inputs}) feature observations, got "
                              f"{phi.dtype} observations of shape {phi.shape}")
-        return self._with_time(phi.astype(np.float64)[mask], np.nonzero(mask)[1])
+        return phi.astype(np.float64)[mask], np.nonzero(mask)[1]
+
+    def _inputs(self, observations: NDArray[Any], mask: NDArray[np.bool_]) -> NDArray[np.float64]:
+        return self._with_time(*self._rows(observations, mask))
+
+    def input_scale(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(m, s): the mean and standard deviation V's inputs are standardised by (module docstring); (0, 1) with
+        ``inputs = "raw"`` or before the first fit."""
+        count, mean, m2 = self._input_moments
+        if self.inputs == "raw" or count == 0:
+            return np.zeros(self.n_inputs), np.ones(self.n_inputs)
+        return mean, np.sqrt(m2 / count + _INPUT_VARIANCE_FLOOR)
 
     def _with_time(self, rows: NDArray[np.float64], steps: NDArray[Any]) -> NDArray[np.float64]:
-        """V's network inputs: the feature rows (M, k), and t/T beside them unless V has no time input."""
+        """V's network inputs: the feature rows (M, k) (standardised with ``inputs = "normalised"``), and t/T beside
+        them unless V has no time input."""
+        if self.inputs == "normalised":
+            m, s = self.input_scale()
+            rows = np.clip((rows - m) / s, -_INPUT_CLIP, _INPUT_CLIP)
         if self.time_scale is None:
             return rows
         return np.concatenate([rows, (np.asarray(steps) / self.time_scale)[:, None]], axis=1)
@@ -222,17 +299,37 @@ class NetworkValue:
                              f"{x.shape}")
         return self.mu + self.sigma * self._raw(self._with_time(x, steps))
 
+    def _update_input_scale(self, rows: NDArray[np.float64]) -> None:
+        """Merge ``rows`` into the input moments and rescale the first layer so that V does not change (module
+        docstring). At the first fit the initial weights are kept as they are, for standardised inputs: the
+        initialisation's scale is meant for inputs of unit scale, and V has not been fitted to anything yet."""
+        torch = self._torch
+        old, fitted = self.input_scale(), self._input_moments[0] > 0
+        self._input_moments = merge_moments(*self._input_moments, rows)
+        if not fitted:
+            return
+        first = self.net.layers[0]
+        with torch.no_grad():
+            w, b = input_rescale(first.weight.double().numpy(), first.bias.double().numpy(), old, self.input_scale())
+            first.weight.copy_(torch.from_numpy(w))
+            first.bias.copy_(torch.from_numpy(b))
+
     def fit(self, observations: NDArray[Any], targets: NDArray[np.float64], mask: NDArray[np.bool_],
             rng: np.random.Generator) -> dict[str, float | None]:
-        """Fit V to ``targets`` (N, T) on the visited steps: PopArt renormalisation, then ``epochs`` passes of Adam
+        """Fit V to ``targets`` (N, T) on the visited steps: the input moments' update (``inputs = "normalised"``),
+        PopArt renormalisation, then ``epochs`` passes of Adam
         over minibatches in orders drawn from ``rng``. Returns the figures of the fit: the mean squared error after
         it (``value_loss``, in the targets' units)."""
         torch = self._torch
-        x, y = self._inputs(observations, mask), np.asarray(targets, dtype=np.float64)[mask]
+        y = np.asarray(targets, dtype=np.float64)[mask]
         if y.size == 0:
             return {"value_loss": None}
         if not np.all(np.isfinite(y)):
             raise ValueError("value-function: the λ-return targets are not finite")
+        rows, steps = self._rows(observations, mask)
+        if self.inputs == "normalised":
+            self._update_input_scale(rows)
+        x = self._with_time(rows, steps)
         if self.targets == "popart":
             new = (float(y.mean()), max(float(y.std()), _SIGMA_FLOOR))
             last = self.net.layers[-1]
