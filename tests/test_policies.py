@@ -341,3 +341,30 @@ def test_feature_softmax_kl_and_inverse_cdf():
     cdf = np.cumsum(policy.probs(theta, x), axis=1)
     expected = [min(int(np.sum(cdf[i] <= u[i, 0])), 3) for i in range(7)]
     np.testing.assert_array_equal(policy.actions_from_uniforms(theta, x, u), expected)
+
+
+def test_a_large_linear_gaussian_policys_metric_is_held_as_its_kronecker_blocks():
+    """From STRUCTURED_METRIC_MIN_PARAMS parameters on, the per-step metric is a KroneckerBlockMetric whose dense form
+    is the policy's own fisher_from_moments and whose solve is the dense one's; below, a DenseMetric."""
+    from covariant.metric import DenseMetric, KroneckerBlockMetric
+    from covariant.policies.gaussian import STRUCTURED_METRIC_MIN_PARAMS, LinearGaussianPolicy
+
+    rng = np.random.default_rng(3)
+    k, m = 130, 4
+    policy = LinearGaussianPolicy(k, m, mean_scale=0.7, log_std_scale=1.3)
+    assert policy.n_params >= STRUCTURED_METRIC_MIN_PARAMS
+    theta = rng.standard_normal(policy.n_params) * 0.1
+    x, w = rng.standard_normal((60, k)), rng.uniform(0.0, 1.0, 60)  # 60 rows: C of rank 60 < k
+    metric = policy.fisher_metric(theta, x, w)
+    assert isinstance(metric, KroneckerBlockMetric)
+    dense = policy.fisher_from_moments(theta, (x * w[:, None]).T @ x, float(w.sum()))
+    np.testing.assert_allclose(metric.to_dense(), dense, rtol=1e-14, atol=1e-14)
+    g = rng.standard_normal(policy.n_params)
+    for damping in (0.0, 0.05):
+        np.testing.assert_allclose(metric.solve(g, damping=damping), DenseMetric(dense).solve(g, damping=damping),
+                                   rtol=1e-9, atol=1e-10)
+    rows = policy.fisher_rows(theta, x[None], w[None])
+    np.testing.assert_allclose(policy.fisher_from_rows(theta, rows.sum(axis=0)).to_dense(), dense, rtol=1e-13,
+                               atol=1e-13)
+    small = LinearGaussianPolicy(5, 2)
+    assert isinstance(small.fisher_metric(np.zeros(small.n_params), x[:, :5], w), DenseMetric)

@@ -5,7 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from covariant.metric import BlockDiagonalMetric, DenseMetric, Metric, RowsMetric, ScoreMatrixMetric
+from covariant.metric import (BlockDiagonalMetric, DenseMetric, KroneckerBlockMetric, Metric, RowsMetric,
+                             ScoreMatrixMetric)
 from covariant.solvers import SOLVER_METHODS, SolveResult, choose_method, solve
 
 
@@ -307,3 +308,54 @@ def test_largest_eigenvalue_by_lanczos_matches_the_dense_one():
     assert largest_eigenvalue(DenseMetric(np.zeros((6, 6)))) == 0.0
     null_start = np.eye(6)[0]  # G·start = 0: restarted from ones
     assert largest_eigenvalue(DenseMetric(np.diag([0.0, 0, 0, 0, 0, 3])), start=null_start) == pytest.approx(3.0)
+
+
+# --- the Kronecker-block metric of a linear Gaussian policy ------------------------------------------------------
+
+def _kronecker_case(k=7, m=3, rank=4, tail=2, seed=0):
+    rng = np.random.default_rng(seed)
+    A = rng.standard_normal((k, rank))
+    C = A @ A.T  # rank-deficient: the pseudo-inverse's zero threshold matters
+    c, t = rng.uniform(0.2, 5.0, m), rng.uniform(0.5, 3.0, tail)
+    dense = np.zeros((m * k + tail, m * k + tail))
+    dense[:m * k, :m * k] = np.kron(np.diag(c), C)
+    dense[m * k:, m * k:] = np.diag(t)
+    return KroneckerBlockMetric(C, c, t), dense, rng
+
+
+def test_kronecker_block_metric_is_the_kronecker_product_it_names():
+    metric, dense, rng = _kronecker_case()
+    np.testing.assert_array_equal(metric.to_dense(), dense)
+    v = rng.standard_normal(metric.dim)
+    np.testing.assert_allclose(metric.matvec(v), dense @ v, rtol=1e-13, atol=1e-13)
+    np.testing.assert_allclose(metric.scaled(2.5).to_dense(), 2.5 * dense, rtol=1e-15)
+    assert metric.dim == 23 and choose_method(metric) == "pinv"
+
+
+@pytest.mark.parametrize("damping", [0.0, 0.3])
+def test_kronecker_block_solve_is_the_dense_pseudo_inverse(damping):
+    """One eigen-solve of C gives what the dense eigen-solve of the whole matrix gives: the minimum-norm solution
+    (C rank-deficient) or the damped one, to 1e-10; and it agrees with numpy's pinv independently."""
+    metric, dense, rng = _kronecker_case()
+    g = rng.standard_normal(metric.dim)
+    ours = metric.solve(g, damping=damping)
+    np.testing.assert_allclose(ours, DenseMetric(dense).solve(g, damping=damping), rtol=1e-10, atol=1e-12)
+    reference = np.linalg.pinv(dense + damping * np.eye(metric.dim), rcond=1e-12, hermitian=True) @ g
+    np.testing.assert_allclose(ours, reference, rtol=1e-9, atol=1e-11)
+    result = solve(metric, g, damping=damping)
+    assert result.method == "pinv" and result.converged
+    np.testing.assert_allclose(result.x, ours, rtol=1e-15, atol=0)
+
+
+def test_kronecker_block_metric_without_a_tail_and_bad_input():
+    metric, dense, rng = _kronecker_case(tail=0)
+    g = rng.standard_normal(metric.dim)
+    np.testing.assert_allclose(metric.solve(g), DenseMetric(dense).solve(g), rtol=1e-10, atol=1e-12)
+    with pytest.raises(ValueError, match="must be >= 0"):
+        KroneckerBlockMetric(np.eye(2), [1.0, -1.0])
+    with pytest.raises(ValueError, match="square"):
+        KroneckerBlockMetric(np.ones((2, 3)), [1.0])
+    with pytest.raises(ValueError, match="non-finite"):
+        KroneckerBlockMetric(np.eye(2), [1.0], [np.nan])
+    with pytest.raises(ValueError, match=r"gradient: expected shape \(21,\)"):
+        metric.solve(np.ones(3))

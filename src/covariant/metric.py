@@ -11,6 +11,9 @@ Three representations are provided here:
 * :class:`BlockDiagonalMetric` — equal-size diagonal blocks over contiguous parameter ranges, as produced by a
   tabular policy (Theorems 1–2: Σ_o d(o)F(o) where F(o) only touches the parameters of observation o). Its
   pseudo-inverse is the block-wise pseudo-inverse, so it is solved in O(B·k³) rather than O((B·k)³);
+* :class:`KroneckerBlockMetric` — m diagonal blocks that are multiples c_j·C of one (k, k) matrix C, then a
+  diagonal: the per-step Fisher of a linear Gaussian policy (block j of its gain is c_j·Σ w φφᵀ, c_j = s₁²/σ_j²).
+  One eigen-solve of C serves every block, O(k³) where the dense form costs O((m·k)³), for the same answer;
 * :class:`ScoreMatrixMetric` — matrix-free, G = c·SᵀS/N from an (N, n) matrix of per-path score sums S
   (Algorithm 1's mean of z zᵀ), with G v = c·Sᵀ(S v)/N; never forms the n×n matrix unless asked to.
 """
@@ -22,8 +25,8 @@ from abc import ABC, abstractmethod
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["DEFAULT_RTOL", "BlockDiagonalMetric", "DampedMetric", "DenseMetric", "MAX_DENSE_DIM", "Metric", "RowsMetric",
-           "ScoreMatrixMetric", "natural_gradient", "symmetric_pinv_solve"]
+__all__ = ["DEFAULT_RTOL", "BlockDiagonalMetric", "DampedMetric", "DenseMetric", "KroneckerBlockMetric", "MAX_DENSE_DIM",
+           "Metric", "RowsMetric", "ScoreMatrixMetric", "natural_gradient", "symmetric_pinv_solve"]
 
 DEFAULT_RTOL = 1e-12
 """Eigenvalues at or below ``rtol`` times the largest are treated as zero by the pseudo-inverse."""
@@ -177,6 +180,85 @@ class BlockDiagonalMetric(Metric):
 
     def __repr__(self) -> str:
         return f"BlockDiagonalMetric(blocks={self.n_blocks}, block_size={self.block_size})"
+
+
+class KroneckerBlockMetric(Metric):
+    """G = diag(c₁C, …, c_mC, diag(t)): m diagonal (k, k) blocks that are non-negative multiples c_j of one
+    symmetric PSD matrix C, on parameters j·k … j·k + k − 1, then a diagonal tail t ≥ 0 on the last len(t).
+
+    This is the per-step metric of a linear Gaussian policy (:class:`covariant.policies.gaussian.LinearGaussianPolicy`:
+    C = Σ w φφᵀ, c_j = s₁²/σ_j², t = 2 s₂² Σ w), i.e. (diag c ⊗ C) ⊕ diag t. With C = U diag(λ) Uᵀ, its eigenvalues
+    are c_jλ_i (eigenvectors e_j ⊗ u_i) and t, so one eigen-solve of C gives G⁺g, or (G + δI)⁻¹g, in O(k³ + m·k²)
+    where the dense form's costs O((m·k)³): the same solution, with the zero threshold ``rtol`` relative to the
+    largest eigenvalue of the whole G, as :class:`DenseMetric`'s."""
+
+    def __init__(self, shared: ArrayLike, multiples: ArrayLike, tail: ArrayLike = ()) -> None:
+        C = np.array(shared, dtype=np.float64)
+        c = np.array(multiples, dtype=np.float64).reshape(-1)
+        t = np.array(tail, dtype=np.float64).reshape(-1)
+        if C.ndim != 2 or C.shape[0] != C.shape[1] or C.shape[0] < 1:
+            raise ValueError(f"metric shared block: expected a square (k, k) matrix, got shape {C.shape}")
+        if c.size < 1:
+            raise ValueError("metric multiples: expected at least one block")
+        for name, v in (("shared block", C), ("multiples", c), ("tail", t)):
+            if not np.all(np.isfinite(v)):
+                raise ValueError(f"metric {name}: contains non-finite entries")
+        if np.any(c < 0) or np.any(t < 0):
+            raise ValueError("metric multiples and tail: must be >= 0 (a PSD metric)")
+        self.shared, self.multiples, self.tail = 0.5 * (C + C.T), c, t
+
+    @property
+    def block_size(self) -> int:
+        """k, the size of each block."""
+        return int(self.shared.shape[0])
+
+    @property
+    def n_blocks(self) -> int:
+        """m, the number of blocks."""
+        return int(self.multiples.size)
+
+    @property
+    def dim(self) -> int:
+        return self.n_blocks * self.block_size + int(self.tail.size)
+
+    def _split(self, v: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        head = self.n_blocks * self.block_size
+        return v[:head].reshape(self.n_blocks, self.block_size), v[head:]
+
+    def matvec(self, v: ArrayLike) -> NDArray[np.float64]:
+        blocks, tail = self._split(self._check_vector(v, "v"))
+        return np.concatenate([(self.multiples[:, None] * (blocks @ self.shared)).reshape(-1), self.tail * tail])
+
+    def to_dense(self) -> NDArray[np.float64]:
+        k, head = self.block_size, self.n_blocks * self.block_size
+        G = np.zeros((self.dim, self.dim))
+        for j, c in enumerate(self.multiples):
+            G[j * k:(j + 1) * k, j * k:(j + 1) * k] = c * self.shared
+        idx = np.arange(head, self.dim)
+        G[idx, idx] = self.tail
+        return G
+
+    def solve(self, g: ArrayLike, damping: float = 0.0, rtol: float = DEFAULT_RTOL) -> NDArray[np.float64]:
+        _check_damping(damping)
+        blocks, tail = self._split(self._check_vector(g, "gradient"))
+        lam, U = np.linalg.eigh(self.shared)
+        evals = self.multiples[:, None] * lam[None, :] + damping  # (m, k): block j's eigenvalues
+        tail_evals = self.tail + damping
+        top = max(float(np.max(np.abs(evals))), float(np.max(np.abs(tail_evals), initial=0.0)))
+        tiny = np.finfo(np.float64).tiny
+        keep, keep_tail = (evals > rtol * top) & (evals > tiny), (tail_evals > rtol * top) & (tail_evals > tiny)
+        coeffs = blocks @ U  # row j: Uᵀ g_j
+        scaled = np.zeros_like(coeffs)
+        np.divide(coeffs, evals, out=scaled, where=keep)
+        x_tail = np.zeros_like(tail)
+        np.divide(tail, tail_evals, out=x_tail, where=keep_tail)
+        return np.concatenate([(scaled @ U.T).reshape(-1), x_tail])
+
+    def scaled(self, factor: float) -> KroneckerBlockMetric:
+        return KroneckerBlockMetric(self.shared, factor * self.multiples, factor * self.tail)
+
+    def __repr__(self) -> str:
+        return f"KroneckerBlockMetric(blocks={self.n_blocks}, block_size={self.block_size}, tail={self.tail.size})"
 
 
 MAX_DENSE_DIM = 20_000

@@ -26,8 +26,8 @@ import scipy.linalg
 import scipy.sparse.linalg
 from numpy.typing import ArrayLike, NDArray
 
-from covariant.metric import (DEFAULT_RTOL, MAX_DENSE_DIM, BlockDiagonalMetric, DenseMetric, Metric, RowsMetric,
-                              ScoreMatrixMetric)
+from covariant.metric import (DEFAULT_RTOL, MAX_DENSE_DIM, BlockDiagonalMetric, DenseMetric, KroneckerBlockMetric,
+                              Metric, RowsMetric, ScoreMatrixMetric)
 
 __all__ = ["AUTO_DENSE_MAX_DIM", "AUTO_WOODBURY_MAX_SAMPLES", "CG_MAX_ITER_CAP", "DEFAULT_RTOL",
            "DIRECT_RESIDUAL_LIMIT", "SOLVER_METHODS", "SolveResult", "choose_method", "default_cg_max_iter",
@@ -209,12 +209,13 @@ def solve_woodbury(metric: Metric, g: NDArray[np.float64], damping: float = 0.0,
 # --- Dispatch ------------------------------------------------------------------------------------------------
 
 def choose_method(metric: Metric) -> str:
-    """The method ``"auto"`` uses for ``metric``: ``"pinv"`` (block-wise, exact) for a :class:`BlockDiagonalMetric`;
+    """The method ``"auto"`` uses for ``metric``: ``"pinv"`` (block-wise, exact) for a :class:`BlockDiagonalMetric`
+    or a :class:`KroneckerBlockMetric`;
     ``"woodbury"`` for a :class:`ScoreMatrixMetric` of N ≤ n rows with N ≤ AUTO_WOODBURY_MAX_SAMPLES (5000); else
     ``"pinv"`` (a dense eigen-solve, the n×n dense form of a score matrix, or another metric's own exact ``solve``)
     if n ≤ AUTO_DENSE_MAX_DIM (4000), else ``"cg"``."""
     n = metric.dim
-    if isinstance(metric, BlockDiagonalMetric):
+    if isinstance(metric, (BlockDiagonalMetric, KroneckerBlockMetric)):  # exact and cheap at any size
         return "pinv"
     if getattr(metric, "matrix_free", False):  # a Fisher-vector product (covariant.policies.neural): no dense form
         return "woodbury" if isinstance(metric, RowsMetric) and metric.n_samples <= min(n, AUTO_WOODBURY_MAX_SAMPLES) \

@@ -24,12 +24,15 @@ import numpy as np
 import scipy.special
 from numpy.typing import ArrayLike, NDArray
 
-from covariant.metric import DenseMetric
+from covariant.metric import DenseMetric, KroneckerBlockMetric
 from covariant.policies.base import Draw, FeaturePolicyBase, check_path_weights, check_theta
 
 __all__ = ["LinearGaussianPolicy", "row_products"]
 
 _LOG_2PI = math.log(2.0 * math.pi)
+STRUCTURED_METRIC_MIN_PARAMS = 512
+"""From this many parameters on, the per-step metric is held as its blocks (:class:`KroneckerBlockMetric`: one
+eigen-solve of the k×k moment matrix for all m gain blocks); below it, dense (an eigen-solve of a few milliseconds)."""
 
 
 def row_products(phi: ArrayLike, gain: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -197,11 +200,23 @@ class LinearGaussianPolicy(FeaturePolicyBase):
             raise ValueError(f"features: expected one feature vector of shape ({self._k},), got {phi.shape}")
         return self.fisher_metric(theta, phi[None, :], np.ones(1)).to_dense()
 
-    def fisher_metric(self, theta: ArrayLike, x: ArrayLike, weights: ArrayLike) -> DenseMetric:
+    def fisher_metric(self, theta: ArrayLike, x: ArrayLike, weights: ArrayLike) -> DenseMetric | KroneckerBlockMetric:
         """Σ_i w_i F(x_i) for feature rows x (M, k) and weights (M,) (Theorems 1–2 over visited states):
-        K block j = s₁² C/σ_j² with C = Σ_i w_i φ_i φ_iᵀ, ψ block = 2 s₂² (Σ_i w_i) I."""
+        K block j = s₁² C/σ_j² with C = Σ_i w_i φ_i φ_iᵀ, ψ block = 2 s₂² (Σ_i w_i) I (:meth:`metric_from_moments`)."""
         phi, w = self._weighted_rows(x, weights)
-        return DenseMetric(self.fisher_from_moments(theta, (phi * w[:, None]).T @ phi, float(w.sum())))
+        return self.metric_from_moments(theta, (phi * w[:, None]).T @ phi, float(w.sum()))
+
+    def metric_from_moments(self, theta: ArrayLike, second_moment: ArrayLike,
+                            total_weight: float) -> DenseMetric | KroneckerBlockMetric:
+        """:meth:`fisher_from_moments` as a metric: held as its blocks, (diag(s₁²/σ²) ⊗ C) ⊕ 2 s₂² (Σ w) I
+        (:class:`KroneckerBlockMetric`), from :data:`STRUCTURED_METRIC_MIN_PARAMS` parameters on; dense below."""
+        if self.n_params < STRUCTURED_METRIC_MIN_PARAMS:
+            return DenseMetric(self.fisher_from_moments(theta, second_moment, total_weight))
+        C = np.asarray(second_moment, dtype=np.float64)
+        if C.shape != (self._k, self._k):
+            raise ValueError(f"second_moment: expected shape ({self._k}, {self._k}), got {C.shape}")
+        tail = np.full(self._m, 2.0 * self.log_std_scale ** 2 * float(total_weight)) if self.learn_std else ()
+        return KroneckerBlockMetric(C, self.mean_scale ** 2 * np.exp(-2.0 * self.log_std(theta)), tail)
 
     def fisher_rows(self, theta: ArrayLike, x: ArrayLike, weights: ArrayLike) -> NDArray[np.float64]:
         """Per path, [vec(Σ_t w_t φ_tφ_tᵀ), Σ_t w_t] (N, k² + 1): the metric depends on the states only through
@@ -211,9 +226,9 @@ class LinearGaussianPolicy(FeaturePolicyBase):
         moments = np.einsum("it,itk,itl->ikl", w, phi, phi).reshape(w.shape[0], -1)
         return np.concatenate([moments, w.sum(axis=1)[:, None]], axis=1)
 
-    def fisher_from_rows(self, theta: ArrayLike, total: ArrayLike) -> DenseMetric:
+    def fisher_from_rows(self, theta: ArrayLike, total: ArrayLike) -> DenseMetric | KroneckerBlockMetric:
         t = np.asarray(total, dtype=np.float64)
-        return DenseMetric(self.fisher_from_moments(theta, t[:-1].reshape(self._k, self._k), float(t[-1])))
+        return self.metric_from_moments(theta, t[:-1].reshape(self._k, self._k), float(t[-1]))
 
     def kl_from_moments(self, theta: ArrayLike, theta_new: ArrayLike, second_moment: ArrayLike,
                         total_weight: float) -> float:
