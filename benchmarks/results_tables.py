@@ -399,6 +399,17 @@ TABLES: dict[str, TableSpec] = {
     "deeprl-beta999": TableSpec("deeprl_beta999.json", _DEEPRL_RETURN_COLUMNS),
     "step-length-cg": TableSpec("step_length_cg.json", _STEP_LENGTH_COLUMNS),
     "trpo-steps": TableSpec("trpo_steps.json", _TRPO_STEPS_COLUMNS),
+    "gaussian-metric": TableSpec("gaussian_metric.json", (
+        Column("features k", lambda r: r["features"]),
+        Column("action dims m", lambda r: r["action_dim"]),
+        Column("parameters n", lambda r: r["n_params"]),
+        Column("damping", lambda r: r["damping"], _num("g")),
+        Column("dense solve [ms] (median)", lambda r: 1e3 * r["dense_s_median"], _num(".1f")),
+        Column("Kronecker solve [ms] (median)", lambda r: 1e3 * r["kronecker_s_median"], _num(".2f")),
+        Column("dense / Kronecker (median, range)",
+               lambda r: f"{r['ratio_median']:.0f} ({r['ratio_min']:.0f}–{r['ratio_max']:.0f})"),
+        Column("relative difference", lambda r: r["relative_difference"], _num(".1e")),
+    )),
 }
 
 
