@@ -10,7 +10,8 @@ a Ray worker's run and a local run on an AMD EPYC with θ identical to the bit. 
 from __future__ import annotations
 
 import math
-from typing import Any
+from pathlib import Path
+from typing import Any, Callable
 
 RESIDUAL_REL = 1e-9
 RESIDUAL_ABS = 1e-14
@@ -39,3 +40,33 @@ def comparable(history: Any) -> list[dict[str, Any]]:
             kept["solver_residual"] = Residual(kept["solver_residual"])
         out.append(kept)
     return out
+
+
+class Crash(Exception):
+    """A run stopped in its middle, as a killed process would stop it."""
+
+
+def crash_at(iteration: int) -> Callable[[Any], None]:
+    """A loop callback that raises :class:`Crash` when the run reaches ``iteration`` (the checkpoints written before it
+    are on disk; that iteration's is not)."""
+
+    def crash(state: Any) -> None:
+        if state.iteration == iteration:
+            raise Crash
+
+    return crash
+
+
+def assert_resume_matches(options: dict[str, Any], reference: Any, out: Path, *, at: int = 1) -> Any:
+    """``train(**options)`` into ``out`` with a checkpoint after every iteration, crashed at iteration ``at`` and
+    resumed: the resumed run's θ must equal ``reference``'s to the bit and its history ``reference``'s as
+    :func:`comparable` records. Returns the resumed result."""
+    import pytest
+
+    from covariant.training import resume, train
+    with pytest.raises(Crash):
+        train(**options, out=str(out), checkpoint_every=1, callbacks=[crash_at(at)])
+    resumed, _ = resume(out)
+    assert resumed.theta.tobytes() == reference.theta.tobytes()
+    assert comparable(resumed.history) == comparable(reference.history)
+    return resumed

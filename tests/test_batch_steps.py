@@ -11,15 +11,13 @@ from covariant.cli import main
 from covariant.loop import steps_prefix
 from covariant.samplers.streams import StreamKey
 from covariant.training import train
+from history_records import assert_resume_matches, comparable
 
 pytest.importorskip("torch")
 
 CARTPOLE = dict(env="CartPole-v1", policy="mlp:8,8", seed=4, baseline="value", value_function="mlp:16",
                 gae_lambda=0.95, damping=0.1, step="backtracking:0.1", metric_scale="step")
 
-
-def comparable(history):
-    return [{k: v for k, v in h.items() if not k.startswith("wall_time")} for h in history]
 
 
 def test_steps_prefix_is_the_fewest_paths_in_order():
@@ -63,23 +61,10 @@ def test_a_run_is_the_same_for_any_number_of_copies_and_counts_every_sampled_ste
 def test_a_resumed_run_ends_bit_identical(tmp_path):
     """The pieces' sizes, and so the discarded steps, depend on the iteration's own paths: a resumed run has the
     same batches, the same counts and the same numbers."""
-    from covariant.training import resume
-
     options = dict(CARTPOLE, batch_steps=200, num_envs=2, iterations=4)
     local = train(**options)
 
-    class Crash(Exception):
-        pass
-
-    def crash(state):
-        if state.iteration == 1:
-            raise Crash
-
-    with pytest.raises(Crash):
-        train(**options, out=str(tmp_path / "run"), checkpoint_every=1, callbacks=[crash])
-    resumed, _ = resume(tmp_path / "run")
-    assert resumed.theta.tobytes() == local.theta.tobytes()
-    assert comparable(resumed.history) == comparable(local.history)
+    assert_resume_matches(options, local, tmp_path / "run")
 
 
 def test_ray_workers_give_the_local_numbers_for_a_batch_in_steps():
@@ -256,8 +241,6 @@ def test_the_cut_path_continues_by_v_at_the_observation_it_is_cut_at():
 
 
 def test_a_cut_run_is_the_same_for_any_number_of_copies_resumed_and_on_ray(tmp_path):
-    from covariant.training import resume
-
     options = dict(CUT, batch_steps=250, iterations=4)
     runs = [train(**options, num_envs=n) for n in (1, 4)]
     assert runs[0].theta.tobytes() == runs[1].theta.tobytes()
@@ -266,18 +249,7 @@ def test_a_cut_run_is_the_same_for_any_number_of_copies_resumed_and_on_ray(tmp_p
     assert all(h["steps"] == 250 for h in history)
     assert history[-1]["total_steps"] == sum(h["steps"] + h["discarded_steps"] for h in history)
 
-    class Crash(Exception):
-        pass
-
-    def crash(state):
-        if state.iteration == 1:
-            raise Crash
-
-    with pytest.raises(Crash):
-        train(**options, num_envs=2, out=str(tmp_path / "run"), checkpoint_every=1, callbacks=[crash])
-    resumed, _ = resume(tmp_path / "run")
-    assert resumed.theta.tobytes() == runs[0].theta.tobytes()
-    assert comparable(resumed.history) == comparable(history)
+    assert_resume_matches(dict(options, num_envs=2), runs[0], tmp_path / "run")
     ray = pytest.importorskip("ray")
     ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
     try:

@@ -29,13 +29,10 @@ from covariant.cli import main
 from covariant.models import random_model
 from covariant.problems import build_run
 from covariant.training import resume, settings_from, train
+from history_records import comparable
 
 SETTINGS = {"model": "m.json", "out": "x"}
 
-
-def comparable(history):
-    """History records without the timings (the only fields that may differ between runs)."""
-    return [{k: v for k, v in h.items() if not k.startswith("wall_time") and k != "eval_seconds"} for h in history]
 
 
 def run_cli(*args):

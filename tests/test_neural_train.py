@@ -10,14 +10,12 @@ pytest.importorskip("torch")
 
 from covariant.cli import main  # noqa: E402
 from covariant.policies.neural import TorchPolicy, load_policy  # noqa: E402
-from covariant.training import resume, train  # noqa: E402
+from covariant.training import train  # noqa: E402
+from history_records import assert_resume_matches, comparable  # noqa: E402
 
 CARTPOLE = dict(env="CartPole-v1", policy="mlp:8,8", horizon=30, episodes=4, num_envs=2, seed=5)
 SIZES = {"constant": 0.05, "metric-length": 0.1, "backtracking": 0.1}
 
-
-def comparable(history):
-    return [{k: v for k, v in h.items() if not k.startswith("wall_time") and k != "eval_seconds"} for h in history]
 
 
 @pytest.mark.parametrize("rule", sorted(SIZES))
@@ -64,18 +62,7 @@ def test_ray_and_resume_give_the_local_numbers(tmp_path):
         ray.shutdown()
     out = tmp_path / "run"
 
-    class Crash(Exception):
-        pass
-
-    def crash(state):
-        if state.iteration == 1:
-            raise Crash
-
-    with pytest.raises(Crash):
-        train(**options, out=str(out), checkpoint_every=1, callbacks=[crash])
-    resumed, _ = resume(out)
-    assert resumed.theta.tobytes() == local.theta.tobytes()
-    assert comparable(resumed.history) == comparable(local.history)
+    assert_resume_matches(options, local, out)
 
 
 def test_cli_cartpole_writes_the_network_and_reproduces_from_config(tmp_path, capsys):

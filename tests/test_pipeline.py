@@ -10,7 +10,7 @@ import pytest
 ray = pytest.importorskip("ray")
 
 from covariant.training import resume, train  # noqa: E402
-from history_records import comparable  # noqa: E402
+from history_records import Crash, comparable, crash_at  # noqa: E402
 
 PROBLEMS = {
     "model": dict(model="two-state", objective="finite", horizon=10, episodes=10),
@@ -27,10 +27,6 @@ def cluster():
     ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
     yield
     ray.shutdown()
-
-
-class Crash(Exception):
-    pass
 
 
 @pytest.mark.parametrize("rule", sorted(SIZES))
@@ -50,12 +46,8 @@ def test_every_combination_trains_equal_on_ray_and_after_a_resume(cluster, tmp_p
 
     out = tmp_path / "run"
 
-    def crash_after_first_checkpoint(state):
-        if state.iteration == 1:  # iteration 0's checkpoint is on disk; this one's is not yet
-            raise Crash
-
-    with pytest.raises(Crash):
-        train(**options, out=str(out), checkpoint_every=1, callbacks=[crash_after_first_checkpoint])
+    with pytest.raises(Crash):  # at iteration 1: iteration 0's checkpoint is on disk, this one's is not yet
+        train(**options, out=str(out), checkpoint_every=1, callbacks=[crash_at(1)])
     manifest = json.loads((out / "checkpoint" / "checkpoint.json").read_text())
     assert manifest["iteration"] == 1
     resumed, _ = resume(out)

@@ -12,6 +12,7 @@ from tensorboard.backend.event_processing import event_accumulator  # noqa: E402
 
 from covariant.cli import main  # noqa: E402
 from covariant.training import resume, train  # noqa: E402
+from history_records import Crash, crash_at  # noqa: E402
 
 FAST = ["train", "two-state", "--iterations", "5", "--episodes", "6", "--horizon", "10", "--seed", "2"]
 TAGS = ("J", "exact_J", "step_metric_length", "kl", "solver_residual", "wall_time_total", "total_steps", "accepted")
@@ -64,15 +65,8 @@ def test_resume_rebuilds_the_log_from_the_checkpoint(tmp_path):
     unbroken = train(**options)
     out = tmp_path / "run"
 
-    class Crash(Exception):
-        pass
-
-    def crash(state):
-        if state.iteration == 4:  # logged up to iteration 4; checkpointed after iteration 3
-            raise Crash
-
-    with pytest.raises(Crash):
-        train(**options, out=str(out), checkpoint_every=2, callbacks=[crash])
+    with pytest.raises(Crash):  # at iteration 4: logged up to iteration 4, checkpointed after iteration 3
+        train(**options, out=str(out), checkpoint_every=2, callbacks=[crash_at(4)])
     assert [s for s, _ in read_events(out / "tensorboard")["J"]] == [0, 1, 2, 3, 4]
     resumed, _ = resume(out)
     assert resumed.theta.tobytes() == unbroken.theta.tobytes()

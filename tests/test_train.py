@@ -14,6 +14,7 @@ from covariant.policies import TabularSoftmaxPolicy
 from covariant.samplers import FiniteModelSampler
 from covariant.training import train
 from covariant.updates import TrialOutcome, backtracking_step
+from history_records import comparable
 
 START = np.log([[0.8, 0.2], [0.1, 0.9]])  # the paper's start policy on the two-state MDP
 THETA0 = TabularSoftmaxPolicy(2, 2).theta_from_logits(START).tolist()
@@ -29,9 +30,6 @@ def first_reaching(result, level):
     hits = np.flatnonzero(exact >= level)
     return int(hits[0]) if hits.size else None
 
-
-def comparable(history):
-    return [{k: v for k, v in h.items() if not k.startswith("wall_time")} for h in history]
 
 
 def test_sampled_natural_beats_vanilla_on_two_state():

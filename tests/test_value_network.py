@@ -9,16 +9,14 @@ pytest.importorskip("torch")
 
 from covariant.cli import main  # noqa: E402
 from covariant.samplers.streams import StreamKey  # noqa: E402
-from covariant.training import resume, train  # noqa: E402
+from covariant.training import train  # noqa: E402
 from covariant.value import (NetworkValue, explained_variance, input_rescale, merge_moments,  # noqa: E402
                              parse_value_function, popart_rescale)
+from history_records import assert_resume_matches, comparable  # noqa: E402
 
 CARTPOLE = dict(env="CartPole-v1", policy="mlp:8,8", horizon=30, episodes=6, num_envs=3, seed=5, baseline="value",
                 value_function="mlp:16", damping=0.1, step="backtracking:0.1")
 
-
-def comparable(history):
-    return [{k: v for k, v in h.items() if not k.startswith("wall_time")} for h in history]
 
 
 def _observations(seed, N=40, T=25, k=3):
@@ -188,18 +186,7 @@ def test_same_seed_same_run_and_a_resumed_run_ends_bit_identical(tmp_path):
     assert all(h["value_loss"] is not None and "value_explained_variance" in h for h in local.history)
     out = tmp_path / "run"
 
-    class Crash(Exception):
-        pass
-
-    def crash(state):
-        if state.iteration == 1:
-            raise Crash
-
-    with pytest.raises(Crash):
-        train(**options, out=str(out), checkpoint_every=1, callbacks=[crash])
-    resumed, _ = resume(out)
-    assert resumed.theta.tobytes() == local.theta.tobytes()
-    assert comparable(resumed.history) == comparable(local.history)  # the V of iterations 1–2 came from the file
+    assert_resume_matches(options, local, out)  # the V of iterations 1–2 came from the file
 
 
 def test_ray_workers_give_the_local_numbers_with_a_learned_value():
@@ -367,18 +354,7 @@ def test_a_run_with_trpos_critic_resumes_bit_identical(tmp_path):
     assert not np.array_equal(local.theta, train(**dict(CARTPOLE, iterations=3, gae_lambda=0.95)).theta)
     out = tmp_path / "run"
 
-    class Crash(Exception):
-        pass
-
-    def crash(state):
-        if state.iteration == 1:
-            raise Crash
-
-    with pytest.raises(Crash):
-        train(**options, out=str(out), checkpoint_every=1, callbacks=[crash])
-    resumed, _ = resume(out)
-    assert resumed.theta.tobytes() == local.theta.tobytes()
-    assert comparable(resumed.history) == comparable(local.history)
+    assert_resume_matches(options, local, out)
 
 
 # --- value-inputs normalised --------------------------------------------------------------------------------------
@@ -470,15 +446,4 @@ def test_a_run_with_normalised_value_inputs_resumes_bit_identical(tmp_path):
     assert not np.array_equal(local.theta, train(**dict(CARTPOLE, iterations=3, gae_lambda=0.95)).theta)
     out = tmp_path / "run"
 
-    class Crash(Exception):
-        pass
-
-    def crash(state):
-        if state.iteration == 1:
-            raise Crash
-
-    with pytest.raises(Crash):
-        train(**options, out=str(out), checkpoint_every=1, callbacks=[crash])
-    resumed, _ = resume(out)
-    assert resumed.theta.tobytes() == local.theta.tobytes()
-    assert comparable(resumed.history) == comparable(local.history)
+    assert_resume_matches(options, local, out)
