@@ -70,3 +70,21 @@ def assert_resume_matches(options: dict[str, Any], reference: Any, out: Path, *,
     assert resumed.theta.tobytes() == reference.theta.tobytes()
     assert comparable(resumed.history) == comparable(reference.history)
     return resumed
+
+
+def assert_ray_matches(options: dict[str, Any], reference: Any, workers: int = 2) -> Any:
+    """``train(**options)`` on ``workers`` Ray workers of a local two-CPU cluster (started and shut down here):
+    θ must equal ``reference``'s to the bit and the history ``reference``'s as :func:`comparable` records. Skipped
+    without Ray. Returns the remote result."""
+    import pytest
+
+    from covariant.training import train
+    ray = pytest.importorskip("ray")
+    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
+    try:
+        remote = train(**options, backend="ray", workers=workers)
+    finally:
+        ray.shutdown()
+    assert remote.theta.tobytes() == reference.theta.tobytes()
+    assert comparable(remote.history) == comparable(reference.history)
+    return remote

@@ -11,7 +11,7 @@ from covariant.cli import main
 from covariant.loop import steps_prefix
 from covariant.samplers.streams import StreamKey
 from covariant.training import train
-from history_records import assert_resume_matches, comparable
+from history_records import assert_ray_matches, assert_resume_matches, comparable
 
 pytest.importorskip("torch")
 
@@ -68,16 +68,10 @@ def test_a_resumed_run_ends_bit_identical(tmp_path):
 
 
 def test_ray_workers_give_the_local_numbers_for_a_batch_in_steps():
-    ray = pytest.importorskip("ray")
+    pytest.importorskip("ray")
     options = dict(CARTPOLE, batch_steps=200, num_envs=2, iterations=3)
     local = train(**options)
-    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
-    try:
-        remote = train(**options, backend="ray", workers=2)
-    finally:
-        ray.shutdown()
-    assert remote.theta.tobytes() == local.theta.tobytes()
-    assert comparable(remote.history) == comparable(local.history)
+    assert_ray_matches(options, local)
 
 
 def test_centred_advantages_by_hand():
@@ -250,14 +244,8 @@ def test_a_cut_run_is_the_same_for_any_number_of_copies_resumed_and_on_ray(tmp_p
     assert history[-1]["total_steps"] == sum(h["steps"] + h["discarded_steps"] for h in history)
 
     assert_resume_matches(dict(options, num_envs=2), runs[0], tmp_path / "run")
-    ray = pytest.importorskip("ray")
-    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
-    try:
-        remote = train(**options, num_envs=2, backend="ray", workers=2)
-    finally:
-        ray.shutdown()
-    assert remote.theta.tobytes() == runs[0].theta.tobytes()
-    assert comparable(remote.history) == comparable(history)
+    pytest.importorskip("ray")
+    assert_ray_matches(dict(options, num_envs=2), runs[0])
 
 
 @pytest.mark.parametrize("extra,message", [

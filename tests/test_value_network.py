@@ -12,7 +12,7 @@ from covariant.samplers.streams import StreamKey  # noqa: E402
 from covariant.training import train  # noqa: E402
 from covariant.value import (NetworkValue, explained_variance, input_rescale, merge_moments,  # noqa: E402
                              parse_value_function, popart_rescale)
-from history_records import assert_resume_matches, comparable  # noqa: E402
+from history_records import assert_ray_matches, assert_resume_matches  # noqa: E402
 
 CARTPOLE = dict(env="CartPole-v1", policy="mlp:8,8", horizon=30, episodes=6, num_envs=3, seed=5, baseline="value",
                 value_function="mlp:16", damping=0.1, step="backtracking:0.1")
@@ -190,16 +190,10 @@ def test_same_seed_same_run_and_a_resumed_run_ends_bit_identical(tmp_path):
 
 
 def test_ray_workers_give_the_local_numbers_with_a_learned_value():
-    ray = pytest.importorskip("ray")
+    pytest.importorskip("ray")
     options = dict(CARTPOLE, iterations=3)
     local = train(**options)
-    ray.init(num_cpus=2, include_dashboard=False, logging_level="WARNING")
-    try:
-        remote = train(**options, backend="ray", workers=2)
-    finally:
-        ray.shutdown()
-    assert remote.theta.tobytes() == local.theta.tobytes()
-    assert comparable(remote.history) == comparable(local.history)
+    assert_ray_matches(options, local)
 
 
 def test_the_agent_saves_and_loads_the_learned_value(tmp_path):
@@ -263,6 +257,15 @@ def test_network_value_settings_at_their_defaults_pass_with_a_linear_v(tmp_path)
 def test_parse_value_function():
     assert parse_value_function("linear") == ("linear", ())
     assert parse_value_function("mlp:64,32") == ("mlp", (64, 32))
+    for bad, message in [("mlp:64,x", "expected mlp:H1,H2"), ("mlp:0", "expected mlp:H1,H2"), ("mlp", "expected"),
+                         ("linear:3", "unknown 'linear:3'"), ("cnn:3", "unknown 'cnn:3' \\(choose linear")]:
+        with pytest.raises(ValueError, match=f"^value-function: {message}"):
+            parse_value_function(bad)
+    # the policy's spec is read by the same grammar, its errors naming its own option
+    from covariant.policies.neural import parse_policy_spec
+    assert parse_policy_spec("mlp:64,32") == ("mlp", (64, 32))
+    with pytest.raises(ValueError, match="^policy: unknown 'cnn:3' for an environment"):
+        parse_policy_spec("cnn:3")
 
 
 # ---- TRPO's critic: raw targets and one Adam for the run ------------------------------------------------------------

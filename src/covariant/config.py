@@ -231,6 +231,24 @@ def parse_step(text: Any) -> tuple[str | None, float | None]:
     return rule, _finite_positive(value, "step")
 
 
+def parse_model_spec(spec: Any, option: str, context: str = "") -> tuple[str, tuple[int, ...]]:
+    """A policy's or value function's model (``policy``, ``value-function``): ``linear`` → ("linear", ());
+    ``mlp:64,64`` → ("mlp", (64, 64)); anything else a ValueError naming ``option`` (``context`` follows the
+    spec in the message of an unknown kind)."""
+    name, _, args = str(spec).partition(":")
+    if name == "linear" and not args:
+        return "linear", ()
+    if name == "mlp":
+        try:
+            hidden = tuple(int(a) for a in args.split(",")) if args else ()
+        except ValueError:
+            hidden = (0,)
+        if not hidden or min(hidden) < 1:
+            raise ValueError(f"{option}: expected mlp:H1,H2,... with widths >= 1 (e.g. mlp:64,64), got '{spec}'")
+        return "mlp", hidden
+    raise ValueError(f"{option}: unknown '{spec}'{context} (choose linear or mlp:H1,H2,...)")
+
+
 def _finite_positive(value: float, field: str) -> float:
     if not math.isfinite(value) or value <= 0:
         raise ValueError(f"{field}: the size must be a finite number > 0, got {value:g}")

@@ -53,6 +53,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
+from covariant.config import parse_model_spec
+
 __all__ = ["ADAM_STATES", "TIME_SCALE", "VALUE_INPUTS", "VALUE_TARGETS", "NetworkValue", "explained_variance",
            "input_rescale", "merge_moments", "parse_value_function", "popart_rescale"]
 
@@ -76,18 +78,7 @@ _INPUT_VARIANCE_FLOOR = 1e-8
 def parse_value_function(spec: str) -> tuple[str, tuple[int, ...]]:
     """``linear`` → ("linear", ()); ``mlp:64,64`` → ("mlp", (64, 64)); anything else a ValueError naming
     ``value-function``."""
-    name, _, args = str(spec).partition(":")
-    if name == "linear" and not args:
-        return "linear", ()
-    if name == "mlp":
-        try:
-            hidden = tuple(int(a) for a in args.split(",")) if args else ()
-        except ValueError:
-            hidden = (0,)
-        if not hidden or min(hidden) < 1:
-            raise ValueError(f"value-function: expected mlp:H1,H2,... with widths >= 1 (e.g. mlp:64,64), got '{spec}'")
-        return "mlp", hidden
-    raise ValueError(f"value-function: unknown '{spec}' (choose linear or mlp:H1,H2,...)")
+    return parse_model_spec(spec, "value-function")
 
 
 def explained_variance(prediction: NDArray[np.float64], target: NDArray[np.float64]) -> float | None:

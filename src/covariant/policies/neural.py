@@ -46,6 +46,7 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 from torch.func import functional_call, grad, jvp, vjp, vmap
 
+from covariant.config import parse_model_spec
 from covariant.metric import DEFAULT_RTOL, MAX_DENSE_DIM, Metric, RowsMetric, ScoreMatrixMetric, symmetric_pinv_solve
 from covariant.policies.base import Draw, FeaturePolicyBase, check_path_weights, check_theta, sample_from_probs
 
@@ -766,18 +767,7 @@ def kl_hessian_operator(policy: TorchPolicy, theta: ArrayLike, x: ArrayLike,
 
 def parse_policy_spec(spec: str) -> tuple[str, tuple[int, ...]]:
     """``linear`` → ("linear", ()); ``mlp:64,64`` → ("mlp", (64, 64)); anything else a ValueError naming ``policy``."""
-    name, _, args = str(spec).partition(":")
-    if name == "linear" and not args:
-        return "linear", ()
-    if name == "mlp":
-        try:
-            hidden = tuple(int(a) for a in args.split(",")) if args else ()
-        except ValueError:
-            hidden = (0,)
-        if not hidden or min(hidden) < 1:
-            raise ValueError(f"policy: expected mlp:H1,H2,... with widths >= 1 (e.g. mlp:64,64), got '{spec}'")
-        return "mlp", hidden
-    raise ValueError(f"policy: unknown '{spec}' for an environment (choose linear or mlp:H1,H2,...)")
+    return parse_model_spec(spec, "policy", " for an environment")
 
 
 def make_mlp_policy(n_features: int, discrete: bool, n_actions: int, hidden: Sequence[int], activation: str = "tanh",
