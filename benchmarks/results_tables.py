@@ -162,6 +162,17 @@ _TRPO_STEPS_COLUMNS = (
 )
 """The columns of peers/sb3_trpo_kl.py's records: sb3-contrib TRPO's own steps."""
 
+_CARTPOLE_MLP_COLUMNS = (
+    _text("learner", "learner"),
+    Column("seed", lambda r: r["seed"]),
+    Column("solved", lambda r: "yes" if r["solved"] else "no"),
+    Column("env-steps", lambda r: r["train_steps"], _num(",")),
+    Column("wall [s]", lambda r: r["seconds"], _num(".1f")),
+    Column("of which evaluation [s]", lambda r: r.get("eval_seconds"), _num(".1f")),
+    Column("last evaluation", lambda r: r.get("final_eval"), _num(".1f")),
+)
+"""The columns of bench_cartpole_mlp.py's records (with and without a learned value)."""
+
 TABLES: dict[str, TableSpec] = {
     "exact": TableSpec("exact.json", (
         Column("S", lambda r: r["S"]),
@@ -274,24 +285,8 @@ TABLES: dict[str, TableSpec] = {
         Column("median wall [s]", lambda r: r.get("median_seconds"), _num(".1f")),
         Column("without evaluations [s]", lambda r: r.get("median_train_seconds"), _num(".1f")),
     )),
-    "cartpole-mlp": TableSpec("cartpole_mlp.json", (
-        _text("learner", "learner"),
-        Column("seed", lambda r: r["seed"]),
-        Column("solved", lambda r: "yes" if r["solved"] else "no"),
-        Column("env-steps", lambda r: r["train_steps"], _num(",")),
-        Column("wall [s]", lambda r: r["seconds"], _num(".1f")),
-        Column("of which evaluation [s]", lambda r: r.get("eval_seconds"), _num(".1f")),
-        Column("last evaluation", lambda r: r.get("final_eval"), _num(".1f")),
-    )),
-    "cartpole-mlp-value": TableSpec("cartpole_mlp_value.json", (
-        _text("learner", "learner"),
-        Column("seed", lambda r: r["seed"]),
-        Column("solved", lambda r: "yes" if r["solved"] else "no"),
-        Column("env-steps", lambda r: r["train_steps"], _num(",")),
-        Column("wall [s]", lambda r: r["seconds"], _num(".1f")),
-        Column("of which evaluation [s]", lambda r: r.get("eval_seconds"), _num(".1f")),
-        Column("last evaluation", lambda r: r.get("final_eval"), _num(".1f")),
-    )),
+    "cartpole-mlp": TableSpec("cartpole_mlp.json", _CARTPOLE_MLP_COLUMNS),
+    "cartpole-mlp-value": TableSpec("cartpole_mlp_value.json", _CARTPOLE_MLP_COLUMNS),
     "two-state": TableSpec("reproduce_two_state.json", (
         _text("method", "method"),
         Column("scale", lambda r: r["scale"], _num("g")),

@@ -27,7 +27,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from covariant.io import atomic_write_json, read_json
+from covariant.io import atomic_write_json, ensure_output_dir, read_json
 
 __all__ = ["RUN_FILE", "RunFolder", "commit_outputs", "open_for_resume", "prepare_run_folder", "restore_on_failure"]
 
@@ -100,12 +100,7 @@ def prepare_run_folder(out: str | Path, *, overwrite: bool = False, field: str =
         raise ValueError(f"{field}: '{path}' is not empty (it holds {entries[0].name}{' …' if len(entries) > 1 else ''}"
                          "); give --overwrite to replace its contents, or --resume to continue the run in it")
     created = not path.exists()
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise ValueError(f"{field}: cannot create directory '{path}' ({exc.strerror or exc})") from None
-    if not os.access(path, os.W_OK):
-        raise ValueError(f"{field}: directory '{path}' is not writable")
+    ensure_output_dir(path, field)
     run_id = uuid.uuid4().hex
     replaced = None
     if entries:
