@@ -19,7 +19,6 @@ CARTPOLE = dict(env="CartPole-v1", policy="mlp:8,8", seed=4, baseline="value", v
                 gae_lambda=0.95, damping=0.1, step="backtracking:0.1", metric_scale="step")
 
 
-
 def test_steps_prefix_is_the_fewest_paths_in_order():
     lengths = np.array([5, 3, 9, 1, 4])
     assert steps_prefix(lengths, 8) == 2  # 5 + 3 reaches 8
@@ -244,7 +243,6 @@ def test_a_cut_run_is_the_same_for_any_number_of_copies_resumed_and_on_ray(tmp_p
     assert history[-1]["total_steps"] == sum(h["steps"] + h["discarded_steps"] for h in history)
 
     assert_resume_matches(dict(options, num_envs=2), runs[0], tmp_path / "run")
-    pytest.importorskip("ray")
     assert_ray_matches(dict(options, num_envs=2), runs[0])
 
 

@@ -34,7 +34,6 @@ from history_records import comparable
 SETTINGS = {"model": "m.json", "out": "x"}
 
 
-
 def run_cli(*args):
     return subprocess.run([sys.executable, "-m", "covariant.cli", *args], capture_output=True, text=True,
                           timeout=120, check=False)

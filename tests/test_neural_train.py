@@ -17,7 +17,6 @@ CARTPOLE = dict(env="CartPole-v1", policy="mlp:8,8", horizon=30, episodes=4, num
 SIZES = {"constant": 0.05, "metric-length": 0.1, "backtracking": 0.1}
 
 
-
 @pytest.mark.parametrize("rule", sorted(SIZES))
 @pytest.mark.parametrize("method", ["vanilla", "natural", "enac"])
 def test_every_direction_and_step_rule_trains_an_mlp(method, rule):

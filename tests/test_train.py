@@ -31,7 +31,6 @@ def first_reaching(result, level):
     return int(hits[0]) if hits.size else None
 
 
-
 def test_sampled_natural_beats_vanilla_on_two_state():
     """Same samples per iteration, same constant step: natural reaches J ≥ 1.9 in tens of iterations."""
     natural = two_state_run("natural", step="constant:0.05")

@@ -18,7 +18,6 @@ CARTPOLE = dict(env="CartPole-v1", policy="mlp:8,8", horizon=30, episodes=6, num
                 value_function="mlp:16", damping=0.1, step="backtracking:0.1")
 
 
-
 def _observations(seed, N=40, T=25, k=3):
     rng = np.random.default_rng(seed)
     lengths = rng.integers(T // 2, T + 1, N)
