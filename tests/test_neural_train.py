@@ -143,6 +143,17 @@ def test_cli_errors(tmp_path, capsys, extra, message):
     assert not (tmp_path / "x").exists()
 
 
+def test_a_bad_policy_spec_is_reported_before_torch_is_imported():
+    """The ``policy`` spec is read without torch (covariant.config.parse_model_spec), so a typo costs no torch import;
+    checked in a fresh interpreter, where nothing has imported torch yet."""
+    import subprocess
+    import sys
+    code = ("import sys\nfrom covariant.training import train\ntry:\n    train(env='CartPole-v1', policy='mlp:8,x', "
+            "iterations=1)\nexcept ValueError as exc:\n    print(exc)\nprint('torch' in sys.modules)")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout.splitlines()
+    assert out == ["policy: expected mlp:H1,H2,... with widths >= 1 (e.g. mlp:64,64), got 'mlp:8,x'", "False"]
+
+
 def test_undamped_cg_stalls_on_a_networks_per_step_metric_and_the_relative_damping_mends_it():
     """Why the default is ρ = 1e-4 (covariant.problems.NETWORK_RELATIVE_DAMPING): g lies in the range of the
     per-step metric (checked against a dense eigendecomposition), but the metric's spectrum spans many decades, so
