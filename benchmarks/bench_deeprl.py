@@ -224,6 +224,10 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
         cg: dict[str, Any] = {"max_iter": args.max_iter} if args.max_iter is not None else {}  # out unless given
         if args.cg_truncated:
             cg["cg_truncated"] = True
+        if args.relative_damping is not None:
+            cg["relative_damping"] = args.relative_damping
+        if args.mlp_features is not None:
+            cg["features"] = args.mlp_features
         return {**common, "policy": "mlp:64,64", "damping": task_damping(task, args), **cg}
     if learner == "covariant-linear":
         return {**common, "features": "identity", "bias": True}
@@ -261,6 +265,9 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
                  if h.get("value_explained_variance") is not None]
     # each accepted step's sampled KL (ours' units: the per-step KL of the whole action distribution)
     kl = [[int(h["total_steps"]), h["kl"]] for h in history if h.get("accepted") and h.get("kl") is not None]
+    # with relative-damping, the damping δ = damping + ρ·λ_max(G) each update solved with (it grows as σ falls)
+    damping = [[int(h["total_steps"]), h["solver_damping"]] for h in history
+               if options.get("relative_damping") and h.get("solver_damping") is not None]
     torch = sys.modules.get("torch")  # imported by the network policy only
     return {"train_steps": int(history[-1]["total_steps"]) if history else 0, "seconds": seconds, "curve": curve,
             "updates": len(history), "accepted": sum(bool(h.get("accepted")) for h in history),
@@ -269,6 +276,7 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
             **({"log_std": log_std} if log_std else {}),
             **({"explained_variance": explained} if explained else {}),
             **({"kl": kl} if kl else {}),
+            **({"solver_damping": damping} if damping else {}),
             "settings": {k: v for k, v in options.items() if k not in ("env", "iterations")},
             "torch_threads": torch.get_num_threads() if torch is not None else None}
 
@@ -311,6 +319,10 @@ def ours_child_options(args: argparse.Namespace) -> list[str]:
         passed += ["--damped-length"]
     if args.max_iter is not None:
         passed += ["--max-iter", str(args.max_iter)]
+    if args.relative_damping is not None:
+        passed += ["--relative-damping", str(args.relative_damping)]
+    if args.mlp_features is not None:
+        passed += ["--mlp-features", args.mlp_features]
     if args.cg_truncated:
         passed += ["--cg-truncated"]
     if args.value_targets is not None:
@@ -345,7 +357,7 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
     else:
         data = child(peer_command(learner, task, seed, budget, args), args.threads)
     keep = ("train_steps", "seconds", "curve", "updates", "accepted", "diverged", "cg_iterations_median", "log_std",
-            "explained_variance", "kl", "settings", "torch_threads", "version")
+            "explained_variance", "kl", "solver_damping", "settings", "torch_threads", "version")
     return {"task": task, "learner": learner, "seed": seed, "budget": budget, "cpu": cpu_model(),
             "final_return": final_return(data["curve"], budget), **{k: data[k] for k in keep if k in data}}
 
@@ -492,6 +504,12 @@ def parser() -> argparse.ArgumentParser:
                     help="ours: a path cut at the time limit ends there or continues by V (default: per task)")
     ap.add_argument("--damping", type=float, default=None,
                     help="covariant-mlp: CG damping (default: per task, TRPO's in ours' units)")
+    ap.add_argument("--relative-damping", type=float, default=None,
+                    help="covariant-mlp: ρ, adding ρ·λ_max(G) to the damping each update (covariant's "
+                         "relative-damping; default: none)")
+    ap.add_argument("--mlp-features", default=None,
+                    help="covariant-mlp: the network's inputs (covariant's features, e.g. identity:std for the "
+                         "observations standardised by a random-action pilot's moments; default: identity)")
     ap.add_argument("--tol", type=float, default=1e-3, help="ours: CG relative tolerance")
     ap.add_argument("--max-iter", type=int, default=None,
                     help="covariant-mlp: CG's iteration limit (default: covariant's, min(10n, 1000))")

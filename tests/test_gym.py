@@ -21,12 +21,14 @@ from covariant.batch import StepBatch
 from covariant.config import infer_problem, to_toml
 from covariant.critics import enac_fit
 from covariant.estimators import EstimatorSettings, Reduction, estimate
-from covariant.gym import IdentityFeatures, PolynomialFeatures, RandomFourierFeatures, make_features
+from covariant.gym import (IdentityFeatures, PolynomialFeatures, RandomFourierFeatures, StandardisedFeatures,
+                           make_features)
 from covariant.lqr import LQRProblem, analyze_lqr, kakade_lqr, lqr_gradient, lqr_value
 from covariant.objectives import FiniteHorizon, Objective
 from covariant.policies import LinearGaussianPolicy, LinearSoftmaxFeaturePolicy
 from covariant.problems import PILOT_STEPS, build_run
-from covariant.samplers.gym import VectorEnvSampler, observation_scales
+from covariant.samplers.cartpole import CartPoleSampler
+from covariant.samplers.gym import VectorEnvSampler, observation_moments, observation_scales
 from covariant.samplers.streams import OBSERVATION_PILOT, StreamKey
 from covariant.training import settings_from, train
 
@@ -42,6 +44,17 @@ def test_identity_and_polynomial_features():
     assert poly.n_features == 5 and PolynomialFeatures(3, 3, bias=True).n_features == 3 + 6 + 10 + 1
 
 
+def test_standardised_features_centre_and_scale_each_entry():
+    x = np.array([[2.0, 3.0], [0.0, -1.0]])
+    f = make_features("identity:std", 2, np.random.default_rng(0), bias=True, centres=[1.0, -1.0], scales=[0.5, 4.0])
+    assert isinstance(f, StandardisedFeatures) and f.n_features == 3
+    np.testing.assert_array_equal(f(x), [[2.0, 1.0, 1.0], [-2.0, 0.0, 1.0]])
+    for centres, scales, match in (([0.0], [1.0, 1.0], "centres: expected 2"), ([0.0, np.nan], [1.0, 1.0], "centres"),
+                                   ([0.0, 0.0], [1.0, 0.0], "scales: expected 2 finite numbers > 0")):
+        with pytest.raises(ValueError, match=match):
+            StandardisedFeatures(2, centres, scales)
+
+
 def test_fourier_features_approximate_the_gaussian_kernel():
     """Rahimi & Recht: φ(x)·φ(y) → exp(−‖x − y‖²/(2ℓ²)) as the count grows (20 000 features: ±0.03)."""
     f = RandomFourierFeatures(3, 20_000, np.random.default_rng(0), bandwidth=0.7)
@@ -54,7 +67,8 @@ def test_fourier_features_approximate_the_gaussian_kernel():
 
 @pytest.mark.parametrize("spec, match", [("cubic", "unknown kind"), ("polynomial", "polynomial:DEGREE"),
                                          ("polynomial:x", "degree 'x'"), ("fourier:10:-1", "bandwidth"),
-                                         ("identity:3", "takes no arguments")])
+                                         ("identity:3", "expected identity or identity:std"),
+                                         ("identity:std", "needs the observation moments")])
 def test_bad_feature_specs(spec, match):
     with pytest.raises(ValueError, match=match):
         make_features(spec, 3, np.random.default_rng(0))
@@ -106,6 +120,42 @@ def test_observation_scales_are_the_spread_of_random_action_pilot_episodes():
     expected = 0.5 * observation_scales("CartPole-v1", None, PILOT_STEPS, StreamKey(5, (OBSERVATION_PILOT,)))
     np.testing.assert_array_equal(res.parts.extra["features"].bandwidth, expected)
     assert res.history[0]["total_steps"] == res.history[0]["steps"]  # the pilot is not training data
+
+
+def test_observation_moments_and_the_standardised_features_of_a_run():
+    """The moments are the mean and standard deviation of the same pilot episodes (rebuilt here with a plain
+    ``gymnasium.make``); ``identity:std`` standardises by its seed's moments, and CartPole's compiled rollout, which
+    computes raw features itself, leaves it to Gymnasium stepping: the episodes of the uniform policy (θ = 0) are
+    those of the raw features, their rows (x − m)/s."""
+    key = StreamKey(5, (OBSERVATION_PILOT,))
+    mean, std = observation_moments("CartPole-v1", None, 500, key)
+    rng = np.random.Generator(key.bit_generator())
+    env = gymnasium.make("CartPole-v1")
+    env.action_space.seed(int(rng.integers(2**32)))
+    obs, _ = env.reset(seed=int(rng.integers(2**32)))
+    seen = [obs]
+    while len(seen) < 500:
+        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            obs, _ = env.reset(seed=int(rng.integers(2**32)))
+        seen.append(obs)
+    x = np.array(seen, dtype=np.float64)
+    np.testing.assert_allclose(mean, x.mean(axis=0), rtol=1e-12, atol=1e-15)
+    np.testing.assert_array_equal(std, observation_scales("CartPole-v1", None, 500, key))
+    res = train(env="CartPole-v1", features="identity:std", bias=True, iterations=1, episodes=2, seed=5)
+    f = res.parts.extra["features"]
+    expected = observation_moments("CartPole-v1", None, PILOT_STEPS, StreamKey(5, (OBSERVATION_PILOT,)))
+    assert isinstance(f, StandardisedFeatures)
+    np.testing.assert_array_equal(f.centres, expected[0])
+    np.testing.assert_array_equal(f.scales, expected[1])
+    policy, batch_key = LinearSoftmaxFeaturePolicy(5, 2), StreamKey(3, (1,))
+    with CartPoleSampler("CartPole-v1", IdentityFeatures(4, bias=True), 2) as raw, \
+            CartPoleSampler("CartPole-v1", f, 2) as standardised:
+        assert raw.compiled_for(policy) and not standardised.compiled_for(policy)
+        a = raw.sample(policy, np.zeros(10), 4, batch_key)
+        b = standardised.sample(policy, np.zeros(10), 4, batch_key)
+    np.testing.assert_array_equal(a.lengths, b.lengths)
+    np.testing.assert_allclose(b.observations[b.mask], f(a.observations[a.mask][:, :4]), rtol=1e-12, atol=1e-12)
 
 
 # ------------------------------------------------------------------------------------ softmax over features

@@ -153,9 +153,10 @@ OPTIONS: tuple[Option, ...] = (
     _o("out", "str", "output folder (no default: required, here or in the config file)", metavar="DIR"),
     # Gymnasium environments
     _o("env-kwargs", "table", "keyword arguments of the environment (TOML table)", problems=("env",), cli=False),
-    _o("features", "str", "environment: observation features identity, polynomial:DEGREE or "
+    _o("features", "str", "environment: observation features identity[:std], polynomial:DEGREE or "
        "fourier:COUNT[:BANDWIDTH[:std]] (BANDWIDTH one number or one per observation entry, comma-separated; "
-       "std: in units of each entry's standard deviation over 2000 random-action steps); Tetris: the afterstate "
+       "std: in units of each entry's standard deviation over 2000 random-action steps, identity:std also centred "
+       "by its mean); Tetris: the afterstate "
        "feature set",
        {"env": "identity", "tetris": "bcts"}, choices={"tetris": TETRIS_FEATURES}, problems=("env", "tetris")),
     _o("policy", "str", "policy class NAME[:ARGS]: finite model tabular (memoryless), window:K (the last K "

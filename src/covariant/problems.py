@@ -33,9 +33,9 @@ from covariant.updates import Update, make_direction, make_step_rule
 __all__ = ["PILOT_STEPS", "RunParts", "build_run", "parse_theta", "problem_label"]
 
 PILOT_STEPS = 2000
-"""Env-steps of random-action pilot episodes that measure the observation scales of ``fourier:COUNT:BANDWIDTH:std``
-features (:func:`covariant.samplers.gym.observation_scales`), once before the run; they are not training data and do
-not count in ``total_steps``."""
+"""Env-steps of random-action pilot episodes that measure the observation moments of ``fourier:COUNT:BANDWIDTH:std``
+and ``identity:std`` features (:func:`covariant.samplers.gym.observation_moments`), once before the run; they are not
+training data and do not count in ``total_steps``."""
 
 
 @dataclass
@@ -219,7 +219,7 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
     from covariant.gym.features import features_need_scales, make_features
     from covariant.policies.gaussian import LinearGaussianPolicy
     from covariant.policies.softmax import LinearSoftmaxFeaturePolicy
-    from covariant.samplers.gym import make_env_sampler, make_vector_env, observation_scales
+    from covariant.samplers.gym import make_env_sampler, make_vector_env, observation_moments
     env_id, kwargs = settings["env"], dict(settings["env-kwargs"] or {})
     if settings["objective"] == "average":
         raise ValueError("objective: environments are episodic here; use 'finite' or 'discounted'")
@@ -241,9 +241,11 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
     finally:
         probe.close()
     feature_rng = np.random.Generator(StreamKey(settings["seed"], (FEATURES,)).bit_generator())
-    scales = (observation_scales(env_id, kwargs, PILOT_STEPS, StreamKey(settings["seed"], (OBSERVATION_PILOT,)))
-              if features_need_scales(settings["features"]) else None)
-    features = make_features(settings["features"], obs_dim, feature_rng, bias=settings["bias"], scales=scales)
+    pilot = StreamKey(settings["seed"], (OBSERVATION_PILOT,))
+    centres, scales = (observation_moments(env_id, kwargs, PILOT_STEPS, pilot)
+                       if features_need_scales(settings["features"]) else (None, None))
+    features = make_features(settings["features"], obs_dim, feature_rng, bias=settings["bias"], scales=scales,
+                             centres=centres)
     sampler = make_env_sampler(env_id, features, settings["num-envs"], settings["horizon"], kwargs,
                                rollout=settings["rollout"])
     if settings["objective"] == "finite" and settings["horizon"] is None:

@@ -2,7 +2,7 @@
 :class:`covariant.samplers.gym.VectorEnvSampler`; training is ``covariant train --env ID``)."""
 
 from covariant.gym.features import (FEATURE_KINDS, FeatureMap, IdentityFeatures, PolynomialFeatures,
-                                    RandomFourierFeatures, make_features)
+                                    RandomFourierFeatures, StandardisedFeatures, make_features)
 
 __all__ = ["FEATURE_KINDS", "FeatureMap", "IdentityFeatures", "PolynomialFeatures", "RandomFourierFeatures",
-           "make_features"]
+           "StandardisedFeatures", "make_features"]

@@ -1,14 +1,16 @@
 """Feature maps φ(x) of a continuous observation x ∈ ℝᵈ, for linear policies over features.
 
 * :class:`IdentityFeatures` — φ(x) = x (optionally with a constant 1 appended);
+* :class:`StandardisedFeatures` — φ(x) = (x − m)/s with per-entry centres m and scales s;
 * :class:`PolynomialFeatures` — every monomial x₁^{p₁}⋯x_d^{p_d} with 1 ≤ Σp ≤ degree;
 * :class:`RandomFourierFeatures` — φ(x) = √(2/k) cos(Ω (x/ℓ) + b) with Ω ~ N(0, I), b ~ U[0, 2π): Rahimi & Recht
   (2007), an approximation of the Gaussian kernel of bandwidth ℓ.
 
 All take an optional ``bias`` (a constant 1 as the last feature) and act on arrays of shape (..., d).
 :func:`make_features` builds one from a short spec string (``identity``, ``polynomial:2``, ``fourier:128:0.5``,
-``fourier:128:0.5,1,2,4`` with one bandwidth per observation entry, or ``fourier:128:1:std`` with bandwidths in units
-of each entry's standard deviation, measured by :func:`covariant.samplers.gym.observation_scales`).
+``fourier:128:0.5,1,2,4`` with one bandwidth per observation entry, ``fourier:128:1:std`` with bandwidths in units
+of each entry's standard deviation, or ``identity:std``, each entry centred by its mean and divided by its standard
+deviation; the moments are measured by :func:`covariant.samplers.gym.observation_moments`).
 """
 
 from __future__ import annotations
@@ -21,7 +23,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["FEATURE_KINDS", "FeatureMap", "IdentityFeatures", "PolynomialFeatures", "RandomFourierFeatures",
-           "features_need_scales", "make_features"]
+           "StandardisedFeatures", "features_need_scales", "make_features"]
 
 FEATURE_KINDS: tuple[str, ...] = ("identity", "polynomial", "fourier")
 
@@ -77,6 +79,33 @@ class IdentityFeatures(_Base):
         return f"IdentityFeatures(obs_dim={self._d}, bias={self.bias})"
 
 
+class StandardisedFeatures(_Base):
+    """φ(x) = (x − m)/s with per-entry centres m and scales s > 0, or [(x − m)/s, 1] with ``bias``. An affine map of
+    the inputs leaves the undamped natural direction of a network policy as it was (§3: the metric follows the
+    reparameterisation of its first layer); it changes what a fixed damping δI and the initial weights mean, both
+    set for inputs of unit scale. (A class of its own: the compiled samplers, which compute ``IdentityFeatures``
+    themselves, do not take it for the raw observations.)"""
+
+    def __init__(self, obs_dim: int, centres: ArrayLike, scales: ArrayLike, bias: bool = False) -> None:
+        super().__init__(obs_dim, bias)
+        m, s = np.asarray(centres, dtype=np.float64), np.asarray(scales, dtype=np.float64)
+        if m.shape != (self._d,) or not np.all(np.isfinite(m)):
+            raise ValueError(f"centres: expected {self._d} finite numbers, got {centres!r}")
+        if s.shape != (self._d,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
+            raise ValueError(f"scales: expected {self._d} finite numbers > 0, got {scales!r}")
+        self.centres, self.scales = m.copy(), s.copy()
+
+    @property
+    def n_features(self) -> int:
+        return self._d + int(self.bias)
+
+    def __call__(self, obs: ArrayLike) -> NDArray[np.float64]:
+        return self._with_bias((self._check(obs) - self.centres) / self.scales)
+
+    def __repr__(self) -> str:
+        return f"StandardisedFeatures(obs_dim={self._d}, bias={self.bias})"
+
+
 class PolynomialFeatures(_Base):
     """All monomials of degree 1 … ``degree`` in the observation entries (with ``bias``, also degree 0)."""
 
@@ -129,19 +158,20 @@ class RandomFourierFeatures(_Base):
 
 
 def features_need_scales(spec: str) -> bool:
-    """Whether ``spec`` sets its bandwidths in units of the observation entries' scales (``fourier:…:…:std``)."""
+    """Whether ``spec`` is in units of the observation entries' moments (``fourier:…:…:std``, ``identity:std``)."""
     kind, *args = str(spec).split(":")
-    return kind == "fourier" and len(args) == 3 and args[2] == "std"
+    return (kind == "fourier" and len(args) == 3 and args[2] == "std") or (kind == "identity" and args == ["std"])
 
 
 def make_features(spec: str, obs_dim: int, rng: np.random.Generator, bias: bool = False,
-                  scales: ArrayLike | None = None) -> FeatureMap:
-    """A feature map from ``identity``, ``polynomial:DEGREE`` or ``fourier:COUNT[:BANDWIDTH[:std]]``: BANDWIDTH is one
-    number or ``obs_dim`` numbers joined by commas (default 1); ``std`` multiplies them by ``scales`` (one per
-    observation entry, e.g. :func:`covariant.samplers.gym.observation_scales`)."""
+                  scales: ArrayLike | None = None, centres: ArrayLike | None = None) -> FeatureMap:
+    """A feature map from ``identity[:std]``, ``polynomial:DEGREE`` or ``fourier:COUNT[:BANDWIDTH[:std]]``: BANDWIDTH
+    is one number or ``obs_dim`` numbers joined by commas (default 1); ``std`` multiplies them by ``scales`` (one per
+    observation entry, e.g. the standard deviations of :func:`covariant.samplers.gym.observation_moments`), and
+    ``identity:std`` is (x − ``centres``)/``scales``."""
     kind, *args = str(spec).split(":")
     if kind not in FEATURE_KINDS:
-        raise ValueError(f"features: unknown kind '{kind}' (choose from identity, polynomial:DEGREE, "
+        raise ValueError(f"features: unknown kind '{kind}' (choose from identity[:std], polynomial:DEGREE, "
                          "fourier:COUNT[:BANDWIDTH[:std]])")
 
     def number(text: str, cast: type, what: str) -> float:
@@ -151,9 +181,14 @@ def make_features(spec: str, obs_dim: int, rng: np.random.Generator, bias: bool 
             raise ValueError(f"features: {what} '{text}' in '{spec}' is not a valid number") from None
 
     if kind == "identity":
-        if args:
-            raise ValueError(f"features: 'identity' takes no arguments, got '{spec}'")
-        return IdentityFeatures(obs_dim, bias=bias)
+        if args not in ([], ["std"]):
+            raise ValueError(f"features: expected identity or identity:std, got '{spec}'")
+        if not args:
+            return IdentityFeatures(obs_dim, bias=bias)
+        if scales is None or centres is None:
+            raise ValueError(f"features: '{spec}' needs the observation moments (make_features(..., scales=..., "
+                             "centres=...))")
+        return StandardisedFeatures(obs_dim, centres, scales, bias=bias)
     if kind == "polynomial":
         if len(args) != 1:
             raise ValueError(f"features: expected polynomial:DEGREE, got '{spec}'")

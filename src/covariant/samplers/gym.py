@@ -29,7 +29,7 @@ from covariant.samplers.base import SamplerBase
 from covariant.samplers.streams import StreamKey, UniformStream, check_count
 
 __all__ = ["COMPILED_ROLLOUTS", "VectorEnvSampler", "check_registered", "episode_limit", "make_env_sampler",
-           "make_vector_env", "observation_scales"]
+           "make_vector_env", "observation_moments", "observation_scales"]
 
 _NATIVE_VECTOR_ENVS = {"covariant/LQR-v0"}
 COMPILED_ROLLOUTS: dict[str, str] = {
@@ -91,12 +91,14 @@ def make_vector_env(env_id: str, num_envs: int, horizon: int | None = None,
         raise ValueError(f"env: '{env_id}' could not be imported ({exc}); install what it names") from None
 
 
-def observation_scales(env_id: str, env_kwargs: dict[str, Any] | None, n_steps: int,
-                       key: StreamKey) -> NDArray[np.float64]:
-    """The standard deviation of each observation entry over ``n_steps`` steps of pilot episodes with uniformly random
-    actions (the action space's own sampler), reset and action seeds drawn from ``key``'s stream; an entry that never
-    varies gets 1. The scales of per-entry feature bandwidths (``fourier:COUNT:BANDWIDTH:std``,
-    :func:`covariant.gym.features.make_features`): velocities and angles can differ by orders of magnitude."""
+def observation_moments(env_id: str, env_kwargs: dict[str, Any] | None, n_steps: int,
+                        key: StreamKey) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """The mean and standard deviation of each observation entry over ``n_steps`` steps of pilot episodes with
+    uniformly random actions (the action space's own sampler), reset and action seeds drawn from ``key``'s stream; an
+    entry that never varies gets standard deviation 1. They set the units of the observation features
+    (``fourier:COUNT:BANDWIDTH:std``, ``identity:std``; :func:`covariant.gym.features.make_features`): velocities
+    and angles can differ by orders of magnitude. The pilot is not training data (it is not counted in the run's
+    env-steps)."""
     check_count(n_steps, "n_steps", 2)
     rng = np.random.Generator(key.bit_generator())
     envs = make_vector_env(env_id, 1, None, env_kwargs)
@@ -117,7 +119,13 @@ def observation_scales(env_id: str, env_kwargs: dict[str, Any] | None, n_steps: 
         raise ValueError(f"env: '{env_id}' returned a non-finite observation in the pilot episodes of the feature "
                          "scales")
     std = x.std(axis=0)
-    return np.where(std > 0, std, 1.0)
+    return x.mean(axis=0), np.where(std > 0, std, 1.0)
+
+
+def observation_scales(env_id: str, env_kwargs: dict[str, Any] | None, n_steps: int,
+                       key: StreamKey) -> NDArray[np.float64]:
+    """The standard deviations of :func:`observation_moments` (the same pilot episodes)."""
+    return observation_moments(env_id, env_kwargs, n_steps, key)[1]
 
 
 def _step(env_id: str, envs: VectorEnv, actions: NDArray[Any]) -> tuple[Any, ...]:
