@@ -80,11 +80,12 @@ class IdentityFeatures(_Base):
 
 
 class StandardisedFeatures(_Base):
-    """φ(x) = (x − m)/s with per-entry centres m and scales s > 0, or [(x − m)/s, 1] with ``bias``. An affine map of
-    the inputs leaves the undamped natural direction of a network policy as it was (§3: the metric follows the
-    reparameterisation of its first layer); it changes what a fixed damping δI and the initial weights mean, both
-    set for inputs of unit scale. (A class of its own: the compiled samplers, which compute ``IdentityFeatures``
-    themselves, do not take it for the raw observations.)"""
+    """φ(x) = (x − m)/s with per-entry centres m and scales s > 0, or [(x − m)/s, 1] with ``bias``. For a network
+    policy this affine map of the inputs is an invertible linear reparameterisation of its first layer, W′ = W·diag(s),
+    b′ = b + W·m, so the undamped natural step changes the policy as it did (§3: the metric transforms with the
+    parameters); what it changes is the meaning of a fixed damping δI and of the initial weights, both set for inputs
+    of unit scale. (A class of its own: the compiled samplers, which compute ``IdentityFeatures`` themselves, do not
+    take it for the raw observations.)"""
 
     def __init__(self, obs_dim: int, centres: ArrayLike, scales: ArrayLike, bias: bool = False) -> None:
         super().__init__(obs_dim, bias)
