@@ -64,6 +64,19 @@ def test_truncated_cg_is_kept_out_of_the_settings_unless_given():
     assert "max_iter" not in linear and "cg_truncated" not in linear
 
 
+def test_the_networks_probe_options_are_kept_out_of_the_settings_unless_given():
+    """``--relative-damping`` and ``--mlp-features`` reach covariant-mlp's settings only when given, and never the
+    linear policies' (whose features are the learner's own: raw observations, or the RBF map)."""
+    parse = bench_deeprl.parser().parse_args
+    argv = ["--relative-damping", "0.05", "--mlp-features", "identity:std"]
+    default = bench_deeprl.ours_settings("covariant-mlp", "Swimmer-v5", parse([]))
+    assert "relative_damping" not in default and "features" not in default
+    given = bench_deeprl.ours_settings("covariant-mlp", "Swimmer-v5", parse(argv))
+    assert given == {**default, "relative_damping": 0.05, "features": "identity:std"}
+    assert bench_deeprl.ours_settings("covariant-rbf", "Swimmer-v5", parse(argv)) == \
+        bench_deeprl.ours_settings("covariant-rbf", "Swimmer-v5", parse([]))
+
+
 def test_one_run_of_ours_logs_its_curve_from_the_real_environment():
     args = bench_deeprl.parser().parse_args(["--learners", "covariant-linear", "--episodes", "4"])
     row = bench_deeprl.run_one("covariant-linear", "CartPole-v1", 0, 300, args)
@@ -188,7 +201,8 @@ def test_gathering_pieces_refuses_mixed_settings_unless_the_superseded_runs_are_
 @pytest.mark.parametrize("argv", [
     [],
     ["--batch-steps", "2048", "--batch-cut", "--network-dtype", "float32", "--value-lr", "3e-4", "--value-targets",
-     "raw", "--value-adam", "keep", "--damped-length", "--max-iter", "15", "--cg-truncated"],
+     "raw", "--value-adam", "keep", "--damped-length", "--max-iter", "15", "--cg-truncated", "--relative-damping",
+     "0.05", "--mlp-features", "identity:std"],
     ["--step", "0.05", "--damping", "0.3", "--episodes", "4", "--centre-advantages", "no", "--truncation", "end",
      "--tol", "0.01", "--gae-lambda", "0.9", "--beta", "0.98", "--rbf", "64:2"],
 ])
