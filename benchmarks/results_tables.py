@@ -392,6 +392,7 @@ TABLES: dict[str, TableSpec] = {
     "deeprl-cg": TableSpec("deeprl_cg.json", _DEEPRL_RETURN_COLUMNS),
     "deeprl-step2": TableSpec("deeprl_step2.json", _DEEPRL_RETURN_COLUMNS),
     "deeprl-beta999": TableSpec("deeprl_beta999.json", _DEEPRL_RETURN_COLUMNS),
+    "deeprl-std-inputs": TableSpec("deeprl_std_inputs.json", _DEEPRL_RETURN_COLUMNS),
     "step-length-cg": TableSpec("step_length_cg.json", _STEP_LENGTH_COLUMNS),
     "trpo-steps": TableSpec("trpo_steps.json", _TRPO_STEPS_COLUMNS),
     "gaussian-metric": TableSpec("gaussian_metric.json", (
