@@ -100,22 +100,28 @@ def test_bad_fourier_bandwidths(spec, scales, match):
         make_features(spec, 3, np.random.default_rng(0), scales=scales)
 
 
+def pilot_observations(env_id: str, n_steps: int, key: StreamKey) -> np.ndarray:
+    """The random-action pilot's observations rebuilt step by step with a plain ``gymnasium.make`` and the seeds
+    drawn from ``key`` in the pilot's order (action-space seed, then one per reset)."""
+    rng = np.random.Generator(key.bit_generator())
+    env = gymnasium.make(env_id)
+    env.action_space.seed(int(rng.integers(2**32)))
+    obs, _ = env.reset(seed=int(rng.integers(2**32)))
+    seen = [obs]
+    while len(seen) < n_steps:
+        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            obs, _ = env.reset(seed=int(rng.integers(2**32)))
+        seen.append(obs)
+    return np.array(seen, dtype=np.float64)
+
+
 def test_observation_scales_are_the_spread_of_random_action_pilot_episodes():
     """The scales are the per-entry standard deviations of the pilot's observations, rebuilt here step by step with a
     plain ``gymnasium.make`` and the same seeds; a training run's ``:std`` features use the scales of its seed."""
     key = StreamKey(5, (OBSERVATION_PILOT,))
     scales = observation_scales("CartPole-v1", None, 500, key)
-    rng = np.random.Generator(key.bit_generator())
-    env = gymnasium.make("CartPole-v1")
-    env.action_space.seed(int(rng.integers(2**32)))
-    obs, _ = env.reset(seed=int(rng.integers(2**32)))
-    seen = [obs]
-    while len(seen) < 500:
-        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
-        if terminated or truncated:
-            obs, _ = env.reset(seed=int(rng.integers(2**32)))
-        seen.append(obs)
-    np.testing.assert_allclose(scales, np.std(np.array(seen, dtype=np.float64), axis=0), rtol=1e-12)
+    np.testing.assert_allclose(scales, np.std(pilot_observations("CartPole-v1", 500, key), axis=0), rtol=1e-12)
     res = train(env="CartPole-v1", features="fourier:16:0.5:std", bias=True, iterations=1, episodes=2, seed=5)
     expected = 0.5 * observation_scales("CartPole-v1", None, PILOT_STEPS, StreamKey(5, (OBSERVATION_PILOT,)))
     np.testing.assert_array_equal(res.parts.extra["features"].bandwidth, expected)
@@ -129,17 +135,7 @@ def test_observation_moments_and_the_standardised_features_of_a_run():
     those of the raw features, their rows (x − m)/s."""
     key = StreamKey(5, (OBSERVATION_PILOT,))
     mean, std = observation_moments("CartPole-v1", None, 500, key)
-    rng = np.random.Generator(key.bit_generator())
-    env = gymnasium.make("CartPole-v1")
-    env.action_space.seed(int(rng.integers(2**32)))
-    obs, _ = env.reset(seed=int(rng.integers(2**32)))
-    seen = [obs]
-    while len(seen) < 500:
-        obs, _, terminated, truncated, _ = env.step(env.action_space.sample())
-        if terminated or truncated:
-            obs, _ = env.reset(seed=int(rng.integers(2**32)))
-        seen.append(obs)
-    x = np.array(seen, dtype=np.float64)
+    x = pilot_observations("CartPole-v1", 500, key)
     np.testing.assert_allclose(mean, x.mean(axis=0), rtol=1e-12, atol=1e-15)
     np.testing.assert_array_equal(std, observation_scales("CartPole-v1", None, 500, key))
     res = train(env="CartPole-v1", features="identity:std", bias=True, iterations=1, episodes=2, seed=5)
