@@ -28,7 +28,7 @@ from covariant.objectives import FiniteHorizon, Objective
 from covariant.policies import LinearGaussianPolicy, LinearSoftmaxFeaturePolicy
 from covariant.problems import PILOT_STEPS, build_run
 from covariant.samplers.cartpole import CartPoleSampler
-from covariant.samplers.gym import VectorEnvSampler, observation_moments, observation_scales
+from covariant.samplers.gym import VectorEnvSampler, observation_moments
 from covariant.samplers.streams import OBSERVATION_PILOT, StreamKey
 from covariant.training import settings_from, train
 
@@ -120,10 +120,10 @@ def test_observation_scales_are_the_spread_of_random_action_pilot_episodes():
     """The scales are the per-entry standard deviations of the pilot's observations, rebuilt here step by step with a
     plain ``gymnasium.make`` and the same seeds; a training run's ``:std`` features use the scales of its seed."""
     key = StreamKey(5, (OBSERVATION_PILOT,))
-    scales = observation_scales("CartPole-v1", None, 500, key)
+    scales = observation_moments("CartPole-v1", None, 500, key)[1]
     np.testing.assert_allclose(scales, np.std(pilot_observations("CartPole-v1", 500, key), axis=0), rtol=1e-12)
     res = train(env="CartPole-v1", features="fourier:16:0.5:std", bias=True, iterations=1, episodes=2, seed=5)
-    expected = 0.5 * observation_scales("CartPole-v1", None, PILOT_STEPS, StreamKey(5, (OBSERVATION_PILOT,)))
+    expected = 0.5 * observation_moments("CartPole-v1", None, PILOT_STEPS, StreamKey(5, (OBSERVATION_PILOT,)))[1]
     np.testing.assert_array_equal(res.parts.extra["features"].bandwidth, expected)
     assert res.history[0]["total_steps"] == res.history[0]["steps"]  # the pilot is not training data
 
@@ -137,7 +137,7 @@ def test_observation_moments_and_the_standardised_features_of_a_run():
     mean, std = observation_moments("CartPole-v1", None, 500, key)
     x = pilot_observations("CartPole-v1", 500, key)
     np.testing.assert_allclose(mean, x.mean(axis=0), rtol=1e-12, atol=1e-15)
-    np.testing.assert_array_equal(std, observation_scales("CartPole-v1", None, 500, key))
+    np.testing.assert_allclose(std, x.std(axis=0), rtol=1e-12)
     res = train(env="CartPole-v1", features="identity:std", bias=True, iterations=1, episodes=2, seed=5)
     f = res.parts.extra["features"]
     expected = observation_moments("CartPole-v1", None, PILOT_STEPS, StreamKey(5, (OBSERVATION_PILOT,)))

@@ -250,6 +250,12 @@ def parse_model_spec(spec: Any, option: str, context: str = "") -> tuple[str, tu
     raise ValueError(f"{option}: unknown '{spec}'{context} (choose linear or mlp:H1,H2,...)")
 
 
+def parse_policy_spec(spec: str) -> tuple[str, tuple[int, ...]]:
+    """``linear`` → ("linear", ()); ``mlp:64,64`` → ("mlp", (64, 64)); anything else a ValueError naming ``policy``
+    (read without torch: :func:`parse_model_spec`)."""
+    return parse_model_spec(spec, "policy", " for an environment")
+
+
 def _finite_positive(value: float, field: str) -> float:
     if not math.isfinite(value) or value <= 0:
         raise ValueError(f"{field}: the size must be a finite number > 0, got {value:g}")

@@ -22,7 +22,7 @@ from typing import Any, Callable
 import numpy as np
 from numpy.typing import NDArray
 
-from covariant.config import option_default, parse_model_spec, parse_step
+from covariant.config import option_default, parse_policy_spec, parse_step
 from covariant.estimators import EstimatorSettings, Reduction
 from covariant.io import read_json
 from covariant.loop import LoopState, SampledSource
@@ -343,7 +343,7 @@ def _policy_kind(settings: dict[str, Any]) -> tuple[str, tuple[int, ...]]:
     spec = str(settings.get("policy") or "linear")
     if spec == "linear":
         return "linear", ()
-    kind, hidden = parse_model_spec(spec, "policy", " for an environment")  # the spec alone: torch is not imported
+    kind, hidden = parse_policy_spec(spec)  # the spec alone: torch is not imported
     for name in ("scale", "mean-scale", "log-std-scale"):
         if settings[name] != 1.0:
             raise ValueError(f"{name}: scales the linear policy's parameters; '{spec}' has no such scale")

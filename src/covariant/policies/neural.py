@@ -46,7 +46,7 @@ import torch
 from numpy.typing import ArrayLike, NDArray
 from torch.func import functional_call, grad, jvp, vjp, vmap
 
-from covariant.config import parse_model_spec
+from covariant.config import parse_policy_spec
 from covariant.metric import DEFAULT_RTOL, MAX_DENSE_DIM, Metric, RowsMetric, ScoreMatrixMetric, symmetric_pinv_solve
 from covariant.policies.base import Draw, FeaturePolicyBase, check_path_weights, check_theta, sample_from_probs
 
@@ -764,11 +764,6 @@ def kl_hessian_operator(policy: TorchPolicy, theta: ArrayLike, x: ArrayLike,
 
 
 # --- Settings, saving and loading --------------------------------------------------------------------------------
-
-def parse_policy_spec(spec: str) -> tuple[str, tuple[int, ...]]:
-    """``linear`` → ("linear", ()); ``mlp:64,64`` → ("mlp", (64, 64)); anything else a ValueError naming ``policy``."""
-    return parse_model_spec(spec, "policy", " for an environment")
-
 
 def make_mlp_policy(n_features: int, discrete: bool, n_actions: int, hidden: Sequence[int], activation: str = "tanh",
                     learn_std: bool = True, init_log_std: float = 0.0, seed: int = 0,

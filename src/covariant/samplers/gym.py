@@ -29,7 +29,7 @@ from covariant.samplers.base import SamplerBase
 from covariant.samplers.streams import StreamKey, UniformStream, check_count
 
 __all__ = ["COMPILED_ROLLOUTS", "VectorEnvSampler", "check_registered", "episode_limit", "make_env_sampler",
-           "make_vector_env", "observation_moments", "observation_scales"]
+           "make_vector_env", "observation_moments"]
 
 _NATIVE_VECTOR_ENVS = {"covariant/LQR-v0"}
 COMPILED_ROLLOUTS: dict[str, str] = {
@@ -120,12 +120,6 @@ def observation_moments(env_id: str, env_kwargs: dict[str, Any] | None, n_steps:
                          "scales")
     std = x.std(axis=0)
     return x.mean(axis=0), np.where(std > 0, std, 1.0)
-
-
-def observation_scales(env_id: str, env_kwargs: dict[str, Any] | None, n_steps: int,
-                       key: StreamKey) -> NDArray[np.float64]:
-    """The standard deviations of :func:`observation_moments` (the same pilot episodes)."""
-    return observation_moments(env_id, env_kwargs, n_steps, key)[1]
 
 
 def _step(env_id: str, envs: VectorEnv, actions: NDArray[Any]) -> tuple[Any, ...]:

@@ -32,8 +32,8 @@ VALUE_FIT = 2
 VALUE_NETWORK = 2**31 - 3
 """Key of the stream that seeds a learned value function's initial weights: (seed, (VALUE_NETWORK,))."""
 OBSERVATION_PILOT = 2**31 - 4
-"""Key of the stream of the pilot episodes that measure observation scales for feature bandwidths:
-(seed, (OBSERVATION_PILOT,)) (:func:`covariant.samplers.gym.observation_scales`)."""
+"""Key of the stream of the pilot episodes that measure the observation moments of ``…:std`` features:
+(seed, (OBSERVATION_PILOT,)) (:func:`covariant.samplers.gym.observation_moments`)."""
 PLAY = 2**31 - 5
 """Key of the games of ``covariant tetris play --seed s``: game i's 64-bit seed is word i of (s, (PLAY,))."""
 
