@@ -228,6 +228,8 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
             cg["relative_damping"] = args.relative_damping
         if args.mlp_features is not None:
             cg["features"] = args.mlp_features
+        if args.policy_inputs is not None:
+            cg["policy_inputs"] = args.policy_inputs
         return {**common, "policy": "mlp:64,64", "damping": task_damping(task, args), **cg}
     if learner == "covariant-linear":
         return {**common, "features": "identity", "bias": True}
@@ -323,6 +325,8 @@ def ours_child_options(args: argparse.Namespace) -> list[str]:
         passed += ["--relative-damping", str(args.relative_damping)]
     if args.mlp_features is not None:
         passed += ["--mlp-features", args.mlp_features]
+    if args.policy_inputs is not None:
+        passed += ["--policy-inputs", args.policy_inputs]
     if args.cg_truncated:
         passed += ["--cg-truncated"]
     if args.value_targets is not None:
@@ -507,6 +511,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--relative-damping", type=float, default=None,
                     help="covariant-mlp: ρ, adding ρ·λ_max(G) to the damping each update (covariant's "
                          "relative-damping; default: none)")
+    ap.add_argument("--policy-inputs", choices=("raw", "normalised"), default=None,
+                    help="covariant-mlp: its steps on the observations as they are or standardised by their running "
+                         "moments (policy-inputs; default: covariant's, raw)")
     ap.add_argument("--mlp-features", default=None,
                     help="covariant-mlp: the network's inputs (covariant's features, e.g. identity:std for the "
                          "observations standardised by a random-action pilot's moments; default: identity)")

@@ -27,6 +27,7 @@ count every path the sampler ran, so in a batch measured in steps the left-out o
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Iterable, Sequence
@@ -40,13 +41,14 @@ from covariant.batch import PathSums, StepBatch
 from covariant.critics import CriticFit, enac_from_sums, lstdq_fit, lstdq_from_terms
 from covariant.estimators import (Estimate, Reduction, estimate, exact_fisher_rows, standard_errors, step_trial,
                                   trial_outcomes, trial_terms)
-from covariant.metric import Metric
+from covariant.metric import LinearCoordinates, Metric, PulledBackMetric
 from covariant.policies.base import check_theta
 from covariant.samplers.streams import VALUE_FIT, StreamKey
 from covariant.updates import Step, TrialOutcome, Update
+from covariant.value import INPUT_VARIANCE_FLOOR, merge_moments
 
 __all__ = ["GATHERS", "Diverged", "Evidence", "LoopState", "RunResult", "SampledSource", "Source", "TrainState",
-           "record_of", "resolve_gather", "run", "steps_prefix"]
+           "in_coordinates", "record_of", "resolve_gather", "run", "steps_prefix"]
 
 GATHERS: tuple[str, ...] = ("auto", "paths", "statistics")
 
@@ -75,6 +77,41 @@ class Evidence:
     figures: dict[str, Any] = field(default_factory=dict)
     discarded_steps: int = 0
     """Env-steps sampled for this iteration but not in its batch (episodes begun beyond a batch measured in steps)."""
+    coordinates: LinearCoordinates | None = None
+    """When set, the gradient, metric and trials are in coordinates θ̃ of θ, θ = Aθ̃ (:func:`in_coordinates`), and
+    :func:`run` moves θ by A·Δθ̃."""
+
+
+class _MappedTrial:
+    """A trial of steps Δθ̃ in other coordinates: the trial of AΔθ̃ in θ (with its prefetch, when it has one)."""
+
+    def __init__(self, trial: Callable[[NDArray[np.float64]], TrialOutcome], coordinates: LinearCoordinates) -> None:
+        self._trial, self._coordinates = trial, coordinates
+        if hasattr(trial, "prefetch"):
+            self.prefetch = self._prefetch
+
+    def _prefetch(self, deltas: Sequence[NDArray[np.float64]]) -> None:
+        self._trial.prefetch([self._coordinates.forward(d) for d in deltas])  # type: ignore[attr-defined]
+
+    def __call__(self, delta: NDArray[np.float64]) -> TrialOutcome:
+        return self._trial(self._coordinates.forward(delta))
+
+
+def in_coordinates(evidence: Evidence, coordinates: LinearCoordinates) -> Evidence:
+    """The same evidence in coordinates θ̃ with θ = Aθ̃ (§2.1): the gradient Aᵀg, the metric AᵀGA
+    (:class:`~covariant.metric.PulledBackMetric`), a trial of Δθ̃ that of AΔθ̃. Every update then works in θ̃
+    unchanged and :func:`run` maps its step back. An undamped natural step is the same in either; a damped one, CG's
+    iterates and a vanilla step are those of θ̃. The per-entry standard errors of g do not carry over (Aᵀ mixes
+    entries): they are dropped. A critic's direction is in θ's own coordinates, so it is refused here."""
+
+    def critic(kind: str) -> CriticFit:
+        raise ValueError(f"method: the {kind} critic's direction is in the policy's own coordinates; it cannot be "
+                         "used with policy-inputs normalised")
+
+    return dataclasses.replace(evidence, gradient=coordinates.adjoint(evidence.gradient), gradient_stderr=None,
+                               metric=PulledBackMetric(evidence.metric, coordinates),
+                               trial=_MappedTrial(evidence.trial, coordinates), critic=critic,
+                               coordinates=coordinates)
 
 
 class Source(Protocol):
@@ -166,7 +203,15 @@ class SampledSource:
     did step beyond the cut (paths longer than any before them) is counted as discarded. Every batch then costs ``batch_steps`` env-steps, where whole episodes overshoot by half an episode on average. J is
     the mean return of the batch's whole episodes (figure ``complete_episodes``), the cut path's partial return
     left out; ``horizon`` is the sampler's episode cap, which tells a path cut by the batch from one ended by the
-    time limit."""
+    time limit.
+
+    With ``input_moments`` (the count, mean and sum of squared deviations of the policy's input rows so far: the
+    pilot's at the start; ``policy-inputs normalised``) each batch's visited rows are merged into them before its
+    estimate (:func:`covariant.value.merge_moments`), and the evidence is given in the coordinates θ̃ of the network
+    on inputs standardised by them (``policy.input_coordinates``, :func:`in_coordinates`). That is sb3's VecNormalize
+    for the policy, its first layer rescaled at each merge so that π does not change, with θ itself kept in the raw
+    inputs' coordinates: a saved network needs no statistics beside it. The moments are what the source learns
+    between iterations (:meth:`state_arrays`)."""
 
     sampler: Any
     reduction: Reduction
@@ -175,6 +220,7 @@ class SampledSource:
     gather: str = "auto"
     batch_steps: int | None = None
     batch_cut: bool = False
+    input_moments: tuple[int, NDArray[np.float64], NDArray[np.float64]] | None = None
 
     _resolved: list[tuple[Any, str]] = field(default_factory=list, init=False, repr=False, compare=False)
 
@@ -212,6 +258,25 @@ class SampledSource:
                                  "so that every batch holds a whole episode")
         if self.gather == "statistics":
             self.reduction.check_sums()
+        if self.input_moments is not None:
+            if self.gather == "statistics":
+                raise ValueError("policy-inputs: normalised reads each batch's observations; gather 'paths' or 'auto'")
+            self.input_moments = _checked_moments(self.input_moments)
+
+    def input_scale(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """(m, s) the policy's inputs are standardised by now: the moments' mean and √(variance + 1e-8)."""
+        assert self.input_moments is not None
+        count, mean, m2 = self.input_moments
+        return mean.copy(), np.sqrt(m2 / count + INPUT_VARIANCE_FLOOR)
+
+    def _input_coordinates(self, policy: Any, batch: StepBatch | PathSums) -> LinearCoordinates:
+        """Merge the batch's visited rows into the input moments; the policy's coordinates on inputs standardised by
+        them."""
+        if not isinstance(batch, StepBatch):
+            raise ValueError("policy-inputs: normalised reads each batch's observations; gather 'paths'")
+        assert self.input_moments is not None
+        self.input_moments = merge_moments(*self.input_moments, batch.observations[batch.mask].astype(np.float64))
+        return policy.input_coordinates(*self.input_scale())  # type: ignore[no-any-return]
 
     def _sample_steps(self, policy: Any, theta: NDArray[np.float64], key: StreamKey) -> tuple[StepBatch, int]:
         """The batch of at least ``batch_steps`` steps (exactly that many with ``batch_cut``; class docstring) and
@@ -274,6 +339,7 @@ class SampledSource:
         if not np.all(np.isfinite(values)) or (isinstance(batch, StepBatch) and batch.observations.dtype.kind == "f"
                                                 and not np.all(np.isfinite(batch.observations))):
             raise Diverged("sampled rewards or observations are not finite: the controller diverged")
+        coordinates = None if self.input_moments is None else self._input_coordinates(policy, batch)
         est = estimate(policy, theta, batch, reduction)
         if reduction.value_function is not None and isinstance(batch, StepBatch):
             figures.update(self._fit_value(batch, est, iteration))
@@ -306,9 +372,10 @@ class SampledSource:
             whole = est.sums.values[complete]
             J = float(whole.mean())
             J_stderr = _finite(float(standard_errors(whole[:, None])[0])) if whole.size > 1 else None
-        return Evidence(J=J, J_stderr=J_stderr, gradient=g.gradient, gradient_stderr=g.stderr,
-                        metric=est.metric, n_paths=batch.n_paths, n_steps=batch.n_steps, trial=trial, critic=critic,
-                        cheap_trial=keeps, figures=figures, discarded_steps=discarded)
+        evidence = Evidence(J=J, J_stderr=J_stderr, gradient=g.gradient, gradient_stderr=g.stderr,
+                            metric=est.metric, n_paths=batch.n_paths, n_steps=batch.n_steps, trial=trial,
+                            critic=critic, cheap_trial=keeps, figures=figures, discarded_steps=discarded)
+        return evidence if coordinates is None else in_coordinates(evidence, coordinates)
 
     def _fit_value(self, batch: StepBatch, est: Estimate, iteration: int) -> dict[str, Any]:
         """Fit the learned V (:mod:`covariant.value`) on this batch's λ-returns V + A, after the estimate used the V
@@ -324,12 +391,32 @@ class SampledSource:
                 **value.fit(batch.observations, targets, mask, rng)}
 
     def state_arrays(self) -> dict[str, NDArray[np.float64]]:
-        """What the source learns between iterations (a learned V's weights), for checkpoints; empty otherwise."""
+        """What the source learns between iterations (a learned V's weights, the policy's input moments), for
+        checkpoints; empty otherwise."""
         value = self.reduction.value_function
-        return {} if value is None else {f"value.{k}": v for k, v in value.state_arrays().items()}
+        arrays = {} if value is None else {f"value.{k}": v for k, v in value.state_arrays().items()}
+        if self.input_moments is not None:
+            count, mean, m2 = self.input_moments
+            arrays["policy_inputs.moments"] = np.concatenate([[float(count)], mean, m2])
+        return arrays
 
     def load_state_arrays(self, arrays: dict[str, NDArray[np.float64]]) -> None:
         """Restore :meth:`state_arrays` (from a checkpoint); a ValueError if they do not belong to this source."""
+        arrays = dict(arrays)
+        moments = arrays.pop("policy_inputs.moments", None)
+        if (moments is None) != (self.input_moments is None):
+            raise ValueError("checkpoint: " + ("it has no policy input moments, and this run normalises the policy's "
+                                               "inputs (policy-inputs normalised)" if moments is None else
+                                               "it holds policy input moments (policy-inputs normalised), and this "
+                                               "run has none"))
+        if moments is not None:
+            assert self.input_moments is not None
+            k = self.input_moments[1].size
+            moments = np.asarray(moments, dtype=np.float64)
+            if moments.shape != (1 + 2 * k,):
+                raise ValueError(f"checkpoint: policy_inputs.moments has shape {moments.shape}; expected the count, "
+                                 f"{k} means and {k} sums of squared deviations")
+            self.input_moments = _checked_moments((moments[0], moments[1:1 + k], moments[1 + k:]))
         value = self.reduction.value_function
         if value is None:
             if arrays:
@@ -340,6 +427,19 @@ class SampledSource:
         if not mine:
             raise ValueError("checkpoint: no arrays of the learned value function (value-function) in it")
         value.load_state_arrays(mine)
+
+
+def _checked_moments(moments: tuple[Any, Any, Any]) -> tuple[int, NDArray[np.float64], NDArray[np.float64]]:
+    """(count, mean, sum of squared deviations) checked: a count >= 1 and finite vectors of one length, m2 >= 0."""
+    count, mean, m2 = moments
+    mean, m2 = np.array(mean, dtype=np.float64), np.array(m2, dtype=np.float64)
+    if not (float(count).is_integer() and count >= 1):
+        raise ValueError(f"policy-inputs: the input moments' count must be an integer >= 1, got {count!r}")
+    if mean.ndim != 1 or m2.shape != mean.shape or not (np.all(np.isfinite(mean)) and np.all(np.isfinite(m2))) \
+            or np.any(m2 < 0):
+        raise ValueError("policy-inputs: the input moments must be a finite mean and sums of squared deviations "
+                         f">= 0 of one length, got shapes {mean.shape} and {m2.shape}")
+    return int(count), mean, m2
 
 
 @dataclass(frozen=True)
@@ -461,7 +561,8 @@ def run(source: Source, policy: Any, theta0: ArrayLike, update: Update, iteratio
             step, solved, kl, surrogate = update(evidence)
             record = record_of(k, evidence, solved, step, kl, surrogate, total_steps)
             if step.accepted:
-                theta = theta + step.delta
+                delta = step.delta if evidence.coordinates is None else evidence.coordinates.forward(step.delta)
+                theta = theta + delta
         if exact_value is not None:
             record["exact_J"] = exact_J
         now = time.perf_counter()

@@ -21,12 +21,14 @@ Three representations are provided here:
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["DEFAULT_RTOL", "BlockDiagonalMetric", "DampedMetric", "DenseMetric", "KroneckerBlockMetric", "MAX_DENSE_DIM",
-           "Metric", "RowsMetric", "ScoreMatrixMetric", "natural_gradient", "symmetric_pinv_solve"]
+__all__ = ["DEFAULT_RTOL", "BlockDiagonalMetric", "DampedMetric", "DenseMetric", "KroneckerBlockMetric", "LinearCoordinates",
+           "MAX_DENSE_DIM", "Metric", "PulledBackMetric", "RowsMetric", "ScoreMatrixMetric", "natural_gradient",
+           "symmetric_pinv_solve"]
 
 DEFAULT_RTOL = 1e-12
 """Eigenvalues at or below ``rtol`` times the largest are treated as zero by the pseudo-inverse."""
@@ -382,6 +384,66 @@ class DampedMetric(Metric):
 
     def __repr__(self) -> str:
         return f"DampedMetric({self.metric!r}, damping={self.damping:g})"
+
+
+class LinearCoordinates(Protocol):
+    """Other coordinates η of the same parameters, θ = Aη with A invertible (n×n), held as its products: ``forward``
+    maps a vector of η's coordinates to θ's (Av), ``adjoint`` a gradient in θ to the gradient in η (Aᵀg, the chain
+    rule), ``inverse`` θ's coordinates to η's (A⁻¹v). :class:`covariant.policies.neural.FirstLayerCoordinates` is
+    one: a network's weights on standardised inputs."""
+
+    @property
+    def dim(self) -> int:
+        """n."""
+
+    def forward(self, v: NDArray[np.float64]) -> NDArray[np.float64]:
+        """A v."""
+
+    def adjoint(self, g: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Aᵀ g."""
+
+    def inverse(self, v: NDArray[np.float64]) -> NDArray[np.float64]:
+        """A⁻¹ v."""
+
+
+class PulledBackMetric(Metric):
+    """AᵀGA: a metric G on θ seen in coordinates η with θ = Aη (§2.1: a metric transforms with the parameters, as
+    :meth:`Metric.congruent` does with a dense Jacobian), held as products through G's own — matrix-free when G is.
+    The natural direction is the same either way, A(AᵀGA)⁺Aᵀg = G⁺g for invertible A; what the coordinates change is
+    a damped solve, (AᵀGA + δI)⁻¹ in η being (G + δA⁻ᵀA⁻¹)⁻¹ in θ, and how fast CG converges."""
+
+    def __init__(self, metric: Metric, coordinates: LinearCoordinates) -> None:
+        if coordinates.dim != metric.dim:
+            raise ValueError(f"coordinates: of {coordinates.dim} parameters, the metric has {metric.dim}")
+        self.metric, self.coordinates = metric, coordinates
+        self.matrix_free = bool(getattr(metric, "matrix_free", False))
+
+    @property
+    def dim(self) -> int:
+        return self.metric.dim
+
+    def matvec(self, v: ArrayLike) -> NDArray[np.float64]:
+        v = self._check_vector(v, "v")
+        return self.coordinates.adjoint(self.metric.matvec(self.coordinates.forward(v)))
+
+    def quadratic(self, v: ArrayLike) -> float:
+        return self.metric.quadratic(self.coordinates.forward(self._check_vector(v, "v")))
+
+    def to_dense(self) -> NDArray[np.float64]:
+        if self.dim > MAX_DENSE_DIM:
+            raise ValueError(f"metric: the dense form of this {self.dim}×{self.dim} metric is too big; use a "
+                             "matrix-free solver")
+        eye = np.eye(self.dim)
+        return np.column_stack([self.matvec(eye[:, j]) for j in range(self.dim)])
+
+    def solve(self, g: ArrayLike, damping: float = 0.0, rtol: float = DEFAULT_RTOL) -> NDArray[np.float64]:
+        return symmetric_pinv_solve(self.to_dense(), self._check_vector(g, "gradient"), rtol=rtol, damping=damping)
+
+    def scaled(self, factor: float) -> PulledBackMetric:
+        return PulledBackMetric(self.metric.scaled(factor), self.coordinates)
+
+    def __repr__(self) -> str:
+        return f"PulledBackMetric({self.metric!r})"
 
 
 def natural_gradient(metric: Metric, gradient: ArrayLike, damping: float = 0.0,

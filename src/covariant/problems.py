@@ -114,14 +114,30 @@ def parse_theta(value: Any, n_params: int, what: str, names: dict[str, Path] | N
     return theta
 
 
-def _source(sampler: Any, settings: dict[str, Any], reduction: Reduction) -> SampledSource:
-    """The loop's source: ``sampler``, wrapped for Ray when asked."""
+def _source(sampler: Any, settings: dict[str, Any], reduction: Reduction,
+            input_moments: tuple[int, NDArray[np.float64], NDArray[np.float64]] | None = None) -> SampledSource:
+    """The loop's source: ``sampler``, wrapped for Ray when asked (``input_moments``: policy-inputs normalised)."""
     if settings["backend"] == "ray":
         from covariant.samplers.distributed import RaySampler
 
         sampler = RaySampler(sampler, workers=settings["workers"], address=settings["ray-address"])
     return SampledSource(sampler, reduction, settings["episodes"], settings["seed"], settings["gather"],
-                         settings.get("batch-steps"), bool(settings.get("batch-cut", False)))
+                         settings.get("batch-steps"), bool(settings.get("batch-cut", False)), input_moments)
+
+
+def _check_normalised_inputs(settings: dict[str, Any], kind: str) -> None:
+    """Refuse ``policy-inputs normalised`` where it cannot apply, naming the setting that stops it."""
+    if kind != "mlp":
+        raise ValueError(f"policy-inputs: 'normalised' standardises an mlp policy's first layer; the policy is "
+                         f"'{settings['policy']}'")
+    if settings["features"] != "identity" or settings["bias"]:
+        raise ValueError(f"policy-inputs: 'normalised' standardises the observations themselves; needs features "
+                         f"'identity' without bias, got '{settings['features']}'{' with bias' if settings['bias'] else ''}")
+    if settings["method"] not in ("natural", "vanilla"):
+        raise ValueError(f"policy-inputs: 'normalised' takes the step in the standardised coordinates; method "
+                         f"'{settings['method']}' gives its direction in the policy's own")
+    if settings["gather"] == "statistics":
+        raise ValueError("policy-inputs: 'normalised' reads each batch's observations; use gather 'paths' or 'auto'")
 
 
 def _or_none(value: Callable[[NDArray[np.float64]], float]) -> Callable[[NDArray[np.float64]], float | None]:
@@ -254,6 +270,9 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
     k, learn = features.n_features, not settings["fixed-std"]
     reduction = _with_value_function(reduction, settings, k, sampler.horizon)
     kind, hidden = _policy_kind(settings)
+    normalised = settings["policy-inputs"] == "normalised"
+    if normalised:
+        _check_normalised_inputs(settings, kind)
     if kind == "mlp":
         policy, theta0 = _mlp_policy(settings, sampler, k, hidden)
     elif sampler.discrete:
@@ -281,7 +300,12 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
                 "stderr": float(returns.std(ddof=1) / math.sqrt(returns.size)) if returns.size > 1 else None,
                 "min_return": float(returns.min()), "episodes": int(returns.size), "steps": batch.n_steps}
 
-    source = _source(sampler, settings, reduction)
+    if normalised:  # the pilot's moments (count, mean, sum of squared deviations) start the running ones
+        mean, std = observation_moments(env_id, kwargs, PILOT_STEPS, pilot)
+        moments = (PILOT_STEPS, mean, std ** 2 * PILOT_STEPS)
+        if settings["theta"] is None:  # the initialization's weights are meant for inputs of unit scale
+            theta0 = policy.input_coordinates(mean, std).forward(theta0)
+    source = _source(sampler, settings, reduction, moments if normalised else None)
     exact = None if settings["no-exact"] else _lqr_value(env_id, kwargs, features, policy, objective)
     parts = RunParts("env", policy, theta0, source, update, objective, settings["iterations"], settings["seed"],
                      _fingerprint(env_id, kwargs, settings["features"], settings["bias"], settings["seed"],

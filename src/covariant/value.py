@@ -55,7 +55,7 @@ from numpy.typing import NDArray
 
 from covariant.config import parse_model_spec
 
-__all__ = ["ADAM_STATES", "TIME_SCALE", "VALUE_INPUTS", "VALUE_TARGETS", "NetworkValue", "explained_variance",
+__all__ = ["ADAM_STATES", "INPUT_VARIANCE_FLOOR", "TIME_SCALE", "VALUE_INPUTS", "VALUE_TARGETS", "NetworkValue", "explained_variance",
            "input_rescale", "merge_moments", "parse_value_function", "popart_rescale"]
 
 TIME_SCALE = 100.0
@@ -71,7 +71,7 @@ VALUE_INPUTS = ("raw", "normalised")
 """Whether V's network takes the observations as they are (the default) or standardised by their running moments."""
 _INPUT_CLIP = 10.0
 """The bound on a standardised input entry (that of sb3's VecNormalize)."""
-_INPUT_VARIANCE_FLOOR = 1e-8
+INPUT_VARIANCE_FLOOR = 1e-8
 """Added to each input entry's variance before its square root, so that a constant entry divides by 1e-4."""
 
 
@@ -245,7 +245,7 @@ class NetworkValue:
         count, mean, m2 = self._input_moments
         if self.inputs == "raw" or count == 0:
             return np.zeros(self.n_inputs), np.ones(self.n_inputs)
-        return mean, np.sqrt(m2 / count + _INPUT_VARIANCE_FLOOR)
+        return mean, np.sqrt(m2 / count + INPUT_VARIANCE_FLOOR)
 
     def _with_time(self, rows: NDArray[np.float64], steps: NDArray[Any]) -> NDArray[np.float64]:
         """V's network inputs: the feature rows (M, k) (standardised with ``inputs = "normalised"``), and t/T beside

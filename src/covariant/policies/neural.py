@@ -50,7 +50,8 @@ from covariant.config import parse_policy_spec
 from covariant.metric import DEFAULT_RTOL, MAX_DENSE_DIM, Metric, RowsMetric, ScoreMatrixMetric, symmetric_pinv_solve
 from covariant.policies.base import Draw, FeaturePolicyBase, check_path_weights, check_theta, sample_from_probs
 
-__all__ = ["ACTIVATIONS", "DTYPES", "CategoricalHead", "GaussNewtonMetric", "GaussianHead", "MLP", "PathMetric",
+__all__ = ["ACTIVATIONS", "DTYPES", "CategoricalHead", "FirstLayerCoordinates", "GaussNewtonMetric", "GaussianHead",
+           "MLP", "PathMetric",
            "TorchPolicy", "init_mlp", "kl_hessian_operator", "load_policy", "load_theta", "make_mlp_policy", "parse_policy_spec",
            "save_policy"]
 
@@ -517,6 +518,16 @@ class TorchPolicy(FeaturePolicyBase):
 
         return array_rows
 
+    def input_coordinates(self, mean: ArrayLike, std: ArrayLike) -> FirstLayerCoordinates:
+        """The coordinates θ̃ of this network on inputs standardised by (``mean``, ``std``), θ = Aθ̃
+        (:class:`FirstLayerCoordinates`); an :class:`MLP` module only."""
+        if not isinstance(self.module, MLP):
+            raise ValueError(f"policy-inputs: standardises the first layer of an mlp policy; this module is a "
+                             f"{type(self.module).__name__}")
+        offsets = dict(zip(self._names, np.cumsum([0, *self._sizes[:-1]])))
+        return FirstLayerCoordinates(self.n_params, int(offsets["layers.0.weight"]), int(offsets["layers.0.bias"]),
+                                     self._shapes[self._names.index("layers.0.weight")], mean, std)
+
     def initial_theta(self) -> NDArray[np.float64]:
         """The module's own parameter values, then the head's initial parameters (log σ)."""
         net = torch.cat([p.detach().reshape(-1) for p in self.module.parameters()]).double().numpy()
@@ -651,6 +662,59 @@ class TorchPolicy(FeaturePolicyBase):
 
     def __repr__(self) -> str:
         return f"TorchPolicy({self.spec()})"
+
+
+class FirstLayerCoordinates:
+    """θ = Aθ̃ between an MLP's weights θ on inputs x and its weights θ̃ on the standardised inputs (x − m)/s
+    (:class:`covariant.metric.LinearCoordinates`): the first layer W = W̃·diag(1/s), b = b̃ − W̃(m/s), so that
+    W̃(x − m)/s + b̃ = Wx + b for every x; every other parameter is its own coordinate. A is linear in θ̃ (no
+    offset), so it maps weights and steps alike. In θ̃ a damping δ‖Δθ̃‖² penalises, on the first layer,
+    ‖ΔW̃‖² + ‖Δb̃‖² = ‖ΔW·diag(s)‖² + ‖ΔW·m + Δb‖², the mean squared change of its pre-activations over inputs of
+    mean m and diagonal covariance diag(s²), in place of the raw ‖ΔW‖² + ‖Δb‖² (:class:`~covariant.metric.PulledBackMetric`).
+    """
+
+    def __init__(self, n_params: int, weight_offset: int, bias_offset: int, weight_shape: tuple[int, ...],
+                 mean: ArrayLike, std: ArrayLike) -> None:
+        rows, cols = (int(d) for d in weight_shape)
+        m, s = np.asarray(mean, dtype=np.float64), np.asarray(std, dtype=np.float64)
+        if m.shape != (cols,) or not np.all(np.isfinite(m)):
+            raise ValueError(f"mean: expected {cols} finite numbers, got shape {m.shape}")
+        if s.shape != (cols,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
+            raise ValueError(f"std: expected {cols} finite numbers > 0, got shape {s.shape}")
+        self._n, self.mean, self.std = int(n_params), m.copy(), s.copy()
+        self._w = slice(weight_offset, weight_offset + rows * cols)
+        self._b = slice(bias_offset, bias_offset + rows)
+        self._shape = (rows, cols)
+
+    @property
+    def dim(self) -> int:
+        return self._n
+
+    def _split(self, v: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64], NDArray[np.float64]]:
+        v = np.array(v, dtype=np.float64)
+        if v.shape != (self._n,):
+            raise ValueError(f"v: expected shape ({self._n},), got {v.shape}")
+        return v, v[self._w].reshape(self._shape).copy(), v[self._b].copy()
+
+    def forward(self, v: ArrayLike) -> NDArray[np.float64]:
+        out, W, b = self._split(v)
+        out[self._w] = (W / self.std).ravel()
+        out[self._b] = b - W @ (self.mean / self.std)
+        return out
+
+    def adjoint(self, g: ArrayLike) -> NDArray[np.float64]:
+        out, gW, gb = self._split(g)
+        out[self._w] = (gW / self.std - np.outer(gb, self.mean / self.std)).ravel()
+        return out
+
+    def inverse(self, v: ArrayLike) -> NDArray[np.float64]:
+        out, W, b = self._split(v)
+        out[self._w] = (W * self.std).ravel()
+        out[self._b] = b + W @ self.mean
+        return out
+
+    def __repr__(self) -> str:
+        return f"FirstLayerCoordinates(dim={self._n}, inputs={self._shape[1]})"
 
 
 # --- Matrix-free metrics ---------------------------------------------------------------------------------------
