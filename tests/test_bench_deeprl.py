@@ -65,14 +65,14 @@ def test_truncated_cg_is_kept_out_of_the_settings_unless_given():
 
 
 def test_the_networks_probe_options_are_kept_out_of_the_settings_unless_given():
-    """``--relative-damping`` and ``--mlp-features`` reach covariant-mlp's settings only when given, and never the
+    """``--relative-damping``, ``--mlp-features`` and ``--policy-inputs`` reach covariant-mlp's settings only when given, and never the
     linear policies' (whose features are the learner's own: raw observations, or the RBF map)."""
     parse = bench_deeprl.parser().parse_args
-    argv = ["--relative-damping", "0.05", "--mlp-features", "identity:std"]
+    argv = ["--relative-damping", "0.05", "--mlp-features", "identity:std", "--policy-inputs", "normalised"]
     default = bench_deeprl.ours_settings("covariant-mlp", "Swimmer-v5", parse([]))
-    assert "relative_damping" not in default and "features" not in default
+    assert "relative_damping" not in default and "features" not in default and "policy_inputs" not in default
     given = bench_deeprl.ours_settings("covariant-mlp", "Swimmer-v5", parse(argv))
-    assert given == {**default, "relative_damping": 0.05, "features": "identity:std"}
+    assert given == {**default, "relative_damping": 0.05, "features": "identity:std", "policy_inputs": "normalised"}
     assert bench_deeprl.ours_settings("covariant-rbf", "Swimmer-v5", parse(argv)) == \
         bench_deeprl.ours_settings("covariant-rbf", "Swimmer-v5", parse([]))
 
@@ -202,7 +202,7 @@ def test_gathering_pieces_refuses_mixed_settings_unless_the_superseded_runs_are_
     [],
     ["--batch-steps", "2048", "--batch-cut", "--network-dtype", "float32", "--value-lr", "3e-4", "--value-targets",
      "raw", "--value-adam", "keep", "--damped-length", "--max-iter", "15", "--cg-truncated", "--relative-damping",
-     "0.05", "--mlp-features", "identity:std"],
+     "0.05", "--mlp-features", "identity:std", "--policy-inputs", "normalised"],
     ["--step", "0.05", "--damping", "0.3", "--episodes", "4", "--centre-advantages", "no", "--truncation", "end",
      "--tol", "0.01", "--gae-lambda", "0.9", "--beta", "0.98", "--rbf", "64:2"],
 ])

@@ -300,12 +300,13 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
                 "stderr": float(returns.std(ddof=1) / math.sqrt(returns.size)) if returns.size > 1 else None,
                 "min_return": float(returns.min()), "episodes": int(returns.size), "steps": batch.n_steps}
 
+    moments = None
     if normalised:  # the pilot's moments (count, mean, sum of squared deviations) start the running ones
         mean, std = observation_moments(env_id, kwargs, PILOT_STEPS, pilot)
         moments = (PILOT_STEPS, mean, std ** 2 * PILOT_STEPS)
-        if settings["theta"] is None:  # the initialization's weights are meant for inputs of unit scale
-            theta0 = policy.input_coordinates(mean, std).forward(theta0)
-    source = _source(sampler, settings, reduction, moments if normalised else None)
+    source = _source(sampler, settings, reduction, moments)
+    if normalised and settings["theta"] is None:  # the initialization's weights are meant for inputs of unit scale
+        theta0 = policy.input_coordinates(*source.input_scale()).forward(theta0)
     exact = None if settings["no-exact"] else _lqr_value(env_id, kwargs, features, policy, objective)
     parts = RunParts("env", policy, theta0, source, update, objective, settings["iterations"], settings["seed"],
                      _fingerprint(env_id, kwargs, settings["features"], settings["bias"], settings["seed"],
