@@ -17,7 +17,7 @@ from covariant.problems import build_run  # noqa: E402
 from covariant.solvers import solve  # noqa: E402
 from covariant.training import settings_from, train  # noqa: E402
 from covariant.value import INPUT_VARIANCE_FLOOR, merge_moments  # noqa: E402
-from history_records import assert_resume_matches  # noqa: E402
+from history_records import assert_ray_matches, assert_resume_matches  # noqa: E402
 
 PENDULUM = dict(env="Pendulum-v1", policy="mlp:8", horizon=40, episodes=3, num_envs=3, seed=3, damping=0.1,
                 step="backtracking:0.1", metric_scale="step", tol=1e-10)
@@ -85,7 +85,8 @@ def test_the_pulled_back_metric_is_the_metric_of_the_network_on_standardised_row
 
 
 def test_an_undamped_natural_step_is_the_same_in_either_coordinates():
-    """A(AᵀGA)⁻¹Aᵀg = G⁻¹g for invertible G (§2.1): only the damping and CG's iterates see the coordinates."""
+    """A(AᵀGA)⁻¹Aᵀg = G⁻¹g for invertible G (§2.1): only the damping and CG's iterates see the
+    coordinates."""
     policy, theta_t, A, _, _, x, rng = _network(k=2, hidden=(4,))
     theta = A.forward(theta_t)
     G = policy.fisher_metric(theta, np.repeat(x, 4, axis=0), np.ones(4 * x.shape[0])).to_dense()
@@ -156,6 +157,17 @@ def test_a_run_with_normalised_policy_inputs_resumes_bit_identical(tmp_path):
     local = train(**options)
     assert not np.allclose(local.theta, train(**dict(PENDULUM, iterations=3)).theta)
     assert_resume_matches(options, local, tmp_path / "run")
+
+
+def test_a_run_with_normalised_policy_inputs_gives_the_same_numbers_on_ray_workers():
+    """The moments are the driver's (the source's); the workers sample θ as they do for any run. (CartPole: a
+    Gaussian network's actions carry the rounding of its forward pass, whose BLAS kernel depends on how many rows a
+    worker evaluates at once, so Pendulum's Ray runs match local ones to ~1e-12, not to the bit, with raw inputs
+    too.)"""
+    pytest.importorskip("ray")
+    options = dict(env="CartPole-v1", policy="mlp:8", horizon=30, episodes=4, num_envs=2, seed=5, damping=0.1,
+                   iterations=3, policy_inputs="normalised")
+    assert_ray_matches(options, train(**options))
 
 
 def test_the_agent_saves_the_moments_beside_the_network(tmp_path):

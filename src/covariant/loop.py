@@ -7,7 +7,7 @@ Each iteration k:
       → θ ← θ + Δθ, one record, callbacks (evaluation, progress, checkpoints; any may stop the run)
 
 The only randomness is the keyed streams, so the iteration number and θ are the whole state — with what the source
-learns between iterations, when it learns anything (a learned value function's weights,
+learns between iterations, when it learns anything (a learned value function's weights, the policy's input moments,
 :meth:`SampledSource.state_arrays`): a run resumed from a checkpoint after iteration k
 (:class:`~covariant.checkpoint.TrainState`) ends bit-identical to an unbroken one.
 
@@ -455,7 +455,8 @@ class TrainState:
     stream_seed: int
     step_state: dict[str, Any] = field(default_factory=dict)
     source_arrays: dict[str, NDArray[np.float64]] = field(default_factory=dict)
-    """What the source learned (:meth:`SampledSource.state_arrays`: a learned V's weights), by name."""
+    """What the source learned (:meth:`SampledSource.state_arrays`: a learned V's weights, the policy's input
+    moments), by name."""
 
 
 @dataclass

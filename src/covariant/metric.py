@@ -26,8 +26,8 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-__all__ = ["DEFAULT_RTOL", "BlockDiagonalMetric", "DampedMetric", "DenseMetric", "KroneckerBlockMetric", "LinearCoordinates",
-           "MAX_DENSE_DIM", "Metric", "PulledBackMetric", "RowsMetric", "ScoreMatrixMetric", "natural_gradient",
+__all__ = ["DEFAULT_RTOL", "BlockDiagonalMetric", "DampedMetric", "DenseMetric", "KroneckerBlockMetric",
+           "LinearCoordinates", "MAX_DENSE_DIM", "Metric", "PulledBackMetric", "RowsMetric", "ScoreMatrixMetric", "natural_gradient",
            "symmetric_pinv_solve"]
 
 DEFAULT_RTOL = 1e-12

@@ -131,8 +131,9 @@ def _check_normalised_inputs(settings: dict[str, Any], kind: str) -> None:
         raise ValueError(f"policy-inputs: 'normalised' standardises an mlp policy's first layer; the policy is "
                          f"'{settings['policy']}'")
     if settings["features"] != "identity" or settings["bias"]:
+        given = f"'{settings['features']}'" + (" with bias" if settings["bias"] else "")
         raise ValueError(f"policy-inputs: 'normalised' standardises the observations themselves; needs features "
-                         f"'identity' without bias, got '{settings['features']}'{' with bias' if settings['bias'] else ''}")
+                         f"'identity' without bias, got {given}")
     if settings["method"] not in ("natural", "vanilla"):
         raise ValueError(f"policy-inputs: 'normalised' takes the step in the standardised coordinates; method "
                          f"'{settings['method']}' gives its direction in the policy's own")

@@ -669,9 +669,9 @@ class FirstLayerCoordinates:
     (:class:`covariant.metric.LinearCoordinates`): the first layer W = W̃·diag(1/s), b = b̃ − W̃(m/s), so that
     W̃(x − m)/s + b̃ = Wx + b for every x; every other parameter is its own coordinate. A is linear in θ̃ (no
     offset), so it maps weights and steps alike. In θ̃ a damping δ‖Δθ̃‖² penalises, on the first layer,
-    ‖ΔW̃‖² + ‖Δb̃‖² = ‖ΔW·diag(s)‖² + ‖ΔW·m + Δb‖², the mean squared change of its pre-activations over inputs of
-    mean m and diagonal covariance diag(s²), in place of the raw ‖ΔW‖² + ‖Δb‖² (:class:`~covariant.metric.PulledBackMetric`).
-    """
+    ‖ΔW̃‖² + ‖Δb̃‖² = ‖ΔW·diag(s)‖² + ‖ΔW·m + Δb‖², the expected squared change of its pre-activations over inputs
+    of mean m and diagonal covariance diag(s²), in place of the raw ‖ΔW‖² + ‖Δb‖²
+    (:class:`~covariant.metric.PulledBackMetric`)."""
 
     def __init__(self, n_params: int, weight_offset: int, bias_offset: int, weight_shape: tuple[int, ...],
                  mean: ArrayLike, std: ArrayLike) -> None:
