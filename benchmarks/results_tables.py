@@ -344,6 +344,15 @@ TABLES: dict[str, TableSpec] = {
             for k, v in r["ratio_median"].items()), align="left"),
         Column("max relative difference", lambda r: r.get("relative_difference_gn_vs_double_backprop"), _num(".1e")),
     )),
+    "pulled-back": TableSpec("pulled_back.json", (
+        _text("task", "task"),
+        Column("parameters", lambda r: r["n_params"], _num(",")),
+        Column("rows", lambda r: r["steps"], _num(",")),
+        Column("Gv [ms] (median)", lambda r: r["plain_ms_median"], _num(".2f")),
+        Column("AᵀGAv [ms] (median)", lambda r: r["pulled_back_ms_median"], _num(".2f")),
+        Column("AᵀGAv / Gv (median, range)",
+               lambda r: f"{r['ratio_median']:.3f} ({r['ratio_min']:.3f}–{r['ratio_max']:.3f})"),
+    )),
     "lqr-speed": TableSpec("lqr.json", (
         Column("measurement", lambda r: r.get("speed"), align="left"),
         Column("median", lambda r: _speed(r.get("unit"), r.get("median"))),
@@ -393,6 +402,7 @@ TABLES: dict[str, TableSpec] = {
     "deeprl-step2": TableSpec("deeprl_step2.json", _DEEPRL_RETURN_COLUMNS),
     "deeprl-beta999": TableSpec("deeprl_beta999.json", _DEEPRL_RETURN_COLUMNS),
     "deeprl-std-inputs": TableSpec("deeprl_std_inputs.json", _DEEPRL_RETURN_COLUMNS),
+    "deeprl-policy-inputs": TableSpec("deeprl_policy_inputs.json", _DEEPRL_RETURN_COLUMNS),
     "step-length-cg": TableSpec("step_length_cg.json", _STEP_LENGTH_COLUMNS),
     "trpo-steps": TableSpec("trpo_steps.json", _TRPO_STEPS_COLUMNS),
     "gaussian-metric": TableSpec("gaussian_metric.json", (
