@@ -59,6 +59,7 @@ figures: $(TEST_STAMP) peers
 	$(BIN)/python benchmarks/bench_cartpole_mlp.py --baseline value --value-function mlp:64,64 --gae-lambda 0.95 \
 		--beta 0.99 --step 0.1414 --max-kl 0.01 --eval-every 1 --out benchmarks/results/cartpole_mlp_value.json
 	$(BIN)/python benchmarks/bench_fvp.py --repeats 9 --products 15
+	$(BIN)/python benchmarks/bench_pulled_back.py
 	$(BIN)/python -m pip install --quiet -e '.[mujoco]'  # the MuJoCo tasks of the env floor
 	OMP_NUM_THREADS=1 $(BIN)/python benchmarks/bench_env_floor.py
 	$(BIN)/python benchmarks/bench_network_dtype.py --tasks HalfCheetah-v5 Walker2d-v5 --budget 100000 --repeats 3
