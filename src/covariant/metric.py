@@ -27,7 +27,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["DEFAULT_RTOL", "BlockDiagonalMetric", "DampedMetric", "DenseMetric", "KroneckerBlockMetric",
-           "LinearCoordinates", "MAX_DENSE_DIM", "Metric", "PulledBackMetric", "RowsMetric", "ScoreMatrixMetric", "natural_gradient",
+           "LinearCoordinates", "MAX_DENSE_DIM", "Metric", "ProductMetric", "PulledBackMetric", "RowsMetric", "ScoreMatrixMetric", "natural_gradient",
            "symmetric_pinv_solve"]
 
 DEFAULT_RTOL = 1e-12
@@ -406,7 +406,22 @@ class LinearCoordinates(Protocol):
         """A⁻¹ v."""
 
 
-class PulledBackMetric(Metric):
+class ProductMetric(Metric):
+    """A metric held as its products Gv alone (matrix-free): the dense form column by column, for small n only, and
+    the exact minimum-norm solve through it."""
+
+    def to_dense(self) -> NDArray[np.float64]:
+        if self.dim > MAX_DENSE_DIM:
+            raise ValueError(f"metric: the dense form of this {self.dim}×{self.dim} matrix-free metric is too big; "
+                             "use a matrix-free solver")
+        eye = np.eye(self.dim)
+        return np.column_stack([self.matvec(eye[:, j]) for j in range(self.dim)])
+
+    def solve(self, g: ArrayLike, damping: float = 0.0, rtol: float = DEFAULT_RTOL) -> NDArray[np.float64]:
+        return symmetric_pinv_solve(self.to_dense(), self._check_vector(g, "gradient"), rtol=rtol, damping=damping)
+
+
+class PulledBackMetric(ProductMetric):
     """AᵀGA: a metric G on θ seen in coordinates η with θ = Aη (§2.1: a metric transforms with the parameters, as
     :meth:`Metric.congruent` does with a dense Jacobian), held as products through G's own — matrix-free when G is.
     The natural direction is the same either way, A(AᵀGA)⁺Aᵀg = G⁺g for invertible A; what the coordinates change is
@@ -428,16 +443,6 @@ class PulledBackMetric(Metric):
 
     def quadratic(self, v: ArrayLike) -> float:
         return self.metric.quadratic(self.coordinates.forward(self._check_vector(v, "v")))
-
-    def to_dense(self) -> NDArray[np.float64]:
-        if self.dim > MAX_DENSE_DIM:
-            raise ValueError(f"metric: the dense form of this {self.dim}×{self.dim} metric is too big; use a "
-                             "matrix-free solver")
-        eye = np.eye(self.dim)
-        return np.column_stack([self.matvec(eye[:, j]) for j in range(self.dim)])
-
-    def solve(self, g: ArrayLike, damping: float = 0.0, rtol: float = DEFAULT_RTOL) -> NDArray[np.float64]:
-        return symmetric_pinv_solve(self.to_dense(), self._check_vector(g, "gradient"), rtol=rtol, damping=damping)
 
     def scaled(self, factor: float) -> PulledBackMetric:
         return PulledBackMetric(self.metric.scaled(factor), self.coordinates)

@@ -47,7 +47,7 @@ from numpy.typing import ArrayLike, NDArray
 from torch.func import functional_call, grad, jvp, vjp, vmap
 
 from covariant.config import parse_policy_spec
-from covariant.metric import DEFAULT_RTOL, MAX_DENSE_DIM, Metric, RowsMetric, ScoreMatrixMetric, symmetric_pinv_solve
+from covariant.metric import DEFAULT_RTOL, ProductMetric, RowsMetric, ScoreMatrixMetric
 from covariant.policies.base import Draw, FeaturePolicyBase, check_path_weights, check_theta, sample_from_probs
 
 __all__ = ["ACTIVATIONS", "DTYPES", "CategoricalHead", "FirstLayerCoordinates", "GaussNewtonMetric", "GaussianHead",
@@ -719,8 +719,8 @@ class FirstLayerCoordinates:
 
 # --- Matrix-free metrics ---------------------------------------------------------------------------------------
 
-class _LinearizedMetric(Metric):
-    """Shared parts: numpy in and out, the dense form column by column (small n only), the exact solve through it."""
+class _LinearizedMetric(ProductMetric):
+    """Shared parts: numpy in and out (the dense form and the exact solve are :class:`ProductMetric`'s)."""
 
     matrix_free = True
     _n: int
@@ -738,15 +738,6 @@ class _LinearizedMetric(Metric):
         with torch.no_grad():
             return self._product(torch.as_tensor(v).to(self._dtype)).double().numpy()
 
-    def to_dense(self) -> NDArray[np.float64]:
-        if self.dim > MAX_DENSE_DIM:
-            raise ValueError(f"metric: the dense form of this {self.dim}×{self.dim} matrix-free metric is too big; "
-                             "use a matrix-free solver")
-        eye = np.eye(self.dim)
-        return np.column_stack([self.matvec(eye[:, j]) for j in range(self.dim)])
-
-    def solve(self, g: ArrayLike, damping: float = 0.0, rtol: float = DEFAULT_RTOL) -> NDArray[np.float64]:
-        return symmetric_pinv_solve(self.to_dense(), self._check_vector(g, "gradient"), rtol=rtol, damping=damping)
 
 
 class GaussNewtonMetric(_LinearizedMetric):
