@@ -167,8 +167,9 @@ OPTIONS: tuple[Option, ...] = (
        choices=("tanh", "relu", "sigmoid", "elu"), problems=("env",)),
     _o("policy-inputs", "str", "mlp policy: its steps taken on the features as they are (raw) or on the features "
        "standardised by their running mean and deviation (normalised, as sb3's VecNormalize: from 2000 "
-       "random-action steps, then every batch; the first layer starts on standardised inputs and is rescaled with "
-       "the moments, so π does not change; features identity)", "raw", choices=("raw", "normalised"),
+       "random-action steps, then every batch; the first layer starts on standardised inputs, and θ stays the "
+       "raw-input network, so a move of the moments never changes π; features identity)", "raw",
+       choices=("raw", "normalised"),
        problems=("env",)),
     _o("network-dtype", "str", "mlp policy and value function: the networks' floating-point type (float32: the "
        "matrix products run 2–3× faster on CPUs with slow float64; θ, the solvers and the records stay float64)",
