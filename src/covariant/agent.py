@@ -12,8 +12,8 @@ Options are the training settings of :mod:`covariant.config` (``max_kl`` or ``ma
 its iterations go on numbering from the last call's, so each batch reads its own keyed stream, as in one run that was
 checkpointed and resumed (:class:`covariant.loop.TrainState`). Nothing is pickled: ``save`` writes the resolved
 settings (``config.toml``), a learned value function's weights, the policy's input moments and the counters
-(``agent.npz``, ``agent.json``), and θ once: in ``agent.npz`` for the linear policy, as a network's named weights for a network
-(:func:`covariant.policies.neural.save_policy`; ``agent.json``'s ``theta`` names the file). An agent saved by
+(``agent.npz``, ``agent.json``), and θ once: in ``agent.npz`` for the linear policy, as a network's named weights
+for a network (:func:`covariant.policies.neural.save_policy`; ``agent.json``'s ``theta`` names the file). An agent saved by
 version 1, θ in ``agent.npz`` beside the network's weights, loads as before."""
 
 from __future__ import annotations

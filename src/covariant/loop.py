@@ -45,7 +45,7 @@ from covariant.metric import LinearCoordinates, Metric, PulledBackMetric
 from covariant.policies.base import check_theta
 from covariant.samplers.streams import VALUE_FIT, StreamKey
 from covariant.updates import Step, TrialOutcome, Update
-from covariant.value import INPUT_VARIANCE_FLOOR, merge_moments
+from covariant.value import merge_moments, moments_scale
 
 __all__ = ["GATHERS", "Diverged", "Evidence", "LoopState", "RunResult", "SampledSource", "Source", "TrainState",
            "in_coordinates", "record_of", "resolve_gather", "run", "steps_prefix"]
@@ -264,10 +264,9 @@ class SampledSource:
             self.input_moments = _checked_moments(self.input_moments)
 
     def input_scale(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
-        """(m, s) the policy's inputs are standardised by now: the moments' mean and √(variance + 1e-8)."""
+        """(m, s) the policy's inputs are standardised by now (:func:`covariant.value.moments_scale`)."""
         assert self.input_moments is not None
-        count, mean, m2 = self.input_moments
-        return mean.copy(), np.sqrt(m2 / count + INPUT_VARIANCE_FLOOR)
+        return moments_scale(*self.input_moments)
 
     def _input_coordinates(self, policy: Any, batch: StepBatch | PathSums) -> LinearCoordinates:
         """Merge the batch's visited rows into the input moments; the policy's coordinates on inputs standardised by

@@ -27,8 +27,8 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 __all__ = ["DEFAULT_RTOL", "BlockDiagonalMetric", "DampedMetric", "DenseMetric", "KroneckerBlockMetric",
-           "LinearCoordinates", "MAX_DENSE_DIM", "Metric", "ProductMetric", "PulledBackMetric", "RowsMetric", "ScoreMatrixMetric", "natural_gradient",
-           "symmetric_pinv_solve"]
+           "LinearCoordinates", "MAX_DENSE_DIM", "Metric", "ProductMetric", "PulledBackMetric", "RowsMetric",
+           "ScoreMatrixMetric", "natural_gradient", "symmetric_pinv_solve"]
 
 DEFAULT_RTOL = 1e-12
 """Eigenvalues at or below ``rtol`` times the largest are treated as zero by the pseudo-inverse."""
@@ -389,8 +389,8 @@ class DampedMetric(Metric):
 class LinearCoordinates(Protocol):
     """Other coordinates η of the same parameters, θ = Aη with A invertible (n×n), held as its products: ``forward``
     maps a vector of η's coordinates to θ's (Av), ``adjoint`` a gradient in θ to the gradient in η (Aᵀg, the chain
-    rule), ``inverse`` θ's coordinates to η's (A⁻¹v). :class:`covariant.policies.neural.FirstLayerCoordinates` is
-    one: a network's weights on standardised inputs."""
+    rule). :class:`covariant.policies.neural.FirstLayerCoordinates` is one: a network's weights on standardised
+    inputs (it also has the inverse map)."""
 
     @property
     def dim(self) -> int:
@@ -401,9 +401,6 @@ class LinearCoordinates(Protocol):
 
     def adjoint(self, g: NDArray[np.float64]) -> NDArray[np.float64]:
         """Aᵀ g."""
-
-    def inverse(self, v: NDArray[np.float64]) -> NDArray[np.float64]:
-        """A⁻¹ v."""
 
 
 class ProductMetric(Metric):

@@ -55,8 +55,9 @@ from numpy.typing import NDArray
 
 from covariant.config import parse_model_spec
 
-__all__ = ["ADAM_STATES", "INPUT_VARIANCE_FLOOR", "TIME_SCALE", "VALUE_INPUTS", "VALUE_TARGETS", "NetworkValue", "explained_variance",
-           "input_rescale", "merge_moments", "parse_value_function", "popart_rescale"]
+__all__ = ["ADAM_STATES", "INPUT_VARIANCE_FLOOR", "TIME_SCALE", "VALUE_INPUTS", "VALUE_TARGETS", "NetworkValue",
+           "explained_variance", "input_rescale", "merge_moments", "moments_scale", "parse_value_function",
+           "popart_rescale"]
 
 TIME_SCALE = 100.0
 """The default time scale of V's input t / time_scale when no horizon is given (that of the linear feature baseline,
@@ -111,6 +112,13 @@ def merge_moments(count: int, mean: NDArray[np.float64], m2: NDArray[np.float64]
     total = count + n
     delta = batch_mean - mean
     return total, mean + delta * (n / total), m2 + batch_m2 + delta ** 2 * (count * n / total)
+
+
+def moments_scale(count: int, mean: NDArray[np.float64],
+                  m2: NDArray[np.float64]) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+    """(m, s) that inputs with these moments (count >= 1, :func:`merge_moments`) are standardised by: the mean and
+    √(variance + :data:`INPUT_VARIANCE_FLOOR`), so that a constant entry divides by 1e-4."""
+    return mean, np.sqrt(m2 / count + INPUT_VARIANCE_FLOOR)
 
 
 def input_rescale(weight: NDArray[np.float64], bias: NDArray[np.float64],
@@ -245,7 +253,7 @@ class NetworkValue:
         count, mean, m2 = self._input_moments
         if self.inputs == "raw" or count == 0:
             return np.zeros(self.n_inputs), np.ones(self.n_inputs)
-        return mean, np.sqrt(m2 / count + INPUT_VARIANCE_FLOOR)
+        return moments_scale(count, mean, m2)
 
     def _with_time(self, rows: NDArray[np.float64], steps: NDArray[Any]) -> NDArray[np.float64]:
         """V's network inputs: the feature rows (M, k) (standardised with ``inputs = "normalised"``), and t/T beside
