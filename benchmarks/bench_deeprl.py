@@ -22,7 +22,8 @@ Learners (``--learners``):
 
 * ``covariant-mlp`` — ``covariant.training.train(env=…, policy="mlp:64,64")``: the natural gradient with the per-step
   metric normalised per visited step (TRPO's mean KL) as the exact Gauss–Newton product, CG with TRPO's damping to
-  relative tolerance 1e-3, the backtracking step (below), GPOMDP with GAE(λ = 0.95) advantages from a learned 64-64
+  relative tolerance 1e-3 (on MuJoCo TRPO's 15 iterations, on normalised inputs: :data:`MUJOCO`), the backtracking
+  step (below), GPOMDP with GAE(λ = 0.95) advantages from a learned 64-64
   tanh V(o, t/T), T the time limit (``value-function mlp:64,64``: fitted on each batch by 10 passes of Adam, learning
   rate 1e-3, minibatches of 128 steps — TRPO's critic — and used on the next) and trace β = 0.99 (TRPO's γ), the
   finite objective, the env's own time limit; weights from the run's seed. On MuJoCo an episode cut at the time limit
@@ -133,16 +134,22 @@ class Task:
     centre: bool = False  # centre the advantages per batch (centre-advantages)
     trpo_region: bool = False  # step, bound and damping from trpo_region(task)
     truncation: str = "end"  # what a path cut at the time limit is worth past it (truncation)
+    policy_inputs: str = "raw"  # covariant-mlp: its steps on raw or running-standardised inputs (policy-inputs)
+    cg_iterations: int | None = None  # covariant-mlp: CG cut at this many iterations, its iterate the direction
 
 
-MUJOCO = Task(1_000_000, 2, shrink=0.8, batch_steps=2000, centre=True, trpo_region=True, truncation="bootstrap")
+MUJOCO = Task(1_000_000, 2, shrink=0.8, batch_steps=2000, centre=True, trpo_region=True, truncation="bootstrap",
+              policy_inputs="normalised", cg_iterations=15)
 """Ours' MuJoCo recipe, TRPO's settings in ours' units: its rollout (2000 env-steps per update, in whole episodes),
 its trust region and damping (:func:`trpo_region`), its line-search factor (0.8), its normalised advantages
-(centred: their scale does not change a step of fixed KL) and its bootstrap at the time limit (``truncation
+(centred: their scale does not change a step of fixed KL), its bootstrap at the time limit (``truncation
 bootstrap``: an episode cut at 1000 steps continues by β·V(o) of its last observation, V without a time input, as
-sb3's rollout buffer adds γ·V(terminal observation) on a truncation). CG is solved to relative residual 1e-3 (a
-median of 39–83 iterations), not stopped at TRPO's 15 iterations: stopping it at residual 0.1 (``--tol 0.1``) and
-TRPO's truncated CG (``--max-iter 15 --cg-truncated``) were measured and not taken (HISTORY.md, RESULTS.md)."""
+sb3's rollout buffer adds γ·V(terminal observation) on a truncation) and its truncated CG (``max-iter 15
+cg-truncated``: the iterate after 15 iterations is the direction). The network's steps are taken in the coordinates
+of its inputs standardised by running moments (``policy-inputs normalised``), sb3's VecNormalize for the policy.
+Until 2026-12-24 the recipe took raw inputs and CG solved to relative residual 1e-3 (``--policy-inputs raw
+--cg-truncated no``: the record's rows then are in HISTORY.md); each of the two changes alone was measured first
+(RESULTS.md)."""
 
 TASKS: dict[str, Task] = {
     "CartPole-v1": Task(100_000, 10), "Acrobot-v1": Task(100_000, 10), "Pendulum-v1": Task(200_000, 10),
@@ -185,6 +192,26 @@ def task_batch(task: str, args: argparse.Namespace) -> tuple[int | None, bool]:
     return steps, centre
 
 
+def task_network(task: str, args: argparse.Namespace) -> dict[str, Any]:
+    """covariant-mlp's solve and coordinates on ``task``: CG's iteration limit (``max_iter``), whether its iterate
+    there is the direction (``cg_truncated``) and ``policy_inputs``, from ``--max-iter``, ``--cg-truncated`` and
+    ``--policy-inputs`` when given, else the task's own (:data:`MUJOCO`: TRPO's 15 iterations, normalised inputs).
+    Each is kept out of the settings where it is covariant's default (no limit, not truncated, raw), as the records'
+    runs before these task defaults had them."""
+    own = TASKS[task]
+    truncated = own.cg_iterations is not None if args.cg_truncated is None else args.cg_truncated == "yes"
+    max_iter = args.max_iter if args.max_iter is not None else (own.cg_iterations if truncated else None)
+    if truncated and max_iter is None:
+        raise SystemExit(f"--cg-truncated: {task} has no CG iteration limit of its own; give --max-iter")
+    inputs = args.policy_inputs or own.policy_inputs
+    out: dict[str, Any] = {} if max_iter is None else {"max_iter": max_iter}
+    if truncated:
+        out["cg_truncated"] = True
+    if inputs != "raw":
+        out["policy_inputs"] = inputs
+    return out
+
+
 def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str, Any]:
     """The options of ``covariant.training.train`` for one of ours' learners on ``task``."""
     episodes = args.episodes or TASKS[task].episodes
@@ -221,15 +248,11 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
         if getattr(args, name) is not None and args.baseline == "value":
             common[name] = getattr(args, name)
     if learner == "covariant-mlp":
-        cg: dict[str, Any] = {"max_iter": args.max_iter} if args.max_iter is not None else {}  # out unless given
-        if args.cg_truncated:
-            cg["cg_truncated"] = True
+        cg = task_network(task, args)
         if args.relative_damping is not None:
             cg["relative_damping"] = args.relative_damping
         if args.mlp_features is not None:
             cg["features"] = args.mlp_features
-        if args.policy_inputs is not None:
-            cg["policy_inputs"] = args.policy_inputs
         return {**common, "policy": "mlp:64,64", "damping": task_damping(task, args), **cg}
     if learner == "covariant-linear":
         return {**common, "features": "identity", "bias": True}
@@ -327,8 +350,8 @@ def ours_child_options(args: argparse.Namespace) -> list[str]:
         passed += ["--mlp-features", args.mlp_features]
     if args.policy_inputs is not None:
         passed += ["--policy-inputs", args.policy_inputs]
-    if args.cg_truncated:
-        passed += ["--cg-truncated"]
+    if args.cg_truncated is not None:
+        passed += ["--cg-truncated", args.cg_truncated]
     if args.value_targets is not None:
         passed += ["--value-targets", args.value_targets]
     if args.value_adam is not None:
@@ -513,16 +536,18 @@ def parser() -> argparse.ArgumentParser:
                          "relative-damping; default: none)")
     ap.add_argument("--policy-inputs", choices=("raw", "normalised"), default=None,
                     help="covariant-mlp: its steps on the observations as they are or standardised by their running "
-                         "moments (policy-inputs; default: covariant's, raw)")
+                         "moments (policy-inputs; default: per task, normalised on MuJoCo, raw elsewhere)")
     ap.add_argument("--mlp-features", default=None,
                     help="covariant-mlp: the network's inputs (covariant's features, e.g. identity:std for the "
                          "observations standardised by a random-action pilot's moments; default: identity)")
     ap.add_argument("--tol", type=float, default=1e-3, help="ours: CG relative tolerance")
     ap.add_argument("--max-iter", type=int, default=None,
-                    help="covariant-mlp: CG's iteration limit (default: covariant's, min(10n, 1000))")
-    ap.add_argument("--cg-truncated", action="store_true",
+                    help="covariant-mlp: CG's iteration limit (default: per task, TRPO's 15 on MuJoCo with "
+                         "--cg-truncated, else covariant's, min(10n, 1000))")
+    ap.add_argument("--cg-truncated", nargs="?", const="yes", choices=("yes", "no"), default=None,
                     help="covariant-mlp: take CG's iterate at --max-iter as the direction, TRPO's truncated CG "
-                         "(covariant's cg-truncated)")
+                         "(covariant's cg-truncated; bare: yes; default: per task, yes on MuJoCo); no: CG solved to "
+                         "--tol")
     ap.add_argument("--damped-length", action="store_true",
                     help="ours: measure the step in the damped metric G + δI, as TRPO's step size (damped-length)")
     ap.add_argument("--network-dtype", choices=("float64", "float32"), default="float64",

@@ -52,27 +52,38 @@ def test_wall_ratios_pair_runs_of_the_same_machine_only():
     assert bench_deeprl.source_cpu({"cpu": "G", "sources": [{"cpu": "A"}, {"cpu": "B"}]}) is None
 
 
-def test_truncated_cg_is_kept_out_of_the_settings_unless_given():
-    """``--max-iter`` and ``--cg-truncated`` reach covariant-mlp's settings only when given (the records' runs before
-    them still match a rerun's), and never the linear policies' (solved exactly)."""
+def test_the_networks_solve_and_inputs_are_the_tasks_own_unless_given():
+    """MuJoCo's recipe takes TRPO's truncated CG (15 iterations, the iterate the direction) in the coordinates of
+    normalised inputs; classic control keeps covariant's defaults, kept out of the settings (the records' runs before
+    them still match a rerun's); the command line overrides either, and the linear policies never take them."""
     parse = bench_deeprl.parser().parse_args
-    default = bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", parse([]))
-    assert "max_iter" not in default and "cg_truncated" not in default
-    given = bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", parse(["--max-iter", "15", "--cg-truncated"]))
-    assert given == {**default, "max_iter": 15, "cg_truncated": True}
+    mujoco = bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", parse([]))
+    assert (mujoco["max_iter"], mujoco["cg_truncated"], mujoco["policy_inputs"]) == (15, True, "normalised")
+    exact = bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", parse(["--cg-truncated", "no",
+                                                                           "--policy-inputs", "raw"]))
+    assert exact == {k: v for k, v in mujoco.items() if k not in ("max_iter", "cg_truncated", "policy_inputs")}
+    longer = bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", parse(["--max-iter", "30"]))
+    assert longer == {**mujoco, "max_iter": 30}
+    classic = bench_deeprl.ours_settings("covariant-mlp", "Pendulum-v1", parse([]))
+    assert not {"max_iter", "cg_truncated", "policy_inputs"} & set(classic)
+    given = bench_deeprl.ours_settings("covariant-mlp", "Pendulum-v1", parse(["--max-iter", "15", "--cg-truncated"]))
+    assert given == {**classic, "max_iter": 15, "cg_truncated": True}
+    with pytest.raises(SystemExit, match="--cg-truncated: Pendulum-v1 has no CG iteration limit"):
+        bench_deeprl.ours_settings("covariant-mlp", "Pendulum-v1", parse(["--cg-truncated"]))
     linear = bench_deeprl.ours_settings("covariant-linear", "Hopper-v5", parse(["--max-iter", "15", "--cg-truncated"]))
-    assert "max_iter" not in linear and "cg_truncated" not in linear
+    assert not {"max_iter", "cg_truncated", "policy_inputs"} & set(linear)
 
 
 def test_the_networks_probe_options_are_kept_out_of_the_settings_unless_given():
-    """``--relative-damping``, ``--mlp-features`` and ``--policy-inputs`` reach covariant-mlp's settings only when given, and never the
+    """``--relative-damping`` and ``--mlp-features`` reach covariant-mlp's settings only when given, and never the
     linear policies' (whose features are the learner's own: raw observations, or the RBF map)."""
     parse = bench_deeprl.parser().parse_args
-    argv = ["--relative-damping", "0.05", "--mlp-features", "identity:std", "--policy-inputs", "normalised"]
+    argv = ["--relative-damping", "0.05", "--mlp-features", "identity:std", "--policy-inputs", "raw"]
     default = bench_deeprl.ours_settings("covariant-mlp", "Swimmer-v5", parse([]))
-    assert "relative_damping" not in default and "features" not in default and "policy_inputs" not in default
+    assert "relative_damping" not in default and "features" not in default
     given = bench_deeprl.ours_settings("covariant-mlp", "Swimmer-v5", parse(argv))
-    assert given == {**default, "relative_damping": 0.05, "features": "identity:std", "policy_inputs": "normalised"}
+    assert given == {**{k: v for k, v in default.items() if k != "policy_inputs"}, "relative_damping": 0.05,
+                     "features": "identity:std"}
     assert bench_deeprl.ours_settings("covariant-rbf", "Swimmer-v5", parse(argv)) == \
         bench_deeprl.ours_settings("covariant-rbf", "Swimmer-v5", parse([]))
 
@@ -205,6 +216,8 @@ def test_gathering_pieces_refuses_mixed_settings_unless_the_superseded_runs_are_
      "0.05", "--mlp-features", "identity:std", "--policy-inputs", "normalised"],
     ["--step", "0.05", "--damping", "0.3", "--episodes", "4", "--centre-advantages", "no", "--truncation", "end",
      "--tol", "0.01", "--gae-lambda", "0.9", "--beta", "0.98", "--rbf", "64:2"],
+    ["--cg-truncated", "no", "--policy-inputs", "raw"],
+    ["--max-iter", "40"],
 ])
 def test_a_child_run_gets_every_setting_of_the_parent(argv):
     """The options passed to a child process (``--one``) rebuild the parent's settings for every learner and task:
