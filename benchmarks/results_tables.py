@@ -394,7 +394,7 @@ TABLES: dict[str, TableSpec] = {
     "deeprl-quiet": TableSpec("deeprl_quiet.json", _DEEPRL_COLUMNS),
     "deeprl-amd": TableSpec("deeprl_amd.json", _DEEPRL_COLUMNS),
     "deeprl-amd-float32": TableSpec("deeprl_amd_float32.json", _DEEPRL_COLUMNS),
-    "deeprl-halfcheetah-pair": TableSpec("deeprl_halfcheetah_pair.json", _DEEPRL_COLUMNS),
+    "deeprl-mujoco-pairs": TableSpec("deeprl_mujoco_pairs.json", _DEEPRL_COLUMNS),
     "network-dtype": TableSpec("network_dtype.json", _NETWORK_DTYPE_COLUMNS),
     "network-dtype-1m": TableSpec("network_dtype_1m.json", _NETWORK_DTYPE_COLUMNS),
     "step-length": TableSpec("step_length.json", _STEP_LENGTH_COLUMNS),
