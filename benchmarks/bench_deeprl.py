@@ -596,6 +596,9 @@ def main(argv: list[str]) -> None:
         return
     if args.trpo_gamma is not None and "sb3-trpo" not in args.learners:
         raise SystemExit("--trpo-gamma: sb3-trpo is not among --learners (ours' discount is --beta)")
+    if "covariant-mlp" in args.learners:
+        for task in args.tasks:  # refuse a solve a task cannot take before any run, not in a child after others
+            task_network(task, args)
     for learner, python in (("sb3-trpo", args.sb3_python), ("tianshou-npg", args.tianshou_python)):
         if learner in args.learners and not Path(python).exists():
             raise SystemExit(f"{learner}: no peer python at {python} (run benchmarks/peers/setup_*.sh, or give "

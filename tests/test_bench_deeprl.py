@@ -74,6 +74,16 @@ def test_the_networks_solve_and_inputs_are_the_tasks_own_unless_given():
     assert not {"max_iter", "cg_truncated", "policy_inputs"} & set(linear)
 
 
+def test_a_truncated_solve_a_task_cannot_take_is_refused_before_any_run(tmp_path):
+    """``--cg-truncated`` with no ``--max-iter`` on a task without its own limit stops the invocation before its
+    first run (Hopper-v5 first would otherwise train for minutes), with no record written."""
+    out = tmp_path / "r.json"
+    with pytest.raises(SystemExit, match="--cg-truncated: Pendulum-v1 has no CG iteration limit"):
+        bench_deeprl.main(["--tasks", "Hopper-v5", "Pendulum-v1", "--learners", "covariant-mlp", "--cg-truncated",
+                           "--out", str(out), "--figures", str(tmp_path / "fig")])
+    assert not out.exists()
+
+
 def test_the_networks_probe_options_are_kept_out_of_the_settings_unless_given():
     """``--relative-damping`` and ``--mlp-features`` reach covariant-mlp's settings only when given, and never the
     linear policies' (whose features are the learner's own: raw observations, or the RBF map)."""
