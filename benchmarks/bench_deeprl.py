@@ -98,6 +98,8 @@ HERE = Path(__file__).resolve().parent
 PEERS = HERE / "peers"
 LEARNERS = ("covariant-mlp", "covariant-linear", "covariant-rbf", "sb3-trpo", "tianshou-npg")
 FINAL_FRACTION = 0.1
+EVAL_SEED = 1_000_000
+"""``--evaluate``: episode i of every learner's evaluation starts from ``reset(seed=EVAL_SEED + i)``."""
 DEFAULT_STEP = 0.1
 
 
@@ -294,6 +296,15 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
     damping = [[int(h["total_steps"]), h["solver_damping"]] for h in history
                if options.get("relative_damping") and h.get("solver_damping") is not None]
     torch = sys.modules.get("torch")  # imported by the network policy only
+    evaluation = {}
+    if args.evaluate:
+        parts = result.parts
+        features = parts.extra["features"]
+
+        def act(obs: Any) -> Any:
+            return parts.policy.mode(result.theta, features(obs[None]))[0]
+
+        evaluation = {"eval_returns": mean_policy_returns(task, act, args.evaluate)}
     return {"train_steps": int(history[-1]["total_steps"]) if history else 0, "seconds": seconds, "curve": curve,
             "updates": len(history), "accepted": sum(bool(h.get("accepted")) for h in history),
             "diverged": bool(history and history[-1].get("diverged")),
@@ -303,7 +314,37 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
             **({"kl": kl} if kl else {}),
             **({"solver_damping": damping} if damping else {}),
             "settings": {k: v for k, v in options.items() if k not in ("env", "iterations")},
-            "torch_threads": torch.get_num_threads() if torch is not None else None}
+            "torch_threads": torch.get_num_threads() if torch is not None else None, **evaluation}
+
+
+def mean_policy_returns(task: str, act: Any, episodes: int) -> list[float]:
+    """The returns of ``episodes`` episodes of ``task`` played by ``act`` (observation → action: the final policy's
+    mean, or a categorical head's most probable action), episode i from the start state of ``reset(seed=EVAL_SEED +
+    i)`` (the same for every learner and run), Box actions clipped to their bounds as in training, each to the env's
+    own time limit. ``benchmarks/peers/sb3_trpo.py --evaluate`` plays sb3's ``predict(deterministic=True)`` so."""
+    import gymnasium
+    import numpy as np
+
+    env = gymnasium.make(task)
+    box = isinstance(env.action_space, gymnasium.spaces.Box)
+    returns = []
+    try:
+        for i in range(episodes):
+            obs, _ = env.reset(seed=EVAL_SEED + i)
+            total, done = 0.0, False
+            while not done:
+                action = np.asarray(act(np.asarray(obs, dtype=np.float64)))
+                if box:
+                    action = np.clip(action, env.action_space.low, env.action_space.high)
+                else:
+                    action = int(action)
+                obs, reward, terminated, truncated, _ = env.step(action)
+                total += float(reward)
+                done = terminated or truncated
+            returns.append(total)
+    finally:
+        env.close()
+    return returns
 
 
 def child(command: list[str], threads: int, env: dict[str, str] | None = None) -> dict[str, Any]:
@@ -358,6 +399,8 @@ def ours_child_options(args: argparse.Namespace) -> list[str]:
         passed += ["--value-adam", args.value_adam]
     if args.value_inputs is not None:
         passed += ["--value-inputs", args.value_inputs]
+    if args.evaluate:
+        passed += ["--evaluate", str(args.evaluate)]
     return passed
 
 
@@ -367,7 +410,8 @@ def peer_command(learner: str, task: str, seed: int, budget: int, args: argparse
     common = ["--env", task, "--seed", str(seed), "--budget", str(budget), "--threads", str(args.threads)]
     if learner == "sb3-trpo":
         gamma = [] if args.trpo_gamma is None else ["--gamma", str(args.trpo_gamma)]
-        return [args.sb3_python, str(PEERS / "sb3_trpo.py"), *common, *gamma]
+        evaluate = ["--evaluate", str(args.evaluate), "--eval-seed", str(EVAL_SEED)] if args.evaluate else []
+        return [args.sb3_python, str(PEERS / "sb3_trpo.py"), *common, *gamma, *evaluate]
     if learner == "tianshou-npg":
         return [args.tianshou_python, str(PEERS / "tianshou_npg.py"), *common]
     raise ValueError(f"learner: {learner!r} is not a peer (sb3-trpo or tianshou-npg)")
@@ -384,9 +428,12 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
     else:
         data = child(peer_command(learner, task, seed, budget, args), args.threads)
     keep = ("train_steps", "seconds", "curve", "updates", "accepted", "diverged", "cg_iterations_median", "log_std",
-            "explained_variance", "kl", "solver_damping", "settings", "torch_threads", "version")
-    return {"task": task, "learner": learner, "seed": seed, "budget": budget, "cpu": cpu_model(),
-            "final_return": final_return(data["curve"], budget), **{k: data[k] for k in keep if k in data}}
+            "explained_variance", "kl", "solver_damping", "settings", "torch_threads", "version", "eval_returns")
+    row = {"task": task, "learner": learner, "seed": seed, "budget": budget, "cpu": cpu_model(),
+           "final_return": final_return(data["curve"], budget), **{k: data[k] for k in keep if k in data}}
+    if row.get("eval_returns"):
+        row["eval_return"] = statistics.fmean(row["eval_returns"])
+    return row
 
 
 def summarize(runs: list[dict[str, Any]], tasks: list[str], learners: list[str]) -> list[dict[str, Any]]:
@@ -402,6 +449,7 @@ def summarize(runs: list[dict[str, Any]], tasks: list[str], learners: list[str])
             if not mine:
                 continue
             finals = [r["final_return"] for r in mine if r["final_return"] is not None]
+            evals = [r["eval_return"] for r in mine if r.get("eval_return") is not None]
             walls = [r["seconds"] for r in mine]
             ratios = [r["seconds"] / trpo[r["seed"], r.get("cpu")] for r in mine if (r["seed"], r.get("cpu")) in trpo]
             rows.append({"task": task, "learner": learner, "seeds": len(mine), "budget": mine[0]["budget"],
@@ -409,6 +457,8 @@ def summarize(runs: list[dict[str, Any]], tasks: list[str], learners: list[str])
                          "final_min": min(finals) if finals else None, "final_max": max(finals) if finals else None,
                          "wall_median": statistics.median(walls), "wall_min": min(walls), "wall_max": max(walls),
                          "wall_over_trpo": statistics.median(ratios) if ratios and learner != "sb3-trpo" else None,
+                         **({"eval_median": statistics.median(evals), "eval_min": min(evals),
+                             "eval_max": max(evals)} if evals else {}),
                          "runs": mine})
     return rows
 
@@ -581,6 +631,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--skip", nargs="+", default=None, metavar="RECORD:TASK:LEARNER",
                     help="with --from: leave out that record's runs of that task and learner (superseded by another "
                          "piece's); the record's meta in the gathered one lists what was left out")
+    ap.add_argument("--evaluate", type=int, default=0, metavar="EPISODES",
+                    help="ours and sb3-trpo: after training (untimed), play the final policy's mean actions for this "
+                         "many episodes from the same start states for every learner and run (default: 0, none)")
     ap.add_argument("--one", nargs=4, metavar=("LEARNER", "TASK", "SEED", "BUDGET"), help=argparse.SUPPRESS)
     return ap
 
@@ -596,6 +649,10 @@ def main(argv: list[str]) -> None:
         return
     if args.trpo_gamma is not None and "sb3-trpo" not in args.learners:
         raise SystemExit("--trpo-gamma: sb3-trpo is not among --learners (ours' discount is --beta)")
+    if args.evaluate < 0:
+        raise SystemExit(f"--evaluate: expected a number of episodes >= 0, got {args.evaluate}")
+    if args.evaluate and "tianshou-npg" in args.learners:
+        raise SystemExit("--evaluate: tianshou-npg's runner has no evaluation; leave it out of --learners")
     if "covariant-mlp" in args.learners:
         for task in args.tasks:  # refuse a solve a task cannot take before any run, not in a child after others
             task_network(task, args)

@@ -297,3 +297,47 @@ def test_trpos_discount_is_passed_only_when_given():
         bench_deeprl.peer_command("covariant-mlp", "Hopper-v5", 3, 1000, given)
     with pytest.raises(SystemExit, match="--trpo-gamma: sb3-trpo is not among --learners"):
         bench_deeprl.main(["--learners", "covariant-mlp", "--trpo-gamma", "0.999"])
+
+
+def test_the_evaluation_plays_the_mean_policy_from_the_same_start_states():
+    """``mean_policy_returns`` against gymnasium stepped by hand: CartPole's always-right policy earns 1 per step
+    until the pole falls, so each return is that episode's length from ``reset(seed=EVAL_SEED + i)``; and a Box
+    action past the bounds plays as the bound (Pendulum: 50 and 2, its bound, give the same returns)."""
+    import gymnasium
+
+    env = gymnasium.make("CartPole-v1")
+    lengths = []
+    for i in range(3):
+        env.reset(seed=bench_deeprl.EVAL_SEED + i)
+        n, over = 0, False
+        while not over:
+            _, _, terminated, truncated, _ = env.step(1)
+            n, over = n + 1, terminated or truncated
+        lengths.append(float(n))
+    assert bench_deeprl.mean_policy_returns("CartPole-v1", lambda obs: 1, 3) == lengths
+    assert len(set(lengths)) > 1  # the start states differ from episode to episode
+    far = bench_deeprl.mean_policy_returns("Pendulum-v1", lambda obs: np.array([50.0]), 2)
+    assert far == bench_deeprl.mean_policy_returns("Pendulum-v1", lambda obs: np.array([2.0]), 2)
+    assert far != bench_deeprl.mean_policy_returns("Pendulum-v1", lambda obs: np.array([1.0]), 2)
+
+
+def test_evaluate_reaches_ours_child_and_trpos_runner_and_is_refused_for_npg():
+    args = bench_deeprl.parser().parse_args(["--learners", "covariant-linear", "--episodes", "4", "--evaluate", "2"])
+    child = bench_deeprl.parser().parse_args(bench_deeprl.ours_child_options(args))
+    assert child.evaluate == 2
+    row = bench_deeprl.run_one("covariant-linear", "CartPole-v1", 0, 300, args)
+    assert len(row["eval_returns"]) == 2 and row["eval_return"] == pytest.approx(np.mean(row["eval_returns"]))
+    assert all(1 <= r <= 500 for r in row["eval_returns"])  # CartPole's returns are episode lengths
+    summary = bench_deeprl.summarize([row], ["CartPole-v1"], ["covariant-linear"])[0]
+    assert summary["eval_median"] == row["eval_return"]
+    command = bench_deeprl.peer_command("sb3-trpo", "Hopper-v5", 3, 1000, args)
+    assert command[command.index("--evaluate") + 1] == "2"
+    assert command[command.index("--eval-seed") + 1] == str(bench_deeprl.EVAL_SEED)
+    plain = bench_deeprl.parser().parse_args([])
+    assert "--evaluate" not in bench_deeprl.peer_command("sb3-trpo", "Hopper-v5", 3, 1000, plain)
+    assert "eval_median" not in bench_deeprl.summarize([{**row, "eval_return": None}], ["CartPole-v1"],
+                                                       ["covariant-linear"])[0]
+    with pytest.raises(SystemExit, match="--evaluate: tianshou-npg"):
+        bench_deeprl.main(["--learners", "tianshou-npg", "--evaluate", "2"])
+    with pytest.raises(SystemExit, match="--evaluate: expected"):
+        bench_deeprl.main(["--learners", "covariant-mlp", "--evaluate", "-1"])
