@@ -12,7 +12,12 @@ training episodes that finished since the previous point, and how many finished.
 the episode-weighted mean of those returns over the points that end after 0.9 × budget: the mean return of the
 training episodes of the last 10 % of the budget (the stochastic policy's, the same for all learners; no separate
 evaluation). A run whose last 10 % saw no finished episode falls back to its last point with episodes. **Wall time**
-is the training alone, measured inside each learner's process (imports and start-up excluded).
+is the training alone, measured inside each learner's process (imports and start-up excluded). With ``--evaluate N``
+(ours and sb3-trpo) each run also plays its final policy's *mean* actions (a categorical head's most probable
+action) for N episodes after training, untimed, episode i from ``reset(seed=EVAL_SEED + i)`` for every learner and
+run (:func:`mean_policy_returns`; TRPO's ``predict(deterministic=True)``): ``eval_returns`` and their mean
+``eval_return`` per run, ``eval_median``/``eval_min``/``eval_max`` per row. It separates the gait a policy has learned
+from the cost of its exploration noise, which the final return includes.
 
 Budgets (``--budget`` overrides all): CartPole-v1 and Acrobot-v1 100 000 env-steps; Pendulum-v1 200 000; the MuJoCo
 v5 tasks Hopper, HalfCheetah, Swimmer and Walker2d 1 000 000 (the budget of Duan et al. 2016 and Henderson et al.

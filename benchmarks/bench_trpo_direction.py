@@ -1,0 +1,146 @@
+"""TRPO's own updates recomputed by covariant (issue 12): on the same batch and the same weights, is ours' natural
+direction TRPO's, and how do the MuJoCo recipe's two departures from TRPO's step — the network's steps on
+standardised inputs (``policy-inputs normalised``) and the step measured in the metric G rather than in G + δI —
+change the step TRPO would have taken?
+
+The batches come from ``benchmarks/peers/sb3_trpo_batches.py`` (sb3-contrib TRPO's rollouts, weights, gradient,
+search direction and accepted step at chosen updates). For each, with ours' 64-64 tanh Gaussian network
+(``mlp:64,64``, float64) holding TRPO's weights:
+
+* ``gradient``: ours' g = (1/N) Σ_t Â_t ∇ log π(a_t|o_t) (per-sample scores, TRPO's normalised advantages) against
+  TRPO's own policy-objective gradient: their relative difference (TRPO computes in float32).
+* ``direction``: ours' CG on the per-step metric G = (1/N) Σ_t F(o_t) (the exact Gauss–Newton product) with damping
+  0.1·d, 15 iterations, the iterate taken (TRPO's solve in ours' units, :func:`bench_deeprl.trpo_region`), against
+  TRPO's direction s/d (TRPO's KL is a mean over the d action dimensions, so its H + 0.1 I is (G + 0.1·d I)/d and the
+  two CG runs are the same up to that factor): cosine and relative difference.
+* Four steps on the batch, each reported by its quadratic KL ½ΔᵀGΔ (per step, the whole action distribution), its
+  first-order gain gᵀΔ, the mean change of log σ over the action dimensions, and its cosine with TRPO's direction:
+  ``trpo`` (TRPO's proposed step, √(2·0.01/sᵀ(H + δI)s)·s, before its line search), ``trpo-accepted`` (what its
+  line search kept), ``raw`` (the recipe's step length √(0.02·d) measured in G, on TRPO's direction) and
+  ``recipe`` (the recipe's direction: the same solve in the coordinates of the network on inputs standardised by
+  the observations' moments so far, :class:`covariant.metric.PulledBackMetric`, to the recipe's tolerance 1e-3, and
+  its length measured in G). The recipe's moments here have no random-action pilot in front (the dump's are TRPO's
+  rollouts' alone).
+
+    benchmarks/.venv-sb3/bin/python benchmarks/peers/sb3_trpo_batches.py --env Swimmer-v5 --updates 0 25 50 100 \\
+        150 200 300 400 --out /tmp/trpo-batches
+    python benchmarks/bench_trpo_direction.py /tmp/trpo-batches [--out benchmarks/results/trpo_direction.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from _common import machine_meta, write_results  # noqa: E402
+
+SB3_NAMES = {"mlp_extractor.policy_net.0": "layers.0", "mlp_extractor.policy_net.2": "layers.1",
+             "action_net": "layers.2"}
+"""sb3's actor parameter prefixes → covariant's MLP layer names (``log_std`` → ``head.log_std``)."""
+
+
+def ours_name(sb3_name: str) -> str:
+    """covariant's name of an sb3 actor parameter."""
+    if sb3_name == "log_std":
+        return "head.log_std"
+    prefix, _, kind = sb3_name.rpartition(".")
+    if prefix not in SB3_NAMES:
+        raise ValueError(f"dump: unexpected actor parameter '{sb3_name}'")
+    return f"{SB3_NAMES[prefix]}.{kind}"
+
+
+def flat(dump: Any, field: str, names: list[str]) -> np.ndarray:
+    """The dump's ``field`` (theta, step, direction, gradient) as one vector in covariant's θ order ``names``."""
+    by_name = {ours_name(k.split(":", 1)[1]): np.asarray(dump[k], dtype=np.float64)
+               for k in dump.files if k.startswith(field + ":")}
+    if set(by_name) != set(names):
+        raise ValueError(f"dump: its {field} has parameters {sorted(by_name)}, the network {names}")
+    return np.concatenate([by_name[n].reshape(-1) for n in names])
+
+
+def cosine(u: np.ndarray, v: np.ndarray) -> float:
+    return float(u @ v / (np.linalg.norm(u) * np.linalg.norm(v)))
+
+
+def step_figures(delta: np.ndarray, metric: Any, g: np.ndarray, trpo_direction: np.ndarray, d: int) -> dict[str, float]:
+    """A step's quadratic KL ½ΔᵀGΔ, first-order gain gᵀΔ, mean Δ log σ (θ's last d entries) and cosine with TRPO's
+    direction."""
+    return {"kl": 0.5 * float(metric.quadratic(delta)), "gain": float(g @ delta),
+            "dlog_std": float(np.mean(delta[-d:])), "cosine": cosine(delta, trpo_direction)}
+
+
+def compare(path: Path) -> dict[str, Any]:
+    """One dumped update of TRPO's, recomputed (module docstring)."""
+    from covariant.metric import PulledBackMetric
+    from covariant.policies.neural import make_mlp_policy
+    from covariant.solvers import solve
+    from covariant.value import moments_scale
+
+    with np.load(path, allow_pickle=False) as dump:
+        obs, acts, adv = dump["observations"], dump["actions"], dump["advantages"]
+        n_rows, d = obs.shape[0], acts.shape[1]
+        policy, _ = make_mlp_policy(obs.shape[1], False, d, (64, 64))
+        names = list(policy.named_arrays(policy.initial_theta()))
+        theta = flat(dump, "theta", names)
+        trpo_g, trpo_s = flat(dump, "gradient", names), flat(dump, "direction", names)
+        accepted = flat(dump, "step", names)
+        target, damping, iterations = float(dump["target_kl"]), float(dump["cg_damping"]), int(dump["cg_max_steps"])
+        damped_quadratic = float(dump["damped_quadratic"])
+        moments = (int(dump["moments_count"]), dump["moments_mean"], dump["moments_m2"])
+        update, env_steps = int(dump["update"]), int(dump["env_steps"])
+    g = policy.score(theta, obs, acts).T @ adv / n_rows
+    metric = policy.fisher_metric(theta, obs, np.full(n_rows, 1.0 / n_rows))
+    ours_damping, length = damping * d, math.sqrt(2.0 * target * d)
+    raw = solve(metric, g, "cg", damping=ours_damping, tol=1e-10, max_iter=iterations).x
+    coordinates = policy.input_coordinates(*moments_scale(*moments))
+    pulled = PulledBackMetric(metric, coordinates)
+    recipe = coordinates.forward(solve(pulled, coordinates.adjoint(g), "cg", damping=ours_damping, tol=1e-3,
+                                       max_iter=iterations).x)
+    proposed = math.sqrt(2.0 * target / damped_quadratic) * trpo_s
+
+    def ours_length(s: np.ndarray) -> np.ndarray:
+        return length / math.sqrt(float(metric.quadratic(s))) * s
+
+    steps = {"trpo": proposed, "trpo-accepted": accepted, "raw": ours_length(raw), "recipe": ours_length(recipe)}
+    return {"update": update, "env_steps": env_steps, "action_dim": d, "batch": n_rows,
+            "gradient_rel_diff": float(np.linalg.norm(g - trpo_g) / np.linalg.norm(trpo_g)),
+            "direction_cosine": cosine(raw, trpo_s),
+            "direction_rel_diff": float(np.linalg.norm(raw - trpo_s / d) / np.linalg.norm(trpo_s / d)),
+            "damped_quadratic_rel_diff": abs(d * float(raw @ (metric.matvec(raw) + ours_damping * raw))
+                                             - damped_quadratic) / damped_quadratic,
+            "recipe_direction_cosine": cosine(recipe, trpo_s),
+            "steps": {k: step_figures(v, metric, g, trpo_s, d) for k, v in steps.items()}}
+
+
+def main(argv: list[str]) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("folder", help="a folder of update-K.npz files from benchmarks/peers/sb3_trpo_batches.py")
+    ap.add_argument("--env", default="Swimmer-v5", help="the task the dump was made on (for the record)")
+    ap.add_argument("--out", default=None, help="write the record here (default: print only)")
+    args = ap.parse_args(argv)
+    files = sorted(Path(args.folder).glob("update-*.npz"), key=lambda p: int(p.stem.split("-")[1]))
+    if not files:
+        raise SystemExit(f"{args.folder}: no update-K.npz files (make them with benchmarks/peers/sb3_trpo_batches.py)")
+    import torch
+    torch.set_num_threads(1)
+    rows = []
+    for path in files:
+        row = {"task": args.env, **compare(path)}
+        rows.append(row)
+        s = row["steps"]
+        print(f"update {row['update']:4d} ({row['env_steps']:7d} steps): g {row['gradient_rel_diff']:.1e}, "
+              f"direction cos {row['direction_cosine']:.6f} rel {row['direction_rel_diff']:.1e}; recipe cos "
+              f"{row['recipe_direction_cosine']:.3f}; KL " + " ".join(f"{k} {v['kl']:.4f}" for k, v in s.items())
+              + "; Δlogσ " + " ".join(f"{k} {v['dlog_std']:+.4f}" for k, v in s.items()), flush=True)
+    if args.out:
+        write_results(args.out, machine_meta(task=args.env, folder=str(args.folder)), rows)
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])

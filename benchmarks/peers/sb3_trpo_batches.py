@@ -1,0 +1,116 @@
+"""Peer dump: sb3-contrib TRPO's own updates — its rollout, its policy before the update and the direction and step
+it took — for ``benchmarks/bench_trpo_direction.py`` to recompute with covariant's solver on the same batch.
+
+TRPO runs with its defaults (64-64 tanh MlpPolicy, 2048 env-steps per rollout) on ``--env``. Before each update
+listed in ``--updates`` (0 is the first) the script keeps the rollout's observations and actions, the advantages as
+TRPO's ``train`` normalises them ((A − mean)/(std + 1e-8), std with Bessel's correction: torch's), the actor's
+parameters (the policy network, ``action_net`` and ``log_std``: covariant's ``mlp:64,64`` θ, there in the order
+layers then log σ), and, split by parameter as they are (``FIELD:NAME``), the policy objective's gradient, the search
+direction s its CG returned and, after the update, the change of the actor's parameters (the line search's accepted
+step, or zeros); and sᵀ(H + δI)s by TRPO's own damped KL-Hessian product. It also keeps the
+count, mean and sum of squared deviations of every observation of the rollouts so far, this one included (what
+covariant's ``policy-inputs normalised`` standardises by, there with a random-action pilot's moments in front).
+
+Run with the benchmark's sb3 venv (setup_sb3.sh); one ``update-K.npz`` per listed update in ``--out``, no pickle:
+
+    benchmarks/.venv-sb3/bin/python benchmarks/peers/sb3_trpo_batches.py --env Swimmer-v5 --updates 0 50 150 \\
+        --out /tmp/trpo-batches
+"""
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import sb3_contrib
+import sb3_contrib.trpo.trpo as trpo_module
+import torch
+from sb3_contrib import TRPO
+
+
+class DumpingTRPO(TRPO):
+    """TRPO that writes its rollout, its actor before the update, its search direction and its step for the
+    updates in ``wanted`` (:func:`main`)."""
+
+    def __init__(self, *args, wanted=(), out=None, **kwargs):
+        super().__init__(*args, **kwargs)
+        self.wanted, self.out, self.count = set(wanted), Path(out), 0
+        self.moments = (0, None, None)  # count, mean, sum of squared deviations of the observations so far
+        self._captured = []
+
+    def _merge(self, rows):
+        n, mean, m2 = self.moments
+        k, batch_mean = rows.shape[0], rows.mean(axis=0)
+        batch_m2 = ((rows - batch_mean) ** 2).sum(axis=0)
+        if n == 0:
+            self.moments = (k, batch_mean, batch_m2)
+            return
+        delta, total = batch_mean - mean, n + k
+        self.moments = (total, mean + delta * k / total, m2 + batch_m2 + delta ** 2 * n * k / total)
+
+    def _capturing(self, solver):
+        def solve(matrix_vector_dot_fn, b, max_iter=10, residual_tol=1e-10):
+            s = solver(matrix_vector_dot_fn, b, max_iter=max_iter, residual_tol=residual_tol)
+            self._captured.append((s.detach().double().numpy().copy(),
+                                   float(s @ matrix_vector_dot_fn(s, retain_graph=True)),
+                                   b.detach().double().numpy().copy()))
+            return s
+        return solve
+
+    def _actor(self):
+        return [(name, p) for name, p in self.policy.named_parameters() if "value" not in name]
+
+    def train(self):
+        buffer, index = self.rollout_buffer, self.count
+        self.count += 1
+        obs = buffer.observations.reshape(-1, *buffer.obs_shape).astype(np.float64)
+        self._merge(obs)
+        if index not in self.wanted:
+            return super().train()
+        before = {name: p.detach().double().numpy().copy() for name, p in self._actor()}
+        advantages = torch.as_tensor(buffer.advantages.flatten())
+        normalised = ((advantages - advantages.mean()) / (advantages.std() + 1e-8)).double().numpy()
+        solver, self._captured = trpo_module.conjugate_gradient_solver, []
+        trpo_module.conjugate_gradient_solver = self._capturing(solver)
+        try:
+            super().train()
+        finally:
+            trpo_module.conjugate_gradient_solver = solver
+        direction, damped_quadratic, gradient = self._captured[0]
+        after = {name: p.detach().double().numpy() for name, p in self._actor()}
+        n, mean, m2 = self.moments
+        offsets = np.cumsum([0] + [before[k].size for k in before])
+        parts = {}  # FIELD:NAME, each actor parameter's own array (sb3 orders log_std first)
+        for (name, value), lo, hi in zip(before.items(), offsets[:-1], offsets[1:]):
+            parts.update({f"theta:{name}": value, f"step:{name}": after[name] - value,
+                          f"direction:{name}": direction[lo:hi].reshape(value.shape),
+                          f"gradient:{name}": gradient[lo:hi].reshape(value.shape)})
+        np.savez(self.out / f"update-{index}.npz", observations=obs,
+                 actions=buffer.actions.reshape(obs.shape[0], -1).astype(np.float64), advantages=normalised,
+                 damped_quadratic=np.float64(damped_quadratic), **parts, target_kl=np.float64(self.target_kl),
+                 cg_damping=np.float64(self.cg_damping), cg_max_steps=np.int64(self.cg_max_steps),
+                 moments_count=np.int64(n), moments_mean=mean, moments_m2=m2, update=np.int64(index),
+                 env_steps=np.int64(self.num_timesteps))
+        return None
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--env", default="Swimmer-v5")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--updates", type=int, nargs="+", default=[0, 50, 150])
+    ap.add_argument("--out", required=True, help="folder of the update-K.npz files (created)")
+    args = ap.parse_args(argv)
+    if any(k < 0 for k in args.updates):
+        sys.exit(f"--updates: expected update indices >= 0, got {args.updates}")
+    torch.set_num_threads(1)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    model = DumpingTRPO("MlpPolicy", args.env, seed=args.seed, device="cpu", verbose=0, wanted=args.updates, out=out)
+    model.learn(total_timesteps=(max(args.updates) + 1) * model.n_steps)
+    print(json.dumps({"env": args.env, "seed": args.seed, "updates": sorted(args.updates), "out": str(out),
+                      "sb3_contrib": sb3_contrib.__version__, "torch": torch.__version__}))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,122 @@
+"""benchmarks/bench_trpo_direction.py against TRPO's update computed independently: a dump in sb3's layout (its
+parameter names, log σ first) whose gradient is autograd's of TRPO's surrogate, whose direction is a hand-written
+15-iteration CG on the double-backpropagation Hessian of TRPO's KL (a mean over the steps and the action dimensions)
+plus 0.1·I, as sb3-contrib computes them — so the script's name mapping and its factor d between the two units
+are checked, not assumed."""
+
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
+
+import bench_trpo_direction  # noqa: E402
+
+from covariant.policies.neural import make_mlp_policy  # noqa: E402
+
+SB3 = {"layers.0.weight": "mlp_extractor.policy_net.0.weight", "layers.0.bias": "mlp_extractor.policy_net.0.bias",
+       "layers.1.weight": "mlp_extractor.policy_net.2.weight", "layers.1.bias": "mlp_extractor.policy_net.2.bias",
+       "layers.2.weight": "action_net.weight", "layers.2.bias": "action_net.bias", "head.log_std": "log_std"}
+
+
+def _gaussian(params, x):
+    h = torch.tanh(x @ params["layers.0.weight"].T + params["layers.0.bias"])
+    h = torch.tanh(h @ params["layers.1.weight"].T + params["layers.1.bias"])
+    return h @ params["layers.2.weight"].T + params["layers.2.bias"], params["head.log_std"]
+
+
+def _cg(product, b, iterations):
+    x, r = torch.zeros_like(b), b.clone()
+    p, rr = r.clone(), r @ r
+    for _ in range(iterations):
+        ap = product(p)
+        alpha = rr / (p @ ap)
+        x, r = x + alpha * p, r - alpha * ap
+        new = r @ r
+        p, rr = r + new / rr * p, new
+    return x
+
+
+def _trpo_dump(path, n_obs=3, d=2, n_rows=96, seed=0):
+    """One TRPO update in sb3's layout and units, computed with torch alone (module docstring)."""
+    rng = np.random.default_rng(seed)
+    policy, theta = make_mlp_policy(n_obs, False, d, (64, 64), seed=seed)
+    theta = theta.copy()
+    theta[-d:] = [-0.3, 0.2]  # log σ away from 0
+    named = {k: torch.tensor(v, dtype=torch.float64) for k, v in policy.named_arrays(theta).items()}
+    obs = torch.tensor(rng.normal(size=(n_rows, n_obs)) * [1.0, 3.0, 0.2])
+    with torch.no_grad():
+        mean, log_std = _gaussian(named, obs)
+        acts = mean + torch.exp(log_std) * torch.tensor(rng.normal(size=(n_rows, d)))
+    adv = torch.tensor(rng.normal(size=n_rows))
+    adv = (adv - adv.mean()) / (adv.std() + 1e-8)
+    order = list(named)
+    var = {k: v.clone().requires_grad_(True) for k, v in named.items()}
+    mu, ls = _gaussian(var, obs)
+    old = torch.distributions.Normal(mean, torch.exp(log_std))
+    new = torch.distributions.Normal(mu, torch.exp(ls).expand_as(mu))
+    ratio = torch.exp(new.log_prob(acts).sum(-1) - old.log_prob(acts).sum(-1))
+    grads = torch.autograd.grad((ratio * adv).mean(), [var[k] for k in order], retain_graph=True)
+    g = torch.cat([x.reshape(-1) for x in grads])
+    kl = torch.distributions.kl_divergence(new, old).mean()  # over the steps and the d dimensions: sb3's
+    kl_grad = torch.cat([x.reshape(-1) for x in torch.autograd.grad(kl, [var[k] for k in order], create_graph=True)])
+
+    def product(v):
+        hv = torch.autograd.grad(kl_grad @ v, [var[k] for k in order], retain_graph=True)
+        return torch.cat([x.reshape(-1) for x in hv]) + 0.1 * v
+
+    s = _cg(product, g, 15).detach()
+    damped = float(s @ product(s))
+    step = 0.8 * math.sqrt(2 * 0.01 / damped) * s  # one backtrack: any vector, reported as it is
+    sizes = np.cumsum([0] + [named[k].numel() for k in order])
+    parts = {}
+    for k, lo, hi in zip(order, sizes[:-1], sizes[1:]):
+        shape = tuple(named[k].shape)
+        parts.update({f"theta:{SB3[k]}": named[k].numpy(), f"gradient:{SB3[k]}": g[lo:hi].numpy().reshape(shape),
+                      f"direction:{SB3[k]}": s[lo:hi].numpy().reshape(shape),
+                      f"step:{SB3[k]}": step[lo:hi].numpy().reshape(shape)})
+    parts = dict(sorted(parts.items(), key=lambda kv: not kv[0].endswith("log_std")))  # sb3 keeps log σ first
+    x = obs.numpy()
+    np.savez(path, observations=x, actions=acts.numpy(), advantages=adv.numpy(), damped_quadratic=damped,
+             target_kl=0.01, cg_damping=0.1, cg_max_steps=15, moments_count=n_rows, moments_mean=x.mean(0),
+             moments_m2=((x - x.mean(0)) ** 2).sum(0), update=7, env_steps=16384, **parts)
+    return policy, theta, step.numpy()
+
+
+def test_the_recomputed_update_is_trpos_own(tmp_path):
+    path = tmp_path / "update-7.npz"
+    policy, theta, accepted = _trpo_dump(path)
+    row = bench_trpo_direction.compare(path)
+    assert row["update"] == 7 and row["env_steps"] == 16384 and row["action_dim"] == 2
+    assert row["gradient_rel_diff"] < 1e-10
+    # 15 CG iterations on an ill-conditioned system: rounding, not the algorithm, parts the two at ~1e-7
+    assert row["direction_rel_diff"] < 1e-6 and row["direction_cosine"] == pytest.approx(1.0, abs=1e-10)
+    assert row["damped_quadratic_rel_diff"] < 1e-6
+    steps = row["steps"]
+    # ours' length: quadratic KL 0.01·d exactly; TRPO's, measured in G + δI, is less (its share of the damped length)
+    assert steps["raw"]["kl"] == pytest.approx(0.02, rel=1e-9)
+    assert 0 < steps["trpo"]["kl"] < 0.02 and steps["trpo"]["cosine"] == pytest.approx(1.0, abs=1e-10)
+    # both on the same direction: their log σ changes stand in the ratio of their lengths
+    ratio = math.sqrt(steps["raw"]["kl"] / steps["trpo"]["kl"])
+    assert steps["raw"]["dlog_std"] == pytest.approx(ratio * steps["trpo"]["dlog_std"], rel=1e-6)
+    assert steps["trpo-accepted"]["dlog_std"] == pytest.approx(float(np.mean(accepted[-2:])), rel=1e-12)
+    assert steps["trpo-accepted"]["kl"] == pytest.approx(0.64 * steps["trpo"]["kl"], rel=1e-9)
+    # the recipe's solve in standardised coordinates is another direction, of the same length
+    assert steps["recipe"]["kl"] == pytest.approx(0.02, rel=1e-9)
+    assert 0.5 < row["recipe_direction_cosine"] < 1 - 1e-6
+
+
+def test_a_dump_of_another_network_is_refused(tmp_path):
+    path = tmp_path / "update-0.npz"
+    _trpo_dump(path)
+    with np.load(path) as dump:
+        arrays = {k: dump[k] for k in dump.files if k != "step:action_net.bias"}
+    np.savez(path, **arrays)
+    with pytest.raises(ValueError, match="dump: its step has parameters"):
+        bench_trpo_direction.compare(path)
+    with pytest.raises(ValueError, match="unexpected actor parameter 'value_net.weight'"):
+        bench_trpo_direction.ours_name("value_net.weight")
