@@ -12,7 +12,10 @@ search direction and accepted step at chosen updates). For each, with ours' 64-6
 * ``direction``: ours' CG on the per-step metric G = (1/N) Σ_t F(o_t) (the exact Gauss–Newton product) with damping
   0.1·d, 15 iterations, the iterate taken (TRPO's solve in ours' units, :func:`bench_deeprl.trpo_region`), against
   TRPO's direction s/d (TRPO's KL is a mean over the d action dimensions, so its H + 0.1 I is (G + 0.1·d I)/d and the
-  two CG runs are the same up to that factor): cosine and relative difference.
+  two CG runs are the same up to that factor): cosine and relative difference. TRPO's CG runs in float32, where
+  rounding costs CG its conjugacy once the metric is ill-conditioned (σ small), so ``float32_*`` is the same 15
+  iterations with the product and every vector in float32 (:func:`float32_cg`), and ``nearest_*`` the float64 iterate
+  (of 1 … 15) nearest TRPO's direction: how many exact iterations TRPO's 15 are worth.
 * Four steps on the batch, each reported by its quadratic KL ½ΔᵀGΔ (per step, the whole action distribution), its
   first-order gain gᵀΔ, the mean change of log σ over the action dimensions, and its cosine with TRPO's direction:
   ``trpo`` (TRPO's proposed step, √(2·0.01/sᵀ(H + δI)s)·s, before its line search), ``trpo-accepted`` (what its
@@ -75,6 +78,21 @@ def step_figures(delta: np.ndarray, metric: Any, g: np.ndarray, trpo_direction: 
             "dlog_std": float(np.mean(delta[-d:])), "cosine": cosine(delta, trpo_direction)}
 
 
+def float32_cg(product: Any, b: np.ndarray, iterations: int) -> np.ndarray:
+    """``iterations`` steps of textbook CG from 0 on ``product`` (a float32 map) with every vector held in float32, as
+    sb3-contrib's solver runs in float32 torch: the rounding its 15 iterations carry."""
+    x = np.zeros_like(b, dtype=np.float32)
+    r = b.astype(np.float32)
+    p, rr = r.copy(), np.float32(r @ r)
+    for _ in range(iterations):
+        ap = product(p).astype(np.float32)
+        alpha = rr / np.float32(p @ ap)
+        x, r = x + alpha * p, r - alpha * ap
+        new = np.float32(r @ r)
+        p, rr = r + (new / rr) * p, new
+    return x.astype(np.float64)
+
+
 def compare(path: Path) -> dict[str, Any]:
     """One dumped update of TRPO's, recomputed (module docstring)."""
     from covariant.metric import PulledBackMetric
@@ -103,6 +121,13 @@ def compare(path: Path) -> dict[str, Any]:
     recipe = coordinates.forward(solve(pulled, coordinates.adjoint(g), "cg", damping=ours_damping, tol=1e-3,
                                        max_iter=iterations).x)
     proposed = math.sqrt(2.0 * target / damped_quadratic) * trpo_s
+    # the float64 iterate nearest TRPO's direction, over 1 … its iteration count
+    iterates = [solve(metric, g, "cg", damping=ours_damping, tol=1e-10, max_iter=k).x for k in range(1, iterations + 1)]
+    gaps = [float(np.linalg.norm(x - trpo_s / d) / np.linalg.norm(trpo_s / d)) for x in iterates]
+    nearest = int(np.argmin(gaps))
+    policy32, _ = make_mlp_policy(obs.shape[1], False, d, (64, 64), dtype="float32")
+    metric32 = policy32.fisher_metric(theta, obs, np.full(n_rows, 1.0 / n_rows))
+    in_float32 = float32_cg(lambda v: metric32.matvec(v) + ours_damping * v, g, iterations)
 
     def ours_length(s: np.ndarray) -> np.ndarray:
         return length / math.sqrt(float(metric.quadratic(s))) * s
@@ -115,6 +140,10 @@ def compare(path: Path) -> dict[str, Any]:
             "damped_quadratic_rel_diff": abs(d * float(raw @ (metric.matvec(raw) + ours_damping * raw))
                                              - damped_quadratic) / damped_quadratic,
             "recipe_direction_cosine": cosine(recipe, trpo_s),
+            "nearest_iterations": nearest + 1, "nearest_rel_diff": gaps[nearest],
+            "nearest_cosine": cosine(iterates[nearest], trpo_s),
+            "float32_rel_diff": float(np.linalg.norm(in_float32 - trpo_s / d) / np.linalg.norm(trpo_s / d)),
+            "float32_cosine": cosine(in_float32, trpo_s),
             "steps": {k: step_figures(v, metric, g, trpo_s, d) for k, v in steps.items()}}
 
 
@@ -135,7 +164,9 @@ def main(argv: list[str]) -> None:
         rows.append(row)
         s = row["steps"]
         print(f"update {row['update']:4d} ({row['env_steps']:7d} steps): g {row['gradient_rel_diff']:.1e}, "
-              f"direction cos {row['direction_cosine']:.6f} rel {row['direction_rel_diff']:.1e}; recipe cos "
+              f"direction cos {row['direction_cosine']:.6f} rel {row['direction_rel_diff']:.1e}; float32 rel "
+              f"{row['float32_rel_diff']:.1e}; nearest float64 iterate {row['nearest_iterations']} (rel "
+              f"{row['nearest_rel_diff']:.2f}); recipe cos "
               f"{row['recipe_direction_cosine']:.3f}; KL " + " ".join(f"{k} {v['kl']:.4f}" for k, v in s.items())
               + "; Δlogσ " + " ".join(f"{k} {v['dlog_std']:+.4f}" for k, v in s.items()), flush=True)
     if args.out:

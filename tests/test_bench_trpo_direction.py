@@ -96,6 +96,9 @@ def test_the_recomputed_update_is_trpos_own(tmp_path):
     # 15 CG iterations on an ill-conditioned system: rounding, not the algorithm, parts the two at ~1e-7
     assert row["direction_rel_diff"] < 1e-6 and row["direction_cosine"] == pytest.approx(1.0, abs=1e-10)
     assert row["damped_quadratic_rel_diff"] < 1e-6
+    # this TRPO computed in float64: the nearest float64 iterate is its own, and float32 rounding moves it but little
+    assert row["nearest_rel_diff"] < 1e-6 and row["nearest_cosine"] == pytest.approx(1.0, abs=1e-10)
+    assert 1e-9 < row["float32_rel_diff"] < 1e-2
     steps = row["steps"]
     # ours' length: quadratic KL 0.01·d exactly; TRPO's, measured in G + δI, is less (its share of the damped length)
     assert steps["raw"]["kl"] == pytest.approx(0.02, rel=1e-9)
