@@ -128,6 +128,18 @@ _DEEPRL_RETURN_COLUMNS = _DEEPRL_COLUMNS[:5] + (
 )
 """bench_deeprl.py's records whose learners ran on different machines or loads: the returns only, per seed."""
 
+_DEEPRL_EVAL_COLUMNS = _DEEPRL_COLUMNS[:5] + (
+    Column("median mean-policy return (range)", lambda r: (r.get("eval_median"), r.get("eval_min"), r.get("eval_max")),
+           lambda v: "–" if v[0] is None else f"{v[0]:.1f} ({v[1]:.1f} – {v[2]:.1f})"),
+    Column("per seed (seed: final, mean policy, log σ at the end)",
+           lambda r: sorted((x["seed"], x["final_return"], x.get("eval_return"),
+                             x["log_std"][-1][1] if x.get("log_std") else None) for x in r["runs"]),
+           lambda v: "; ".join(f"{seed}: {ret:.1f}, {'–' if ev is None else format(ev, '.1f')}, "
+                               f"{'–' if ls is None else format(ls, '.2f')}" for seed, ret, ev, ls in v)),
+)
+"""bench_deeprl.py's records made with ``--evaluate``: the final return beside the final policy's mean-action return
+(the same start states for every run) and its log σ, per seed."""
+
 _NETWORK_DTYPE_COLUMNS = (
     Column("task", lambda r: r["task"], align="left"),
     Column("network-dtype", lambda r: r["dtype"], align="left"),
@@ -404,6 +416,20 @@ TABLES: dict[str, TableSpec] = {
     "deeprl-beta999": TableSpec("deeprl_beta999.json", _DEEPRL_RETURN_COLUMNS),
     "deeprl-std-inputs": TableSpec("deeprl_std_inputs.json", _DEEPRL_RETURN_COLUMNS),
     "deeprl-policy-inputs": TableSpec("deeprl_policy_inputs.json", _DEEPRL_RETURN_COLUMNS),
+    "trpo-direction": TableSpec("trpo_direction.json", (
+        Column("update", lambda r: r["update"]),
+        Column("env-steps", lambda r: r["env_steps"], lambda v: f"{v:,}".replace(",", " ")),
+        Column("gradient: rel. diff.", lambda r: r["gradient_rel_diff"], _num(".0e")),
+        Column("float64, 15 its: cos (rel. diff.)", lambda r: (r["direction_cosine"], r["direction_rel_diff"]),
+               lambda v: f"{v[0]:.3f} ({v[1]:.2f})"),
+        Column("float32, 15 its: rel. diff.", lambda r: r["float32_rel_diff"], _num(".3f")),
+        Column("nearest float64 iterate (rel. diff.)", lambda r: (r["nearest_iterations"], r["nearest_rel_diff"]),
+               lambda v: f"{v[0]} ({v[1]:.2f})"),
+        Column("recipe's direction: cos", lambda r: r["recipe_direction_cosine"], _num(".2f")),
+        Column("TRPO's quadratic KL", lambda r: r["steps"]["trpo"]["kl"], _num(".4f")),
+        Column("Δ log σ: TRPO, raw, recipe", lambda r: tuple(r["steps"][k]["dlog_std"] for k in ("trpo", "raw", "recipe")),
+               lambda v: ", ".join(f"{x:+.4f}" for x in v)),
+    )),
     "step-length-cg": TableSpec("step_length_cg.json", _STEP_LENGTH_COLUMNS),
     "trpo-steps": TableSpec("trpo_steps.json", _TRPO_STEPS_COLUMNS),
     "gaussian-metric": TableSpec("gaussian_metric.json", (
