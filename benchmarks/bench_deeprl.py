@@ -322,11 +322,12 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
             "torch_threads": torch.get_num_threads() if torch is not None else None, **evaluation}
 
 
-def mean_policy_returns(task: str, act: Any, episodes: int) -> list[float]:
+def mean_policy_returns(task: str, act: Any, episodes: int, eval_seed: int = EVAL_SEED) -> list[float]:
     """The returns of ``episodes`` episodes of ``task`` played by ``act`` (observation → action: the final policy's
-    mean, or a categorical head's most probable action), episode i from the start state of ``reset(seed=EVAL_SEED +
+    mean, or a categorical head's most probable action), episode i from the start state of ``reset(seed=eval_seed +
     i)`` (the same for every learner and run), Box actions clipped to their bounds as in training, each to the env's
-    own time limit. ``benchmarks/peers/sb3_trpo.py --evaluate`` plays sb3's ``predict(deterministic=True)`` so."""
+    own time limit. ``benchmarks/peers/sb3_trpo.py --evaluate`` plays sb3's ``predict(deterministic=True)`` through
+    this function, in its own venv (it needs the standard library, gymnasium and numpy only)."""
     import gymnasium
     import numpy as np
 
@@ -335,7 +336,7 @@ def mean_policy_returns(task: str, act: Any, episodes: int) -> list[float]:
     returns = []
     try:
         for i in range(episodes):
-            obs, _ = env.reset(seed=EVAL_SEED + i)
+            obs, _ = env.reset(seed=eval_seed + i)
             total, done = 0.0, False
             while not done:
                 action = np.asarray(act(np.asarray(obs, dtype=np.float64)))

@@ -12,14 +12,15 @@ space ``log_std`` has one point per rollout too: the env-steps so far and the me
 policy's log σ that collected it, and ``explained_variance`` one point per rollout: the env-steps so far and
 1 − Var(R − V)/Var(R) of the rollout's λ-returns R by the values V its critic gave them when it was collected (fitted
 on the earlier rollouts; sb3's own ``explained_variance``). With ``--evaluate N``, ``eval_returns``: the returns of N
-episodes of the final policy's mean actions (:func:`deterministic_returns`), played after ``learn``. Prints one JSON
-object; ``seconds`` is the wall time of ``learn`` alone (imports, the model's construction and the evaluation
-excluded).
+episodes of the final policy's mean actions (``bench_deeprl.mean_policy_returns``), played after ``learn``. Prints
+one JSON object; ``seconds`` is the wall time of ``learn`` alone (imports, the model's construction and the
+evaluation excluded).
 """
 import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 import gymnasium
 import numpy as np
@@ -29,6 +30,9 @@ import torch
 from sb3_contrib import TRPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.utils import explained_variance
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from bench_deeprl import EVAL_SEED, mean_policy_returns  # noqa: E402  (its imports: stdlib, gymnasium, numpy)
 
 
 class CurveCallback(BaseCallback):
@@ -61,27 +65,6 @@ class CurveCallback(BaseCallback):
         self.explained_variance.append([int(self.num_timesteps), None if not np.isfinite(ev) else float(ev)])
 
 
-def deterministic_returns(model, env_id, episodes, eval_seed):
-    """The undiscounted returns of ``episodes`` episodes of a fresh ``env_id``, episode i reset with seed
-    ``eval_seed + i``, each action ``model.predict(obs, deterministic=True)`` (the Gaussian's mean, which sb3 clips
-    to a Box's bounds), to the env's own time limit."""
-    env = gymnasium.make(env_id)
-    out = []
-    try:
-        for i in range(episodes):
-            obs, _ = env.reset(seed=eval_seed + i)
-            total, over = 0.0, False
-            while not over:
-                action, _ = model.predict(obs, deterministic=True)
-                obs, reward, terminated, truncated, _ = env.step(action)
-                total += float(reward)
-                over = terminated or truncated
-            out.append(total)
-    finally:
-        env.close()
-    return out
-
-
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--env", required=True)
@@ -92,7 +75,7 @@ def main(argv=None):
     ap.add_argument("--evaluate", type=int, default=0, metavar="EPISODES",
                     help="after learn (untimed): play the final policy's predict(deterministic=True) for this many "
                          "episodes, episode i from reset(seed=EVAL_SEED + i) (default: 0, none)")
-    ap.add_argument("--eval-seed", type=int, default=1_000_000, help="EVAL_SEED of --evaluate")
+    ap.add_argument("--eval-seed", type=int, default=EVAL_SEED, help="EVAL_SEED of --evaluate")
     args = ap.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -102,8 +85,11 @@ def main(argv=None):
     t0 = time.perf_counter()
     model.learn(total_timesteps=args.budget, callback=cb)
     seconds = time.perf_counter() - t0
-    evaluation = {"eval_returns": deterministic_returns(model, args.env, args.evaluate, args.eval_seed)} \
-        if args.evaluate else {}
+    evaluation = {}
+    if args.evaluate:  # bench_deeprl's own episodes, played by sb3's predict (the mean, clipped to a Box's bounds)
+        returns = mean_policy_returns(args.env, lambda obs: model.predict(obs, deterministic=True)[0], args.evaluate,
+                                      args.eval_seed)
+        evaluation = {"eval_returns": returns}
     print(json.dumps({"peer": "sb3-contrib", "version": sb3_contrib.__version__,
                       "stable_baselines3": stable_baselines3.__version__, "torch": torch.__version__,
                       "gymnasium": gymnasium.__version__, "algorithm": "TRPO", "policy": "MlpPolicy (defaults)",
