@@ -57,6 +57,14 @@ def test_ray_and_resume_give_the_local_numbers(tmp_path):
         sums = dict(options, baseline="constant")
         assert train(**sums, backend="ray", workers=2, gather="statistics").theta.tobytes() == \
             train(**sums).theta.tobytes()
+        # a Gaussian network with the MuJoCo recipe's parts: a learned V, batches in steps, the bootstrap at the time
+        # limit, steps on running-standardised inputs and truncated CG
+        recipe = dict(env="Pendulum-v1", policy="mlp:8", num_envs=2, seed=3, iterations=3, metric="per-step",
+                      metric_scale="step", damping=0.1, tol=1e-3, step="backtracking:0.1", baseline="value",
+                      value_function="mlp:8", batch_steps=300, truncation="bootstrap", centre_advantages=True,
+                      policy_inputs="normalised", max_iter=5, cg_truncated=True, max_kl=0.01, shrink=0.8)
+        gaussian = train(**recipe)
+        assert train(**recipe, backend="ray", workers=2).theta.tobytes() == gaussian.theta.tobytes()
     finally:
         ray.shutdown()
     out = tmp_path / "run"
