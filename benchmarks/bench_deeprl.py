@@ -283,6 +283,8 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
         state.record["mean_log_std"] = st.fmean(float(v) for v in state.theta[-dims:])
 
     options = ours_settings(learner, task, args)
+    if args.float32_cg:
+        use_float32_cg()
     callbacks = [stop_at_budget] if dims is None else [stop_at_budget, record_log_std]
     t0 = time.perf_counter()
     result = train(seed=seed, callbacks=callbacks, **options)
@@ -319,7 +321,35 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
             **({"kl": kl} if kl else {}),
             **({"solver_damping": damping} if damping else {}),
             "settings": {k: v for k, v in options.items() if k not in ("env", "iterations")},
-            "torch_threads": torch.get_num_threads() if torch is not None else None, **evaluation}
+            "torch_threads": torch.get_num_threads() if torch is not None else None, **evaluation,
+            **({"float32_cg": True} if args.float32_cg else {})}
+
+
+def use_float32_cg() -> None:
+    """A probe of issue 12, in this process only: replace covariant's CG (``covariant.solvers.solve_cg``) by
+    sb3-contrib TRPO's arithmetic, every vector and each product (G + δI)v rounded to float32, textbook CG from 0 for
+    the iteration limit (:func:`bench_trpo_direction.float32_cg`; sb3's start 1e-4·N(0, I) left out: it moved the
+    iterate by 0.2–1 % on TRPO's batches). The iterate is reported as truncated, as the recipe's ``cg-truncated``
+    takes it. Not a setting of covariant's: a benchmark's way to ask whether float32 CG's lost conjugacy is what
+    parts ours from TRPO on Swimmer-v5."""
+    import covariant.solvers as solvers
+    from bench_trpo_direction import float32_cg
+
+    def solve_cg(metric: Any, g: Any, damping: float = 0.0, tol: float = 1e-10, max_iter: int | None = None) -> Any:
+        import numpy as np
+
+        k = solvers.default_cg_max_iter(metric.dim) if max_iter is None else max_iter
+        shift = np.float32(damping)
+
+        def product(v: Any) -> Any:
+            return metric.matvec(v.astype(np.float64)).astype(np.float32) + shift * v
+
+        x = float32_cg(product, np.asarray(g, dtype=np.float64), k)
+        if not np.all(np.isfinite(x)):
+            return np.zeros_like(g), k, f"CG broke down after {k} iterations (non-finite iterate)"
+        return x, k, f"{solvers.CG_LIMIT_REACHED} in {k} iterations"
+
+    solvers.solve_cg = solve_cg
 
 
 def mean_policy_returns(task: str, act: Any, episodes: int, eval_seed: int = EVAL_SEED) -> list[float]:
@@ -407,6 +437,8 @@ def ours_child_options(args: argparse.Namespace) -> list[str]:
         passed += ["--value-inputs", args.value_inputs]
     if args.evaluate:
         passed += ["--evaluate", str(args.evaluate)]
+    if args.float32_cg:
+        passed += ["--float32-cg"]
     return passed
 
 
@@ -434,7 +466,7 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
     else:
         data = child(peer_command(learner, task, seed, budget, args), args.threads)
     keep = ("train_steps", "seconds", "curve", "updates", "accepted", "diverged", "cg_iterations_median", "log_std",
-            "explained_variance", "kl", "solver_damping", "settings", "torch_threads", "version", "eval_returns")
+            "explained_variance", "kl", "solver_damping", "settings", "torch_threads", "version", "eval_returns", "float32_cg")
     row = {"task": task, "learner": learner, "seed": seed, "budget": budget, "cpu": cpu_model(),
            "final_return": final_return(data["curve"], budget), **{k: data[k] for k in keep if k in data}}
     if row.get("eval_returns"):
@@ -606,6 +638,9 @@ def parser() -> argparse.ArgumentParser:
                          "--tol")
     ap.add_argument("--damped-length", action="store_true",
                     help="ours: measure the step in the damped metric G + δI, as TRPO's step size (damped-length)")
+    ap.add_argument("--float32-cg", action="store_true",
+                    help="covariant-mlp, a probe: CG's recurrences in float32 as sb3-contrib TRPO's solver runs them "
+                         "(use_float32_cg; started from 0)")
     ap.add_argument("--network-dtype", choices=("float64", "float32"), default="float64",
                     help="ours: the floating-point type of the policy network and V (covariant's network-dtype)")
     ap.add_argument("--step", type=float, default=None,
