@@ -449,7 +449,8 @@ def peer_command(learner: str, task: str, seed: int, budget: int, args: argparse
     if learner == "sb3-trpo":
         gamma = [] if args.trpo_gamma is None else ["--gamma", str(args.trpo_gamma)]
         evaluate = ["--evaluate", str(args.evaluate), "--eval-seed", str(EVAL_SEED)] if args.evaluate else []
-        return [args.sb3_python, str(PEERS / "sb3_trpo.py"), *common, *gamma, *evaluate]
+        reset = ["--reset-each-rollout"] if args.trpo_reset_each_rollout else []
+        return [args.sb3_python, str(PEERS / "sb3_trpo.py"), *common, *gamma, *evaluate, *reset]
     if learner == "tianshou-npg":
         return [args.tianshou_python, str(PEERS / "tianshou_npg.py"), *common]
     raise ValueError(f"learner: {learner!r} is not a peer (sb3-trpo or tianshou-npg)")
@@ -661,6 +662,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--beta", type=float, default=0.99, help="ours: GPOMDP's trace β (TRPO's γ)")
     ap.add_argument("--trpo-gamma", type=float, default=None,
                     help="sb3-trpo: its discount γ (default: TRPO's own, 0.99)")
+    ap.add_argument("--trpo-reset-each-rollout", action="store_true",
+                    help="sb3-trpo, a probe: every rollout starts new episodes, as ours' batch-cut batches do "
+                         "(peers/sb3_trpo.py --reset-each-rollout)")
     ap.add_argument("--rbf", default="256:8:std",
                     help="covariant-rbf: COUNT:BANDWIDTH[:std] of the Fourier features (fourier:… of --features)")
     ap.add_argument("--sb3-python", default=str(HERE / ".venv-sb3" / "bin" / "python"))
@@ -688,6 +692,8 @@ def main(argv: list[str]) -> None:
     if args.sources:
         gather(args)
         return
+    if args.trpo_reset_each_rollout and "sb3-trpo" not in args.learners:
+        raise SystemExit("--trpo-reset-each-rollout: sb3-trpo is not among --learners")
     if args.trpo_gamma is not None and "sb3-trpo" not in args.learners:
         raise SystemExit("--trpo-gamma: sb3-trpo is not among --learners (ours' discount is --beta)")
     if args.evaluate < 0:

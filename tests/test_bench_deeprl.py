@@ -341,3 +341,21 @@ def test_evaluate_reaches_ours_child_and_trpos_runner_and_is_refused_for_npg():
         bench_deeprl.main(["--learners", "tianshou-npg", "--evaluate", "2"])
     with pytest.raises(SystemExit, match="--evaluate: expected"):
         bench_deeprl.main(["--learners", "covariant-mlp", "--evaluate", "-1"])
+
+
+def test_float32_cg_probe_solves_in_float32(monkeypatch):
+    # --float32-cg replaces covariant's CG by float32 recurrences: on a well-conditioned 6×6 system, n iterations
+    # reach the float64 solution to float32's precision, not to float64's, and report the iterate as truncated
+    import covariant.solvers as solvers
+    from covariant.metric import DenseMetric
+
+    monkeypatch.setattr(solvers, "solve_cg", solvers.solve_cg)  # restored after the test
+    rng = np.random.default_rng(3)
+    a = rng.normal(size=(6, 6))
+    G, g = a @ a.T + 6.0 * np.eye(6), rng.normal(size=6)
+    exact = np.linalg.solve(G + 0.5 * np.eye(6), g)
+    bench_deeprl.use_float32_cg()
+    got = solvers.solve(DenseMetric(G), g, "cg", damping=0.5, max_iter=6)
+    err = np.linalg.norm(got.x - exact) / np.linalg.norm(exact)
+    assert 1e-12 < err < 1e-5  # float32 rounding, but the solution
+    assert got.iterations == 6 and got.truncated

@@ -38,10 +38,13 @@ from bench_deeprl import EVAL_SEED, mean_policy_returns  # noqa: E402  (its impo
 class CurveCallback(BaseCallback):
     """Collects the returns of the training episodes that finish (the Monitor wrapper's ``episode`` info) and, at
     the end of each rollout, appends [env-steps so far, their mean or None, their count], and [env-steps so far,
-    the mean log σ] for a diagonal Gaussian policy."""
+    the mean log σ] for a diagonal Gaussian policy. With ``reset_each_rollout`` (a probe) every rollout after the
+    first starts by resetting the environment: the episode the rollout before cut (bootstrapped there by V, as sb3
+    does at a rollout's end) is dropped, and its return never logged — ours' ``batch-cut`` batches."""
 
-    def __init__(self):
+    def __init__(self, reset_each_rollout=False):
         super().__init__()
+        self.reset_each_rollout = reset_each_rollout
         self.curve = []
         self.log_std = []
         self.explained_variance = []
@@ -52,6 +55,11 @@ class CurveCallback(BaseCallback):
             if "episode" in info:
                 self._returns.append(float(info["episode"]["r"]))
         return True
+
+    def _on_rollout_start(self):
+        if self.reset_each_rollout and self.num_timesteps > 0:  # learn() has just reset it for the first
+            self.model._last_obs = self.model.env.reset()
+            self.model._last_episode_starts = np.ones((self.model.env.num_envs,), dtype=bool)
 
     def _on_rollout_end(self):
         mean = float(np.mean(self._returns)) if self._returns else None
@@ -75,13 +83,16 @@ def main(argv=None):
     ap.add_argument("--evaluate", type=int, default=0, metavar="EPISODES",
                     help="after learn (untimed): play the final policy's predict(deterministic=True) for this many "
                          "episodes, episode i from reset(seed=EVAL_SEED + i) (default: 0, none)")
+    ap.add_argument("--reset-each-rollout", action="store_true",
+                    help="a probe: start every rollout with new episodes (CurveCallback), as ours' batch-cut does; "
+                         "TRPO's own episodes run on across its rollouts")
     ap.add_argument("--eval-seed", type=int, default=EVAL_SEED, help="EVAL_SEED of --evaluate")
     args = ap.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     overrides = {} if args.gamma is None else {"gamma": args.gamma}
     model = TRPO("MlpPolicy", args.env, seed=args.seed, device="cpu", verbose=0, **overrides)
-    cb = CurveCallback()
+    cb = CurveCallback(reset_each_rollout=args.reset_each_rollout)
     t0 = time.perf_counter()
     model.learn(total_timesteps=args.budget, callback=cb)
     seconds = time.perf_counter() - t0
@@ -95,7 +106,9 @@ def main(argv=None):
                       "gymnasium": gymnasium.__version__, "algorithm": "TRPO", "policy": "MlpPolicy (defaults)",
                       "env": args.env, "seed": args.seed, "train_steps": int(model.num_timesteps),
                       "seconds": seconds, "curve": cb.curve, **({"log_std": cb.log_std} if cb.log_std else {}),
-                      "explained_variance": cb.explained_variance, "settings": {"gamma": float(model.gamma)},
+                      "explained_variance": cb.explained_variance, "settings": {"gamma": float(model.gamma),
+                                                                 **({"reset_each_rollout": True}
+                                                                    if args.reset_each_rollout else {})},
                       "torch_threads": torch.get_num_threads(),
                       "python": sys.version.split()[0], **evaluation}))
 
