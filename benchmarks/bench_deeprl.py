@@ -70,7 +70,8 @@ and range of the final return and the wall time over seeds, the wall time over s
 ratios), and every run with its curve (on Box actions also ``log_std``, the policy's mean log σ over the action
 dimensions: ours' after each update, TRPO's of the policy that collected each rollout; with a learned V
 ``explained_variance``, 1 − Var(R − V)/Var(R) of the λ-returns R of each batch by the V fitted before it: ours'
-``value_explained_variance``, TRPO's from its rollout buffer; for ours ``kl``, each accepted step's sampled KL);
+``value_explained_variance``, TRPO's from its rollout buffer; for ours ``kl``, each accepted step's sampled KL,
+and ``backtracks``, how often each update's step was shrunk);
 and one figure per task
 (median and min–max band over seeds of the return against env-steps) under ``--figures`` (default
 docs/deeprl/TASK.png).
@@ -299,6 +300,8 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
                  if h.get("value_explained_variance") is not None]
     # each accepted step's sampled KL (ours' units: the per-step KL of the whole action distribution)
     kl = [[int(h["total_steps"]), h["kl"]] for h in history if h.get("accepted") and h.get("kl") is not None]
+    # how many times each update's step was shrunk before it was accepted (or given up)
+    backtracks = [[int(h["total_steps"]), int(h["backtracks"])] for h in history if h.get("backtracks") is not None]
     # with relative-damping, the damping δ = damping + ρ·λ_max(G) each update solved with (it grows as σ falls)
     damping = [[int(h["total_steps"]), h["solver_damping"]] for h in history
                if options.get("relative_damping") and h.get("solver_damping") is not None]
@@ -319,6 +322,7 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
             **({"log_std": log_std} if log_std else {}),
             **({"explained_variance": explained} if explained else {}),
             **({"kl": kl} if kl else {}),
+            **({"backtracks": backtracks} if backtracks else {}),
             **({"solver_damping": damping} if damping else {}),
             "settings": {k: v for k, v in options.items() if k not in ("env", "iterations")},
             "torch_threads": torch.get_num_threads() if torch is not None else None, **evaluation,
@@ -467,7 +471,8 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
     else:
         data = child(peer_command(learner, task, seed, budget, args), args.threads)
     keep = ("train_steps", "seconds", "curve", "updates", "accepted", "diverged", "cg_iterations_median", "log_std",
-            "explained_variance", "kl", "solver_damping", "settings", "torch_threads", "version", "eval_returns", "float32_cg")
+            "explained_variance", "kl", "backtracks", "solver_damping", "settings", "torch_threads", "version",
+            "eval_returns", "float32_cg")
     row = {"task": task, "learner": learner, "seed": seed, "budget": budget, "cpu": cpu_model(),
            "final_return": final_return(data["curve"], budget), **{k: data[k] for k in keep if k in data}}
     if row.get("eval_returns"):
