@@ -237,6 +237,8 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
         common["centre_advantages"] = True
     if args.batch_cut and batch_steps is not None:  # kept out of the settings unless given, as the records had them
         common["batch_cut"] = True
+    if args.batch_continue and batch_steps is not None:
+        common["batch_continue"] = True
     if args.damped_length:
         common["damped_length"] = True
     truncation = args.truncation or TASKS[task].truncation
@@ -421,6 +423,8 @@ def ours_child_options(args: argparse.Namespace) -> list[str]:
         passed += ["--value-lr", str(args.value_lr)]
     if args.batch_cut:
         passed += ["--batch-cut"]
+    if args.batch_continue:
+        passed += ["--batch-continue"]
     if args.damped_length:
         passed += ["--damped-length"]
     if args.max_iter is not None:
@@ -619,6 +623,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--batch-cut", action="store_true",
                     help="ours, with a batch in env-steps: exactly N steps, the last episode cut (covariant's "
                          "batch-cut; needs truncation bootstrap)")
+    ap.add_argument("--batch-continue", action="store_true",
+                    help="ours, with a batch in env-steps: exactly N steps, N/2 of each of the 2 copies, whose "
+                         "episodes run on into the next batch, as TRPO's rollouts (covariant's batch-continue)")
     ap.add_argument("--centre-advantages", choices=("yes", "no"), default=None,
                     help="ours: centre the advantages per batch (default: per task)")
     ap.add_argument("--truncation", choices=("end", "bootstrap"), default=None,

@@ -83,6 +83,9 @@ OPTIONS: tuple[Option, ...] = (
     _o("batch-cut", "bool", "batch-steps: make each batch exactly N env-steps, as TRPO's fixed rollouts, cutting the "
        "episode that reaches N there; it continues by V at the observation it is cut at (needs truncation bootstrap) "
        "(default: whole episodes)", False, problems=("env",)),
+    _o("batch-continue", "bool", "batch-steps: make each batch exactly N env-steps, N / num-envs of each copy, whose "
+       "episodes run on into the next batch, as TRPO's and PPO's rollouts (needs truncation bootstrap; local backend; "
+       "not resumable) (default: whole episodes)", False, problems=("env",)),
     _o("step", "step", "step rule backtracking, constant or metric-length with its size α or ε "
        "(e.g. backtracking:0.05, or a bare size)",
        {"model": "backtracking:0.02", "env": "backtracking:0.05", "tetris": "metric-length:0.2"},

@@ -205,6 +205,16 @@ class SampledSource:
     left out; ``horizon`` is the sampler's episode cap, which tells a path cut by the batch from one ended by the
     time limit.
 
+    With ``batch_continue`` instead, the copies' episodes run on across batches, as TRPO's and PPO's rollouts do:
+    each batch is exactly ``batch_steps`` env-steps, ``batch_steps / num_envs`` of every copy
+    (:meth:`covariant.samplers.gym.VectorEnvSampler.sample_continuing`), its paths the pieces of episodes they
+    stepped: the rest of an episode an earlier batch cut, whole episodes, and the piece the batch's end cuts, which
+    continues by V at the observation it is cut at (``truncation = bootstrap``) and runs on in the next batch. Each
+    copy's share must reach the horizon, so every batch ends an episode on every copy; J is the mean return of the
+    episodes that end in the batch, their steps in earlier batches included (figure ``complete_episodes``). The
+    carried episodes live in the sampler: not on Ray workers, not in checkpoints (a resumed run could not step them
+    on), and the numbers depend on ``num_envs``, as any rollout over copies does.
+
     With ``input_moments`` (the count, mean and sum of squared deviations of the policy's input rows so far: the
     pilot's at the start; ``policy-inputs normalised``) each batch's visited rows are merged into them before its
     estimate (:func:`covariant.value.merge_moments`), and the evidence is given in the coordinates θ̃ of the network
@@ -221,6 +231,7 @@ class SampledSource:
     batch_steps: int | None = None
     batch_cut: bool = False
     input_moments: tuple[int, NDArray[np.float64], NDArray[np.float64]] | None = None
+    batch_continue: bool = False
 
     _resolved: list[tuple[Any, str]] = field(default_factory=list, init=False, repr=False, compare=False)
 
@@ -256,12 +267,38 @@ class SampledSource:
             if self.batch_steps <= horizon:
                 raise ValueError(f"batch-cut: batch-steps ({self.batch_steps}) must exceed the horizon ({horizon}), "
                                  "so that every batch holds a whole episode")
+        if self.batch_continue:
+            self._check_continuing()
         if self.gather == "statistics":
             self.reduction.check_sums()
         if self.input_moments is not None:
             if self.gather == "statistics":
                 raise ValueError("policy-inputs: normalised reads each batch's observations; gather 'paths' or 'auto'")
             self.input_moments = _checked_moments(self.input_moments)
+
+    def _check_continuing(self) -> None:
+        """``batch_continue``'s refusals, each naming what stops it (class docstring)."""
+        if self.batch_steps is None:
+            raise ValueError("batch-continue: runs episodes on across batches of a number of steps; give batch-steps")
+        if self.batch_cut:
+            raise ValueError("batch-continue: the batch's last episode runs on into the next batch; drop batch-cut, "
+                             "which ends it there")
+        if self.reduction.settings.truncation != "bootstrap":
+            raise ValueError("batch-continue: the episode a batch's end cuts continues by V at the observation it is "
+                             "cut at; needs truncation 'bootstrap'")
+        if self.reduction.settings.metric == "algorithm1":
+            raise ValueError("batch-continue: the path metric (metric algorithm1) sums scores over whole episodes, "
+                             "and a batch holds pieces of them; use metric per-step")
+        if not hasattr(self.sampler, "sample_continuing"):
+            raise ValueError("batch-continue: the copies' episodes run on in this process; Ray workers do not keep "
+                             "them between batches (use backend local)")
+        copies = int(self.sampler.num_envs)
+        if self.batch_steps % copies:
+            raise ValueError(f"batch-continue: batch-steps ({self.batch_steps}) must be a multiple of num-envs "
+                             f"({copies}): every copy steps its share")
+        if self.batch_steps // copies < self.sampler.horizon:
+            raise ValueError(f"batch-continue: batch-steps / num-envs ({self.batch_steps // copies}) must reach the "
+                             f"horizon ({self.sampler.horizon}), so that every batch ends an episode on every copy")
 
     def input_scale(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(m, s) the policy's inputs are standardised by now (:func:`covariant.value.moments_scale`)."""
@@ -321,8 +358,13 @@ class SampledSource:
     def evidence(self, policy: Any, theta: NDArray[np.float64], iteration: int) -> Evidence:
         key = StreamKey.for_iteration(self.seed, iteration)
         reduction, discarded = self.reduction, 0
-        if self.batch_steps is not None:
-            batch: StepBatch | PathSums
+        continued = None
+        batch: StepBatch | PathSums
+        if self.batch_continue:
+            assert self.batch_steps is not None
+            continued = self.sampler.sample_continuing(policy, theta, self.batch_steps // self.sampler.num_envs, key)
+            batch = continued.batch
+        elif self.batch_steps is not None:
             batch, discarded = self._sample_steps(policy, theta, key)
         elif self._gather_for(policy) == "paths":
             batch = self.sampler.sample(policy, theta, self.episodes, key)
@@ -331,6 +373,9 @@ class SampledSource:
         figures: dict[str, Any] = {"mean_length": float(batch.lengths.mean()), **batch.summary}
         if self.batch_steps is not None:
             figures["discarded_steps"] = discarded
+        if continued is not None:  # the episodes that ended, whole: their length, not the pieces'
+            figures["mean_length"] = float(continued.episode_lengths.mean())
+            figures["complete_episodes"] = int(continued.episode_returns.size)
         complete = self._complete(batch) if self.batch_cut and isinstance(batch, StepBatch) else None
         if complete is not None:
             figures["complete_episodes"] = int(complete.sum())
@@ -367,6 +412,10 @@ class SampledSource:
                                     reduction.objective)
 
         J, J_stderr = g.value, _finite(g.value_stderr)
+        if continued is not None:  # the pieces' returns are parts of episodes: J over those that ended, whole
+            ended = continued.episode_returns
+            J = float(ended.mean())
+            J_stderr = _finite(float(standard_errors(ended[:, None])[0])) if ended.size > 1 else None
         if complete is not None:  # the cut path's return is a part of one: J over the whole episodes
             whole = est.sums.values[complete]
             J = float(whole.mean())

@@ -122,7 +122,8 @@ def _source(sampler: Any, settings: dict[str, Any], reduction: Reduction,
 
         sampler = RaySampler(sampler, workers=settings["workers"], address=settings["ray-address"])
     return SampledSource(sampler, reduction, settings["episodes"], settings["seed"], settings["gather"],
-                         settings.get("batch-steps"), bool(settings.get("batch-cut", False)), input_moments)
+                         settings.get("batch-steps"), bool(settings.get("batch-cut", False)), input_moments,
+                         bool(settings.get("batch-continue", False)))
 
 
 def _check_normalised_inputs(settings: dict[str, Any], kind: str) -> None:

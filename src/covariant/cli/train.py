@@ -178,6 +178,8 @@ def _train_into(args: argparse.Namespace, console: Any, folder: Any, settings: d
     accepted = sum(bool(h.get("accepted")) for h in result.history)
     if settings.get("batch-steps") is None:
         batch = f"{settings['episodes']} episodes"
+    elif settings.get("batch-continue"):
+        batch = f"batches of {settings['batch-steps']} steps (episodes run on)"
     else:
         batch = (f"batches of {settings['batch-steps']} steps (the last episode cut)" if settings.get("batch-cut")
                  else f"batches of ≥ {settings['batch-steps']} steps")

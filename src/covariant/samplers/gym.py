@@ -14,6 +14,7 @@ the time limit continues (``truncation = bootstrap``)."""
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import gymnasium
@@ -28,7 +29,7 @@ from covariant.policies.base import check_theta
 from covariant.samplers.base import SamplerBase
 from covariant.samplers.streams import StreamKey, UniformStream, check_count
 
-__all__ = ["COMPILED_ROLLOUTS", "VectorEnvSampler", "check_registered", "episode_limit", "make_env_sampler",
+__all__ = ["COMPILED_ROLLOUTS", "ContinuedBatch", "VectorEnvSampler", "check_registered", "episode_limit", "make_env_sampler",
            "make_vector_env", "observation_moments"]
 
 _NATIVE_VECTOR_ENVS = {"covariant/LQR-v0"}
@@ -182,6 +183,19 @@ class _Copies:
         return reward, term, trunc
 
 
+@dataclass(frozen=True, eq=False)
+class ContinuedBatch:
+    """One batch of :meth:`VectorEnvSampler.sample_continuing`: ``batch`` holds the pieces of episodes the copies
+    stepped (a piece that began in an earlier batch, whole episodes, and one the batch's end cut, not terminated, its
+    final observation the one it was cut at); ``episode_returns`` and ``episode_lengths`` are the whole returns and
+    lengths of the episodes that ended in this batch (their steps in earlier batches included), in the order they
+    ended (copy by copy)."""
+
+    batch: StepBatch
+    episode_returns: NDArray[np.float64]
+    episode_lengths: NDArray[np.int64]
+
+
 class VectorEnvSampler(SamplerBase):
     """Episodes of ``env_id`` under a policy over feature rows φ(x), through ``num_envs`` vectorized copies. ``horizon``
     caps each episode (default: the environment's own time limit; one is required). Box actions are clipped to finite
@@ -200,6 +214,7 @@ class VectorEnvSampler(SamplerBase):
         self.num_envs = check_count(num_envs, "num_envs")
         self.env_kwargs = dict(env_kwargs or {})
         self._envs: VectorEnv | None = None
+        self._carry: _Carry | None = None
         obs_space, act_space = self.envs.single_observation_space, self.envs.single_action_space
         try:
             if not (isinstance(obs_space, spaces.Box) and len(obs_space.shape) == 1):
@@ -232,10 +247,11 @@ class VectorEnvSampler(SamplerBase):
         return self._envs
 
     def __getstate__(self) -> dict[str, Any]:
-        return {**self.__dict__, "_envs": None, "_kept": None}  # environments do not travel; a worker makes its own
+        # environments do not travel (a worker makes its own), nor do the episodes they run on
+        return {**self.__dict__, "_envs": None, "_kept": None, "_carry": None}
 
     def close(self) -> None:
-        self._kept = None
+        self._kept, self._carry = None, None
         if self._envs is not None:
             self._envs.close()
             self._envs = None
@@ -345,6 +361,117 @@ class VectorEnvSampler(SamplerBase):
                          lengths=lengths, terminated=terminated,
                          summary={"truncated_episodes": int((~terminated & (lengths < stop)).sum())},
                          final_observations=final_buf)
+
+
+    def sample_continuing(self, policy: Any, theta: ArrayLike, steps_per_copy: int, key: StreamKey) -> ContinuedBatch:
+        """``steps_per_copy`` steps of every copy under π_θ, each copy's episode running on from where the last call
+        left it (the rollouts of TRPO and PPO implementations: ``batch-continue``; :class:`ContinuedBatch`).
+
+        Copy e reads its block of the keyed stream, L = 1 + S·(m + 1) uniforms at [e·L, (e+1)·L) for S =
+        ``steps_per_copy``: one that seeds its reset if it runs no episode yet (the first call, or after
+        :meth:`close`), then per step m for the action draw and one that seeds the reset if the episode ends at that
+        step. A batch is then a function of the seed, the key and the episodes carried in: the same for the same
+        seed and ``num_envs`` (not for another number of copies, whose episodes differ). The carried episodes are
+        this sampler's state (its copies' environments, their observations, elapsed steps and returns so far); they
+        are not sent to workers or saved in checkpoints. ``steps_per_copy`` must be at least the horizon, so that
+        every copy ends an episode in every batch."""
+        S = check_count(steps_per_copy, "steps_per_copy")
+        if S < self.horizon:
+            raise ValueError(f"steps_per_copy: {S} is below the horizon ({self.horizon}); every copy must end an "
+                             "episode in every batch")
+        if not isinstance(key, StreamKey):
+            raise ValueError("key: continuing episodes read a keyed stream (StreamKey)")
+        self.check_policy(policy)
+        draw = policy.bind_sampler(check_theta(theta, policy.n_params))
+        T, E, m, k = self.horizon, self.num_envs, self.uniforms_per_step, self.features.n_features
+        L = 1 + S * (m + 1)
+        stream = UniformStream(key)
+        stream.preload(E * L)
+        block = stream.read(0, E * L).reshape(E, L)
+        stream.finish(E * L)
+        steps = block[:, 1:].reshape(E, S, m + 1)
+        carry = self._carry
+        if carry is None:
+            carry = _Carry(_Copies(self.env_id, self.envs, self.obs_dim), np.zeros(E, dtype=np.int64), np.zeros(E))
+            rows = np.ones(E, dtype=bool)
+            carry.copies.reset([int(u * 2.0**53) for u in block[:, 0]], rows, rows)
+        self._carry = None  # an exception below leaves no half-stepped episodes to carry on
+        copies, elapsed, so_far = carry.copies, carry.elapsed, carry.returns
+        # per copy, its pieces: each at most S steps; a copy's piece p starts at step starts[e][p] of the batch
+        feat = np.zeros((E, S, k))
+        acts = np.zeros((E, S), dtype=np.int64) if self.discrete else np.zeros((E, S, m))
+        rew = np.zeros((E, S))
+        ends: list[list[tuple[int, bool]]] = [[] for _ in range(E)]  # (batch step after the piece's last, terminated)
+        finals: list[list[NDArray[np.float64]]] = [[] for _ in range(E)]
+        ended_returns: list[float] = []
+        ended_lengths: list[int] = []
+        ended_terminated = 0
+        rows, everyone = np.arange(E), np.ones(E, dtype=bool)
+        for j in range(S):
+            obs = copies.obs
+            bad = np.isnan(obs.reshape(E, -1)).any(axis=1)
+            if bad.any():
+                e = int(np.flatnonzero(bad)[0])
+                raise ValueError(f"env: '{self.env_id}' returned an observation with NaN (copy {e}, step "
+                                 f"{int(elapsed[e])} of its episode); covariant needs finite observations")
+            phi = self.features(obs)
+            actions = draw(phi, steps[:, j, :m])
+            feat[:, j], acts[:, j] = phi, actions
+            reward, term, trunc = copies.step(actions if self._clip is None else np.clip(actions, *self._clip),
+                                              everyone)
+            rew[:, j] = reward
+            so_far += reward
+            elapsed += 1
+            ended = term | trunc | (elapsed >= T)
+            if not ended.any():
+                continue
+            last = self.features(copies.obs)  # before the resets replace the ended copies' observations
+            seeds = [0] * E
+            for e in rows[ended]:
+                ends[e].append((j + 1, bool(term[e])))
+                finals[e].append(last[e])
+                ended_returns.append(float(so_far[e]))
+                ended_lengths.append(int(elapsed[e]))
+                ended_terminated += bool(term[e])
+                so_far[e], elapsed[e] = 0.0, 0
+                seeds[e] = int(steps[e, j, m] * 2.0**53)
+            copies.reset(seeds, ended, ended)
+        cut = self.features(copies.obs)
+        pieces: list[tuple[int, int, int, bool, NDArray[np.float64]]] = []  # (copy, first step, end step, term, final)
+        for e in range(E):
+            start = 0
+            for (stop, terminated), final in zip(ends[e], finals[e]):
+                pieces.append((e, start, stop, terminated, final))
+                start = stop
+            if start < S:  # the episode the batch's end cuts: it runs on in the next batch
+                pieces.append((e, start, S, False, cut[e]))
+        width = max(stop - start for _, start, stop, _, _ in pieces)
+        N = len(pieces)
+        feat_buf, rew_buf = np.zeros((N, width, k)), np.zeros((N, width))
+        act_buf = np.zeros((N, width), dtype=np.int64) if self.discrete else np.zeros((N, width, m))
+        lengths, terminated_buf = np.zeros(N, dtype=np.int64), np.zeros(N, dtype=bool)
+        final_buf = np.zeros((N, k))
+        for i, (e, start, stop, terminated, final) in enumerate(pieces):
+            n = stop - start
+            feat_buf[i, :n], act_buf[i, :n] = feat[e, start:stop], acts[e, start:stop]
+            rew_buf[i, :n] = rew[e, start:stop]
+            lengths[i], terminated_buf[i], final_buf[i] = n, terminated, final
+        self._carry = carry
+        batch = StepBatch(observations=feat_buf, actions=act_buf, rewards=rew_buf, lengths=lengths,
+                          terminated=terminated_buf, final_observations=final_buf,
+                          summary={"truncated_episodes": int(len(ended_lengths) - ended_terminated)})
+        return ContinuedBatch(batch, np.asarray(ended_returns, dtype=np.float64),
+                              np.asarray(ended_lengths, dtype=np.int64))
+
+
+@dataclass
+class _Carry:
+    """The episodes a :class:`VectorEnvSampler`'s copies run on across :meth:`~VectorEnvSampler.sample_continuing`
+    calls: the copies (with their latest observations), each episode's steps so far and its return so far."""
+
+    copies: _Copies
+    elapsed: NDArray[np.int64]
+    returns: NDArray[np.float64]
 
 
 def make_env_sampler(env_id: str, features: FeatureMap, num_envs: int = 8, horizon: int | None = None,
