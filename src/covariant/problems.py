@@ -117,6 +117,9 @@ def parse_theta(value: Any, n_params: int, what: str, names: dict[str, Path] | N
 def _source(sampler: Any, settings: dict[str, Any], reduction: Reduction,
             input_moments: tuple[int, NDArray[np.float64], NDArray[np.float64]] | None = None) -> SampledSource:
     """The loop's source: ``sampler``, wrapped for Ray when asked (``input_moments``: policy-inputs normalised)."""
+    if settings["backend"] == "ray" and settings.get("batch-continue"):
+        raise ValueError("batch-continue: the copies' episodes run on in this process; Ray workers do not keep them "
+                         "between batches (use backend local)")
     if settings["backend"] == "ray":
         from covariant.samplers.distributed import RaySampler
 

@@ -189,7 +189,7 @@ class ContinuedBatch:
     stepped (a piece that began in an earlier batch, whole episodes, and one the batch's end cut, not terminated, its
     final observation the one it was cut at); ``episode_returns`` and ``episode_lengths`` are the whole returns and
     lengths of the episodes that ended in this batch (their steps in earlier batches included), in the order they
-    ended (copy by copy)."""
+    ended (by step, then copy)."""
 
     batch: StepBatch
     episode_returns: NDArray[np.float64]
