@@ -228,6 +228,7 @@ def test_gathering_pieces_refuses_mixed_settings_unless_the_superseded_runs_are_
      "--tol", "0.01", "--gae-lambda", "0.9", "--beta", "0.98", "--rbf", "64:2"],
     ["--cg-truncated", "no", "--policy-inputs", "raw"],
     ["--max-iter", "40"],
+    ["--batch-steps", "2048", "--batch-continue", "--float32-cg"],
 ])
 def test_a_child_run_gets_every_setting_of_the_parent(argv):
     """The options passed to a child process (``--one``) rebuild the parent's settings for every learner and task:
@@ -359,3 +360,14 @@ def test_float32_cg_probe_solves_in_float32(monkeypatch):
     err = np.linalg.norm(got.x - exact) / np.linalg.norm(exact)
     assert 1e-12 < err < 1e-5  # float32 rounding, but the solution
     assert got.iterations == 6 and got.truncated
+
+
+def test_batch_continue_is_kept_out_of_the_settings_unless_given():
+    default = bench_deeprl.parser().parse_args([])
+    assert "batch_continue" not in bench_deeprl.ours_settings("covariant-mlp", "Swimmer-v5", default)
+    given = bench_deeprl.parser().parse_args(["--batch-steps", "2048", "--batch-continue"])
+    options = bench_deeprl.ours_settings("covariant-mlp", "Swimmer-v5", given)
+    assert options["batch_continue"] and options["batch_steps"] == 2048 and options["num_envs"] == 2
+    parent = bench_deeprl.parser().parse_args(["--float32-cg", "--batch-continue"])
+    child = bench_deeprl.parser().parse_args(bench_deeprl.ours_child_options(parent))
+    assert child.float32_cg and child.batch_continue
