@@ -29,8 +29,8 @@ from covariant.policies.base import check_theta
 from covariant.samplers.base import SamplerBase
 from covariant.samplers.streams import StreamKey, UniformStream, check_count
 
-__all__ = ["COMPILED_ROLLOUTS", "ContinuedBatch", "VectorEnvSampler", "check_registered", "episode_limit", "make_env_sampler",
-           "make_vector_env", "observation_moments"]
+__all__ = ["COMPILED_ROLLOUTS", "ContinuedBatch", "VectorEnvSampler", "check_registered", "episode_limit",
+           "make_env_sampler", "make_vector_env", "observation_moments"]
 
 _NATIVE_VECTOR_ENVS = {"covariant/LQR-v0"}
 COMPILED_ROLLOUTS: dict[str, str] = {
@@ -362,7 +362,6 @@ class VectorEnvSampler(SamplerBase):
                          summary={"truncated_episodes": int((~terminated & (lengths < stop)).sum())},
                          final_observations=final_buf)
 
-
     def sample_continuing(self, policy: Any, theta: ArrayLike, steps_per_copy: int, key: StreamKey) -> ContinuedBatch:
         """``steps_per_copy`` steps of every copy under π_θ, each copy's episode running on from where the last call
         left it (the rollouts of TRPO and PPO implementations: ``batch-continue``; :class:`ContinuedBatch`).
@@ -397,7 +396,7 @@ class VectorEnvSampler(SamplerBase):
             carry.copies.reset([int(u * 2.0**53) for u in block[:, 0]], rows, rows)
         self._carry = None  # an exception below leaves no half-stepped episodes to carry on
         copies, elapsed, so_far = carry.copies, carry.elapsed, carry.returns
-        # per copy, its pieces: each at most S steps; a copy's piece p starts at step starts[e][p] of the batch
+        # every copy's S steps in order; the episode ends among them split them into pieces afterwards
         feat = np.zeros((E, S, k))
         acts = np.zeros((E, S), dtype=np.int64) if self.discrete else np.zeros((E, S, m))
         rew = np.zeros((E, S))
