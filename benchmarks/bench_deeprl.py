@@ -288,6 +288,8 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
     options = ours_settings(learner, task, args)
     if args.float32_cg:
         use_float32_cg()
+    if args.reverse_kl:
+        use_reverse_kl()
     callbacks = [stop_at_budget] if dims is None else [stop_at_budget, record_log_std]
     t0 = time.perf_counter()
     result = train(seed=seed, callbacks=callbacks, **options)
@@ -328,7 +330,8 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
             **({"solver_damping": damping} if damping else {}),
             "settings": {k: v for k, v in options.items() if k not in ("env", "iterations")},
             "torch_threads": torch.get_num_threads() if torch is not None else None, **evaluation,
-            **({"float32_cg": True} if args.float32_cg else {})}
+            **({"float32_cg": True} if args.float32_cg else {}),
+            **({"reverse_kl": True} if args.reverse_kl else {})}
 
 
 def use_float32_cg() -> None:
@@ -356,6 +359,26 @@ def use_float32_cg() -> None:
         return x, k, f"{solvers.CG_LIMIT_REACHED} in {k} iterations"
 
     solvers.solve_cg = solve_cg
+
+
+def use_reverse_kl() -> None:
+    """A probe of issue 12, in this process only: the step check's sampled KL becomes KL(π_θ' ‖ π_θ), new against
+    old, as sb3-contrib TRPO's line search measures it (``kl_divergence(distribution, old_distribution)``), where
+    covariant's is KL(π_θ ‖ π_θ') (``covariant.estimators._kl_and_log_ratio``). The two agree to second order (both
+    have the metric as their Hessian) and differ at the third, where a step that shrinks σ costs less in the
+    reverse one. Not a setting of covariant's."""
+    import numpy as np
+
+    import covariant.estimators as estimators
+
+    def kl_and_log_ratio(policy: Any, theta: Any, theta_new: Any, batch: Any, old: Any = None) -> Any:
+        kl = policy.kl(theta_new, theta, batch.observations)
+        if old is None:
+            old = policy.log_prob(theta, batch.observations, batch.actions)
+        ratio = policy.log_prob(theta_new, batch.observations, batch.actions) - old
+        return kl, np.minimum(np.where(batch.mask, ratio, 0.0), 700.0)
+
+    estimators._kl_and_log_ratio = kl_and_log_ratio
 
 
 def mean_policy_returns(task: str, act: Any, episodes: int, eval_seed: int = EVAL_SEED) -> list[float]:
@@ -447,6 +470,8 @@ def ours_child_options(args: argparse.Namespace) -> list[str]:
         passed += ["--evaluate", str(args.evaluate)]
     if args.float32_cg:
         passed += ["--float32-cg"]
+    if args.reverse_kl:
+        passed += ["--reverse-kl"]
     return passed
 
 
@@ -476,7 +501,7 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
         data = child(peer_command(learner, task, seed, budget, args), args.threads)
     keep = ("train_steps", "seconds", "curve", "updates", "accepted", "diverged", "cg_iterations_median", "log_std",
             "explained_variance", "kl", "backtracks", "solver_damping", "settings", "torch_threads", "version",
-            "eval_returns", "float32_cg")
+            "eval_returns", "float32_cg", "reverse_kl")
     row = {"task": task, "learner": learner, "seed": seed, "budget": budget, "cpu": cpu_model(),
            "final_return": final_return(data["curve"], budget), **{k: data[k] for k in keep if k in data}}
     if row.get("eval_returns"):
@@ -654,6 +679,9 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--float32-cg", action="store_true",
                     help="covariant-mlp, a probe: CG's recurrences in float32 as sb3-contrib TRPO's solver runs them "
                          "(use_float32_cg; started from 0)")
+    ap.add_argument("--reverse-kl", action="store_true",
+                    help="ours, a probe: the step check bounds KL(new ‖ old), as sb3-contrib TRPO's line search "
+                         "(use_reverse_kl)")
     ap.add_argument("--network-dtype", choices=("float64", "float32"), default="float64",
                     help="ours: the floating-point type of the policy network and V (covariant's network-dtype)")
     ap.add_argument("--step", type=float, default=None,

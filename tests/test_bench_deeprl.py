@@ -228,7 +228,7 @@ def test_gathering_pieces_refuses_mixed_settings_unless_the_superseded_runs_are_
      "--tol", "0.01", "--gae-lambda", "0.9", "--beta", "0.98", "--rbf", "64:2"],
     ["--cg-truncated", "no", "--policy-inputs", "raw"],
     ["--max-iter", "40"],
-    ["--batch-steps", "2048", "--batch-continue", "--float32-cg"],
+    ["--batch-steps", "2048", "--batch-continue", "--float32-cg", "--reverse-kl"],
 ])
 def test_a_child_run_gets_every_setting_of_the_parent(argv):
     """The options passed to a child process (``--one``) rebuild the parent's settings for every learner and task:
@@ -371,3 +371,30 @@ def test_batch_continue_is_kept_out_of_the_settings_unless_given():
     parent = bench_deeprl.parser().parse_args(["--float32-cg", "--batch-continue"])
     child = bench_deeprl.parser().parse_args(bench_deeprl.ours_child_options(parent))
     assert child.float32_cg and child.batch_continue
+
+
+def test_reverse_kl_probe_measures_new_against_old(monkeypatch):
+    # --reverse-kl: the step check's KL of a Gaussian network becomes KL(π_new ‖ π_old), which differs from
+    # covariant's KL(π_old ‖ π_new) at third order (here a step that halves σ) and agrees for a step of θ = 0
+    import covariant.estimators as estimators
+    from covariant.policies.neural import make_mlp_policy
+
+    monkeypatch.setattr(estimators, "_kl_and_log_ratio", estimators._kl_and_log_ratio)  # restored after the test
+    policy, _ = make_mlp_policy(3, False, 1, (4,))
+    theta = policy.initial_theta()
+    new = theta.copy()
+    new[-1] -= np.log(2.0)  # log σ: σ halved
+    rng = np.random.default_rng(0)
+    obs = rng.normal(size=(2, 5, 3))
+    batch = type("B", (), {"observations": obs, "actions": rng.normal(size=(2, 5, 1)),
+                           "mask": np.ones((2, 5), dtype=bool)})()
+    forward, _ = estimators._kl_and_log_ratio(policy, theta, new, batch)
+    bench_deeprl.use_reverse_kl()
+    reverse, ratio = estimators._kl_and_log_ratio(policy, theta, new, batch)
+    x = np.log(2.0)  # KL(old ‖ new) = −x + e^{2x}/2 − 1/2, KL(new ‖ old) = x + e^{−2x}/2 − 1/2 for log(σ_old/σ_new) = x
+    np.testing.assert_allclose(forward, -x + np.exp(2 * x) / 2 - 0.5, rtol=1e-10)
+    np.testing.assert_allclose(reverse, x + np.exp(-2 * x) / 2 - 0.5, rtol=1e-10)
+    expected = policy.log_prob(new, obs, batch.actions) - policy.log_prob(theta, obs, batch.actions)
+    np.testing.assert_allclose(ratio, expected, rtol=1e-12)
+    same, _ = estimators._kl_and_log_ratio(policy, theta, theta, batch)
+    assert np.all(same == 0.0)
