@@ -47,8 +47,8 @@ from covariant.samplers.streams import VALUE_FIT, StreamKey
 from covariant.updates import Step, TrialOutcome, Update
 from covariant.value import merge_moments, moments_scale
 
-__all__ = ["GATHERS", "Diverged", "Evidence", "LoopState", "RunResult", "SampledSource", "Source", "TrainState",
-           "in_coordinates", "record_of", "resolve_gather", "run", "steps_prefix"]
+__all__ = ["CONTINUING_NEEDS_LOCAL", "GATHERS", "Diverged", "Evidence", "LoopState", "RunResult", "SampledSource",
+           "Source", "TrainState", "in_coordinates", "record_of", "resolve_gather", "run", "steps_prefix"]
 
 GATHERS: tuple[str, ...] = ("auto", "paths", "statistics")
 
@@ -182,6 +182,11 @@ def steps_prefix(lengths: NDArray[np.int64], min_steps: int, min_paths: int = 2)
     return max(int(reached[0]) + 1, int(min_paths))
 
 
+CONTINUING_NEEDS_LOCAL = ("batch-continue: the copies' episodes run on in this process; Ray workers do not keep them "
+                          "between batches (use backend local)")
+"""The refusal of ``batch_continue`` on a sampler that cannot carry episodes over (the Ray backend's)."""
+
+
 @dataclass
 class SampledSource:
     """Evidence from a sampler: ``episodes`` paths per iteration from the stream (seed, (k,)), every step gathered
@@ -290,8 +295,7 @@ class SampledSource:
             raise ValueError("batch-continue: the path metric (metric algorithm1) sums scores over whole episodes, "
                              "and a batch holds pieces of them; use metric per-step")
         if not hasattr(self.sampler, "sample_continuing"):
-            raise ValueError("batch-continue: the copies' episodes run on in this process; Ray workers do not keep "
-                             "them between batches (use backend local)")
+            raise ValueError(CONTINUING_NEEDS_LOCAL)
         copies = int(self.sampler.num_envs)
         if self.batch_steps % copies:
             raise ValueError(f"batch-continue: batch-steps ({self.batch_steps}) must be a multiple of num-envs "

@@ -389,11 +389,11 @@ class VectorEnvSampler(SamplerBase):
         block = stream.read(0, E * L).reshape(E, L)
         stream.finish(E * L)
         steps = block[:, 1:].reshape(E, S, m + 1)
+        rows, everyone = np.arange(E), np.ones(E, dtype=bool)
         carry = self._carry
         if carry is None:
             carry = _Carry(_Copies(self.env_id, self.envs, self.obs_dim), np.zeros(E, dtype=np.int64), np.zeros(E))
-            rows = np.ones(E, dtype=bool)
-            carry.copies.reset([int(u * 2.0**53) for u in block[:, 0]], rows, rows)
+            carry.copies.reset([int(u * 2.0**53) for u in block[:, 0]], everyone, everyone)
         self._carry = None  # an exception below leaves no half-stepped episodes to carry on
         copies, elapsed, so_far = carry.copies, carry.elapsed, carry.returns
         # every copy's S steps in order; the episode ends among them split them into pieces afterwards
@@ -405,7 +405,6 @@ class VectorEnvSampler(SamplerBase):
         ended_returns: list[float] = []
         ended_lengths: list[int] = []
         ended_terminated = 0
-        rows, everyone = np.arange(E), np.ones(E, dtype=bool)
         for j in range(S):
             obs = copies.obs
             bad = np.isnan(obs.reshape(E, -1)).any(axis=1)
