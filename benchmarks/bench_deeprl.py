@@ -226,7 +226,7 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
     step, max_kl = task_step(task, args)
     batch_steps, centre = task_batch(task, args)
     # a batch in steps mostly ends with a piece of one or two episodes: few copies, so few step idle beside them
-    copies = 2 if batch_steps is not None else min(episodes, 10)
+    copies = args.num_envs or (2 if batch_steps is not None else min(episodes, 10))
     common = dict(env=task, iterations=10**7, episodes=episodes, num_envs=copies, metric="per-step",
                   metric_scale="step", tol=args.tol, step=f"backtracking:{step}", baseline=args.baseline,
                   gae_lambda=args.gae_lambda, beta=args.beta, torch_threads=args.threads)
@@ -290,6 +290,8 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
         use_float32_cg()
     if args.reverse_kl:
         use_reverse_kl()
+    if args.value_adam_eps is not None:
+        use_value_adam_eps(args.value_adam_eps)
     callbacks = [stop_at_budget] if dims is None else [stop_at_budget, record_log_std]
     t0 = time.perf_counter()
     result = train(seed=seed, callbacks=callbacks, **options)
@@ -331,7 +333,8 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
             "settings": {k: v for k, v in options.items() if k not in ("env", "iterations")},
             "torch_threads": torch.get_num_threads() if torch is not None else None, **evaluation,
             **({"float32_cg": True} if args.float32_cg else {}),
-            **({"reverse_kl": True} if args.reverse_kl else {})}
+            **({"reverse_kl": True} if args.reverse_kl else {}),
+            **({"value_adam_eps": args.value_adam_eps} if args.value_adam_eps is not None else {})}
 
 
 def use_float32_cg() -> None:
@@ -379,6 +382,23 @@ def use_reverse_kl() -> None:
         return kl, np.minimum(np.where(batch.mask, ratio, 0.0), 700.0)
 
     estimators._kl_and_log_ratio = kl_and_log_ratio
+
+
+def use_value_adam_eps(eps: float) -> None:
+    """A probe of issue 12, in this process only: every Adam made after it (ours' process makes Adam for V's fits
+    alone: ``covariant.value``) takes ``eps`` as its ε, the denominator's floor. sb3's policies give their Adam
+    ε = 1e-5 (sb3-contrib TRPO's critic is fitted with it) where torch's default, covariant's, is 1e-8. Not a
+    setting of covariant's."""
+    import torch
+
+    base = torch.optim.Adam
+
+    class AdamWithEps(base):  # type: ignore[misc, valid-type]
+        def __init__(self, params: Any, *rest: Any, **options: Any) -> None:
+            options.setdefault("eps", eps)
+            super().__init__(params, *rest, **options)
+
+    torch.optim.Adam = AdamWithEps  # type: ignore[misc]
 
 
 def mean_policy_returns(task: str, act: Any, episodes: int, eval_seed: int = EVAL_SEED) -> list[float]:
@@ -472,6 +492,10 @@ def ours_child_options(args: argparse.Namespace) -> list[str]:
         passed += ["--float32-cg"]
     if args.reverse_kl:
         passed += ["--reverse-kl"]
+    if args.value_adam_eps is not None:
+        passed += ["--value-adam-eps", repr(args.value_adam_eps)]
+    if args.num_envs is not None:
+        passed += ["--num-envs", str(args.num_envs)]
     return passed
 
 
@@ -501,7 +525,7 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
         data = child(peer_command(learner, task, seed, budget, args), args.threads)
     keep = ("train_steps", "seconds", "curve", "updates", "accepted", "diverged", "cg_iterations_median", "log_std",
             "explained_variance", "kl", "backtracks", "solver_damping", "settings", "torch_threads", "version",
-            "eval_returns", "float32_cg", "reverse_kl")
+            "eval_returns", "float32_cg", "reverse_kl", "value_adam_eps")
     row = {"task": task, "learner": learner, "seed": seed, "budget": budget, "cpu": cpu_model(),
            "final_return": final_return(data["curve"], budget), **{k: data[k] for k in keep if k in data}}
     if row.get("eval_returns"):
@@ -649,7 +673,7 @@ def parser() -> argparse.ArgumentParser:
                     help="ours, with a batch in env-steps: exactly N steps, the last episode cut (covariant's "
                          "batch-cut; needs truncation bootstrap)")
     ap.add_argument("--batch-continue", action="store_true",
-                    help="ours, with a batch in env-steps: exactly N steps, N/2 of each of the 2 copies, whose "
+                    help="ours, with a batch in env-steps: exactly N steps, an equal share of each copy, whose "
                          "episodes run on into the next batch, as TRPO's rollouts (covariant's batch-continue)")
     ap.add_argument("--centre-advantages", choices=("yes", "no"), default=None,
                     help="ours: centre the advantages per batch (default: per task)")
@@ -682,6 +706,12 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--reverse-kl", action="store_true",
                     help="ours, a probe: the step check bounds KL(new ‖ old), as sb3-contrib TRPO's line search "
                          "(use_reverse_kl)")
+    ap.add_argument("--value-adam-eps", type=float, default=None,
+                    help="ours, value-function mlp, a probe: Adam's ε for V's fits (sb3's 1e-5; default: torch's, "
+                         "1e-8; use_value_adam_eps)")
+    ap.add_argument("--num-envs", type=int, default=None,
+                    help="ours: environment copies stepped side by side (default: 2 with a batch in env-steps, else "
+                         "min(episodes, 10))")
     ap.add_argument("--network-dtype", choices=("float64", "float32"), default="float64",
                     help="ours: the floating-point type of the policy network and V (covariant's network-dtype)")
     ap.add_argument("--step", type=float, default=None,
@@ -740,6 +770,10 @@ def main(argv: list[str]) -> None:
         raise SystemExit(f"--evaluate: expected a number of episodes >= 0, got {args.evaluate}")
     if args.evaluate and "tianshou-npg" in args.learners:
         raise SystemExit("--evaluate: tianshou-npg's runner has no evaluation; leave it out of --learners")
+    if args.num_envs is not None and args.num_envs < 1:
+        raise SystemExit(f"--num-envs: expected a number of copies >= 1, got {args.num_envs}")
+    if args.value_adam_eps is not None and not (math.isfinite(args.value_adam_eps) and args.value_adam_eps > 0):
+        raise SystemExit(f"--value-adam-eps: expected a finite number > 0, got {args.value_adam_eps}")
     if "covariant-mlp" in args.learners:
         for task in args.tasks:  # refuse a solve a task cannot take before any run, not in a child after others
             task_network(task, args)

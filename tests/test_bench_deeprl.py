@@ -398,3 +398,36 @@ def test_reverse_kl_probe_measures_new_against_old(monkeypatch):
     np.testing.assert_allclose(ratio, expected, rtol=1e-12)
     same, _ = estimators._kl_and_log_ratio(policy, theta, theta, batch)
     assert np.all(same == 0.0)
+
+
+def test_value_adam_eps_probe_sets_adams_floor(monkeypatch):
+    # --value-adam-eps: Adam's first step is lr·g/(|g| + ε) (both moments bias-corrected to g and g²); with
+    # g = 1e-5 it is lr/2 at ε = 1e-5 and lr·(1 − 1e-3) at torch's 1e-8
+    import torch
+
+    monkeypatch.setattr(torch.optim, "Adam", torch.optim.Adam)  # restored after the test
+
+    def first_step(g: float) -> float:
+        p = torch.zeros(1, dtype=torch.float64, requires_grad=True)
+        optimizer = torch.optim.Adam([p], lr=1.0)
+        p.grad = torch.full((1,), g, dtype=torch.float64)
+        optimizer.step()
+        return -float(p.detach()[0])
+
+    assert first_step(1e-5) == pytest.approx(1e-5 / (1e-5 + 1e-8), rel=1e-9)
+    bench_deeprl.use_value_adam_eps(1e-5)
+    assert first_step(1e-5) == pytest.approx(0.5, rel=1e-9)
+    assert torch.optim.Adam([torch.zeros(1, requires_grad=True)], lr=1.0, eps=1e-3).defaults["eps"] == 1e-3
+
+
+def test_num_envs_and_value_adam_eps_reach_the_child_and_are_checked():
+    parent = bench_deeprl.parser().parse_args(["--num-envs", "1", "--value-adam-eps", "1e-5", "--batch-steps", "2048"])
+    assert bench_deeprl.ours_settings("covariant-mlp", "Swimmer-v5", parent)["num_envs"] == 1
+    child = bench_deeprl.parser().parse_args(bench_deeprl.ours_child_options(parent))
+    assert child.num_envs == 1 and child.value_adam_eps == 1e-5
+    default = bench_deeprl.parser().parse_args([])
+    assert bench_deeprl.ours_settings("covariant-mlp", "Swimmer-v5", default)["num_envs"] == 2
+    with pytest.raises(SystemExit, match="--num-envs: expected"):
+        bench_deeprl.main(["--learners", "covariant-mlp", "--num-envs", "0"])
+    with pytest.raises(SystemExit, match="--value-adam-eps: expected"):
+        bench_deeprl.main(["--learners", "covariant-mlp", "--value-adam-eps", "nan"])
