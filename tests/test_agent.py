@@ -71,3 +71,31 @@ def test_save_writes_theta_once(tmp_path, policy):
     (folder / "policy.npz").write_bytes(bytes(blob))
     with pytest.raises(ValueError, match="policy.npz' does not match its SHA-256"):
         Agent.load(folder)
+
+
+def test_learn_with_batch_continue_runs_episodes_on_across_calls(tmp_path):
+    """With batch_continue the copies' episodes run on from one learn call into the next, so two calls are one run
+    of their iterations, bit for bit; after close() (a with block's end) a call starts new episodes and parts from
+    it; a saved agent of that kind predicts but refuses to learn on, by name."""
+    pytest.importorskip("torch")
+    options = dict(policy="mlp:8", seed=6, num_envs=2, horizon=60, batch_steps=160, batch_continue=True,
+                   truncation="bootstrap", baseline="value", value_function="mlp:8", step="backtracking:0.1",
+                   metric_scale="step", damping=0.1)
+    with Agent("CartPole-v1", **options) as agent:
+        agent.learn(total_timesteps=320)
+        assert len(agent.history) == 2 and agent.num_timesteps == 320
+        agent.learn(total_timesteps=320)
+        one_run = train(env="CartPole-v1", iterations=4, **options)
+        assert agent.theta.tobytes() == one_run.theta.tobytes()
+        assert [h["J"] for h in agent.history] == [h["J"] for h in one_run.history]
+        folder = agent.save(tmp_path / "agent")
+    restarted = Agent("CartPole-v1", **options)
+    restarted.learn(total_timesteps=320)
+    restarted.close()  # the episodes end here: the next call starts new ones from the stream
+    restarted.learn(total_timesteps=320)
+    restarted.close()
+    assert restarted.theta.tobytes() != one_run.theta.tobytes()
+    loaded = Agent.load(folder)
+    assert loaded.predict(np.zeros(4), deterministic=True)[0] == agent.predict(np.zeros(4), deterministic=True)[0]
+    with pytest.raises(ValueError, match=r"learn: the agent's episodes ran on across batches \(batch-continue\)"):
+        loaded.learn(100)

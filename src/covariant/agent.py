@@ -10,7 +10,9 @@
 
 Options are the training settings of :mod:`covariant.config` (``max_kl`` or ``max-kl``). ``learn`` continues the run:
 its iterations go on numbering from the last call's, so each batch reads its own keyed stream, as in one run that was
-checkpointed and resumed (:class:`covariant.loop.TrainState`). Nothing is pickled: ``save`` writes the resolved
+checkpointed and resumed (:class:`covariant.loop.TrainState`). With ``batch_continue`` the environment copies stay
+open between calls, their episodes running on as in one run, until :meth:`Agent.close` (or the end of a ``with``
+block); a loaded agent of that kind predicts but does not learn on, as ``covariant train --resume`` refuses it. Nothing is pickled: ``save`` writes the resolved
 settings (``config.toml``), a learned value function's weights, the policy's input moments and the counters
 (``agent.npz``, ``agent.json``), and θ once: in ``agent.npz`` for the linear policy, as a network's named weights
 for a network (:func:`covariant.policies.neural.save_policy`; ``agent.json``'s ``theta`` names the file). An agent saved by
@@ -47,10 +49,17 @@ class Agent:
         self.history: list[dict[str, Any]] = []
         self.num_timesteps = 0
         self._rng = np.random.default_rng(seed)
+        self._continuing = bool(self.settings.get("batch-continue"))
+        self._episodes_lost = False  # a loaded batch-continue agent: its copies' episodes were not saved
 
     def learn(self, total_timesteps: int) -> Agent:
-        """Train until ``total_timesteps`` more env-steps have been sampled (the last update may overshoot)."""
+        """Train until ``total_timesteps`` more env-steps have been sampled (the last update may overshoot). With
+        ``batch_continue`` the copies' episodes run on into the next call, whose environments stay open until
+        :meth:`close`."""
         target = self.num_timesteps + check_count(total_timesteps, "total_timesteps")
+        if self._episodes_lost:
+            raise ValueError("learn: the agent's episodes ran on across batches (batch-continue), and a saved agent "
+                             "does not hold its environments' states to step them on; make a new Agent")
 
         def budget(state: LoopState) -> None:
             if state.total_steps >= target:
@@ -59,14 +68,28 @@ class Agent:
         parts = self._parts
         start = TrainState(len(self.history), self.theta, tuple(self.history), self.num_timesteps,
                            int(self.settings["seed"]))  # the source keeps what it learned (a value function)
+        finished = False
         try:
             result = run(parts.source, parts.policy, parts.theta0, parts.update, len(self.history) + 2**31,
                          callbacks=[*parts.callbacks, budget], start=start, exact_value=parts.exact_value)
+            finished = True
         finally:
-            parts.close()
+            if not (finished and self._continuing):  # else the episodes run on in the next call
+                parts.close()
         self.theta, self.history = result.theta, list(result.history)
         self.num_timesteps = int(self.history[-1]["total_steps"]) if self.history else 0
         return self
+
+    def close(self) -> None:
+        """Release the environments (kept open between ``learn`` calls with ``batch_continue``); a later ``learn``
+        opens them again, and with ``batch_continue`` starts new episodes."""
+        self._parts.close()
+
+    def __enter__(self) -> Agent:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
 
     def predict(self, observation: ArrayLike, deterministic: bool = False) -> tuple[NDArray[Any], None]:
         """The action for one observation, or actions for a batch of them (rows), and ``None`` (SB3's state)."""
@@ -116,6 +139,7 @@ class Agent:
             agent._parts.source.load_state_arrays({k.removeprefix("source."): np.array(arrays[k])
                                                    for k in arrays.files if k.startswith("source.")})
         agent.history, agent.num_timesteps = list(doc["history"]), int(doc["num_timesteps"])
+        agent._episodes_lost = agent._continuing and bool(agent.history)
         return agent
 
     def __repr__(self) -> str:
