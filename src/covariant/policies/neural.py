@@ -295,7 +295,10 @@ class MLP(torch.nn.Module):
 
 class _MLPLinearization:
     """The MLP at fixed parameters and inputs: its output, Jv by forward tangents through the stored activations,
-    and Jᵀu by backpropagation (two matrix products per layer each)."""
+    and Jᵀu by backpropagation (two matrix products per layer each). The hidden layers' tangents (Jv) and rows (Jᵀu)
+    are written into one buffer per hidden layer, made on the first product and reused by every later one: a new
+    rows × width tensor per layer and product costs the page faults of fresh memory, a share of the product's time
+    that came and went with the allocator's state (``benchmarks/bench_fvp.py``). The results are new tensors."""
 
     def __init__(self, mlp: MLP, params: dict[str, Tensor], x: Tensor) -> None:
         act, deriv = ACTIVATIONS[mlp.activation]
@@ -312,28 +315,39 @@ class _MLPLinearization:
         self.value = z
         self._sizes = [n for W in self.W for n in (W.numel(), W.shape[0])]
         self._offsets = [0, *itertools.accumulate(self._sizes)]
+        self._work: list[Tensor] | None = None
+
+    def _buffers(self) -> list[Tensor]:
+        """One rows × width buffer per hidden layer (class docstring)."""
+        if self._work is None:
+            self._work = [torch.empty_like(s) for s in self.slopes]
+        return self._work
 
     def jvp(self, v: Tensor) -> Tensor:
-        parts = torch.split(v, self._sizes)
+        parts, work = torch.split(v, self._sizes), self._buffers()
         t = None
         for i, W in enumerate(self.W):
-            dz = torch.addmm(parts[2 * i + 1], self.inputs[i], parts[2 * i].view(W.shape).T)
+            hidden = i < len(self.slopes)
+            if hidden:  # layer i's tangent into its buffer; it reads layer i − 1's, a different one
+                dz = torch.addmm(parts[2 * i + 1], self.inputs[i], parts[2 * i].view(W.shape).T, out=work[i])
+            else:
+                dz = torch.addmm(parts[2 * i + 1], self.inputs[i], parts[2 * i].view(W.shape).T)
             if t is not None:
                 dz = dz.addmm_(t, W.T)
-            if i < len(self.slopes):
-                t = dz * self.slopes[i]
+            if hidden:
+                t = dz.mul_(self.slopes[i])
         return dz
 
     def vjp(self, u: Tensor, extra: int = 0) -> Tensor:
         """Jᵀu, written layer by layer into one flat vector (no concatenation), with ``extra`` entries left after it
         for the caller (uninitialised)."""
-        out = u.new_empty(self._offsets[-1] + extra)
+        out, work = u.new_empty(self._offsets[-1] + extra), self._buffers()
         for i in range(len(self.W) - 1, -1, -1):
             start, middle, end = self._offsets[2 * i], self._offsets[2 * i + 1], self._offsets[2 * i + 2]
             torch.mm(u.T, self.inputs[i], out=out[start:middle].view(self.W[i].shape))
             torch.sum(u, 0, out=out[middle:end])
-            if i:
-                u = torch.mm(u, self.W[i]).mul_(self.slopes[i - 1])
+            if i:  # layer i − 1's rows into its buffer, from layer i's (the caller's u, or buffer i)
+                u = torch.mm(u, self.W[i], out=work[i - 1]).mul_(self.slopes[i - 1])
         return out
 
 
