@@ -95,6 +95,9 @@ def test_gauss_newton_product_is_the_dense_fisher_and_the_kl_hessian(kind, head)
         np.testing.assert_allclose(Gv, hvp(v), atol=1e-11 * scale)
     np.testing.assert_allclose(G.to_dense(), dense, atol=1e-11 * np.abs(dense).max())
     np.testing.assert_allclose(G.scaled(0.5).matvec(v), 0.5 * Gv, rtol=1e-12)
+    kept = Gv.copy()  # the MLP's products reuse their hidden-layer buffers: an earlier result stays as it was
+    G.matvec(rng.standard_normal(policy.n_params))
+    np.testing.assert_array_equal(Gv, kept)
 
 
 @pytest.mark.parametrize("kind,head", CASES)
