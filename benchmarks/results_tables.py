@@ -417,6 +417,7 @@ TABLES: dict[str, TableSpec] = {
     "deeprl-std-inputs": TableSpec("deeprl_std_inputs.json", _DEEPRL_RETURN_COLUMNS),
     "deeprl-policy-inputs": TableSpec("deeprl_policy_inputs.json", _DEEPRL_RETURN_COLUMNS),
     "deeprl-swimmer-seeds": TableSpec("deeprl_swimmer_seeds.json", _DEEPRL_RETURN_COLUMNS),
+    "deeprl-swimmer-matched": TableSpec("deeprl_swimmer_matched.json", _DEEPRL_RETURN_COLUMNS),
     "deeprl-swimmer-eval": TableSpec("deeprl_swimmer_eval.json", _DEEPRL_EVAL_COLUMNS),
     "trpo-direction": TableSpec("trpo_direction.json", (
         Column("update", lambda r: r["update"]),
