@@ -9,6 +9,11 @@ search direction and accepted step at chosen updates). For each, with ours' 64-6
 
 * ``gradient``: ours' g = (1/N) Σ_t Â_t ∇ log π(a_t|o_t) (per-sample scores, TRPO's normalised advantages) against
   TRPO's own policy-objective gradient: their relative difference (TRPO computes in float32).
+* ``advantages`` (dumps that keep the rollout's rewards and values): ours' GAE(λ)
+  (:func:`covariant.estimators.gae_weights`) on TRPO's own rollout — its rewards (γ·V(terminal observation) added on
+  a truncation, as its buffer holds them), its critic's values, its episode starts, and V of the observation after
+  the rollout's last step — against the advantages TRPO computed from them: their relative difference
+  (:func:`rollout_advantages`).
 * ``direction``: ours' CG on the per-step metric G = (1/N) Σ_t F(o_t) (the exact Gauss–Newton product) with damping
   0.1·d, 15 iterations, the iterate taken (TRPO's solve in ours' units, :func:`bench_deeprl.trpo_region`), against
   TRPO's direction s/d (TRPO's KL is a mean over the d action dimensions, so its H + 0.1 I is (G + 0.1·d I)/d and the
@@ -93,6 +98,30 @@ def float32_cg(product: Any, b: np.ndarray, iterations: int) -> np.ndarray:
     return x.astype(np.float64)
 
 
+def rollout_advantages(rewards: np.ndarray, values: np.ndarray, starts: np.ndarray, last_value: float,
+                       last_done: bool, gamma: float, lam: float) -> np.ndarray:
+    """Ours' GAE(λ) advantages (:func:`covariant.estimators.gae_weights`, trace β = γ) of one environment's rollout
+    in sb3's layout: the steps split into pieces at ``starts`` (an episode's first step), each piece's reward-to-go
+    its signal; a piece that a new episode follows ended there (a truncation's γ·V is already in its last reward, as
+    sb3 adds it), and the rollout's last piece continues by ``last_value`` unless ``last_done``."""
+    from covariant.estimators import gae_weights
+
+    n = rewards.shape[0]
+    bounds = [0, *[int(i) for i in np.flatnonzero(starts[1:]) + 1], n]
+    out = np.empty(n)
+    for a, b in zip(bounds[:-1], bounds[1:]):
+        r = rewards[a:b].astype(np.float64)
+        signal = np.zeros(b - a)
+        running = 0.0
+        for t in range(b - a - 1, -1, -1):  # the reward-to-go within the piece
+            running = r[t] + gamma * running
+            signal[t] = running
+        final = np.array([last_value if (b == n and not last_done) else 0.0])
+        out[a:b] = gae_weights(signal[None], values[None, a:b].astype(np.float64), np.ones((1, b - a), bool), gamma,
+                               lam, final)[0]
+    return out
+
+
 def compare(path: Path) -> dict[str, Any]:
     """One dumped update of TRPO's, recomputed (module docstring)."""
     from covariant.metric import PulledBackMetric
@@ -112,6 +141,13 @@ def compare(path: Path) -> dict[str, Any]:
         damped_quadratic = float(dump["damped_quadratic"])
         moments = (int(dump["moments_count"]), dump["moments_mean"], dump["moments_m2"])
         update, env_steps = int(dump["update"]), int(dump["env_steps"])
+        advantages_rel_diff = None
+        if "rewards" in dump.files:  # dumps made before these fields have no rollout to recompute
+            ours = rollout_advantages(dump["rewards"], dump["values"], dump["episode_starts"],
+                                      float(dump["last_value"]), bool(dump["last_done"]), float(dump["gamma"]),
+                                      float(dump["gae_lambda"]))
+            trpo_adv = dump["raw_advantages"]
+            advantages_rel_diff = float(np.abs(ours - trpo_adv).max() / np.abs(trpo_adv).max())
     g = policy.score(theta, obs, acts).T @ adv / n_rows
     metric = policy.fisher_metric(theta, obs, np.full(n_rows, 1.0 / n_rows))
     ours_damping, length = damping * d, math.sqrt(2.0 * target * d)
@@ -135,6 +171,7 @@ def compare(path: Path) -> dict[str, Any]:
     steps = {"trpo": proposed, "trpo-accepted": accepted, "raw": ours_length(raw), "recipe": ours_length(recipe)}
     return {"update": update, "env_steps": env_steps, "action_dim": d, "batch": n_rows,
             "gradient_rel_diff": float(np.linalg.norm(g - trpo_g) / np.linalg.norm(trpo_g)),
+            **({} if advantages_rel_diff is None else {"advantages_rel_diff": advantages_rel_diff}),
             "direction_cosine": cosine(raw, trpo_s),
             "direction_rel_diff": float(np.linalg.norm(raw - trpo_s / d) / np.linalg.norm(trpo_s / d)),
             "damped_quadratic_rel_diff": abs(d * float(raw @ (metric.matvec(raw) + ours_damping * raw))
@@ -163,7 +200,8 @@ def main(argv: list[str]) -> None:
         row = {"task": args.env, **compare(path)}
         rows.append(row)
         s = row["steps"]
-        print(f"update {row['update']:4d} ({row['env_steps']:7d} steps): g {row['gradient_rel_diff']:.1e}, "
+        adv = f"advantages {row['advantages_rel_diff']:.1e}, " if "advantages_rel_diff" in row else ""
+        print(f"update {row['update']:4d} ({row['env_steps']:7d} steps): {adv}g {row['gradient_rel_diff']:.1e}, "
               f"direction cos {row['direction_cosine']:.6f} rel {row['direction_rel_diff']:.1e}; float32 rel "
               f"{row['float32_rel_diff']:.1e}; nearest float64 iterate {row['nearest_iterations']} (rel "
               f"{row['nearest_rel_diff']:.2f}); recipe cos "

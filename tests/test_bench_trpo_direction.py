@@ -123,3 +123,50 @@ def test_a_dump_of_another_network_is_refused(tmp_path):
         bench_trpo_direction.compare(path)
     with pytest.raises(ValueError, match="unexpected actor parameter 'value_net.weight'"):
         bench_trpo_direction.ours_name("value_net.weight")
+
+
+def _sb3_gae(rewards, values, starts, last_value, last_done, gamma, lam):
+    """sb3's RolloutBuffer.compute_returns_and_advantage for one environment, written out."""
+    n, adv, last = len(rewards), np.zeros(len(rewards)), 0.0
+    for step in range(n - 1, -1, -1):
+        if step == n - 1:
+            non_terminal, next_value = 1.0 - float(last_done), last_value
+        else:
+            non_terminal, next_value = 1.0 - starts[step + 1], values[step + 1]
+        delta = rewards[step] + gamma * next_value * non_terminal - values[step]
+        last = delta + gamma * lam * non_terminal * last
+        adv[step] = last
+    return adv
+
+
+@pytest.mark.parametrize("last_done", [False, True])
+def test_ours_gae_on_a_rollout_in_sb3s_layout_is_sb3s(last_done):
+    """rollout_advantages: pieces split at the episode starts, each ended at the next start and the last continued
+    by V after the rollout (or not, after a last step that ended an episode), against sb3's recursion."""
+    rng = np.random.default_rng(2)
+    n = 40
+    rewards, values = rng.normal(size=n), rng.normal(size=n)
+    starts = np.zeros(n)
+    starts[[0, 7, 8, 23]] = 1.0  # a one-step episode at 7
+    got = bench_trpo_direction.rollout_advantages(rewards, values, starts, 0.7, last_done, 0.99, 0.95)
+    np.testing.assert_allclose(got, _sb3_gae(rewards, values, starts, 0.7, last_done, 0.99, 0.95), atol=1e-12)
+    starts[0] = 0.0  # the rollout began mid-episode: the same pieces
+    np.testing.assert_allclose(bench_trpo_direction.rollout_advantages(rewards, values, starts, 0.7, last_done, 0.99,
+                                                                       0.95), got, atol=1e-15)
+
+
+def test_a_dump_with_its_rollout_reports_ours_advantages_against_trpos(tmp_path):
+    path = tmp_path / "update-7.npz"
+    _trpo_dump(path)
+    rng = np.random.default_rng(5)
+    n = 96
+    rewards, values, starts = rng.normal(size=n), rng.normal(size=n), (np.arange(n) % 40 == 0).astype(float)
+    trpo = _sb3_gae(rewards, values, starts, 0.3, False, 0.99, 0.95)
+    with np.load(path) as dump:
+        arrays = {k: dump[k] for k in dump.files}
+    rollout = dict(rewards=rewards, values=values, episode_starts=starts, last_value=0.3, last_done=False,
+                   gamma=0.99, gae_lambda=0.95)
+    np.savez(path, **arrays, **rollout, raw_advantages=trpo)
+    assert bench_trpo_direction.compare(path)["advantages_rel_diff"] < 1e-12
+    np.savez(path, **arrays, **rollout, raw_advantages=trpo + 0.01 * (np.arange(n) == 39))  # one step off
+    assert bench_trpo_direction.compare(path)["advantages_rel_diff"] > 1e-3

@@ -7,7 +7,10 @@ TRPO's ``train`` normalises them ((A − mean)/(std + 1e-8), std with Bessel's c
 parameters (the policy network, ``action_net`` and ``log_std``: covariant's ``mlp:64,64`` θ, there in the order
 layers then log σ), and, split by parameter as they are (``FIELD:NAME``), the policy objective's gradient, the search
 direction s its CG returned and, after the update, the change of the actor's parameters (the line search's accepted
-step, or zeros); and sᵀ(H + δI)s by TRPO's own damped KL-Hessian product. It also keeps the
+step, or zeros); and sᵀ(H + δI)s by TRPO's own damped KL-Hessian product. For ours' advantages on the same
+rollout it keeps the buffer's rewards (γ·V(terminal observation) added on a truncation), values, episode starts and
+TRPO's advantages before normalising (``raw_advantages``), V after the rollout's last step and whether that step
+ended an episode (``last_value``, ``last_done``: what ``compute_returns_and_advantage`` was given), γ and λ. It also keeps the
 count, mean and sum of squared deviations of every observation of the rollouts so far, this one included (what
 covariant's ``policy-inputs normalised`` standardises by, there with a random-action pilot's moments in front).
 
@@ -37,6 +40,13 @@ class DumpingTRPO(TRPO):
         self.wanted, self.out, self.count = set(wanted), Path(out), 0
         self.moments = (0, None, None)  # count, mean, sum of squared deviations of the observations so far
         self._captured = []
+        compute = self.rollout_buffer.compute_returns_and_advantage
+
+        def capture(last_values, dones):  # what the rollout's end bootstraps from
+            self._last = (float(last_values.flatten()[0]), bool(np.asarray(dones).flatten()[0]))
+            return compute(last_values=last_values, dones=dones)
+
+        self.rollout_buffer.compute_returns_and_advantage = capture
 
     def _merge(self, rows):
         n, mean, m2 = self.moments
@@ -68,6 +78,8 @@ class DumpingTRPO(TRPO):
         if index not in self.wanted:
             return super().train()
         before = {name: p.detach().double().numpy().copy() for name, p in self._actor()}
+        rollout = {k: getattr(buffer, k).flatten().astype(np.float64) for k in
+                   ("rewards", "values", "episode_starts", "advantages")}
         advantages = torch.as_tensor(buffer.advantages.flatten())
         normalised = ((advantages - advantages.mean()) / (advantages.std() + 1e-8)).double().numpy()
         solver, self._captured = trpo_module.conjugate_gradient_solver, []
@@ -90,7 +102,10 @@ class DumpingTRPO(TRPO):
                  damped_quadratic=np.float64(damped_quadratic), **parts, target_kl=np.float64(self.target_kl),
                  cg_damping=np.float64(self.cg_damping), cg_max_steps=np.int64(self.cg_max_steps),
                  moments_count=np.int64(n), moments_mean=mean, moments_m2=m2, update=np.int64(index),
-                 env_steps=np.int64(self.num_timesteps))
+                 env_steps=np.int64(self.num_timesteps), rewards=rollout["rewards"], values=rollout["values"],
+                 episode_starts=rollout["episode_starts"], raw_advantages=rollout["advantages"],
+                 last_value=np.float64(self._last[0]), last_done=np.bool_(self._last[1]),
+                 gamma=np.float64(self.gamma), gae_lambda=np.float64(self.gae_lambda))
         return None
 
 
