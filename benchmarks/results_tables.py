@@ -422,6 +422,7 @@ TABLES: dict[str, TableSpec] = {
     "trpo-direction": TableSpec("trpo_direction.json", (
         Column("update", lambda r: r["update"]),
         Column("env-steps", lambda r: r["env_steps"], lambda v: f"{v:,}".replace(",", " ")),
+        Column("advantages: rel. diff.", lambda r: r.get("advantages_rel_diff"), _num(".0e")),
         Column("gradient: rel. diff.", lambda r: r["gradient_rel_diff"], _num(".0e")),
         Column("float64, 15 its: cos (rel. diff.)", lambda r: (r["direction_cosine"], r["direction_rel_diff"]),
                lambda v: f"{v[0]:.3f} ({v[1]:.2f})"),
