@@ -1,18 +1,18 @@
 """Peer dump: sb3-contrib TRPO's own updates — its rollout, its policy before the update and the direction and step
 it took — for ``benchmarks/bench_trpo_direction.py`` to recompute with covariant's solver on the same batch.
 
-TRPO runs with its defaults (64-64 tanh MlpPolicy, 2048 env-steps per rollout) on ``--env``. Before each update
-listed in ``--updates`` (0 is the first) the script keeps the rollout's observations and actions, the advantages as
-TRPO's ``train`` normalises them ((A − mean)/(std + 1e-8), std with Bessel's correction: torch's), the actor's
-parameters (the policy network, ``action_net`` and ``log_std``: covariant's ``mlp:64,64`` θ, there in the order
-layers then log σ), and, split by parameter as they are (``FIELD:NAME``), the policy objective's gradient, the search
-direction s its CG returned and, after the update, the change of the actor's parameters (the line search's accepted
-step, or zeros); and sᵀ(H + δI)s by TRPO's own damped KL-Hessian product. For ours' advantages on the same
-rollout it keeps the buffer's rewards (γ·V(terminal observation) added on a truncation), values, episode starts and
-TRPO's advantages before normalising (``raw_advantages``), V after the rollout's last step and whether that step
-ended an episode (``last_value``, ``last_done``: what ``compute_returns_and_advantage`` was given), γ and λ. It also keeps the
-count, mean and sum of squared deviations of every observation of the rollouts so far, this one included (what
-covariant's ``policy-inputs normalised`` standardises by, there with a random-action pilot's moments in front).
+TRPO runs with its defaults (64-64 tanh MlpPolicy, 2048 env-steps per rollout) on ``--env``. Before each update listed
+in ``--updates`` (0 is the first) the script keeps the rollout's observations and actions, the advantages as TRPO's
+``train`` normalises them ((A − mean)/(std + 1e-8), std with Bessel's correction: torch's), the actor's parameters
+(the policy network, ``action_net`` and ``log_std``: covariant's ``mlp:64,64`` θ, there in the order layers then log
+σ), and, split by parameter as they are (``FIELD:NAME``), the policy objective's gradient, the search direction s its
+CG returned and, after the update, the change of the actor's parameters (the line search's accepted step, or zeros);
+and sᵀ(H + δI)s by TRPO's own damped KL-Hessian product. For ours' advantages on the same rollout it keeps the
+buffer's rewards (γ·V(terminal observation) added on a truncation), values, episode starts and TRPO's advantages
+before normalising (``raw_advantages``), V after the rollout's last step and whether that step ended an episode
+(``last_value``, ``last_done``: what ``compute_returns_and_advantage`` was given), γ and λ. It also keeps the count,
+mean and sum of squared deviations of every observation of the rollouts so far, this one included (what covariant's
+``policy-inputs normalised`` standardises by, there with a random-action pilot's moments in front).
 
 Run with the benchmark's sb3 venv (setup_sb3.sh); one ``update-K.npz`` per listed update in ``--out``, no pickle:
 

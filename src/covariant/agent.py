@@ -12,11 +12,12 @@ Options are the training settings of :mod:`covariant.config` (``max_kl`` or ``ma
 its iterations go on numbering from the last call's, so each batch reads its own keyed stream, as in one run that was
 checkpointed and resumed (:class:`covariant.loop.TrainState`). With ``batch_continue`` the environment copies stay
 open between calls, their episodes running on as in one run, until :meth:`Agent.close` (or the end of a ``with``
-block); a loaded agent of that kind predicts but does not learn on, as ``covariant train --resume`` refuses it. Nothing is pickled: ``save`` writes the resolved
-settings (``config.toml``), a learned value function's weights, the policy's input moments and the counters
-(``agent.npz``, ``agent.json``), and θ once: in ``agent.npz`` for the linear policy, as a network's named weights
-for a network (:func:`covariant.policies.neural.save_policy`; ``agent.json``'s ``theta`` names the file). An agent saved by
-version 1, θ in ``agent.npz`` beside the network's weights, loads as before."""
+block); a loaded agent of that kind predicts but does not learn on, as ``covariant train --resume`` refuses it.
+Nothing is pickled: ``save`` writes the resolved settings (``config.toml``), a learned value function's weights, the
+policy's input moments and the counters (``agent.npz``, ``agent.json``), and θ once: in ``agent.npz`` for the linear
+policy, as a network's named weights for a network (:func:`covariant.policies.neural.save_policy`; ``agent.json``'s
+``theta`` names the file). An agent saved by version 1, θ in ``agent.npz`` beside the network's weights, loads as
+before."""
 
 from __future__ import annotations
 
