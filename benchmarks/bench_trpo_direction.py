@@ -104,21 +104,17 @@ def rollout_advantages(rewards: np.ndarray, values: np.ndarray, starts: np.ndarr
     in sb3's layout: the steps split into pieces at ``starts`` (an episode's first step), each piece's reward-to-go
     its signal; a piece that a new episode follows ended there (a truncation's γ·V is already in its last reward, as
     sb3 adds it), and the rollout's last piece continues by ``last_value`` unless ``last_done``."""
+    from covariant.batch import discounted_suffix_sums
     from covariant.estimators import gae_weights
 
     n = rewards.shape[0]
     bounds = [0, *[int(i) for i in np.flatnonzero(starts[1:]) + 1], n]
     out = np.empty(n)
     for a, b in zip(bounds[:-1], bounds[1:]):
-        r = rewards[a:b].astype(np.float64)
-        signal = np.zeros(b - a)
-        running = 0.0
-        for t in range(b - a - 1, -1, -1):  # the reward-to-go within the piece
-            running = r[t] + gamma * running
-            signal[t] = running
+        signal = discounted_suffix_sums(rewards[None, a:b].astype(np.float64), gamma)  # the piece's reward-to-go
         final = np.array([last_value if (b == n and not last_done) else 0.0])
-        out[a:b] = gae_weights(signal[None], values[None, a:b].astype(np.float64), np.ones((1, b - a), bool), gamma,
-                               lam, final)[0]
+        out[a:b] = gae_weights(signal, values[None, a:b].astype(np.float64), np.ones((1, b - a), bool), gamma, lam,
+                               final)[0]
     return out
 
 
