@@ -235,10 +235,8 @@ def ours_settings(learner: str, task: str, args: argparse.Namespace) -> dict[str
         common["batch_steps"] = batch_steps
     if centre:
         common["centre_advantages"] = True
-    if args.batch_cut and batch_steps is not None:  # kept out of the settings unless given, as the records had them
-        common["batch_cut"] = True
-    if args.batch_continue and batch_steps is not None:
-        common["batch_continue"] = True
+    if args.batch_end is not None and batch_steps is not None:  # kept out of the settings unless given, as the
+        common["batch_end"] = args.batch_end                      # records had them
     if args.damped_length:
         common["damped_length"] = True
     truncation = args.truncation or TASKS[task].truncation
@@ -297,7 +295,7 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
     result = train(seed=seed, callbacks=callbacks, **options)
     seconds = time.perf_counter() - t0
     history = result.history
-    # a batch cut at its steps (batch-cut) has J over its whole episodes: weigh it by those
+    # a batch cut at its steps (batch-end cut or continue) has J over its whole episodes: weigh it by those
     curve = [[int(h["total_steps"]), float(h["J"]) if h.get("J") is not None else None,
               int(h.get("complete_episodes", h.get("episodes", 0)))] for h in history]
     log_std = [[int(h["total_steps"]), h["mean_log_std"]] for h in history if "mean_log_std" in h]
@@ -369,17 +367,15 @@ def use_reverse_kl() -> None:
     old, as sb3-contrib TRPO's line search measures it (``kl_divergence(distribution, old_distribution)``), where
     covariant's is KL(π_θ ‖ π_θ') (``covariant.estimators._kl_and_log_ratio``). The two agree to second order (both
     have the metric as their Hessian) and differ at the third, where a step that shrinks σ costs less in the
-    reverse one. Not a setting of covariant's."""
-    import numpy as np
-
+    reverse one. The log-ratio is covariant's own; the KL it computes beside it is replaced. Not a setting of
+    covariant's."""
     import covariant.estimators as estimators
 
+    base = estimators._kl_and_log_ratio
+
     def kl_and_log_ratio(policy: Any, theta: Any, theta_new: Any, batch: Any, old: Any = None) -> Any:
-        kl = policy.kl(theta_new, theta, batch.observations)
-        if old is None:
-            old = policy.log_prob(theta, batch.observations, batch.actions)
-        ratio = policy.log_prob(theta_new, batch.observations, batch.actions) - old
-        return kl, np.minimum(np.where(batch.mask, ratio, 0.0), 700.0)
+        log_ratio = base(policy, theta, theta_new, batch, old)[1]
+        return policy.kl(theta_new, theta, batch.observations), log_ratio
 
     estimators._kl_and_log_ratio = kl_and_log_ratio
 
@@ -464,10 +460,8 @@ def ours_child_options(args: argparse.Namespace) -> list[str]:
         passed += ["--network-dtype", args.network_dtype]
     if args.value_lr is not None:
         passed += ["--value-lr", str(args.value_lr)]
-    if args.batch_cut:
-        passed += ["--batch-cut"]
-    if args.batch_continue:
-        passed += ["--batch-continue"]
+    if args.batch_end is not None:
+        passed += ["--batch-end", args.batch_end]
     if args.damped_length:
         passed += ["--damped-length"]
     if args.max_iter is not None:
@@ -669,12 +663,11 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--episodes", type=int, default=None, help="ours: episodes per update (default: per task)")
     ap.add_argument("--batch-steps", type=int, default=None,
                     help="ours: a batch of at least N env-steps instead of --episodes (0: episodes; default: per task)")
-    ap.add_argument("--batch-cut", action="store_true",
-                    help="ours, with a batch in env-steps: exactly N steps, the last episode cut (covariant's "
-                         "batch-cut; needs truncation bootstrap)")
-    ap.add_argument("--batch-continue", action="store_true",
-                    help="ours, with a batch in env-steps: exactly N steps, an equal share of each copy, whose "
-                         "episodes run on into the next batch, as TRPO's rollouts (covariant's batch-continue)")
+    ap.add_argument("--batch-end", choices=("whole", "cut", "continue"), default=None,
+                    help="ours, with a batch in env-steps: covariant's batch-end — whole episodes, exactly N steps "
+                         "with the last episode cut (cut), or exactly N steps, an equal share of each copy, whose "
+                         "episodes run on into the next batch, as TRPO's rollouts (continue); cut and continue need "
+                         "truncation bootstrap (default: covariant's, whole)")
     ap.add_argument("--centre-advantages", choices=("yes", "no"), default=None,
                     help="ours: centre the advantages per batch (default: per task)")
     ap.add_argument("--truncation", choices=("end", "bootstrap"), default=None,
@@ -733,7 +726,7 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--trpo-gamma", type=float, default=None,
                     help="sb3-trpo: its discount γ (default: TRPO's own, 0.99)")
     ap.add_argument("--trpo-reset-each-rollout", action="store_true",
-                    help="sb3-trpo, a probe: every rollout starts new episodes, as ours' batch-cut batches do "
+                    help="sb3-trpo, a probe: every rollout starts new episodes, as ours' batch-end cut batches do "
                          "(peers/sb3_trpo.py --reset-each-rollout)")
     ap.add_argument("--rbf", default="256:8:std",
                     help="covariant-rbf: COUNT:BANDWIDTH[:std] of the Fourier features (fourier:… of --features)")

@@ -3,7 +3,7 @@ length has, and the sampled KL of the steps taken, with the step measured in G (
 (``--damped-length``, TRPO's step size).
 
 For each measure it runs ``bench_deeprl.py``'s covariant-mlp MuJoCo recipe (the options given after ``--``, e.g.
-``--network-dtype float32 --batch-steps 2048 --batch-cut``) for ``--iterations`` updates from the same seed, and
+``--network-dtype float32 --batch-steps 2048 --batch-end cut``) for ``--iterations`` updates from the same seed, and
 records per update:
 
 - ``share`` = dᵀGd / dᵀ(G + δI)d of the solved direction d = (G + δI)⁻¹g, δ the solve's damping: 1 when the damping
@@ -17,7 +17,7 @@ records the same share and KL for sb3-contrib TRPO's own steps (RESULTS.md's ``t
 
 Usage:
     python benchmarks/bench_step_length.py --task Walker2d-v5 --iterations 80 -- --network-dtype float32 \
-        --batch-steps 2048 --batch-cut
+        --batch-steps 2048 --batch-end cut
 """
 
 from __future__ import annotations

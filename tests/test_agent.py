@@ -73,12 +73,12 @@ def test_save_writes_theta_once(tmp_path, policy):
         Agent.load(folder)
 
 
-def test_learn_with_batch_continue_runs_episodes_on_across_calls(tmp_path):
-    """With batch_continue the copies' episodes run on from one learn call into the next, so two calls are one run
+def test_learn_with_batch_end_continue_runs_episodes_on_across_calls(tmp_path):
+    """With batch_end="continue" the copies' episodes run on from one learn call into the next, so two calls are one run
     of their iterations, bit for bit; after close() (a with block's end) a call starts new episodes and parts from
     it; a saved agent of that kind predicts but refuses to learn on, by name."""
     pytest.importorskip("torch")
-    options = dict(policy="mlp:8", seed=6, num_envs=2, horizon=60, batch_steps=160, batch_continue=True,
+    options = dict(policy="mlp:8", seed=6, num_envs=2, horizon=60, batch_steps=160, batch_end="continue",
                    truncation="bootstrap", baseline="value", value_function="mlp:8", step="backtracking:0.1",
                    metric_scale="step", damping=0.1)
     with Agent("CartPole-v1", **options) as agent:
@@ -97,5 +97,5 @@ def test_learn_with_batch_continue_runs_episodes_on_across_calls(tmp_path):
     assert restarted.theta.tobytes() != one_run.theta.tobytes()
     loaded = Agent.load(folder)
     assert loaded.predict(np.zeros(4), deterministic=True)[0] == agent.predict(np.zeros(4), deterministic=True)[0]
-    with pytest.raises(ValueError, match=r"learn: the agent's episodes ran on across batches \(batch-continue\)"):
+    with pytest.raises(ValueError, match=r"learn: the agent's episodes ran on across batches \(batch-end continue\)"):
         loaded.learn(100)

@@ -1,4 +1,4 @@
-"""Batches whose episodes run on into the next (``batch-continue``, TRPO's and PPO's rollouts): each copy steps one
+"""Batches whose episodes run on into the next (``batch-end continue``, TRPO's and PPO's rollouts): each copy steps one
 unbroken stream of episodes, replayed here by hand in a Gymnasium environment from the keyed stream's uniforms; J is
 the mean whole return of the episodes that end in a batch; the same seed gives the same run; one-line errors."""
 
@@ -18,7 +18,7 @@ pytest.importorskip("torch")
 T, S, E = 100, 120, 2
 CONTINUE = dict(env="CartPole-v1", policy="mlp:8,8", seed=4, baseline="value", value_function="mlp:16",
                 gae_lambda=0.95, damping=0.1, step="backtracking:0.1", metric_scale="step", truncation="bootstrap",
-                rollout="gymnasium", horizon=T, batch_steps=S * E, batch_continue=True, num_envs=E)
+                rollout="gymnasium", horizon=T, batch_steps=S * E, batch_end="continue", num_envs=E)
 
 
 def _uniforms(k: int) -> np.ndarray:
@@ -97,13 +97,15 @@ def test_the_loop_reports_the_whole_returns_and_a_run_repeats_to_the_bit():
 
 
 @pytest.mark.parametrize("extra,message", [
-    (["--batch-continue"], "batch-continue: runs episodes on across batches of a number of steps; give batch-steps"),
-    (["--batch-continue", "--batch-steps", "1200", "--batch-cut"], "batch-continue: the batch's last episode runs on"),
-    (["--batch-continue", "--batch-steps", "1200", "--truncation", "end"], "needs truncation 'bootstrap'"),
-    (["--batch-continue", "--batch-steps", "1201"], "batch-steps (1201) must be a multiple of num-envs (2)"),
-    (["--batch-continue", "--batch-steps", "600"], "batch-steps / num-envs (300) must reach the horizon (500)"),
-    (["--batch-continue", "--batch-steps", "1200", "--backend", "ray"], "Ray workers do not keep them"),
-    (["--batch-continue", "--batch-steps", "1200", "--metric", "algorithm1"], "metric algorithm1"),
+    (["--batch-end", "continue"], "batch-end: continue runs episodes on across batches of a number of steps; give "
+     "batch-steps"),
+    (["--batch-end", "continue", "--batch-steps", "1200", "--truncation", "end"], "needs truncation 'bootstrap'"),
+    (["--batch-end", "continue", "--batch-steps", "1201"], "batch-steps (1201) a multiple of num-envs (2)"),
+    (["--batch-end", "continue", "--batch-steps", "600"], "batch-steps / num-envs (300) to reach the horizon (500)"),
+    (["--batch-end", "continue", "--batch-steps", "1200", "--backend", "ray"], "Ray workers do not keep them"),
+    (["--batch-end", "continue", "--batch-steps", "1200", "--metric", "algorithm1"], "metric algorithm1"),
+    (["--batch-end", "onward", "--batch-steps", "1200"], "'onward'"),
+    (["--batch-continue", "--batch-steps", "1200"], "--batch-continue: replaced by --batch-end continue"),
 ])
 def test_batch_continue_errors(tmp_path, capsys, extra, message):
     base = ["--policy", "mlp:8", "--baseline", "value", "--value-function", "mlp:8", "--truncation", "bootstrap",
@@ -116,7 +118,7 @@ def test_batch_continue_errors(tmp_path, capsys, extra, message):
 
 def test_cli_trains_and_refuses_to_resume(tmp_path, capsys):
     args = ["train", "--env", "CartPole-v1", "--policy", "mlp:8", "--baseline", "value", "--value-function", "mlp:8",
-            "--truncation", "bootstrap", "--num-envs", "2", "--batch-steps", "1000", "--batch-continue",
+            "--truncation", "bootstrap", "--num-envs", "2", "--batch-steps", "1000", "--batch-end", "continue",
             "--iterations", "2", "--checkpoint-every", "1", "--out", str(tmp_path / "x")]
     assert main(args) == 0
     out = " ".join(capsys.readouterr().out.split())

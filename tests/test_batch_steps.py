@@ -138,9 +138,9 @@ def test_cli_says_why_steps_were_refused(tmp_path, capsys):
     assert rc == 0 and "refused" not in capsys.readouterr().out
 
 
-# ---- batch-cut: exactly batch-steps env-steps, the last episode cut (TRPO's fixed rollouts) -------------------------
+# ---- batch-end cut: exactly batch-steps env-steps, the last episode cut (TRPO's fixed rollouts) ---------------------
 
-CUT = dict(CARTPOLE, truncation="bootstrap", rollout="gymnasium", batch_cut=True, horizon=100)
+CUT = dict(CARTPOLE, truncation="bootstrap", rollout="gymnasium", batch_end="cut", horizon=100)
 
 
 def test_first_steps_cuts_the_path_that_reaches_the_count():
@@ -247,11 +247,12 @@ def test_a_cut_run_is_the_same_for_any_number_of_copies_resumed_and_on_ray(tmp_p
 
 
 @pytest.mark.parametrize("extra,message", [
-    (["--batch-cut"], "batch-cut: cuts a batch measured in steps; give batch-steps"),
-    (["--batch-cut", "--batch-steps", "800", "--baseline", "value", "--value-function", "mlp:8"],
-     "batch-cut: the cut path continues by V at the observation it is cut at; needs truncation 'bootstrap'"),
-    (["--batch-cut", "--batch-steps", "500", "--baseline", "value", "--value-function", "mlp:8", "--truncation",
-      "bootstrap", "--rollout", "gymnasium"], "batch-cut: batch-steps (500) must exceed the horizon (500)"),
+    (["--batch-end", "cut"], "batch-end: cut ends a batch measured in steps; give batch-steps"),
+    (["--batch-end", "cut", "--batch-steps", "800", "--baseline", "value", "--value-function", "mlp:8"],
+     "batch-end: cut continues the cut path by V at the observation it is cut at; needs truncation 'bootstrap'"),
+    (["--batch-end", "cut", "--batch-steps", "500", "--baseline", "value", "--value-function", "mlp:8",
+      "--truncation", "bootstrap", "--rollout", "gymnasium"],
+     "batch-end: cut needs batch-steps (500) above the horizon (500)"),
 ])
 def test_batch_cut_errors(tmp_path, capsys, extra, message):
     rc = main(["train", "--env", "CartPole-v1", *extra, "--iterations", "1", "--out", str(tmp_path / "x")])
@@ -262,9 +263,42 @@ def test_batch_cut_errors(tmp_path, capsys, extra, message):
 
 def test_cli_summary_names_the_cut_batch(tmp_path, capsys):
     rc = main(["train", "--env", "CartPole-v1", "--policy", "mlp:8", "--baseline", "value", "--value-function",
-               "mlp:8", "--truncation", "bootstrap", "--rollout", "gymnasium", "--batch-steps", "600", "--batch-cut",
+               "mlp:8", "--truncation", "bootstrap", "--rollout", "gymnasium", "--batch-steps", "600", "--batch-end",
+               "cut",
                "--iterations", "2", "--out", str(tmp_path / "x")])
     out = " ".join(capsys.readouterr().out.split())
     assert rc == 0 and "2 iterations × batches of 600 steps (the last episode cut) (1200 steps)" in out
     rows = [json.loads(line) for line in (tmp_path / "x" / "history.jsonl").read_text().splitlines()]
     assert [r["steps"] for r in rows] == [600, 600] and all(r["complete_episodes"] < r["episodes"] for r in rows)
+
+
+def test_a_checkpoint_with_the_old_batch_cut_switch_resumes_as_batch_end_cut(tmp_path):
+    """A checkpoint written before batch-end replaced batch-cut and batch-continue (0.1.0's settings: the two
+    switches, no batch-end) is read as batch-end cut and resumes to the unbroken run, bit for bit; a config file
+    that names a switch is refused with its replacement, and a manifest with both switches on by name."""
+    from covariant.checkpoint import MANIFEST, _manifest_digest, checkpoint_dir, load_checkpoint
+    from covariant.config import renamed_settings, resolve
+    from covariant.training import resume
+    from history_records import Crash, crash_at
+
+    options = dict(CUT, batch_steps=160, iterations=3)
+    reference = train(**options)
+    out = tmp_path / "run"
+    with pytest.raises(Crash):
+        train(**options, out=str(out), checkpoint_every=1, callbacks=[crash_at(1)])
+    path = checkpoint_dir(out) / MANIFEST
+    manifest = json.loads(path.read_text())
+    settings = manifest["settings"]
+    assert settings.pop("batch-end") == "cut"
+    manifest["settings"] = dict(settings, **{"batch-cut": True, "batch-continue": False})
+    manifest["manifest_sha256"] = _manifest_digest(manifest)
+    path.write_text(json.dumps(manifest))
+    assert load_checkpoint(out).settings["batch-end"] == "cut"
+    resumed, _ = resume(out)
+    assert resumed.theta.tobytes() == reference.theta.tobytes()
+    assert comparable(resumed.history) == comparable(reference.history)
+    with pytest.raises(ValueError, match=r"config: 'batch-cut' was replaced by batch-end = \"cut\""):
+        resolve("env", {"batch-cut": True}, {})
+    with pytest.raises(ValueError, match="batch-continue: set beside batch-end = 'cut'"):
+        renamed_settings({"batch-cut": True, "batch-continue": True})
+    assert renamed_settings({"batch-cut": False, "batch-continue": False, "seed": 1}) == {"seed": 1}

@@ -221,14 +221,14 @@ def test_gathering_pieces_refuses_mixed_settings_unless_the_superseded_runs_are_
 
 @pytest.mark.parametrize("argv", [
     [],
-    ["--batch-steps", "2048", "--batch-cut", "--network-dtype", "float32", "--value-lr", "3e-4", "--value-targets",
-     "raw", "--value-adam", "keep", "--damped-length", "--max-iter", "15", "--cg-truncated", "--relative-damping",
-     "0.05", "--mlp-features", "identity:std", "--policy-inputs", "normalised"],
+    ["--batch-steps", "2048", "--batch-end", "cut", "--network-dtype", "float32", "--value-lr", "3e-4",
+     "--value-targets", "raw", "--value-adam", "keep", "--damped-length", "--max-iter", "15", "--cg-truncated",
+     "--relative-damping", "0.05", "--mlp-features", "identity:std", "--policy-inputs", "normalised"],
     ["--step", "0.05", "--damping", "0.3", "--episodes", "4", "--centre-advantages", "no", "--truncation", "end",
      "--tol", "0.01", "--gae-lambda", "0.9", "--beta", "0.98", "--rbf", "64:2"],
     ["--cg-truncated", "no", "--policy-inputs", "raw"],
     ["--max-iter", "40"],
-    ["--batch-steps", "2048", "--batch-continue", "--float32-cg", "--reverse-kl"],
+    ["--batch-steps", "2048", "--batch-end", "continue", "--float32-cg", "--reverse-kl"],
 ])
 def test_a_child_run_gets_every_setting_of_the_parent(argv):
     """The options passed to a child process (``--one``) rebuild the parent's settings for every learner and task:
@@ -240,15 +240,21 @@ def test_a_child_run_gets_every_setting_of_the_parent(argv):
             assert bench_deeprl.ours_settings(learner, task, child) == bench_deeprl.ours_settings(learner, task, parent)
 
 
-def test_batch_cut_is_kept_out_of_the_settings_unless_given():
+def test_batch_end_is_kept_out_of_the_settings_unless_given():
     default = bench_deeprl.parser().parse_args([])
-    assert "batch_cut" not in bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", default)
-    cut = bench_deeprl.parser().parse_args(["--batch-steps", "2048", "--batch-cut"])
+    assert "batch_end" not in bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", default)
+    cut = bench_deeprl.parser().parse_args(["--batch-steps", "2048", "--batch-end", "cut"])
     options = bench_deeprl.ours_settings("covariant-mlp", "Hopper-v5", cut)
-    assert options["batch_cut"] and options["batch_steps"] == 2048
-    alone = bench_deeprl.parser().parse_args(["--batch-cut"])  # classic control's batches are episodes: no cut
-    assert "batch_cut" not in bench_deeprl.ours_settings("covariant-mlp", "Pendulum-v1", alone)
-    assert bench_deeprl.ours_settings("covariant-mlp", "Walker2d-v5", alone)["batch_cut"]
+    assert options["batch_end"] == "cut" and options["batch_steps"] == 2048
+    alone = bench_deeprl.parser().parse_args(["--batch-end", "cut"])  # classic control's batches are episodes
+    assert "batch_end" not in bench_deeprl.ours_settings("covariant-mlp", "Pendulum-v1", alone)
+    assert bench_deeprl.ours_settings("covariant-mlp", "Walker2d-v5", alone)["batch_end"] == "cut"
+    given = bench_deeprl.parser().parse_args(["--batch-steps", "2048", "--batch-end", "continue"])
+    options = bench_deeprl.ours_settings("covariant-mlp", "Swimmer-v5", given)
+    assert options["batch_end"] == "continue" and options["batch_steps"] == 2048 and options["num_envs"] == 2
+    parent = bench_deeprl.parser().parse_args(["--float32-cg", "--batch-end", "continue"])
+    child = bench_deeprl.parser().parse_args(bench_deeprl.ours_child_options(parent))
+    assert child.float32_cg and child.batch_end == "continue"
 
 
 def test_a_stopped_invocation_keeps_its_finished_runs(tmp_path, monkeypatch):
@@ -360,17 +366,6 @@ def test_float32_cg_probe_solves_in_float32(monkeypatch):
     err = np.linalg.norm(got.x - exact) / np.linalg.norm(exact)
     assert 1e-12 < err < 1e-5  # float32 rounding, but the solution
     assert got.iterations == 6 and got.truncated
-
-
-def test_batch_continue_is_kept_out_of_the_settings_unless_given():
-    default = bench_deeprl.parser().parse_args([])
-    assert "batch_continue" not in bench_deeprl.ours_settings("covariant-mlp", "Swimmer-v5", default)
-    given = bench_deeprl.parser().parse_args(["--batch-steps", "2048", "--batch-continue"])
-    options = bench_deeprl.ours_settings("covariant-mlp", "Swimmer-v5", given)
-    assert options["batch_continue"] and options["batch_steps"] == 2048 and options["num_envs"] == 2
-    parent = bench_deeprl.parser().parse_args(["--float32-cg", "--batch-continue"])
-    child = bench_deeprl.parser().parse_args(bench_deeprl.ours_child_options(parent))
-    assert child.float32_cg and child.batch_continue
 
 
 def test_reverse_kl_probe_measures_new_against_old(monkeypatch):

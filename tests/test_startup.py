@@ -76,7 +76,9 @@ print(light, missing, covariant.analyze.__module__)
 
 def test_light_name_copies_agree():
     from covariant.cli.tetris import PIECE_NAMES
-    from covariant.config import TETRIS_FEATURES
+    from covariant.config import OPTIONS, TETRIS_FEATURES
+    from covariant.loop import BATCH_ENDS
     from covariant.tetris import features, pieces
     assert TETRIS_FEATURES == tuple(features.FEATURE_SETS)
     assert PIECE_NAMES == tuple(pieces.PIECE_NAMES)
+    assert next(o.choices for o in OPTIONS if o.name == "batch-end") == BATCH_ENDS

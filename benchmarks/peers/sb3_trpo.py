@@ -40,7 +40,7 @@ class CurveCallback(BaseCallback):
     the end of each rollout, appends [env-steps so far, their mean or None, their count], and [env-steps so far,
     the mean log σ] for a diagonal Gaussian policy. With ``reset_each_rollout`` (a probe) every rollout after the
     first starts by resetting the environment: the episode the rollout before cut (bootstrapped there by V, as sb3
-    does at a rollout's end) is dropped, and its return never logged — ours' ``batch-cut`` batches."""
+    does at a rollout's end) is dropped, and its return never logged — ours' ``batch-end cut`` batches."""
 
     def __init__(self, reset_each_rollout=False):
         super().__init__()
@@ -84,7 +84,7 @@ def main(argv=None):
                     help="after learn (untimed): play the final policy's predict(deterministic=True) for this many "
                          "episodes, episode i from reset(seed=EVAL_SEED + i) (default: 0, none)")
     ap.add_argument("--reset-each-rollout", action="store_true",
-                    help="a probe: start every rollout with new episodes (CurveCallback), as ours' batch-cut does; "
+                    help="a probe: start every rollout with new episodes (CurveCallback), as ours' batch-end cut does; "
                          "TRPO's own episodes run on across its rollouts")
     ap.add_argument("--eval-seed", type=int, default=EVAL_SEED, help="EVAL_SEED of --evaluate")
     args = ap.parse_args(argv)

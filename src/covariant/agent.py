@@ -10,7 +10,7 @@
 
 Options are the training settings of :mod:`covariant.config` (``max_kl`` or ``max-kl``). ``learn`` continues the run:
 its iterations go on numbering from the last call's, so each batch reads its own keyed stream, as in one run that was
-checkpointed and resumed (:class:`covariant.loop.TrainState`). With ``batch_continue`` the environment copies stay
+checkpointed and resumed (:class:`covariant.loop.TrainState`). With ``batch_end="continue"`` the environment copies stay
 open between calls, their episodes running on as in one run, until :meth:`Agent.close` (or the end of a ``with``
 block); a loaded agent of that kind predicts but does not learn on, as ``covariant train --resume`` refuses it.
 Nothing is pickled: ``save`` writes the resolved settings (``config.toml``), a learned value function's weights, the
@@ -28,7 +28,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from covariant.config import load_config_file, to_toml
+from covariant.config import load_config_file, renamed_settings, to_toml
 from covariant.io import atomic_write, atomic_write_json, atomic_write_text, ensure_output_dir, read_json
 from covariant.loop import LoopState, TrainState, run
 from covariant.policies.base import check_theta
@@ -50,17 +50,17 @@ class Agent:
         self.history: list[dict[str, Any]] = []
         self.num_timesteps = 0
         self._rng = np.random.default_rng(seed)
-        self._continuing = bool(self.settings.get("batch-continue"))
-        self._episodes_lost = False  # a loaded batch-continue agent: its copies' episodes were not saved
+        self._continuing = self.settings.get("batch-end") == "continue"
+        self._episodes_lost = False  # a loaded batch-end continue agent: its copies' episodes were not saved
 
     def learn(self, total_timesteps: int) -> Agent:
         """Train until ``total_timesteps`` more env-steps have been sampled (the last update may overshoot). With
-        ``batch_continue`` the copies' episodes run on into the next call, whose environments stay open until
+        ``batch_end="continue"`` the copies' episodes run on into the next call, whose environments stay open until
         :meth:`close`."""
         target = self.num_timesteps + check_count(total_timesteps, "total_timesteps")
         if self._episodes_lost:
-            raise ValueError("learn: the agent's episodes ran on across batches (batch-continue), and a saved agent "
-                             "does not hold its environments' states to step them on; make a new Agent")
+            raise ValueError("learn: the agent's episodes ran on across batches (batch-end continue), and a saved "
+                             "agent does not hold its environments' states to step them on; make a new Agent")
 
         def budget(state: LoopState) -> None:
             if state.total_steps >= target:
@@ -82,8 +82,8 @@ class Agent:
         return self
 
     def close(self) -> None:
-        """Release the environments (kept open between ``learn`` calls with ``batch_continue``); a later ``learn``
-        opens them again, and with ``batch_continue`` starts new episodes."""
+        """Release the environments (kept open between ``learn`` calls with ``batch_end="continue"``); a later ``learn``
+        opens them again, and with ``batch_end="continue"`` starts new episodes."""
         self._parts.close()
 
     def __enter__(self) -> Agent:
@@ -124,6 +124,10 @@ class Agent:
         """The agent saved by :meth:`save` in the folder ``path``, ready to ``predict`` or to ``learn`` on."""
         folder = Path(path)
         settings = load_config_file(folder / "config.toml")
+        try:  # an agent saved before batch-end replaced its two switches
+            settings = renamed_settings(settings)
+        except ValueError as exc:
+            raise ValueError(f"agent: '{folder / 'config.toml'}': {exc}") from None
         env, policy, seed = settings.pop("env"), settings.pop("policy"), settings.pop("seed")
         settings.pop("problem", None)
         agent = cls(env, policy, seed, **settings)

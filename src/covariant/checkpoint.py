@@ -118,7 +118,11 @@ def checkpoint_dir(out_dir: str | Path) -> Path:
 def _checked_settings(settings: dict[str, Any], where: str) -> dict[str, Any]:
     """The manifest's settings checked by the one schema (:func:`covariant.config.resolve`), as a config file's
     would be: a wrong type or an unknown key is refused by name."""
-    from covariant.config import infer_problem, resolve
+    from covariant.config import infer_problem, renamed_settings, resolve
+    try:
+        settings = renamed_settings(settings)  # a checkpoint written before batch-end replaced its two switches
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
     rest = {k: v for k, v in settings.items() if k != "problem"}
     try:
         return resolve(infer_problem(settings), rest, {}, source="settings")

@@ -21,7 +21,8 @@ if sys.version_info >= (3, 11):
 else:  # pragma: no cover
     import tomli as tomllib
 
-__all__ = ["OPTIONS", "PROBLEMS", "TETRIS_FEATURES", "Option", "load_config_file", "options_for", "parse_step", "resolve", "to_toml"]
+__all__ = ["OPTIONS", "PROBLEMS", "RENAMED", "TETRIS_FEATURES", "Option", "load_config_file", "options_for",
+           "parse_step", "renamed_settings", "resolve", "to_toml"]
 
 PROBLEMS: tuple[str, ...] = ("model", "env", "tetris")
 """What a run trains on: a finite model, a Gymnasium environment, or Tetris."""
@@ -80,12 +81,11 @@ OPTIONS: tuple[Option, ...] = (
     _o("batch-steps", "int", "environment: each iteration's batch is the fewest episodes, in order, with at least "
        "this many env-steps in all (and at least 2), instead of a fixed number (default: none, episodes)", minimum=2,
        problems=("env",), metavar="N"),
-    _o("batch-cut", "bool", "batch-steps: make each batch exactly N env-steps, as TRPO's fixed rollouts, cutting the "
-       "episode that reaches N there; it continues by V at the observation it is cut at (needs truncation bootstrap) "
-       "(default: whole episodes)", False, problems=("env",)),
-    _o("batch-continue", "bool", "batch-steps: make each batch exactly N env-steps, N / num-envs of each copy, whose "
-       "episodes run on into the next batch, as TRPO's and PPO's rollouts (needs truncation bootstrap; local backend; "
-       "not resumable) (default: whole episodes)", False, problems=("env",)),
+    _o("batch-end", "str", "batch-steps: where each batch ends: after the episode that reaches N env-steps (whole); "
+       "exactly at N, as TRPO's fixed rollouts, the episode that reaches N cut there and continued by V at the "
+       "observation it is cut at (cut); or exactly at N, N / num-envs steps of each copy, whose episodes run on into "
+       "the next batch, as TRPO's and PPO's rollouts (continue: local backend, not resumable); cut and continue need "
+       "truncation bootstrap", "whole", choices=("whole", "cut", "continue"), problems=("env",)),
     _o("step", "step", "step rule backtracking, constant or metric-length with its size α or ε "
        "(e.g. backtracking:0.05, or a bare size)",
        {"model": "backtracking:0.02", "env": "backtracking:0.05", "tetris": "metric-length:0.2"},
@@ -204,6 +204,23 @@ OPTIONS: tuple[Option, ...] = (
        problems=("tetris",)), )
 
 _BY_NAME = {o.name: o for o in OPTIONS}
+
+RENAMED: dict[str, tuple[str, str]] = {"batch-cut": ("batch-end", "cut"), "batch-continue": ("batch-end", "continue")}
+"""Settings of 0.1.0 that one option with a value replaced (2026-12-25): the two batch-end switches. A config file
+or flag that names one is refused with its replacement; a checkpoint's settings are carried over
+(:func:`renamed_settings`)."""
+
+
+def renamed_settings(settings: dict[str, Any]) -> dict[str, Any]:
+    """``settings`` with each :data:`RENAMED` switch replaced by its option's value (a true switch sets it; a false
+    one is dropped): how a checkpoint or saved agent written before the rename is read."""
+    out = {k: v for k, v in settings.items() if k not in RENAMED}
+    for old, (name, value) in RENAMED.items():
+        if settings.get(old) is True:
+            if out.get(name, value) != value:
+                raise ValueError(f"{old}: set beside {name} = {out[name]!r}; the two cannot both hold")
+            out[name] = value
+    return out
 
 
 def option_default(name: str, problem: str) -> Any:
@@ -351,6 +368,9 @@ def resolve(problem: str, file_settings: dict[str, Any] | None, flags: dict[str,
         for raw_key, value in values.items():
             key = str(raw_key).replace("_", "-")
             option = _BY_NAME.get(key)
+            if option is None and key in RENAMED:
+                name, value = RENAMED[key]
+                raise ValueError(f"{origin}: '{raw_key}' was replaced by {name} = \"{value}\"")
             if option is None:
                 known = ", ".join(sorted(o.name for o in options_for(problem)))
                 raise ValueError(f"{origin}: unknown setting '{raw_key}' (known: {known})")

@@ -47,8 +47,9 @@ from covariant.samplers.streams import VALUE_FIT, StreamKey
 from covariant.updates import Step, TrialOutcome, Update
 from covariant.value import merge_moments, moments_scale
 
-__all__ = ["CONTINUING_NEEDS_LOCAL", "GATHERS", "Diverged", "Evidence", "LoopState", "RunResult", "SampledSource",
-           "Source", "TrainState", "in_coordinates", "record_of", "resolve_gather", "run", "steps_prefix"]
+__all__ = ["BATCH_ENDS", "CONTINUING_NEEDS_LOCAL", "GATHERS", "Diverged", "Evidence", "LoopState", "RunResult",
+           "SampledSource", "Source", "TrainState", "in_coordinates", "record_of", "resolve_gather", "run",
+           "steps_prefix"]
 
 GATHERS: tuple[str, ...] = ("auto", "paths", "statistics")
 
@@ -182,9 +183,14 @@ def steps_prefix(lengths: NDArray[np.int64], min_steps: int, min_paths: int = 2)
     return max(int(reached[0]) + 1, int(min_paths))
 
 
-CONTINUING_NEEDS_LOCAL = ("batch-continue: the copies' episodes run on in this process; Ray workers do not keep them "
-                          "between batches (use backend local)")
-"""The refusal of ``batch_continue`` on a sampler that cannot carry episodes over (the Ray backend's)."""
+BATCH_ENDS: tuple[str, ...] = ("whole", "cut", "continue")
+"""Where a batch measured in steps (``batch-steps``) ends: after the episode that reaches the count, exactly at it
+with that episode cut, or exactly at it with every copy's episode running on into the next batch
+(:class:`SampledSource`)."""
+
+CONTINUING_NEEDS_LOCAL = ("batch-end: continue runs the copies' episodes on in this process; Ray workers do not keep "
+                          "them between batches (use backend local)")
+"""The refusal of ``batch_end = "continue"`` on a sampler that cannot carry episodes over (the Ray backend's)."""
 
 
 @dataclass
@@ -193,14 +199,15 @@ class SampledSource:
     (``paths``), each path reduced where it was sampled (``statistics``), or the latter wherever it applies
     (``auto``, :func:`resolve_gather`).
 
-    With ``batch_steps`` the batch is instead the fewest of the stream's paths 0, 1, 2, …, in order, with at least
-    that many steps in all (and at least 2 paths; :func:`steps_prefix`): which paths those are depends on the seed,
-    the key and θ alone, as every path does, so not on how many are sampled at once. They are sampled in pieces
+    With ``batch_steps`` (and ``batch_end = "whole"``, the default) the batch is instead the fewest of the stream's
+    paths 0, 1, 2, …, in order, with at least that many steps in all (and at least 2 paths; :func:`steps_prefix`):
+    which paths those are depends on the seed, the key and θ alone, as every path does, so not on how many are
+    sampled at once. They are sampled in pieces
     (``sampler.sample(…, first_path=…)``): two paths, then as many as their mean length says still fit; the steps
     of paths sampled beyond the batch are counted (:attr:`Evidence.discarded_steps`) but not used. Such batches
     keep their paths (the ``paths`` gather).
 
-    With ``batch_cut`` as well, the batch is exactly the first ``batch_steps`` steps of those paths
+    With ``batch_end = "cut"``, the batch is exactly the first ``batch_steps`` steps of those paths
     (:meth:`StepBatch.first_steps`), as TRPO's fixed rollouts of 2048 steps are: the path that reaches the count
     is cut there, not terminated, and continues by V at the observation it is cut at (so it needs ``truncation =
     bootstrap``). Its pieces are as many paths as twice the longest so far says fit in what is missing, each
@@ -210,7 +217,7 @@ class SampledSource:
     left out; ``horizon`` is the sampler's episode cap, which tells a path cut by the batch from one ended by the
     time limit.
 
-    With ``batch_continue`` instead, the copies' episodes run on across batches, as TRPO's and PPO's rollouts do:
+    With ``batch_end = "continue"``, the copies' episodes run on across batches, as TRPO's and PPO's rollouts do:
     each batch is exactly ``batch_steps`` env-steps, ``batch_steps / num_envs`` of every copy
     (:meth:`covariant.samplers.gym.VectorEnvSampler.sample_continuing`), its paths the pieces of episodes they
     stepped: the rest of an episode an earlier batch cut, whole episodes, and the piece the batch's end cuts, which
@@ -234,9 +241,8 @@ class SampledSource:
     seed: int
     gather: str = "auto"
     batch_steps: int | None = None
-    batch_cut: bool = False
+    batch_end: str = "whole"
     input_moments: tuple[int, NDArray[np.float64], NDArray[np.float64]] | None = None
-    batch_continue: bool = False
 
     _resolved: list[tuple[Any, str]] = field(default_factory=list, init=False, repr=False, compare=False)
 
@@ -260,19 +266,21 @@ class SampledSource:
             if self.gather == "statistics":
                 raise ValueError("gather: a batch measured in steps (batch-steps) keeps its paths; use 'paths' or "
                                  "'auto'")
-        if self.batch_cut:
+        if self.batch_end not in BATCH_ENDS:
+            raise ValueError(f"batch-end: unknown {self.batch_end!r} (choose from {', '.join(BATCH_ENDS)})")
+        if self.batch_end == "cut":
             if self.batch_steps is None:
-                raise ValueError("batch-cut: cuts a batch measured in steps; give batch-steps")
+                raise ValueError("batch-end: cut ends a batch measured in steps; give batch-steps")
             if self.reduction.settings.truncation != "bootstrap":
-                raise ValueError("batch-cut: the cut path continues by V at the observation it is cut at; needs "
+                raise ValueError("batch-end: cut continues the cut path by V at the observation it is cut at; needs "
                                  "truncation 'bootstrap'")
             horizon = getattr(self.sampler, "horizon", None)
             if horizon is None:
-                raise ValueError("batch-cut: needs a sampler with an episode cap (horizon)")
+                raise ValueError("batch-end: cut needs a sampler with an episode cap (horizon)")
             if self.batch_steps <= horizon:
-                raise ValueError(f"batch-cut: batch-steps ({self.batch_steps}) must exceed the horizon ({horizon}), "
-                                 "so that every batch holds a whole episode")
-        if self.batch_continue:
+                raise ValueError(f"batch-end: cut needs batch-steps ({self.batch_steps}) above the horizon "
+                                 f"({horizon}), so that every batch holds a whole episode")
+        if self.batch_end == "continue":
             self._check_continuing()
         if self.gather == "statistics":
             self.reduction.check_sums()
@@ -282,27 +290,26 @@ class SampledSource:
             self.input_moments = _checked_moments(self.input_moments)
 
     def _check_continuing(self) -> None:
-        """``batch_continue``'s refusals, each naming what stops it (class docstring)."""
+        """``batch_end = "continue"``'s refusals, each naming what stops it (class docstring)."""
         if self.batch_steps is None:
-            raise ValueError("batch-continue: runs episodes on across batches of a number of steps; give batch-steps")
-        if self.batch_cut:
-            raise ValueError("batch-continue: the batch's last episode runs on into the next batch; drop batch-cut, "
-                             "which ends it there")
+            raise ValueError("batch-end: continue runs episodes on across batches of a number of steps; give "
+                             "batch-steps")
         if self.reduction.settings.truncation != "bootstrap":
-            raise ValueError("batch-continue: the episode a batch's end cuts continues by V at the observation it is "
-                             "cut at; needs truncation 'bootstrap'")
+            raise ValueError("batch-end: continue cuts an episode at each batch's end, which continues by V at the "
+                             "observation it is cut at; needs truncation 'bootstrap'")
         if self.reduction.settings.metric == "algorithm1":
-            raise ValueError("batch-continue: the path metric (metric algorithm1) sums scores over whole episodes, "
-                             "and a batch holds pieces of them; use metric per-step")
+            raise ValueError("batch-end: continue makes batches of pieces of episodes, and the path metric (metric "
+                             "algorithm1) sums scores over whole episodes; use metric per-step")
         if not hasattr(self.sampler, "sample_continuing"):
             raise ValueError(CONTINUING_NEEDS_LOCAL)
         copies = int(self.sampler.num_envs)
         if self.batch_steps % copies:
-            raise ValueError(f"batch-continue: batch-steps ({self.batch_steps}) must be a multiple of num-envs "
+            raise ValueError(f"batch-end: continue needs batch-steps ({self.batch_steps}) a multiple of num-envs "
                              f"({copies}): every copy steps its share")
         if self.batch_steps // copies < self.sampler.horizon:
-            raise ValueError(f"batch-continue: batch-steps / num-envs ({self.batch_steps // copies}) must reach the "
-                             f"horizon ({self.sampler.horizon}), so that every batch ends an episode on every copy")
+            raise ValueError(f"batch-end: continue needs batch-steps / num-envs ({self.batch_steps // copies}) to "
+                             f"reach the horizon ({self.sampler.horizon}), so that every batch ends an episode on "
+                             "every copy")
 
     def input_scale(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """(m, s) the policy's inputs are standardised by now (:func:`covariant.value.moments_scale`)."""
@@ -319,14 +326,14 @@ class SampledSource:
         return policy.input_coordinates(*self.input_scale())  # type: ignore[no-any-return]
 
     def _sample_steps(self, policy: Any, theta: NDArray[np.float64], key: StreamKey) -> tuple[StepBatch, int]:
-        """The batch of at least ``batch_steps`` steps (exactly that many with ``batch_cut``; class docstring) and
-        the steps sampled beyond it."""
+        """The batch of at least ``batch_steps`` steps (exactly that many with ``batch_end = "cut"``; class
+        docstring) and the steps sampled beyond it."""
         assert self.batch_steps is not None
         parts: list[StepBatch] = []
         lengths = np.zeros(0, dtype=np.int64)
 
         def enough() -> bool:
-            if self.batch_cut:
+            if self.batch_end == "cut":
                 return int(lengths.sum()) >= self.batch_steps
             return steps_prefix(lengths, self.batch_steps) is not None
 
@@ -336,14 +343,14 @@ class SampledSource:
             # discards the same steps. A cut batch sizes its pieces by twice the longest path so far, so that a piece
             # seldom steps paths beyond the cut: the last piece is one path, stopped where the batch ends.
             missing = self.batch_steps - int(lengths.sum())
-            per_path = float(2 * lengths.max() if self.batch_cut else lengths.mean()) if lengths.size else 1.0
+            per_path = float(2 * lengths.max() if self.batch_end == "cut" else lengths.mean()) if lengths.size else 1.0
             need = 2 if not lengths.size else math.floor(missing / max(per_path, 1.0))
-            options = {"max_length": missing} if self.batch_cut else {}
+            options = {"max_length": missing} if self.batch_end == "cut" else {}
             part = self.sampler.sample(policy, theta, max(need, 1), key, first_path=lengths.size, **options)
             parts.append(part)
             lengths = np.concatenate([lengths, part.lengths.astype(np.int64)])
         whole = parts[0] if len(parts) == 1 else StepBatch.concatenate(parts)
-        if self.batch_cut:
+        if self.batch_end == "cut":
             batch = whole.first_steps(self.batch_steps)
             return batch, int(lengths.sum()) - batch.n_steps
         keep = steps_prefix(lengths, self.batch_steps)
@@ -364,7 +371,7 @@ class SampledSource:
         reduction, discarded = self.reduction, 0
         continued = None
         batch: StepBatch | PathSums
-        if self.batch_continue:
+        if self.batch_end == "continue":
             assert self.batch_steps is not None
             continued = self.sampler.sample_continuing(policy, theta, self.batch_steps // self.sampler.num_envs, key)
             batch = continued.batch
@@ -380,7 +387,7 @@ class SampledSource:
         if continued is not None:  # the episodes that ended, whole: their length, not the pieces'
             figures["mean_length"] = float(continued.episode_lengths.mean())
             figures["complete_episodes"] = int(continued.episode_returns.size)
-        complete = self._complete(batch) if self.batch_cut and isinstance(batch, StepBatch) else None
+        complete = self._complete(batch) if self.batch_end == "cut" and isinstance(batch, StepBatch) else None
         if complete is not None:
             figures["complete_episodes"] = int(complete.sum())
         values = batch.rewards if isinstance(batch, StepBatch) else batch.values

@@ -117,15 +117,15 @@ def parse_theta(value: Any, n_params: int, what: str, names: dict[str, Path] | N
 def _source(sampler: Any, settings: dict[str, Any], reduction: Reduction,
             input_moments: tuple[int, NDArray[np.float64], NDArray[np.float64]] | None = None) -> SampledSource:
     """The loop's source: ``sampler``, wrapped for Ray when asked (``input_moments``: policy-inputs normalised)."""
-    if settings["backend"] == "ray" and settings.get("batch-continue"):  # before Ray starts
+    if settings["backend"] == "ray" and settings.get("batch-end") == "continue":  # before Ray starts
         raise ValueError(CONTINUING_NEEDS_LOCAL)
     if settings["backend"] == "ray":
         from covariant.samplers.distributed import RaySampler
 
         sampler = RaySampler(sampler, workers=settings["workers"], address=settings["ray-address"])
     return SampledSource(sampler, reduction, settings["episodes"], settings["seed"], settings["gather"],
-                         settings.get("batch-steps"), bool(settings.get("batch-cut", False)), input_moments,
-                         bool(settings.get("batch-continue", False)))
+                         batch_steps=settings.get("batch-steps"), batch_end=settings.get("batch-end", "whole"),
+                         input_moments=input_moments)
 
 
 def _check_normalised_inputs(settings: dict[str, Any], kind: str) -> None:

@@ -59,6 +59,12 @@ class _Parser(argparse.ArgumentParser):
         super().__init__(*args, **kwargs)
 
     def error(self, message: str) -> NoReturn:
+        from covariant.config import RENAMED
+        if message.startswith("unrecognized arguments:"):
+            for flag in message.split(":", 1)[1].split():
+                if flag.startswith("--") and flag[2:] in RENAMED:
+                    name, value = RENAMED[flag[2:]]
+                    raise _UsageError(f"{flag}: replaced by --{name} {value}")
         raise _UsageError(message)
 
 

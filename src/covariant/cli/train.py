@@ -178,11 +178,12 @@ def _train_into(args: argparse.Namespace, console: Any, folder: Any, settings: d
     accepted = sum(bool(h.get("accepted")) for h in result.history)
     if settings.get("batch-steps") is None:
         batch = f"{settings['episodes']} episodes"
-    elif settings.get("batch-continue"):
+    elif settings.get("batch-end") == "continue":
         batch = f"batches of {settings['batch-steps']} steps (episodes run on)"
+    elif settings.get("batch-end") == "cut":
+        batch = f"batches of {settings['batch-steps']} steps (the last episode cut)"
     else:
-        batch = (f"batches of {settings['batch-steps']} steps (the last episode cut)" if settings.get("batch-cut")
-                 else f"batches of ≥ {settings['batch-steps']} steps")
+        batch = f"batches of ≥ {settings['batch-steps']} steps"
     console.print(f"[bold]{shown(label)}[/bold]: {settings['method']} gradient, step {settings['step']}, "
                   f"{len(result.history)} iterations × {batch} "
                   f"({last.get('total_steps', 0)} steps), {accepted} steps accepted")

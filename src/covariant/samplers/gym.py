@@ -364,7 +364,7 @@ class VectorEnvSampler(SamplerBase):
 
     def sample_continuing(self, policy: Any, theta: ArrayLike, steps_per_copy: int, key: StreamKey) -> ContinuedBatch:
         """``steps_per_copy`` steps of every copy under π_θ, each copy's episode running on from where the last call
-        left it (the rollouts of TRPO and PPO implementations: ``batch-continue``; :class:`ContinuedBatch`).
+        left it (the rollouts of TRPO and PPO implementations: ``batch-end continue``; :class:`ContinuedBatch`).
 
         Copy e reads its block of the keyed stream, L = 1 + S·(m + 1) uniforms at [e·L, (e+1)·L) for S =
         ``steps_per_copy``: one that seeds its reset if it runs no episode yet (the first call, or after
