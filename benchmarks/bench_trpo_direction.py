@@ -14,6 +14,9 @@ search direction and accepted step at chosen updates). For each, with ours' 64-6
   a truncation, as its buffer holds them), its critic's values, its episode starts, and V of the observation after
   the rollout's last step — against the advantages TRPO computed from them: their relative difference
   (:func:`rollout_advantages`).
+* ``critic_float32``, ``critic_float64`` (dumps that keep the critic's fit): ours' fit of V from TRPO's critic
+  weights and Adam state before its fit, on its λ-returns and in its minibatch orders, in either type, against the
+  weights and values TRPO's fit ended with (:func:`critic_fit`).
 * ``direction``: ours' CG on the per-step metric G = (1/N) Σ_t F(o_t) (the exact Gauss–Newton product) with damping
   0.1·d, 15 iterations, the iterate taken (TRPO's solve in ours' units, :func:`bench_deeprl.trpo_region`), against
   TRPO's direction s/d (TRPO's KL is a mean over the d action dimensions, so its H + 0.1 I is (G + 0.1·d I)/d and the
@@ -118,6 +121,70 @@ def rollout_advantages(rewards: np.ndarray, values: np.ndarray, starts: np.ndarr
     return out
 
 
+class RecordedOrders:
+    """Stands in for the fit's random generator: :meth:`permutation` hands out the minibatch orders TRPO's buffer
+    drew, one per pass, in turn (``covariant.value.NetworkValue.fit`` draws nothing else)."""
+
+    def __init__(self, orders: np.ndarray) -> None:
+        self._orders, self._next = [np.asarray(o, dtype=np.int64) for o in orders], 0
+
+    def permutation(self, n: int) -> np.ndarray:
+        if self._next >= len(self._orders) or self._orders[self._next].shape != (n,):
+            raise ValueError(f"critic_orders: the fit asked for pass {self._next + 1}'s order of {n} rows; the dump "
+                             f"has {len(self._orders)} orders of {self._orders[0].shape[0]} rows")
+        order = self._orders[self._next]
+        self._next += 1
+        return order
+
+
+def critic_fit(dump: Any, dtype: str) -> dict[str, float]:
+    """Ours' fit of V (``covariant.value.NetworkValue``: TRPO's critic settings — targets as they are, one Adam kept
+    for the run, inputs raw, V of the observation alone) from TRPO's critic weights and Adam state before its fit,
+    on its λ-returns, in its minibatch orders, with its learning rate, minibatch and Adam ε, in ``dtype``, against
+    the weights and values TRPO's fit ended with: how far apart the two ends are, relative to how far the fit moved
+    (``*_rel_diff``), and the largest difference of V on the batch relative to the largest change of V the fit made
+    (``values_rel_diff``)."""
+    import torch
+
+    from bench_deeprl import use_value_adam_eps
+    from covariant.value import NetworkValue
+
+    obs, returns = np.asarray(dump["observations"], np.float64), np.asarray(dump["returns"], np.float64)
+    orders = np.asarray(dump["critic_orders"])
+
+    def critic(weights: np.ndarray, moments: np.ndarray, steps: int) -> NetworkValue:
+        value = NetworkValue(obs.shape[1], (64, 64), epochs=orders.shape[0], learning_rate=float(dump["critic_lr"]),
+                             minibatch=int(dump["critic_batch_size"]), time_scale=None, dtype=dtype, targets="raw",
+                             adam="keep")
+        value.load_state_arrays({"weights": weights, "normalisation": np.array([0.0, 1.0]), "adam_moments": moments,
+                                 "adam_steps": np.array([float(steps)])})
+        return value
+
+    before, after = np.asarray(dump["critic_before"]), np.asarray(dump["critic_after"])
+    ours = critic(before, np.asarray(dump["adam_before"]), int(dump["adam_steps_before"]))
+    mask = np.ones((1, obs.shape[0]), dtype=bool)
+    base = torch.optim.Adam
+    use_value_adam_eps(float(dump["adam_eps"]))
+    try:
+        ours.fit(obs[None], returns[None], mask, RecordedOrders(orders))  # type: ignore[arg-type]
+    finally:
+        torch.optim.Adam = base
+    state = ours.state_arrays()
+    moved = float(np.linalg.norm(after - before))
+    trpo_values = critic(after, np.zeros((2, after.size)), 0).predict(obs[None], mask)[0]
+    start_values = critic(before, np.zeros((2, before.size)), 0).predict(obs[None], mask)[0]
+    ours_values = ours.predict(obs[None], mask)[0]
+    trpo_adam = np.asarray(dump["adam_after"])
+    return {"weights_rel_diff": float(np.linalg.norm(state["weights"] - after)) / moved,
+            "adam_first_rel_diff": float(np.linalg.norm(state["adam_moments"][0] - trpo_adam[0])
+                                         / np.linalg.norm(trpo_adam[0])),
+            "adam_steps_equal": bool(int(state["adam_steps"][0]) == int(dump["adam_steps_after"])),
+            "values_rel_diff": float(np.abs(ours_values - trpo_values).max()
+                                     / np.abs(trpo_values - start_values).max()),
+            "loss_ours": float(np.mean((ours_values - returns) ** 2)),
+            "loss_trpo": float(np.mean((trpo_values - returns) ** 2))}
+
+
 def compare(path: Path) -> dict[str, Any]:
     """One dumped update of TRPO's, recomputed (module docstring)."""
     from covariant.metric import PulledBackMetric
@@ -144,6 +211,9 @@ def compare(path: Path) -> dict[str, Any]:
                                       float(dump["gae_lambda"]))
             trpo_adv = dump["raw_advantages"]
             advantages_rel_diff = float(np.abs(ours - trpo_adv).max() / np.abs(trpo_adv).max())
+        critic = {}  # dumps made before the critic's fields have no fit to recompute
+        if "critic_orders" in dump.files:
+            critic = {f"critic_{dtype}": critic_fit(dump, dtype) for dtype in ("float32", "float64")}
     g = policy.score(theta, obs, acts).T @ adv / n_rows
     metric = policy.fisher_metric(theta, obs, np.full(n_rows, 1.0 / n_rows))
     ours_damping, length = damping * d, math.sqrt(2.0 * target * d)
@@ -167,7 +237,7 @@ def compare(path: Path) -> dict[str, Any]:
     steps = {"trpo": proposed, "trpo-accepted": accepted, "raw": ours_length(raw), "recipe": ours_length(recipe)}
     return {"update": update, "env_steps": env_steps, "action_dim": d, "batch": n_rows,
             "gradient_rel_diff": float(np.linalg.norm(g - trpo_g) / np.linalg.norm(trpo_g)),
-            **({} if advantages_rel_diff is None else {"advantages_rel_diff": advantages_rel_diff}),
+            **({} if advantages_rel_diff is None else {"advantages_rel_diff": advantages_rel_diff}), **critic,
             "direction_cosine": cosine(raw, trpo_s),
             "direction_rel_diff": float(np.linalg.norm(raw - trpo_s / d) / np.linalg.norm(trpo_s / d)),
             "damped_quadratic_rel_diff": abs(d * float(raw @ (metric.matvec(raw) + ours_damping * raw))
@@ -197,6 +267,9 @@ def main(argv: list[str]) -> None:
         rows.append(row)
         s = row["steps"]
         adv = f"advantages {row['advantages_rel_diff']:.1e}, " if "advantages_rel_diff" in row else ""
+        if "critic_float32" in row:
+            adv += (f"critic fit: weights {row['critic_float32']['weights_rel_diff']:.1e}, values "
+                    f"{row['critic_float32']['values_rel_diff']:.1e} (float32), ")
         print(f"update {row['update']:4d} ({row['env_steps']:7d} steps): {adv}g {row['gradient_rel_diff']:.1e}, "
               f"direction cos {row['direction_cosine']:.6f} rel {row['direction_rel_diff']:.1e}; float32 rel "
               f"{row['float32_rel_diff']:.1e}; nearest float64 iterate {row['nearest_iterations']} (rel "

@@ -170,3 +170,80 @@ def test_a_dump_with_its_rollout_reports_ours_advantages_against_trpos(tmp_path)
     assert bench_trpo_direction.compare(path)["advantages_rel_diff"] < 1e-12
     np.savez(path, **arrays, **rollout, raw_advantages=trpo + 0.01 * (np.arange(n) == 39))  # one step off
     assert bench_trpo_direction.compare(path)["advantages_rel_diff"] > 1e-3
+
+
+def _sb3_critic_fit(weights, moments, steps, obs, returns, orders, lr, eps, batch):
+    """sb3-contrib TRPO's critic fit written out: a 64-64 tanh network, torch's Adam over its parameters continued
+    from (moments, steps), one pass per order over minibatches of ``batch`` rows, F.mse_loss by autograd."""
+    net = torch.nn.Sequential(torch.nn.Linear(obs.shape[1], 64), torch.nn.Tanh(), torch.nn.Linear(64, 64),
+                              torch.nn.Tanh(), torch.nn.Linear(64, 1)).double()
+    params = list(net.parameters())
+    sizes = np.cumsum([0] + [p.numel() for p in params])
+    optimizer = torch.optim.Adam(params, lr=lr, eps=eps)
+    with torch.no_grad():
+        for p, lo, hi in zip(params, sizes[:-1], sizes[1:]):
+            p.copy_(torch.tensor(weights[lo:hi]).view(p.shape))
+            if steps:
+                optimizer.state[p] = {"step": torch.tensor(float(steps)),
+                                      "exp_avg": torch.tensor(moments[0, lo:hi]).view(p.shape),
+                                      "exp_avg_sq": torch.tensor(moments[1, lo:hi]).view(p.shape)}
+    x, y = torch.tensor(obs), torch.tensor(returns)
+    for order in orders:
+        for start in range(0, len(order), batch):
+            rows = torch.as_tensor(order[start:start + batch])
+            loss = torch.nn.functional.mse_loss(y[rows], net(x[rows]).flatten())
+            optimizer.zero_grad()
+            loss.backward()
+            optimizer.step()
+    flat = np.concatenate([p.detach().numpy().ravel() for p in params])
+    state = [optimizer.state[p] for p in params]
+    moments = np.stack([np.concatenate([s[k].numpy().ravel() for s in state]) for k in ("exp_avg", "exp_avg_sq")])
+    return flat, moments, int(state[0]["step"])
+
+
+def _with_critic(path, planted=False):
+    """Add a critic fit in sb3's layout to the dump at ``path``: a warmed-up Adam (one earlier pass), then three
+    passes; ``planted`` swaps two rows of the second pass's order in what the dump says TRPO drew."""
+    rng = np.random.default_rng(11)
+    with np.load(path) as dump:
+        arrays = {k: dump[k] for k in dump.files}
+    obs = arrays["observations"]
+    n, size = obs.shape[0], obs.shape[1] * 64 + 64 + 64 * 64 + 64 + 64 + 1
+    returns = obs @ [1.0, -0.5, 2.0] + np.sin(obs[:, 0]) + 3.0
+    start = rng.normal(size=size) * 0.1
+    before, adam_before, steps = _sb3_critic_fit(start, np.zeros((2, size)), 0, obs, returns, [rng.permutation(n)],
+                                                 1e-3, 1e-5, 16)
+    orders = np.stack([rng.permutation(n) for _ in range(3)])
+    after, adam_after, steps_after = _sb3_critic_fit(before, adam_before, steps, obs, returns, orders, 1e-3, 1e-5, 16)
+    if planted:
+        orders[1, [0, 40]] = orders[1, [40, 0]]
+    np.savez(path, **arrays, returns=returns, critic_before=before, critic_after=after, adam_before=adam_before,
+             adam_after=adam_after, adam_steps_before=steps, adam_steps_after=steps_after, critic_lr=1e-3,
+             adam_eps=1e-5, critic_batch_size=16, critic_orders=orders)
+
+
+def test_ours_critic_fit_from_trpos_start_ends_where_trpos_does(tmp_path):
+    path = tmp_path / "update-7.npz"
+    _trpo_dump(path)
+    _with_critic(path)
+    adam = torch.optim.Adam
+    row = bench_trpo_direction.compare(path)
+    assert torch.optim.Adam is adam  # the dump's ε was given to the fit's Adam alone
+    exact, rounded = row["critic_float64"], row["critic_float32"]
+    assert exact["adam_steps_equal"] and exact["weights_rel_diff"] < 1e-12 and exact["values_rel_diff"] < 1e-12
+    assert exact["adam_first_rel_diff"] < 1e-12
+    assert exact["loss_ours"] == pytest.approx(exact["loss_trpo"], rel=1e-9)
+    assert 1e-9 < rounded["weights_rel_diff"] < 1e-3 and rounded["values_rel_diff"] < 1e-3
+
+
+def test_a_critic_fit_in_other_orders_is_told_apart(tmp_path):
+    path = tmp_path / "update-7.npz"
+    _trpo_dump(path)
+    _with_critic(path, planted=True)
+    assert bench_trpo_direction.compare(path)["critic_float64"]["weights_rel_diff"] > 1e-4
+    with np.load(path) as dump:
+        orders = dump["critic_orders"]
+    recorded = bench_trpo_direction.RecordedOrders(orders[:1])
+    np.testing.assert_array_equal(recorded.permutation(96), orders[0])
+    with pytest.raises(ValueError, match="critic_orders: the fit asked for pass 2's order of 96 rows"):
+        recorded.permutation(96)

@@ -12,7 +12,12 @@ buffer's rewards (γ·V(terminal observation) added on a truncation), values, ep
 before normalising (``raw_advantages``), V after the rollout's last step and whether that step ended an episode
 (``last_value``, ``last_done``: what ``compute_returns_and_advantage`` was given), γ and λ. It also keeps the count,
 mean and sum of squared deviations of every observation of the rollouts so far, this one included (what covariant's
-``policy-inputs normalised`` standardises by, there with a random-action pilot's moments in front).
+``policy-inputs normalised`` standardises by, there with a random-action pilot's moments in front). For the critic's
+fit on the same data it keeps the buffer's λ-returns (``returns``, the fit's targets), the critic's weights before and
+after the update's fit (``critic_before``, ``critic_after``: flat, in covariant's ``mlp:64,64`` V order, each layer's
+weight then bias), Adam's state for them before and after (``adam_before``, ``adam_after``: the first and second moment
+estimates stacked; ``adam_steps_before``, ``adam_steps_after``), Adam's learning rate and ε, the minibatch size, and
+the minibatch orders of its passes (``critic_orders``: the permutations its buffer drew, one per pass).
 
 Run with the benchmark's sb3 venv (setup_sb3.sh); one ``update-K.npz`` per listed update in ``--out``, no pickle:
 
@@ -70,6 +75,19 @@ class DumpingTRPO(TRPO):
     def _actor(self):
         return [(name, p) for name, p in self.policy.named_parameters() if "value" not in name]
 
+    def _critic(self):
+        """The critic's weights, flat (sb3's order: its value branch's layers then ``value_net``, each weight then
+        bias, which is covariant's V order), and Adam's first and second moment estimates and step count for them
+        (zeros and 0 before Adam's first step)."""
+        params = [p for name, p in self.policy.named_parameters() if "value" in name]
+        state = self.policy.optimizer.state
+        weights = np.concatenate([p.detach().double().numpy().ravel() for p in params])
+        if not all(p in state for p in params):
+            return weights, np.zeros((2, weights.size)), 0
+        moments = np.stack([np.concatenate([state[p][k].detach().double().numpy().ravel() for p in params])
+                            for k in ("exp_avg", "exp_avg_sq")])
+        return weights, moments, int(state[params[0]]["step"])
+
     def train(self):
         buffer, index = self.rollout_buffer, self.count
         self.count += 1
@@ -82,12 +100,28 @@ class DumpingTRPO(TRPO):
                    ("rewards", "values", "episode_starts", "advantages")}
         advantages = torch.as_tensor(buffer.advantages.flatten())
         normalised = ((advantages - advantages.mean()) / (advantages.std() + 1e-8)).double().numpy()
+        returns = buffer.returns.flatten().astype(np.float64)
+        critic_before, adam_before, steps_before = self._critic()
         solver, self._captured = trpo_module.conjugate_gradient_solver, []
         trpo_module.conjugate_gradient_solver = self._capturing(solver)
+        permutation, orders = np.random.permutation, []
+
+        def recording(n):  # the buffer's minibatch orders: one for the policy's pass, then one per critic pass
+            order = permutation(n)
+            orders.append(np.asarray(order, dtype=np.int64).copy())
+            return order
+
+        np.random.permutation = recording
         try:
             super().train()
         finally:
             trpo_module.conjugate_gradient_solver = solver
+            np.random.permutation = permutation
+        if len(orders) != 1 + self.n_critic_updates:
+            raise RuntimeError(f"expected {1 + self.n_critic_updates} minibatch orders in TRPO's train, got "
+                               f"{len(orders)}")
+        critic_after, adam_after, steps_after = self._critic()
+        group = self.policy.optimizer.param_groups[0]
         direction, damped_quadratic, gradient = self._captured[0]
         after = {name: p.detach().double().numpy() for name, p in self._actor()}
         n, mean, m2 = self.moments
@@ -105,7 +139,12 @@ class DumpingTRPO(TRPO):
                  env_steps=np.int64(self.num_timesteps), rewards=rollout["rewards"], values=rollout["values"],
                  episode_starts=rollout["episode_starts"], raw_advantages=rollout["advantages"],
                  last_value=np.float64(self._last[0]), last_done=np.bool_(self._last[1]),
-                 gamma=np.float64(self.gamma), gae_lambda=np.float64(self.gae_lambda))
+                 gamma=np.float64(self.gamma), gae_lambda=np.float64(self.gae_lambda), returns=returns,
+                 critic_before=critic_before, critic_after=critic_after, adam_before=adam_before,
+                 adam_after=adam_after, adam_steps_before=np.int64(steps_before),
+                 adam_steps_after=np.int64(steps_after), critic_lr=np.float64(group["lr"]),
+                 adam_eps=np.float64(group["eps"]), critic_batch_size=np.int64(self.batch_size),
+                 critic_orders=np.stack(orders[1:]))
         return None
 
 
