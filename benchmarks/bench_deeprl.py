@@ -71,7 +71,8 @@ ratios), and every run with its curve (on Box actions also ``log_std``, the poli
 dimensions: ours' after each update, TRPO's of the policy that collected each rollout; with a learned V
 ``explained_variance``, 1 − Var(R − V)/Var(R) of the λ-returns R of each batch by the V fitted before it: ours'
 ``value_explained_variance``, TRPO's from its rollout buffer; for ours ``kl``, each accepted step's sampled KL,
-and ``backtracks``, how often each update's step was shrunk);
+and ``backtracks``, how often each update's step was shrunk; for TRPO ``line_search``, each update's trials and
+the last one's sampled KL, by sb3's measure: ``benchmarks/peers/sb3_trpo.py``);
 and one figure per task
 (median and min–max band over seeds of the return against env-steps) under ``--figures`` (default
 docs/deeprl/TASK.png).
@@ -519,7 +520,7 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
         data = child(peer_command(learner, task, seed, budget, args), args.threads)
     keep = ("train_steps", "seconds", "curve", "updates", "accepted", "diverged", "cg_iterations_median", "log_std",
             "explained_variance", "kl", "backtracks", "solver_damping", "settings", "torch_threads", "version",
-            "eval_returns", "float32_cg", "reverse_kl", "value_adam_eps")
+            "eval_returns", "float32_cg", "reverse_kl", "value_adam_eps", "line_search")
     row = {"task": task, "learner": learner, "seed": seed, "budget": budget, "cpu": cpu_model(),
            "final_return": final_return(data["curve"], budget), **{k: data[k] for k in keep if k in data}}
     if row.get("eval_returns"):

@@ -38,7 +38,7 @@ def test_each_copy_steps_one_unbroken_stream_of_episodes():
     features = run.parts.extra["features"]
     thetas = [theta0 + 0.3 * k for k in range(3)]
     batches = [sampler.sample_continuing(policy, thetas[k], S, StreamKey.for_iteration(4, k)) for k in range(3)]
-    ended: list[list[float]] = [[] for _ in batches]
+    ended: list[list[tuple[int, int, float]]] = [[] for _ in batches]  # (batch step, copy, whole return)
     cuts = 0
     for e in range(E):
         env = gymnasium.make("CartPole-v1", max_episode_steps=T)
@@ -64,7 +64,7 @@ def test_each_copy_steps_one_unbroken_stream_of_episodes():
                     if term or trunc:
                         assert last and bool(b.terminated[i]) == term
                         np.testing.assert_array_equal(b.final_observations[i], features(obs[None])[0])
-                        ended[k].append(so_far)
+                        ended[k].append((at + 1, e, so_far))
                         so_far = 0.0
                         obs, _ = env.reset(seed=int(u[2 + 2 * at] * 2.0**53))
                     elif last:  # cut by the batch's end: it runs on in the next batch
@@ -73,9 +73,36 @@ def test_each_copy_steps_one_unbroken_stream_of_episodes():
                         cuts += 1
     assert cuts == E * len(batches)
     for k, continued in enumerate(batches):
-        assert sorted(continued.episode_returns.tolist()) == sorted(ended[k]) and ended[k]
+        steps, copies, returns = zip(*sorted(ended[k]))  # in the order they ended: by step, then copy
+        assert continued.episode_returns.tolist() == list(returns) and ended[k]
+        assert continued.episode_steps.tolist() == list(steps) and continued.episode_copies.tolist() == list(copies)
         assert continued.batch.summary["truncated_episodes"] == int((continued.episode_lengths == T).sum())
     assert any((c.episode_returns > c.batch.rewards.sum(axis=1).max()).any() for c in batches[1:])  # spans batches
+
+
+def test_shares_of_the_copies_merge_into_the_whole_batch():
+    """What a Ray worker steps (``share``: a sampler of its own for copies [a, b), reading their blocks of the stream
+    from ``first_copy``), merged in copy order, is the batch of one sampler stepping every copy, batch after batch."""
+    from covariant.samplers.gym import ContinuedBatch
+
+    run = train(**dict(CONTINUE, num_envs=3, batch_steps=S * 3), iterations=0)
+    whole, policy, theta0 = run.parts.source.sampler, run.parts.policy, run.parts.theta0
+    shares = [(whole.share(1), 0), (whole.share(2), 1)]
+    try:
+        for k in range(3):
+            theta, key = theta0 + 0.3 * k, StreamKey.for_iteration(4, k)
+            want = whole.sample_continuing(policy, theta, S, key)
+            got = ContinuedBatch.merge([share.sample_continuing(policy, theta, S, key, first_copy=first)
+                                        for share, first in shares])
+            for name in ("observations", "actions", "rewards", "lengths", "terminated", "final_observations"):
+                assert getattr(got.batch, name).tobytes() == getattr(want.batch, name).tobytes(), name
+            assert got.batch.summary == want.batch.summary
+            for name in ("episode_returns", "episode_lengths", "episode_steps", "episode_copies"):
+                assert getattr(got, name).tobytes() == getattr(want, name).tobytes(), name
+            assert sorted(set(got.episode_copies.tolist())) == [0, 1, 2]  # every copy ended an episode
+    finally:
+        for share, _ in shares:
+            share.close()
 
 
 def test_the_loop_reports_the_whole_returns_and_a_run_repeats_to_the_bit():
@@ -102,7 +129,6 @@ def test_the_loop_reports_the_whole_returns_and_a_run_repeats_to_the_bit():
     (["--batch-end", "continue", "--batch-steps", "1200", "--truncation", "end"], "needs truncation 'bootstrap'"),
     (["--batch-end", "continue", "--batch-steps", "1201"], "batch-steps (1201) a multiple of num-envs (2)"),
     (["--batch-end", "continue", "--batch-steps", "600"], "batch-steps / num-envs (300) to reach the horizon (500)"),
-    (["--batch-end", "continue", "--batch-steps", "1200", "--backend", "ray"], "Ray workers do not keep them"),
     (["--batch-end", "continue", "--batch-steps", "1200", "--metric", "algorithm1"], "metric algorithm1"),
     (["--batch-end", "onward", "--batch-steps", "1200"], "'onward'"),
     (["--batch-continue", "--batch-steps", "1200"], "--batch-continue: replaced by --batch-end continue"),

@@ -229,6 +229,66 @@ def test_gymnasium_episodes_identical_on_any_split(cluster):
         inner.close()
 
 
+def _continuing_setup():
+    from covariant.gym.features import make_features
+    from covariant.policies import LinearSoftmaxFeaturePolicy
+    from covariant.samplers.gym import VectorEnvSampler
+
+    features = make_features("identity", 4, np.random.default_rng(0))
+    policy = LinearSoftmaxFeaturePolicy(features.n_features, 2)
+    thetas = [np.random.default_rng(k).normal(scale=0.5, size=policy.n_params) for k in range(3)]
+    return (lambda: VectorEnvSampler("CartPole-v1", features, num_envs=3, horizon=60)), policy, thetas
+
+
+def _assert_same_continued(a, b):
+    assert_same_batch(a.batch, b.batch, FIELDS[1:] + ("final_observations",))
+    assert a.batch.summary == b.batch.summary
+    for name in ("episode_returns", "episode_lengths", "episode_steps", "episode_copies"):
+        assert getattr(a, name).tobytes() == getattr(b, name).tobytes(), name
+
+
+def test_continuing_episodes_identical_on_any_split_and_refused_after_a_restart(cluster):
+    """batch-end continue on Ray: each worker keeps its share of the copies' environments between batches, and
+    three batches at three θ are the local sampler's, to the bit, for 1, 2 and 3 workers. A worker killed between
+    batches comes back without its episodes: the next batch is refused by name, not begun afresh."""
+    make, policy, thetas = _continuing_setup()
+    local = make()
+    try:
+        reference = [local.sample_continuing(policy, t, 70, StreamKey.for_iteration(2, k))
+                     for k, t in enumerate(thetas)]
+    finally:
+        local.close()
+    assert any(c.episode_returns.size for c in reference)
+    for workers in (1, 2, 3):
+        sampler = RaySampler(make(), workers=workers)
+        try:
+            for k, t in enumerate(thetas):
+                _assert_same_continued(reference[k], sampler.sample_continuing(policy, t, 70,
+                                                                               StreamKey.for_iteration(2, k)))
+        finally:
+            sampler.close()
+    sampler = RaySampler(make(), workers=2)
+    sampler.sample_continuing(policy, thetas[0], 70, StreamKey.for_iteration(2, 0))
+    ray.kill(sampler._used[1], no_restart=False)  # its process ends; Ray starts a new one
+    with pytest.raises(ValueError, match=r"the Ray worker of copies 1–2 has lost the episodes they ran on"):
+        sampler.sample_continuing(policy, thetas[1], 70, StreamKey.for_iteration(2, 1))
+    sampler.close()  # after close the episodes begin afresh, as the local sampler's do
+    again = sampler.sample_continuing(policy, thetas[0], 70, StreamKey.for_iteration(2, 0))
+    _assert_same_continued(reference[0], again)
+    sampler.close()
+
+
+def test_a_continuing_run_on_ray_equals_the_local_run(cluster):
+    pytest.importorskip("torch")
+    options = dict(env="CartPole-v1", policy="mlp:8", seed=4, baseline="value", value_function="mlp:8",
+                   gae_lambda=0.95, damping=0.1, step="backtracking:0.1", metric_scale="step", truncation="bootstrap",
+                   horizon=60, batch_steps=210, batch_end="continue", num_envs=3, iterations=3)
+    local = train(**options)
+    remote = train(**options, backend="ray", workers=2)
+    assert remote.theta.tobytes() == local.theta.tobytes()
+    assert comparable(remote.history) == comparable(local.history)
+
+
 # ---------------------------------------------------------------------------------------------------------------
 # Training
 # ---------------------------------------------------------------------------------------------------------------

@@ -14,7 +14,10 @@ policy's log σ that collected it, and ``explained_variance`` one point per roll
 on the earlier rollouts; sb3's own ``explained_variance``). With ``--evaluate N``, ``eval_returns``: the returns of N
 episodes of the final policy's mean actions (``bench_deeprl.mean_policy_returns``), played after ``learn``. Prints
 one JSON object; ``seconds`` is the wall time of ``learn`` alone (imports, the model's construction and the
-evaluation excluded).
+evaluation excluded). ``line_search`` has one point per update: the env-steps so far, the trials its line search
+made (1: the proposed step passed; ``line_search_max_iter`` trials may also mean none passed) and the sampled KL of
+the last one (sb3's measure, KL(new ‖ old) averaged over the steps and the action dimensions), counted by wrapping
+the ``kl_divergence`` TRPO's ``train`` calls (once for its gradient, once per trial); the numbers are not changed.
 """
 import argparse
 import json
@@ -27,6 +30,7 @@ import numpy as np
 import sb3_contrib
 import stable_baselines3
 import torch
+import sb3_contrib.trpo.trpo as trpo_module
 from sb3_contrib import TRPO
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.utils import explained_variance
@@ -73,6 +77,28 @@ class CurveCallback(BaseCallback):
         self.explained_variance.append([int(self.num_timesteps), None if not np.isfinite(ev) else float(ev)])
 
 
+def count_line_search(model):
+    """Record each update's line-search trials and last sampled KL (module docstring) into the returned list."""
+    kl_divergence, calls, points = trpo_module.kl_divergence, [], []
+
+    def counted(*args, **kwargs):
+        value = kl_divergence(*args, **kwargs)
+        calls.append(float(value.detach().mean()))
+        return value
+
+    trpo_module.kl_divergence = counted
+    train = model.train
+
+    def counted_train(*args, **kwargs):
+        calls.clear()
+        out = train(*args, **kwargs)
+        points.append([int(model.num_timesteps), len(calls) - 1, calls[-1] if len(calls) > 1 else None])
+        return out
+
+    model.train = counted_train
+    return points
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--env", required=True)
@@ -93,6 +119,7 @@ def main(argv=None):
     overrides = {} if args.gamma is None else {"gamma": args.gamma}
     model = TRPO("MlpPolicy", args.env, seed=args.seed, device="cpu", verbose=0, **overrides)
     cb = CurveCallback(reset_each_rollout=args.reset_each_rollout)
+    line_search = count_line_search(model)
     t0 = time.perf_counter()
     model.learn(total_timesteps=args.budget, callback=cb)
     seconds = time.perf_counter() - t0
@@ -106,9 +133,9 @@ def main(argv=None):
                       "gymnasium": gymnasium.__version__, "algorithm": "TRPO", "policy": "MlpPolicy (defaults)",
                       "env": args.env, "seed": args.seed, "train_steps": int(model.num_timesteps),
                       "seconds": seconds, "curve": cb.curve, **({"log_std": cb.log_std} if cb.log_std else {}),
-                      "explained_variance": cb.explained_variance, "settings": {"gamma": float(model.gamma),
-                                                                 **({"reset_each_rollout": True}
-                                                                    if args.reset_each_rollout else {})},
+                      "explained_variance": cb.explained_variance, "line_search": line_search,
+                      "settings": {"gamma": float(model.gamma),
+                                   **({"reset_each_rollout": True} if args.reset_each_rollout else {})},
                       "torch_threads": torch.get_num_threads(),
                       "python": sys.version.split()[0], **evaluation}))
 

@@ -47,7 +47,7 @@ from covariant.samplers.streams import VALUE_FIT, StreamKey
 from covariant.updates import Step, TrialOutcome, Update
 from covariant.value import merge_moments, moments_scale
 
-__all__ = ["BATCH_ENDS", "CONTINUING_NEEDS_LOCAL", "GATHERS", "Diverged", "Evidence", "LoopState", "RunResult",
+__all__ = ["BATCH_ENDS", "GATHERS", "Diverged", "Evidence", "LoopState", "RunResult",
            "SampledSource", "Source", "TrainState", "in_coordinates", "record_of", "resolve_gather", "run",
            "steps_prefix"]
 
@@ -188,9 +188,6 @@ BATCH_ENDS: tuple[str, ...] = ("whole", "cut", "continue")
 with that episode cut, or exactly at it with every copy's episode running on into the next batch
 (:class:`SampledSource`)."""
 
-CONTINUING_NEEDS_LOCAL = ("batch-end: continue runs the copies' episodes on in this process; Ray workers do not keep "
-                          "them between batches (use backend local)")
-"""The refusal of ``batch_end = "continue"`` on a sampler that cannot carry episodes over (the Ray backend's)."""
 
 
 @dataclass
@@ -224,8 +221,10 @@ class SampledSource:
     continues by V at the observation it is cut at (``truncation = bootstrap``) and runs on in the next batch. Each
     copy's share must reach the horizon, so every batch ends an episode on every copy; J is the mean return of the
     episodes that end in the batch, their steps in earlier batches included (figure ``complete_episodes``). The
-    carried episodes live in the sampler: not on Ray workers, not in checkpoints (a resumed run could not step them
-    on), and the numbers depend on ``num_envs``, as any rollout over copies does.
+    carried episodes live in the sampler's environments (on the Ray backend in the workers', each keeping its share
+    of the copies: :class:`~covariant.samplers.distributed.RaySampler`, the same numbers for any worker count), not
+    in checkpoints (a resumed run could not step them on), and the numbers depend on ``num_envs``, as any rollout
+    over copies does.
 
     With ``input_moments`` (the count, mean and sum of squared deviations of the policy's input rows so far: the
     pilot's at the start; ``policy-inputs normalised``) each batch's visited rows are merged into them before its
@@ -300,8 +299,9 @@ class SampledSource:
         if self.reduction.settings.metric == "algorithm1":
             raise ValueError("batch-end: continue makes batches of pieces of episodes, and the path metric (metric "
                              "algorithm1) sums scores over whole episodes; use metric per-step")
-        if not hasattr(self.sampler, "sample_continuing"):
-            raise ValueError(CONTINUING_NEEDS_LOCAL)
+        if not getattr(self.sampler, "continues_episodes", hasattr(self.sampler, "sample_continuing")):
+            raise ValueError("batch-end: continue needs environments that run on between batches; the sampler "
+                             f"{type(getattr(self.sampler, 'inner', self.sampler)).__name__} has none")
         copies = int(self.sampler.num_envs)
         if self.batch_steps % copies:
             raise ValueError(f"batch-end: continue needs batch-steps ({self.batch_steps}) a multiple of num-envs "

@@ -25,7 +25,7 @@ from numpy.typing import NDArray
 from covariant.config import option_default, parse_policy_spec, parse_step
 from covariant.estimators import EstimatorSettings, Reduction
 from covariant.io import read_json
-from covariant.loop import CONTINUING_NEEDS_LOCAL, LoopState, SampledSource
+from covariant.loop import LoopState, SampledSource
 from covariant.objectives import Objective, make_objective
 from covariant.samplers.streams import EVALUATION, FEATURES, NETWORK, OBSERVATION_PILOT, VALUE_NETWORK, StreamKey
 from covariant.updates import Update, make_direction, make_step_rule
@@ -117,8 +117,6 @@ def parse_theta(value: Any, n_params: int, what: str, names: dict[str, Path] | N
 def _source(sampler: Any, settings: dict[str, Any], reduction: Reduction,
             input_moments: tuple[int, NDArray[np.float64], NDArray[np.float64]] | None = None) -> SampledSource:
     """The loop's source: ``sampler``, wrapped for Ray when asked (``input_moments``: policy-inputs normalised)."""
-    if settings["backend"] == "ray" and settings.get("batch-end") == "continue":  # before Ray starts
-        raise ValueError(CONTINUING_NEEDS_LOCAL)
     if settings["backend"] == "ray":
         from covariant.samplers.distributed import RaySampler
 

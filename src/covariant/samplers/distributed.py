@@ -18,7 +18,16 @@ compiles its kernels — once); range j of every batch goes to actor j. Per call
    every per-path quantity is computed from that path alone, in a fixed order, and joined in order.
 
 An actor whose process dies is restarted by Ray and its call re-run (``max_retries``): it re-samples the same range
-from the same streams (its kept paths are gone), so the iteration completes with exactly the same numbers."""
+from the same streams (its kept paths are gone), so the iteration completes with exactly the same numbers.
+
+Episodes that run on across batches (``batch-end continue``, :meth:`RaySampler.sample_continuing`) split the copies
+instead: actor j keeps its own environments for copies [a, b) of the wrapped sampler's (a sampler of b − a copies,
+``share``), steps them from where its last batch left them, each copy on its block of the key's stream, and the driver
+merges the shares in copy order (:meth:`~covariant.samplers.gym.ContinuedBatch.merge`): bit-identical to the wrapped
+sampler stepping all its copies, for any number of workers, where a copy's draw does not depend on how many rows are
+computed with it (linear policies, categorical heads; a Gaussian network head's numpy forward pass rounds an odd
+number of rows otherwise: README, "Distributed sampling and checkpoints"). Those episodes live in the actors'
+processes; one that restarted has lost them, and its next batch is refused rather than begun afresh."""
 
 from __future__ import annotations
 
@@ -54,6 +63,7 @@ class _RangeWorker:
 
     def __init__(self) -> None:
         self._objects: dict[bytes, Any] = {}
+        self._shares: dict[tuple[bytes, int, int], Any] = {}  # (sampler's ref, first copy, copies) → its share
 
     def _fetch(self, ref: Any) -> Any:
         import ray
@@ -72,10 +82,31 @@ class _RangeWorker:
         sampler, policy = self._fetch(refs[0]), self._fetch(refs[1])
         return getattr(sampler, method)(policy, theta, n_paths=count, rng=key, first_path=first, **options)
 
+    def run_continuing(self, refs: list[Any], theta: NDArray[np.float64], steps_per_copy: int, key: StreamKey,
+                       first_copy: int, n_copies: int, carried: bool) -> Any:
+        """``steps_per_copy`` steps of copies [first_copy, first_copy + n_copies) of the sampler, on this actor's own
+        environments for them, their episodes running on from its last call (``carried``: the driver's word that
+        there was one; without it any episodes kept are dropped and new ones begun)."""
+        sampler, policy = self._fetch(refs[0]), self._fetch(refs[1])
+        slot = (refs[0].binary(), int(first_copy), int(n_copies))
+        share = self._shares.get(slot)
+        if carried and share is None:
+            raise ValueError(f"backend: the Ray worker of copies {first_copy}–{first_copy + n_copies - 1} has lost "
+                             "the episodes they ran on (its process restarted); batch-end continue cannot step "
+                             "them on")
+        if share is not None and not carried:
+            share.close()
+            share = None
+        if share is None:
+            share = self._shares[slot] = sampler.share(n_copies)
+        return share.sample_continuing(policy, theta, steps_per_copy, key, first_copy=first_copy)
+
     def forget(self, ref_ids: list[bytes]) -> None:
-        """Drop these objects (a closed wrapper's sampler, with its kept paths)."""
+        """Drop these objects (a closed wrapper's sampler, with its kept paths, and its shares' environments)."""
         for key in ref_ids:
             self._objects.pop(key, None)
+        for slot in [s for s in self._shares if s[0] in ref_ids]:
+            self._shares.pop(slot).close()
 
 
 _POOL: dict[str, Any] = {"connection": None, "actors": []}
@@ -159,6 +190,7 @@ class RaySampler:
         self._used: list[Any] = []  # the actors this wrapper has called
         self._policy: tuple[Any, Any] | None = None  # (policy object, its object reference)
         self._theta: tuple[bytes, Any] | None = None  # (θ's bytes, its object reference): the latest θ only
+        self._carried = False  # whether the actors' shares hold episodes from a last sample_continuing
 
     @property
     def keeps_paths(self) -> bool:
@@ -169,6 +201,16 @@ class RaySampler:
     def horizon(self) -> int | None:
         """The wrapped sampler's episode cap (None when it has none)."""
         return getattr(self.inner, "horizon", None)
+
+    @property
+    def num_envs(self) -> int:
+        """The wrapped sampler's copies (an AttributeError when it has none)."""
+        return int(self.inner.num_envs)
+
+    @property
+    def continues_episodes(self) -> bool:
+        """Whether the wrapped sampler can run episodes on across batches (:meth:`sample_continuing`)."""
+        return hasattr(self.inner, "sample_continuing")
 
     def check_policy(self, policy: Any) -> None:
         self.inner.check_policy(policy)
@@ -200,12 +242,38 @@ class RaySampler:
         first = check_count(first_path, "first_path", 0)
         futures = [actor.run_range.remote(method, refs, theta_ref, b - a, rng, first + a, options)
                    for actor, (a, b) in zip(actors, ranges)]
+        return self._get(futures)
+
+    def _get(self, futures: list[Any]) -> list[Any]:
         try:
-            return self._ray.get(futures)
+            return self._ray.get(futures)  # type: ignore[no-any-return]
         except self._ray.exceptions.RayError as exc:  # retries exhausted, cluster lost, covariant missing on a node
             cause = getattr(exc, "cause", None) or exc
             detail = re.sub(r"\x1b\[[0-9;]*m", "", " ".join(str(cause).split()))[:300]
             raise ValueError(f"backend: the Ray sampling tasks failed ({type(cause).__name__}: {detail})") from None
+
+    def sample_continuing(self, policy: Any, theta: ArrayLike, steps_per_copy: int, key: StreamKey) -> Any:
+        """As the wrapped sampler's ``sample_continuing``, its copies split over the workers, each stepping its
+        share on environments it keeps between batches (module docstring): the same batch for any ``workers``."""
+        from covariant.samplers.gym import ContinuedBatch
+
+        if not self.continues_episodes:
+            raise ValueError(f"batch-end: continue needs environments that run on between batches; the sampler "
+                             f"{type(self.inner).__name__} has none")
+        if not isinstance(key, StreamKey):
+            raise ValueError("key: continuing episodes read a keyed stream (StreamKey)")
+        self.inner.check_policy(policy)
+        ranges = split_paths(self.num_envs, self.workers)
+        actors = _actors(self._ray, len(ranges), self._max_retries)
+        if len(actors) > len(self._used):
+            self._used = actors
+        refs, theta_ref = [self._inner_ref, self._policy_ref(policy)], self._theta_ref(theta)
+        steps = check_count(steps_per_copy, "steps_per_copy")
+        futures = [actor.run_continuing.remote(refs, theta_ref, steps, key, a, b - a, self._carried)
+                   for actor, (a, b) in zip(actors, ranges)]
+        shares = self._get(futures)
+        self._carried = True
+        return ContinuedBatch.merge(shares)
 
     def sample(self, policy: Any, theta: ArrayLike, n_paths: int, rng: StreamKey, first_path: int = 0,
                max_length: int | None = None) -> StepBatch:
@@ -232,4 +300,4 @@ class RaySampler:
         ids = [self._inner_ref.binary()] + ([self._policy[1].binary()] if self._policy is not None else [])
         for actor in self._used:
             actor.forget.remote(ids)
-        self._used, self._policy = [], None
+        self._used, self._policy, self._carried = [], None, False

@@ -189,11 +189,28 @@ class ContinuedBatch:
     stepped (a piece that began in an earlier batch, whole episodes, and one the batch's end cut, not terminated, its
     final observation the one it was cut at); ``episode_returns`` and ``episode_lengths`` are the whole returns and
     lengths of the episodes that ended in this batch (their steps in earlier batches included), in the order they
-    ended (by step, then copy)."""
+    ended (by step, then copy): ``episode_steps`` the batch step each ended at (1 … steps per copy) and
+    ``episode_copies`` its copy (numbered in the whole batch's copies: :meth:`VectorEnvSampler.sample_continuing`'s
+    ``first_copy`` on), by which the shares of several samplers merge in that order (:meth:`merge`)."""
 
     batch: StepBatch
     episode_returns: NDArray[np.float64]
     episode_lengths: NDArray[np.int64]
+    episode_steps: NDArray[np.int64]
+    episode_copies: NDArray[np.int64]
+
+    @staticmethod
+    def merge(shares: list[ContinuedBatch]) -> ContinuedBatch:
+        """The batch of consecutive copies stepped in ``shares`` (in copy order), as one sampler stepping them all
+        would give it: the pieces in copy order, the ended episodes by step, then copy."""
+        if len(shares) == 1:
+            return shares[0]
+        steps = np.concatenate([s.episode_steps for s in shares])
+        copies = np.concatenate([s.episode_copies for s in shares])
+        order = np.lexsort((copies, steps))
+        batch = StepBatch.concatenate([s.batch for s in shares])  # padded to the widest piece; summaries added
+        return ContinuedBatch(batch, np.concatenate([s.episode_returns for s in shares])[order],
+                              np.concatenate([s.episode_lengths for s in shares])[order], steps[order], copies[order])
 
 
 class VectorEnvSampler(SamplerBase):
@@ -362,11 +379,14 @@ class VectorEnvSampler(SamplerBase):
                          summary={"truncated_episodes": int((~terminated & (lengths < stop)).sum())},
                          final_observations=final_buf)
 
-    def sample_continuing(self, policy: Any, theta: ArrayLike, steps_per_copy: int, key: StreamKey) -> ContinuedBatch:
+    def sample_continuing(self, policy: Any, theta: ArrayLike, steps_per_copy: int, key: StreamKey,
+                          first_copy: int = 0) -> ContinuedBatch:
         """``steps_per_copy`` steps of every copy under π_θ, each copy's episode running on from where the last call
         left it (the rollouts of TRPO and PPO implementations: ``batch-end continue``; :class:`ContinuedBatch`).
 
-        Copy e reads its block of the keyed stream, L = 1 + S·(m + 1) uniforms at [e·L, (e+1)·L) for S =
+        Copy e is copy c = ``first_copy`` + e of the batch (a Ray worker's share of the copies starts there:
+        :class:`~covariant.samplers.distributed.RaySampler`) and reads its block of the keyed stream,
+        L = 1 + S·(m + 1) uniforms at [c·L, (c+1)·L) for S =
         ``steps_per_copy``: one that seeds its reset if it runs no episode yet (the first call, or after
         :meth:`close`), then per step m for the action draw and one that seeds the reset if the episode ends at that
         step. A batch is then a function of the seed, the key and the episodes carried in: the same for the same
@@ -382,12 +402,10 @@ class VectorEnvSampler(SamplerBase):
             raise ValueError("key: continuing episodes read a keyed stream (StreamKey)")
         self.check_policy(policy)
         draw = policy.bind_sampler(check_theta(theta, policy.n_params))
+        first = check_count(first_copy, "first_copy", 0)
         T, E, m, k = self.horizon, self.num_envs, self.uniforms_per_step, self.features.n_features
         L = 1 + S * (m + 1)
-        stream = UniformStream(key)
-        stream.preload(E * L)
-        block = stream.read(0, E * L).reshape(E, L)
-        stream.finish(E * L)
+        block = UniformStream(key).read(first * L, E * L).reshape(E, L)
         steps = block[:, 1:].reshape(E, S, m + 1)
         rows, everyone = np.arange(E), np.ones(E, dtype=bool)
         carry = self._carry
@@ -404,6 +422,7 @@ class VectorEnvSampler(SamplerBase):
         finals: list[list[NDArray[np.float64]]] = [[] for _ in range(E)]
         ended_returns: list[float] = []
         ended_lengths: list[int] = []
+        ended_at: list[tuple[int, int]] = []  # (batch step, copy of the whole batch)
         ended_terminated = 0
         for j in range(S):
             obs = copies.obs
@@ -430,6 +449,7 @@ class VectorEnvSampler(SamplerBase):
                 finals[e].append(last[e])
                 ended_returns.append(float(so_far[e]))
                 ended_lengths.append(int(elapsed[e]))
+                ended_at.append((j + 1, first + int(e)))
                 ended_terminated += bool(term[e])
                 so_far[e], elapsed[e] = 0.0, 0
                 seeds[e] = int(steps[e, j, m] * 2.0**53)
@@ -458,8 +478,15 @@ class VectorEnvSampler(SamplerBase):
         batch = StepBatch(observations=feat_buf, actions=act_buf, rewards=rew_buf, lengths=lengths,
                           terminated=terminated_buf, final_observations=final_buf,
                           summary={"truncated_episodes": int(len(ended_lengths) - ended_terminated)})
+        at = np.asarray(ended_at, dtype=np.int64).reshape(-1, 2)
         return ContinuedBatch(batch, np.asarray(ended_returns, dtype=np.float64),
-                              np.asarray(ended_lengths, dtype=np.int64))
+                              np.asarray(ended_lengths, dtype=np.int64), at[:, 0].copy(), at[:, 1].copy())
+
+    def share(self, num_envs: int) -> VectorEnvSampler:
+        """A sampler of the same environment, features and horizon with ``num_envs`` copies of its own: a Ray
+        worker's share of this one's copies for :meth:`sample_continuing` (``first_copy``)."""
+        return VectorEnvSampler(self.env_id, self.features, num_envs=num_envs, horizon=self.horizon,
+                                env_kwargs=self.env_kwargs)
 
 
 @dataclass
