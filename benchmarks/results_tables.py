@@ -391,6 +391,17 @@ TABLES: dict[str, TableSpec] = {
         Column("local / this (medians)", lambda r: r["speedup_median"], lambda v: f"×{v:.2f}"),
         Column("per repeat", lambda r: (r["ratio_min"], r["ratio_max"]), lambda v: f"×{v[0]:.2f}–{v[1]:.2f}"),
     )),
+    "ray-continuing": TableSpec("ray_continuing.json", (
+        Column("policy", lambda r: r["policy"], align="left"),
+        Column("copies", lambda r: r["copies"]),
+        Column("backend", lambda r: r["backend"], align="left"),
+        Column("median [ms/batch]", lambda r: 1e3 * r["median_s"], _num(".0f")),
+        Column("env-steps/s (median)", lambda r: r["steps_per_s"], _num(",.0f")),
+        Column("local / this: median (per round)",
+               lambda r: (r["local_over_this_median"], r["local_over_this_min"], r["local_over_this_max"]),
+               lambda v: f"×{v[0]:.2f} ({v[1]:.2f}–{v[2]:.2f})"),
+        Column("batches = local's, to the bit", lambda r: r["identical"], lambda v: "yes" if v else "no"),
+    )),
     "env-floor": TableSpec("env_floor.json", (
         Column("task", lambda r: r["task"], align="left"),
         Column("env-steps", lambda r: r["budget"], lambda v: f"{v:,}".replace(",", " ")),
