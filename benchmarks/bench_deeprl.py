@@ -607,6 +607,22 @@ def parse_skip(entries: list[str], sources: list[str]) -> dict[str, set[tuple[st
     return out
 
 
+def current_settings(settings: Any) -> Any:
+    """A run's recorded settings with the switches that one option later replaced under that option
+    (``covariant.config.RENAMED``: ``batch_cut`` and ``batch_continue`` became ``batch_end`` on 2026-12-25; a true
+    switch gives its value, a false one is dropped), so that runs recorded before the rename gather with runs of the
+    same configuration after it."""
+    if not isinstance(settings, dict):
+        return settings
+    from covariant.config import RENAMED
+
+    out = dict(settings)
+    for old, (name, value) in RENAMED.items():
+        if old.replace("-", "_") in out and out.pop(old.replace("-", "_")):
+            out[name.replace("-", "_")] = value
+    return out
+
+
 def check_gathered(runs: list[dict[str, Any]]) -> None:
     """The runs of one task and learner must be distinct seeds with the same settings (a row summarises one
     configuration); a ValueError naming the first clash otherwise (leave superseded runs out with ``--skip``)."""
@@ -642,8 +658,9 @@ def gather(args: argparse.Namespace) -> None:
         left_out = skip.get(source, set())
         metas.append({**data["meta"], **({"left_out": sorted(f"{t}:{ln}" for t, ln in left_out)} if left_out else {})})
         cpu = source_cpu(data["meta"])
-        runs += [{**run, "cpu": run.get("cpu", cpu)} for row in data["rows"] for run in row["runs"]
-                 if (run["task"], run["learner"]) not in left_out]
+        runs += [{**run, "cpu": run.get("cpu", cpu), **({"settings": current_settings(run["settings"])}
+                                                         if "settings" in run else {})}
+                 for row in data["rows"] for run in row["runs"] if (run["task"], run["learner"]) not in left_out]
     check_gathered(runs)
     tasks = [t for t in TASKS if any(r["task"] == t for r in runs)]
     learners = [name for name in LEARNERS if any(r["learner"] == name for r in runs)]

@@ -219,6 +219,25 @@ def test_gathering_pieces_refuses_mixed_settings_unless_the_superseded_runs_are_
             bench_deeprl.parse_skip([bad], [old, new])
 
 
+def test_runs_recorded_with_the_old_batch_switches_gather_with_batch_end(tmp_path):
+    """A run recorded before batch-end replaced batch_cut and batch_continue gathers with a run of the same
+    configuration after it (its settings read under the new option); a false switch is dropped."""
+    assert bench_deeprl.current_settings({"batch_continue": True, "tol": 1e-10}) == {"batch_end": "continue",
+                                                                                   "tol": 1e-10}
+    assert bench_deeprl.current_settings({"batch_cut": False, "tol": 1}) == {"tol": 1}
+    assert bench_deeprl.current_settings(None) is None
+    paths = []
+    for seed, settings in ((0, {"batch_continue": True, "tol": 1e-10}), (1, {"batch_end": "continue", "tol": 1e-10})):
+        run = {"task": "Swimmer-v5", "learner": "covariant-mlp", "seed": seed, "budget": 10, "final_return": 1.0,
+               "seconds": 1.0, "curve": [[10, 1.0, 1]], "settings": settings}
+        paths.append(tmp_path / f"p{seed}.json")
+        paths[-1].write_text(json.dumps({"meta": {"final_return": "x"}, "rows": [{"runs": [run]}]}))
+    out = tmp_path / "all.json"
+    bench_deeprl.main(["--from", *map(str, paths), "--out", str(out), "--figures", str(tmp_path / "fig")])
+    runs = json.loads(out.read_text())["rows"][0]["runs"]
+    assert [r["settings"] for r in runs] == [{"batch_end": "continue", "tol": 1e-10}] * 2
+
+
 @pytest.mark.parametrize("argv", [
     [],
     ["--batch-steps", "2048", "--batch-end", "cut", "--network-dtype", "float32", "--value-lr", "3e-4",
