@@ -614,13 +614,10 @@ def current_settings(settings: Any) -> Any:
     same configuration after it."""
     if not isinstance(settings, dict):
         return settings
-    from covariant.config import RENAMED
+    from covariant.config import renamed_settings
 
-    out = dict(settings)
-    for old, (name, value) in RENAMED.items():
-        if old.replace("-", "_") in out and out.pop(old.replace("-", "_")):
-            out[name.replace("-", "_")] = value
-    return out
+    dashed = renamed_settings({k.replace("_", "-"): v for k, v in settings.items()})  # the options' spelling
+    return {k.replace("-", "_"): v for k, v in dashed.items()}
 
 
 def check_gathered(runs: list[dict[str, Any]]) -> None:

@@ -90,15 +90,14 @@ class _RangeWorker:
         sampler, policy = self._fetch(refs[0]), self._fetch(refs[1])
         slot = (refs[0].binary(), int(first_copy), int(n_copies))
         share = self._shares.get(slot)
-        if carried and share is None:
-            raise ValueError(f"backend: the Ray worker of copies {first_copy}–{first_copy + n_copies - 1} has lost "
-                             "the episodes they ran on (its process restarted); batch-end continue cannot step "
-                             "them on")
-        if share is not None and not carried:
-            share.close()
-            share = None
         if share is None:
+            if carried:
+                raise ValueError(f"backend: the Ray worker of copies {first_copy}–{first_copy + n_copies - 1} has "
+                                 "lost the episodes they ran on (its process restarted); batch-end continue cannot "
+                                 "step them on")
             share = self._shares[slot] = sampler.share(n_copies)
+        elif not carried:
+            share.close()  # new episodes: its environments are made afresh on first use
         return share.sample_continuing(policy, theta, steps_per_copy, key, first_copy=first_copy)
 
     def forget(self, ref_ids: list[bytes]) -> None:
