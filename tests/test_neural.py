@@ -220,6 +220,26 @@ def test_the_samplers_numpy_forward_is_the_torch_forward(activation, dtype, head
         policy.bind_sampler(theta)(np.full((2, 4), np.nan), u[0, :2])
 
 
+@pytest.mark.parametrize("dtype", ["float64", "float32"])
+def test_a_rows_draw_does_not_depend_on_the_rows_drawn_with_it(dtype):
+    """A row's h(θ, x) — so its Gaussian draw — is the same bits alone, beside any other rows and at any place
+    among them: a run's actions do not depend on how many copies are stepped together (docs/distributed.md). One
+    BLAS product over all the rows rounds a lone row (gemv) and the odd last row unlike the others, which this fails
+    on; the forward pass itself is checked against torch's above."""
+    head = GaussianHead(3, init_log_std=-0.5)
+    policy = TorchPolicy(MLP(11, (64, 64), head.n_outputs, "tanh"), head, 11, dtype=dtype)
+    rng = np.random.default_rng(4)
+    theta = policy.initial_theta() + 0.3 * rng.standard_normal(policy.n_params)
+    x = rng.standard_normal((9, 11))
+    u = rng.random((9, 3))
+    draw = policy.bind_sampler(theta)
+    alone = np.concatenate([draw(x[i:i + 1], u[i:i + 1]) for i in range(9)])
+    for n in (2, 3, 4, 5, 8, 9):
+        order = rng.permutation(9)[:n]
+        together = draw(x[order], u[order])
+        assert together.tobytes() == alone[order].tobytes(), n
+
+
 def test_float32_policy_agrees_with_float64():
     policy64, theta = make_mlp_policy(4, True, 2, (8, 8), seed=3)
     policy32 = TorchPolicy(policy64.module, policy64.head, 4, dtype="float32")

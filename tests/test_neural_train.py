@@ -105,6 +105,18 @@ def test_cli_pendulum_gaussian_mlp(tmp_path, capsys):
     assert json.loads((out / "policy.json").read_text())["init_log_std"] == -0.5
 
 
+def test_a_gaussian_network_run_is_the_same_for_any_number_of_copies():
+    """The copies stepped together (num-envs) do not change a run's episodes: with a Gaussian network head the
+    draws are computed row by row to the same bits for 1, 2 and 3 copies (``MLP.array_forward``), so the estimates,
+    the steps and θ repeat to the bit."""
+    options = dict(env="Pendulum-v1", policy="mlp:16", horizon=30, episodes=3, seed=7, iterations=2,
+                   step="backtracking:0.05")
+    runs = [train(**options, num_envs=E) for E in (1, 2, 3)]
+    for run in runs[1:]:
+        assert run.theta.tobytes() == runs[0].theta.tobytes()
+        assert comparable(run.history) == comparable(runs[0].history)
+
+
 def test_a_float32_run_follows_the_float64_run_and_repeats_itself(tmp_path):
     """``network-dtype float32`` (policy and V): the first iteration — the same episodes, since the actions differ
     from float64's only by rounding — gives the float64 run's estimate and gradient to float32's precision; CG meets

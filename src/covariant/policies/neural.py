@@ -278,17 +278,24 @@ class MLP(torch.nn.Module):
     def array_forward(self, params: dict[str, Tensor]) -> Callable[[NDArray[Any]], NDArray[Any]]:
         """x ↦ the forward pass at ``params`` in numpy, in the parameters' dtype: the same function as :meth:`apply`
         (equal to it up to rounding, ~1e-16), for the sampler's per-step draws, where torch's per-operation overhead
-        is about ten times a small network's arithmetic on a few rows."""
+        is about ten times a small network's arithmetic on a few rows.
+
+        Each row's output is the same bits whatever rows it is computed with, so a run does not depend on how many
+        copies are stepped together (``num-envs``, ``workers``; docs/distributed.md). One product ``x @ W`` over all
+        rows does not give that: BLAS rounds a row of a one-row product (gemv), and the odd last row of a larger
+        one, unlike the rows of an even-row product. Here every row is carried as a pair of equal rows, a stack of
+        two-row products (one gemm per row), and the first of each pair is returned."""
         act, L = ARRAY_ACTIVATIONS[self.activation], len(self.layers)
         layers = [(params[f"layers.{i}.weight"].detach().numpy().T.copy(),
                    params[f"layers.{i}.bias"].detach().numpy().copy()) for i in range(L)]
 
         def forward(x: NDArray[Any]) -> NDArray[Any]:
+            pairs = np.repeat(np.asarray(x)[..., None, :], 2, axis=-2)
             for i, (W, b) in enumerate(layers):
-                x = x @ W + b
+                pairs = pairs @ W + b
                 if i + 1 < L:
-                    x = act(x)
-            return x
+                    pairs = act(pairs)
+            return pairs[..., 0, :]
 
         return forward
 
