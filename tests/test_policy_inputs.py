@@ -160,13 +160,11 @@ def test_a_run_with_normalised_policy_inputs_resumes_bit_identical(tmp_path):
 
 
 def test_a_run_with_normalised_policy_inputs_gives_the_same_numbers_on_ray_workers():
-    """The moments are the driver's (the source's); the workers sample θ as they do for any run. (CartPole: a
-    Gaussian network's actions carry the rounding of its forward pass, whose BLAS kernel depends on how many rows a
-    worker evaluates at once, so Pendulum's Ray runs match local ones to ~1e-12, not to the bit, with raw inputs
-    too.)"""
+    """The moments are the driver's (the source's); the workers sample θ as they do for any run. Pendulum's Gaussian
+    network on two workers of three episodes (copies 2 and 1) is the local run of three copies to the bit: a row's
+    draw does not depend on the rows computed with it (``MLP.array_forward``)."""
     pytest.importorskip("ray")
-    options = dict(env="CartPole-v1", policy="mlp:8", horizon=30, episodes=4, num_envs=2, seed=5, damping=0.1,
-                   iterations=3, policy_inputs="normalised")
+    options = dict(PENDULUM, iterations=3, policy_inputs="normalised")
     assert_ray_matches(options, train(**options))
 
 

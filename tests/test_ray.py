@@ -278,6 +278,28 @@ def test_continuing_episodes_identical_on_any_split_and_refused_after_a_restart(
     sampler.close()
 
 
+def test_a_sampler_without_continuing_episodes_is_refused_alike_on_ray_and_in_the_loop(cluster):
+    """A finite model's sampler has no environments to run on: ``RaySampler.sample_continuing`` called from the
+    library and the loop's up-front check (``SampledSource``) refuse it in the same line, naming the wrapped
+    sampler."""
+    from covariant.loop import SampledSource
+
+    model, policy, theta = setup(0, False)
+    objective = make_objective("finite", horizon=20)
+    reduction = Reduction(objective, EstimatorSettings(baseline="value", truncation="bootstrap"))
+    message = ("batch-end: continue needs environments that run on between batches; the sampler "
+               "FiniteModelSampler has none")
+    sampler = RaySampler(FiniteModelSampler(model, 20, objective.continuation()), workers=2)
+    try:
+        with pytest.raises(ValueError) as direct:
+            sampler.sample_continuing(policy, theta, 40, StreamKey.for_iteration(0, 0))
+        with pytest.raises(ValueError) as loop:
+            SampledSource(sampler, reduction, 2, 0, batch_steps=40, batch_end="continue")
+    finally:
+        sampler.close()
+    assert str(direct.value) == str(loop.value) == message
+
+
 def test_a_continuing_run_on_ray_equals_the_local_run(cluster):
     pytest.importorskip("torch")
     options = dict(env="CartPole-v1", policy="mlp:8", seed=4, baseline="value", value_function="mlp:8",

@@ -43,6 +43,7 @@ from covariant.estimators import (Estimate, Reduction, estimate, exact_fisher_ro
                                   trial_outcomes, trial_terms)
 from covariant.metric import LinearCoordinates, Metric, PulledBackMetric
 from covariant.policies.base import check_theta
+from covariant.samplers.base import no_continuing_episodes
 from covariant.samplers.streams import VALUE_FIT, StreamKey
 from covariant.updates import Step, TrialOutcome, Update
 from covariant.value import merge_moments, moments_scale
@@ -300,8 +301,7 @@ class SampledSource:
             raise ValueError("batch-end: continue makes batches of pieces of episodes, and the path metric (metric "
                              "algorithm1) sums scores over whole episodes; use metric per-step")
         if not getattr(self.sampler, "continues_episodes", hasattr(self.sampler, "sample_continuing")):
-            raise ValueError("batch-end: continue needs environments that run on between batches; the sampler "
-                             f"{type(getattr(self.sampler, 'inner', self.sampler)).__name__} has none")
+            raise ValueError(no_continuing_episodes(self.sampler))
         copies = int(self.sampler.num_envs)
         if self.batch_steps % copies:
             raise ValueError(f"batch-end: continue needs batch-steps ({self.batch_steps}) a multiple of num-envs "

@@ -18,7 +18,16 @@ from covariant.batch import PathSums, StepBatch, TrialSums
 from covariant.estimators import Reduction, reduce_steps, trial_terms
 from covariant.samplers.streams import StreamKey
 
-__all__ = ["Sampler", "SamplerBase"]
+__all__ = ["Sampler", "SamplerBase", "no_continuing_episodes"]
+
+
+def no_continuing_episodes(sampler: Any) -> str:
+    """The one-line refusal of ``batch-end continue`` for a sampler whose environments do not run on between
+    batches (no ``sample_continuing``): the loop's up-front check and a direct library call to
+    :meth:`~covariant.samplers.distributed.RaySampler.sample_continuing` say it alike."""
+    inner = getattr(sampler, "inner", sampler)
+    return (f"batch-end: continue needs environments that run on between batches; the sampler "
+            f"{type(inner).__name__} has none")
 
 
 @runtime_checkable

@@ -24,9 +24,8 @@ Episodes that run on across batches (``batch-end continue``, :meth:`RaySampler.s
 instead: actor j keeps its own environments for copies [a, b) of the wrapped sampler's (a sampler of b − a copies,
 ``share``), steps them from where its last batch left them, each copy on its block of the key's stream, and the driver
 merges the shares in copy order (:meth:`~covariant.samplers.gym.ContinuedBatch.merge`): bit-identical to the wrapped
-sampler stepping all its copies, for any number of workers, where a copy's draw does not depend on how many rows are
-computed with it (linear policies, categorical heads; a Gaussian network head's numpy forward pass rounds an odd
-number of rows otherwise: README, "Distributed sampling and checkpoints"). Those episodes live in the actors'
+sampler stepping all its copies, for any number of workers: no copy's draw depends on how many rows are computed
+with it (a network's forward pass takes each row by itself, ``MLP.array_forward``). Those episodes live in the actors'
 processes; one that restarted has lost them, and its next batch is refused rather than begun afresh."""
 
 from __future__ import annotations
@@ -41,6 +40,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from covariant.batch import PathSums, StepBatch, TrialSums
 from covariant.estimators import Reduction
+from covariant.samplers.base import no_continuing_episodes
 from covariant.samplers.streams import StreamKey, check_count
 
 __all__ = ["RaySampler", "connect_ray", "split_paths"]
@@ -257,8 +257,7 @@ class RaySampler:
         from covariant.samplers.gym import ContinuedBatch
 
         if not self.continues_episodes:
-            raise ValueError(f"batch-end: continue needs environments that run on between batches; the sampler "
-                             f"{type(self.inner).__name__} has none")
+            raise ValueError(no_continuing_episodes(self.inner))
         if not isinstance(key, StreamKey):
             raise ValueError("key: continuing episodes read a keyed stream (StreamKey)")
         self.inner.check_policy(policy)
