@@ -76,7 +76,8 @@ def test_save_writes_theta_once(tmp_path, policy):
 def test_learn_with_batch_end_continue_runs_episodes_on_across_calls(tmp_path):
     """With batch_end="continue" the copies' episodes run on from one learn call into the next, so two calls are one run
     of their iterations, bit for bit; after close() (a with block's end) a call starts new episodes and parts from
-    it; a saved agent of that kind predicts but refuses to learn on, by name."""
+    it; a saved agent holds the episodes (its copies' environment states), so loaded it learns on as one run; one
+    saved without them (as before 2026-12-25) predicts but refuses to learn on, by name."""
     pytest.importorskip("torch")
     options = dict(policy="mlp:8", seed=6, num_envs=2, horizon=60, batch_steps=160, batch_end="continue",
                    truncation="bootstrap", baseline="value", value_function="mlp:8", step="backtracking:0.1",
@@ -97,5 +98,14 @@ def test_learn_with_batch_end_continue_runs_episodes_on_across_calls(tmp_path):
     assert restarted.theta.tobytes() != one_run.theta.tobytes()
     loaded = Agent.load(folder)
     assert loaded.predict(np.zeros(4), deterministic=True)[0] == agent.predict(np.zeros(4), deterministic=True)[0]
+    loaded.learn(total_timesteps=320)
+    loaded.close()
+    longer = train(env="CartPole-v1", iterations=6, **options)
+    assert loaded.theta.tobytes() == longer.theta.tobytes()
+    assert [h["J"] for h in loaded.history] == [h["J"] for h in longer.history]
+    with np.load(folder / "agent.npz") as arrays:  # the agent as saved before its episodes were
+        np.savez(folder / "agent.npz", **{k: arrays[k] for k in arrays.files if ".continuing." not in k})
+    old = Agent.load(folder)
+    assert old.predict(np.zeros(4), deterministic=True)[0] == agent.predict(np.zeros(4), deterministic=True)[0]
     with pytest.raises(ValueError, match=r"learn: the agent's episodes ran on across batches \(batch-end continue\)"):
-        loaded.learn(100)
+        old.learn(100)

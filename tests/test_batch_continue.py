@@ -142,17 +142,121 @@ def test_batch_continue_errors(tmp_path, capsys, extra, message):
     assert not (tmp_path / "x").exists()
 
 
-def test_cli_trains_and_refuses_to_resume(tmp_path, capsys):
+def test_evaluations_do_not_touch_the_carried_episodes():
+    """Evaluations play on copies of their own: a continuing run that evaluates after every iteration trains as the
+    one that never evaluates, to the bit (played on the batches' copies, they reset the episodes carried on), and
+    its evaluations are those of a run without continuing batches (keyed episodes)."""
+    options = dict(CONTINUE, iterations=3)
+    plain = train(**options)
+    evaluated = train(**options, eval_episodes=3, eval_every=1)
+    drop = ("eval_return", "eval_stderr", "eval_seconds")
+    assert comparable([{k: v for k, v in r.items() if k not in drop} for r in evaluated.history]) == \
+        comparable(plain.history)
+    assert evaluated.theta.tobytes() == plain.theta.tobytes()
+    assert all(r["eval_return"] is not None for r in evaluated.history)
+
+
+def test_a_resumed_run_steps_the_carried_episodes_on(tmp_path):
+    """Crashed after iteration 1 and resumed from its checkpoint, a continuing run is the unbroken one: θ and every
+    record to the bit (the third batch steps on the episodes the second cut)."""
+    from history_records import assert_resume_matches
+    options = dict(CONTINUE, iterations=3)
+    assert_resume_matches(options, train(**options), tmp_path / "run")
+
+
+def test_a_checkpoint_without_the_running_episodes_is_refused(tmp_path, capsys, monkeypatch):
+    """A continuing run's checkpoint as they were written before its episodes were saved (2026-12-25, here by a
+    source that leaves them out): refused in one line, exit 2, the folder untouched."""
+    from covariant.loop import CONTINUING, SampledSource
+    saving = SampledSource.state_arrays
+    monkeypatch.setattr(SampledSource, "state_arrays",
+                        lambda self: {k: v for k, v in saving(self).items() if not k.startswith(CONTINUING)})
     args = ["train", "--env", "CartPole-v1", "--policy", "mlp:8", "--baseline", "value", "--value-function", "mlp:8",
             "--truncation", "bootstrap", "--num-envs", "2", "--batch-steps", "1000", "--batch-end", "continue",
             "--iterations", "2", "--checkpoint-every", "1", "--out", str(tmp_path / "x")]
     assert main(args) == 0
-    out = " ".join(capsys.readouterr().out.split())
-    assert "2 iterations × batches of 1000 steps (episodes run on) (2000 steps)" in out
-    rows = [json.loads(line) for line in (tmp_path / "x" / "history.jsonl").read_text().splitlines()]
-    assert [r["steps"] for r in rows] == [1000, 1000] and all(r["complete_episodes"] >= 2 for r in rows)
-    before = sorted(p.name for p in (tmp_path / "x").rglob("*"))
+    monkeypatch.setattr(SampledSource, "state_arrays", saving)
+    capsys.readouterr()
+    before = {p: p.read_bytes() for p in sorted((tmp_path / "x").rglob("*")) if p.is_file()}
     rc = main(["train", "--resume", str(tmp_path / "x")])
     err = capsys.readouterr().err
-    assert rc == 2 and "resume: the run's episodes ran on across batches" in err and "Traceback" not in err
-    assert sorted(p.name for p in (tmp_path / "x").rglob("*")) == before
+    assert rc == 2 and "checkpoint: it holds no episodes running on across batches" in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert {p: p.read_bytes() for p in sorted((tmp_path / "x").rglob("*")) if p.is_file()} == before
+
+
+def _carried_twice(env_id, horizon, policy_seed=0):
+    """Two continuing batches of a 2-copy sampler, and the second again from a new sampler given the first's
+    carried episodes (``carry_state`` → ``restore_carry``)."""
+    from covariant.gym.features import IdentityFeatures
+    from covariant.policies.neural import make_mlp_policy
+    from covariant.samplers.gym import VectorEnvSampler
+    space = gymnasium.make(env_id)
+    discrete = isinstance(space.action_space, gymnasium.spaces.Discrete)
+    n = int(space.action_space.n) if discrete else space.action_space.shape[0]
+    k = space.observation_space.shape[0]
+    policy, theta = make_mlp_policy(k, discrete, n, (8,), seed=policy_seed)
+    with VectorEnvSampler(env_id, IdentityFeatures(k), num_envs=2, horizon=horizon) as first, \
+            VectorEnvSampler(env_id, IdentityFeatures(k), num_envs=2, horizon=horizon) as second:
+        first.sample_continuing(policy, theta, 2 * horizon, StreamKey.for_iteration(3, 0))
+        saved = first.carry_state()
+        expected = first.sample_continuing(policy, theta, 2 * horizon, StreamKey.for_iteration(3, 1))
+        second.restore_carry(saved)
+        got = second.sample_continuing(policy, theta, 2 * horizon, StreamKey.for_iteration(3, 1))
+    return saved, expected, got
+
+
+def _assert_same(expected, got):
+    for name in ("observations", "actions", "rewards", "lengths", "terminated", "final_observations"):
+        assert getattr(got.batch, name).tobytes() == getattr(expected.batch, name).tobytes(), name
+    for name in ("episode_returns", "episode_lengths", "episode_steps", "episode_copies"):
+        assert getattr(got, name).tobytes() == getattr(expected, name).tobytes(), name
+
+
+@pytest.mark.parametrize("env_id,horizon", [("CartPole-v1", 120), ("Pendulum-v1", 80), ("Acrobot-v1", 100),
+                                            ("MountainCarContinuous-v0", 100)])
+def test_carried_classic_control_episodes_step_on_from_a_new_sampler(env_id, horizon):
+    """A classic-control environment's ``state`` and the time limit's count put into a new sampler's copies: its
+    next batch is the saving sampler's, to the bit."""
+    saved, expected, got = _carried_twice(env_id, horizon)
+    assert saved["environments"].shape[0] == 2 and np.all(saved["elapsed"] < horizon)
+    _assert_same(expected, got)
+
+
+@pytest.mark.parametrize("env_id", ["Swimmer-v5", "Ant-v5"])
+def test_carried_mujoco_episodes_step_on_from_a_new_sampler(env_id):
+    """MuJoCo's integration state and the model-sized arrays of its data: bit-identical onward steps, Ant included,
+    whose step reads its body's position (a derived array, not in the integration state) before it simulates."""
+    pytest.importorskip("mujoco")
+    saved, expected, got = _carried_twice(env_id, 60)
+    _assert_same(expected, got)
+
+
+def test_carried_episodes_that_do_not_fit_are_refused():
+    from covariant.gym.features import IdentityFeatures
+    from covariant.samplers.gym import VectorEnvSampler
+    saved, _, _ = _carried_twice("CartPole-v1", 120)
+    with VectorEnvSampler("CartPole-v1", IdentityFeatures(4), num_envs=3, horizon=120) as three:
+        with pytest.raises(ValueError, match=r"checkpoint: continuing episodes' environments has shape \(2, 4\), and "
+                                             r"this run has 3 copies"):
+            three.restore_carry(saved)
+    with VectorEnvSampler("CartPole-v1", IdentityFeatures(4), num_envs=2, horizon=120) as two:
+        with pytest.raises(ValueError, match="the continuing episodes lack returns"):
+            two.restore_carry({k: v for k, v in saved.items() if k != "returns"})
+        with pytest.raises(ValueError, match=r"elapsed steps must be whole numbers in \[0, 120\)"):
+            two.restore_carry({**saved, "elapsed": np.array([3.5, 1.0])})
+        with pytest.raises(ValueError, match="a saved state of 3 numbers is not one of 'CartPole-v1''s"):
+            two.restore_carry({**saved, "environments": np.zeros((2, 3))})
+
+
+def test_a_continuing_run_that_cannot_save_its_episodes_is_refused_before_it_starts(tmp_path, capsys):
+    """A native vector env (covariant/LQR-v0) keeps its copies' states to itself: checkpointing a continuing run
+    on it is refused up front, in one line, with nothing written; without checkpoints it runs."""
+    base = ["train", "--env", "covariant/LQR-v0", "--policy", "mlp:8", "--baseline", "value", "--value-function",
+            "mlp:8", "--truncation", "bootstrap", "--num-envs", "2", "--horizon", "50", "--batch-steps", "200",
+            "--batch-end", "continue", "--iterations", "1"]
+    rc = main([*base, "--checkpoint-every", "1", "--out", str(tmp_path / "x")])
+    err = capsys.readouterr().err
+    assert rc == 2 and "checkpoint: 'covariant/LQR-v0' is not a Gymnasium MuJoCo or classic-control environment" in err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1 and not (tmp_path / "x").exists()
+    assert main([*base, "--out", str(tmp_path / "y")]) == 0

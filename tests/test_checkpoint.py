@@ -94,6 +94,11 @@ def killed_run_command(problem, tmp_path):
         return ["train", write_model(tmp_path / "m.json", 2, n_observations=3), "--objective", "discounted",
                 "--discount", "0.9", "--iterations", "30", "--episodes", "1000", "--seed", "7", "--step",
                 "backtracking:0.1"]
+    if problem == "continue":  # a network whose copies' episodes run on across batches, saved in the checkpoints
+        return ["train", "--env", "CartPole-v1", "--policy", "mlp:8", "--baseline", "value", "--value-function",
+                "mlp:8", "--truncation", "bootstrap", "--num-envs", "2", "--batch-steps", "1000", "--batch-end",
+                "continue", "--iterations", "30", "--eval-episodes", "2", "--eval-every", "3", "--step",
+                "backtracking:0.1", "--seed", "5"]
     if problem == "env":
         return ["train", "--env", "CartPole-v1", "--horizon", "100", "--episodes", "20", "--num-envs", "2",
                 "--iterations", "30", "--eval-episodes", "2", "--eval-every", "3", "--step", "backtracking:0.1",
@@ -102,8 +107,10 @@ def killed_run_command(problem, tmp_path):
             "25", "--eval-episodes", "2", "--eval-every", "3", "--step", "backtracking:0.1", "--seed", "5"]
 
 
-@pytest.mark.parametrize("problem", ["model", "env", "tetris"])
+@pytest.mark.parametrize("problem", ["model", "env", "continue", "tetris"])
 def test_sigkilled_cli_run_resumes_bit_identical(tmp_path, capsys, problem):
+    if problem == "continue":
+        pytest.importorskip("torch")
     common = killed_run_command(problem, tmp_path)
     iterations = int(common[common.index("--iterations") + 1])
     whole = tmp_path / "whole"

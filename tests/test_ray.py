@@ -300,8 +300,11 @@ def test_a_sampler_without_continuing_episodes_is_refused_alike_on_ray_and_in_th
     assert str(direct.value) == str(loop.value) == message
 
 
-def test_a_continuing_run_on_ray_equals_the_local_run(cluster):
+def test_a_continuing_run_on_ray_equals_the_local_run_and_resumes(cluster, tmp_path):
+    """Its checkpoints gather the workers' running episodes in copy order; crashed after iteration 1 and resumed
+    on two workers, the run is still the local one to the bit."""
     pytest.importorskip("torch")
+    from history_records import assert_resume_matches
     options = dict(env="CartPole-v1", policy="mlp:8", seed=4, baseline="value", value_function="mlp:8",
                    gae_lambda=0.95, damping=0.1, step="backtracking:0.1", metric_scale="step", truncation="bootstrap",
                    horizon=60, batch_steps=210, batch_end="continue", num_envs=3, iterations=3)
@@ -309,6 +312,7 @@ def test_a_continuing_run_on_ray_equals_the_local_run(cluster):
     remote = train(**options, backend="ray", workers=2)
     assert remote.theta.tobytes() == local.theta.tobytes()
     assert comparable(remote.history) == comparable(local.history)
+    assert_resume_matches(dict(options, backend="ray", workers=2), local, tmp_path / "run")
 
 
 # ---------------------------------------------------------------------------------------------------------------

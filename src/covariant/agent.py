@@ -12,7 +12,8 @@ Options are the training settings of :mod:`covariant.config` (``max_kl`` or ``ma
 its iterations go on numbering from the last call's, so each batch reads its own keyed stream, as in one run that was
 checkpointed and resumed (:class:`covariant.loop.TrainState`). With ``batch_end="continue"`` the environment copies stay
 open between calls, their episodes running on as in one run, until :meth:`Agent.close` (or the end of a ``with``
-block); a loaded agent of that kind predicts but does not learn on, as ``covariant train --resume`` refuses it.
+block); ``save`` keeps their episodes (each copy's environment state, as checkpoints do), so a loaded agent
+learns on as the same run.
 Nothing is pickled: ``save`` writes the resolved settings (``config.toml``), a learned value function's weights, the
 policy's input moments and the counters (``agent.npz``, ``agent.json``), and θ once: in ``agent.npz`` for the linear
 policy, as a network's named weights for a network (:func:`covariant.policies.neural.save_policy`; ``agent.json``'s
@@ -30,7 +31,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from covariant.config import load_config_file, renamed_settings, to_toml
 from covariant.io import atomic_write, atomic_write_json, atomic_write_text, ensure_output_dir, read_json
-from covariant.loop import LoopState, TrainState, run
+from covariant.loop import CONTINUING, LoopState, TrainState, run
 from covariant.policies.base import check_theta
 from covariant.problems import build_run
 from covariant.samplers.streams import check_count
@@ -51,7 +52,7 @@ class Agent:
         self.num_timesteps = 0
         self._rng = np.random.default_rng(seed)
         self._continuing = self.settings.get("batch-end") == "continue"
-        self._episodes_lost = False  # a loaded batch-end continue agent: its copies' episodes were not saved
+        self._episodes_lost = False  # loaded from a batch-end continue agent saved without its copies' episodes
 
     def learn(self, total_timesteps: int) -> Agent:
         """Train until ``total_timesteps`` more env-steps have been sampled (the last update may overshoot). With
@@ -59,8 +60,8 @@ class Agent:
         :meth:`close`."""
         target = self.num_timesteps + check_count(total_timesteps, "total_timesteps")
         if self._episodes_lost:
-            raise ValueError("learn: the agent's episodes ran on across batches (batch-end continue), and a saved "
-                             "agent does not hold its environments' states to step them on; make a new Agent")
+            raise ValueError("learn: the agent's episodes ran on across batches (batch-end continue), and it was "
+                             "saved before saved agents held its environments' states (2026-12-25); make a new Agent")
 
         def budget(state: LoopState) -> None:
             if state.total_steps >= target:
@@ -141,10 +142,12 @@ class Agent:
                 from covariant.policies.neural import load_theta
                 theta = load_theta(folder, agent.policy)
             agent.theta = check_theta(theta, agent.policy.n_params).copy()
-            agent._parts.source.load_state_arrays({k.removeprefix("source."): np.array(arrays[k])
-                                                   for k in arrays.files if k.startswith("source.")})
+            learned = {k.removeprefix("source."): np.array(arrays[k]) for k in arrays.files if k.startswith("source.")}
+        # an agent of batch-end continue saved before its copies' episodes were (2026-12-25) predicts, not learns
+        lost = agent._continuing and not any(k.startswith(CONTINUING) for k in learned)
+        agent._parts.source.load_state_arrays({**learned, f"{CONTINUING}carried": np.zeros(1)} if lost else learned)
         agent.history, agent.num_timesteps = list(doc["history"]), int(doc["num_timesteps"])
-        agent._episodes_lost = agent._continuing and bool(agent.history)
+        agent._episodes_lost = lost and bool(agent.history)
         return agent
 
     def __repr__(self) -> str:

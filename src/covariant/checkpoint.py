@@ -5,8 +5,10 @@ A checkpoint folder holds
 * ``checkpoint.json`` — the manifest, and the commit point: format tag and version, the iterations done, the
   random-stream state, the step rule's state, the run's resolved settings, a fingerprint of the problem, the history
   so far, the name and SHA-256 of the array file, and a SHA-256 of the manifest's own canonical JSON;
-* ``state-<iteration>-<hash>.npz`` — θ and what the source learned (``source.<name>``: a learned value function's
-  weights, :mod:`covariant.value`), written with ``numpy.savez``, read with
+* ``state-<iteration>-<hash>.npz`` — θ and what the source learned or carries (``source.<name>``: a learned value
+  function's weights, :mod:`covariant.value`; the policy's input moments; with ``batch-end continue`` the episodes
+  the copies run on into the next batch, ``source.continuing.*``, each copy's environment state by
+  :func:`covariant.samplers.gym.environment_state`), written with ``numpy.savez``, read with
   ``allow_pickle=False``. Nothing is ever pickled.
 
 Both files are written atomically (write to a temporary file, fsync, rename; :mod:`covariant.io`), the array file

@@ -84,7 +84,7 @@ OPTIONS: tuple[Option, ...] = (
     _o("batch-end", "str", "batch-steps: where each batch ends: after the episode that reaches N env-steps (whole); "
        "exactly at N, as TRPO's fixed rollouts, the episode that reaches N cut there and continued by V at the "
        "observation it is cut at (cut); or exactly at N, N / num-envs steps of each copy, whose episodes run on into "
-       "the next batch, as TRPO's and PPO's rollouts (continue: not resumable); cut and continue need "
+       "the next batch, as TRPO's and PPO's rollouts (continue); cut and continue need "
        "truncation bootstrap", "whole", choices=("whole", "cut", "continue"), problems=("env",)),
     _o("step", "step", "step rule backtracking, constant or metric-length with its size α or ε "
        "(e.g. backtracking:0.05, or a bare size)",

@@ -191,6 +191,11 @@ with that episode cut, or exactly at it with every copy's episode running on int
 
 
 
+CONTINUING = "continuing."
+"""The prefix of a checkpoint's arrays that hold the episodes ``batch-end continue`` carries into the next batch
+(:meth:`SampledSource.state_arrays`; the sampler's ``carry_state``)."""
+
+
 @dataclass
 class SampledSource:
     """Evidence from a sampler: ``episodes`` paths per iteration from the stream (seed, (k,)), every step gathered
@@ -223,9 +228,10 @@ class SampledSource:
     copy's share must reach the horizon, so every batch ends an episode on every copy; J is the mean return of the
     episodes that end in the batch, their steps in earlier batches included (figure ``complete_episodes``). The
     carried episodes live in the sampler's environments (on the Ray backend in the workers', each keeping its share
-    of the copies: :class:`~covariant.samplers.distributed.RaySampler`, the same numbers for any worker count), not
-    in checkpoints (a resumed run could not step them on), and the numbers depend on ``num_envs``, as any rollout
-    over copies does.
+    of the copies: :class:`~covariant.samplers.distributed.RaySampler`, the same numbers for any worker count), and
+    checkpoints save them (each copy's environment state, :func:`covariant.samplers.gym.environment_state`: MuJoCo
+    and classic-control environments), so a resumed run steps them on to the bit; the numbers depend on
+    ``num_envs``, as any rollout over copies does.
 
     With ``input_moments`` (the count, mean and sum of squared deviations of the policy's input rows so far: the
     pilot's at the start; ``policy-inputs normalised``) each batch's visited rows are merged into them before its
@@ -450,18 +456,35 @@ class SampledSource:
                 **value.fit(batch.observations, targets, mask, rng)}
 
     def state_arrays(self) -> dict[str, NDArray[np.float64]]:
-        """What the source learns between iterations (a learned V's weights, the policy's input moments), for
-        checkpoints; empty otherwise."""
+        """What the source learns or carries between iterations (a learned V's weights, the policy's input moments,
+        the episodes ``batch-end continue`` runs on into the next batch), for checkpoints; empty otherwise."""
         value = self.reduction.value_function
         arrays = {} if value is None else {f"value.{k}": v for k, v in value.state_arrays().items()}
         if self.input_moments is not None:
             count, mean, m2 = self.input_moments
             arrays["policy_inputs.moments"] = np.concatenate([[float(count)], mean, m2])
+        if self.batch_end == "continue":  # "carried" 0: no batch yet, so no episodes to carry
+            carried = self.sampler.carry_state()
+            arrays.update({f"{CONTINUING}{k}": v for k, v in carried.items()})
+            arrays[f"{CONTINUING}carried"] = np.array([float(bool(carried))])
         return arrays
 
     def load_state_arrays(self, arrays: dict[str, NDArray[np.float64]]) -> None:
         """Restore :meth:`state_arrays` (from a checkpoint); a ValueError if they do not belong to this source."""
         arrays = dict(arrays)
+        carried = {k.removeprefix(CONTINUING): arrays.pop(k) for k in [k for k in arrays if k.startswith(CONTINUING)]}
+        if self.batch_end == "continue":
+            if "carried" not in carried:
+                raise ValueError("checkpoint: it holds no episodes running on across batches, and this run's "
+                                 "batch-end is continue (checkpoints of such runs before 2026-12-25 did not save "
+                                 "them); start a new run")
+            if np.asarray(carried.pop("carried")).ravel()[:1].tolist() == [1.0]:
+                self.sampler.restore_carry(carried)
+            else:
+                self.sampler.close()  # no batch before the save: the next begins new episodes
+        elif carried:
+            raise ValueError("checkpoint: it holds episodes running on across batches (batch-end continue), and "
+                             f"this run's batch-end is {self.batch_end}")
         moments = arrays.pop("policy_inputs.moments", None)
         if (moments is None) != (self.input_moments is None):
             raise ValueError("checkpoint: " + ("it has no policy input moments, and this run normalises the policy's "

@@ -58,8 +58,11 @@ class RunParts:
     extra: dict[str, Any] = field(default_factory=dict)
 
     def close(self) -> None:
-        """Release the sampler's environments."""
+        """Release the sampler's environments (and the evaluations' own, where they have them)."""
         self.source.sampler.close()
+        evaluator = self.extra.get("evaluation_sampler")
+        if evaluator is not None:
+            evaluator.close()
 
 
 def problem_label(settings: dict[str, Any]) -> str:
@@ -121,9 +124,12 @@ def _source(sampler: Any, settings: dict[str, Any], reduction: Reduction,
         from covariant.samplers.distributed import RaySampler
 
         sampler = RaySampler(sampler, workers=settings["workers"], address=settings["ray-address"])
-    return SampledSource(sampler, reduction, settings["episodes"], settings["seed"], settings["gather"],
-                         batch_steps=settings.get("batch-steps"), batch_end=settings.get("batch-end", "whole"),
-                         input_moments=input_moments)
+    source = SampledSource(sampler, reduction, settings["episodes"], settings["seed"], settings["gather"],
+                           batch_steps=settings.get("batch-steps"), batch_end=settings.get("batch-end", "whole"),
+                           input_moments=input_moments)
+    if source.batch_end == "continue" and settings.get("checkpoint-every") and settings.get("out"):
+        getattr(sampler, "inner", sampler).check_carry_state()  # its checkpoints will save the running episodes
+    return source
 
 
 def _check_normalised_inputs(settings: dict[str, Any], kind: str) -> None:
@@ -295,8 +301,13 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
     elif settings["theta"] is not None:
         theta0 = parse_theta(settings["theta"], policy.n_params, f"the {type(policy).__name__}")
 
+    # Evaluations step copies of their own where the batches' copies carry episodes on (batch-end continue): played
+    # on those, an evaluation would reset the episodes the next batch steps on. Keyed, their episodes are the same.
+    continuing = settings.get("batch-end") == "continue" and hasattr(sampler, "share")
+    evaluator = sampler.share(sampler.num_envs) if continuing else sampler
+
     def play(theta: NDArray[np.float64], key: StreamKey) -> dict[str, Any]:
-        batch = sampler.sample(policy, theta, settings["eval-episodes"], key, greedy=settings["eval-greedy"])
+        batch = evaluator.sample(policy, theta, settings["eval-episodes"], key, greedy=settings["eval-greedy"])
         returns = batch.returns()
         return {"mean_return": float(returns.mean()),
                 "stderr": float(returns.std(ddof=1) / math.sqrt(returns.size)) if returns.size > 1 else None,
@@ -310,10 +321,11 @@ def _env_run(settings: dict[str, Any]) -> RunParts:
     if normalised and settings["theta"] is None:  # the initialization's weights are meant for inputs of unit scale
         theta0 = policy.input_coordinates(*source.input_scale()).forward(theta0)
     exact = None if settings["no-exact"] else _lqr_value(env_id, kwargs, features, policy, objective)
+    own = {"evaluation_sampler": evaluator} if evaluator is not sampler else {}  # closed with the parts
     parts = RunParts("env", policy, theta0, source, update, objective, settings["iterations"], settings["seed"],
                      _fingerprint(env_id, kwargs, settings["features"], settings["bias"], settings["seed"],
                                   *([] if kind == "linear" else [settings["policy"], settings["activation"]])), env_id,
-                     exact_value=exact, extra={"features": features})
+                     exact_value=exact, extra={"features": features, **own})
     return _evaluated(parts, settings, play)
 
 

@@ -61,24 +61,30 @@ def record_scalars(record: dict[str, Any]) -> dict[str, float]:
 
 class TensorBoardLog:
     """The callback that writes each record into ``folder`` (a run's ``OUT/tensorboard``). ``history``, when
-    resuming, is the checkpoint's: the folder is then emptied and those records written first."""
+    resuming, is the checkpoint's: the folder is then emptied and those records written first. Nothing is touched
+    until the first iteration's record arrives, so a run refused before it (a checkpoint that does not fit) leaves
+    the folder's events as they were."""
 
     def __init__(self, folder: str | Path, history: Iterable[dict[str, Any]] = ()) -> None:
-        from tensorboard.summary.writer.event_file_writer import EventFileWriter
-        self.folder = Path(folder)
-        shutil.rmtree(self.folder, ignore_errors=True)
-        self.folder.mkdir(parents=True)
-        self._writer: Any = EventFileWriter(str(self.folder), max_queue_size=100, flush_secs=3600)
-        for record in history:
-            self.write(record)
-        self._writer.flush()
+        self.folder, self._history = Path(folder), list(history)
+        self._writer: Any = None
+
+    def _open(self) -> Any:
+        if self._writer is None:
+            from tensorboard.summary.writer.event_file_writer import EventFileWriter
+            shutil.rmtree(self.folder, ignore_errors=True)
+            self.folder.mkdir(parents=True)
+            self._writer = EventFileWriter(str(self.folder), max_queue_size=100, flush_secs=3600)
+            for record in self._history:
+                self.write(record)
+        return self._writer
 
     def write(self, record: dict[str, Any]) -> None:
         """One record's scalars at step ``record['iteration']``."""
         from tensorboard.compat.proto.event_pb2 import Event
         from tensorboard.compat.proto.summary_pb2 import Summary
         values = [Summary.Value(tag=key, simple_value=value) for key, value in record_scalars(record).items()]
-        self._writer.add_event(Event(wall_time=time.time(), step=int(record["iteration"]),
+        self._open().add_event(Event(wall_time=time.time(), step=int(record["iteration"]),
                                      summary=Summary(value=values)))
 
     def __call__(self, state: Any) -> None:
@@ -86,5 +92,6 @@ class TensorBoardLog:
         self._writer.flush()  # live: each iteration is on disk once the loop goes on
 
     def close(self) -> None:
-        """Flush and close the event file."""
-        self._writer.close()
+        """Flush and close the event file (if the run wrote one)."""
+        if self._writer is not None:
+            self._writer.close()

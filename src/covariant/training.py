@@ -124,9 +124,6 @@ def resume(directory: str | Path, callbacks: Iterable[Callback] = (),
     the folder the checkpoint sits in. ``checkpoint``, if already loaded from ``directory``, is used as it is."""
     checkpoint = load_checkpoint(directory) if checkpoint is None else checkpoint
     settings = dict(checkpoint.settings)
-    if settings.get("batch-end") == "continue":
-        raise ValueError("resume: the run's episodes ran on across batches (batch-end continue), and the checkpoint "
-                         "does not hold its environments' states to step them on; start a new run")
     if checkpoint.path.parent.name == "checkpoint":
         settings["out"] = str(checkpoint.path.parent.parent)
     parts = build_run(settings)

@@ -100,6 +100,21 @@ class _RangeWorker:
             share.close()  # new episodes: its environments are made afresh on first use
         return share.sample_continuing(policy, theta, steps_per_copy, key, first_copy=first_copy)
 
+    def carry_state(self, ref: Any, first_copy: int, n_copies: int) -> dict[str, NDArray[np.float64]]:
+        """The episodes this actor's share of copies [first_copy, first_copy + n_copies) carries (the share's
+        ``carry_state``; empty if it has none)."""
+        share = self._shares.get((ref[0].binary(), int(first_copy), int(n_copies)))
+        return {} if share is None else share.carry_state()
+
+    def restore_carry(self, refs: list[Any], first_copy: int, n_copies: int,
+                      arrays: dict[str, NDArray[np.float64]]) -> None:
+        """Make this actor's share of those copies and put the saved episodes into it (``restore_carry``)."""
+        sampler = self._fetch(refs[0])
+        slot = (refs[0].binary(), int(first_copy), int(n_copies))
+        share = self._shares.pop(slot, None) or sampler.share(n_copies)
+        share.restore_carry(arrays)
+        self._shares[slot] = share
+
     def forget(self, ref_ids: list[bytes]) -> None:
         """Drop these objects (a closed wrapper's sampler, with its kept paths, and its shares' environments)."""
         for key in ref_ids:
@@ -272,6 +287,41 @@ class RaySampler:
         shares = self._get(futures)
         self._carried = True
         return ContinuedBatch.merge(shares)
+
+    def carry_state(self) -> dict[str, NDArray[np.float64]]:
+        """The episodes the workers' shares carry into the next :meth:`sample_continuing`, joined in copy order as
+        the wrapped sampler's ``carry_state`` gives them (empty before the first batch)."""
+        if not self._carried:
+            return {}
+        ranges = split_paths(self.num_envs, self.workers)
+        parts = self._get([actor.carry_state.remote([self._inner_ref], a, b - a)
+                           for actor, (a, b) in zip(self._used, ranges)])
+        if any(not p for p in parts):
+            raise ValueError("backend: a Ray worker has lost the episodes its copies ran on (its process "
+                             "restarted); they cannot be saved")
+        return {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
+
+    def restore_carry(self, arrays: dict[str, NDArray[np.float64]]) -> None:
+        """Give each worker its share of :meth:`carry_state`'s episodes (split in copy order), so that the next
+        :meth:`sample_continuing` steps them on; the arrays are checked whole first, as the wrapped sampler's."""
+        from covariant.samplers.gym import VectorEnvSampler
+
+        if not isinstance(self.inner, VectorEnvSampler):
+            raise ValueError(no_continuing_episodes(self.inner))
+        ranges = split_paths(self.num_envs, self.workers)
+        actors = _actors(self._ray, len(ranges), self._max_retries)
+        self._used = actors if len(actors) > len(self._used) else self._used
+        for name, value in arrays.items():
+            if np.shape(value)[:1] != (self.num_envs,):
+                raise ValueError(f"checkpoint: continuing episodes' {name} has shape {np.shape(value)}, and this "
+                                 f"run has {self.num_envs} copies")
+        self._get([actor.restore_carry.remote([self._inner_ref], a, b - a, {k: v[a:b] for k, v in arrays.items()})
+                   for actor, (a, b) in zip(actors, ranges)])
+        self._carried = True
+
+    def check_carry_state(self) -> None:
+        """The wrapped sampler's ``check_carry_state`` (on the driver: the workers' environments are the same)."""
+        self.inner.check_carry_state()
 
     def sample(self, policy: Any, theta: ArrayLike, n_paths: int, rng: StreamKey, first_path: int = 0,
                max_length: int | None = None) -> StepBatch:

@@ -145,6 +145,86 @@ def _check_observations(env_id: str, obs: NDArray[np.float64], active: NDArray[n
                          f"{'reset' if step[e] == 0 else f'step {int(step[e])}'}); covariant needs finite observations")
 
 
+def _mujoco_fields(model: Any) -> list[str]:
+    """The float arrays of MuJoCo's ``MjData`` whose sizes the model fixes (those a new ``MjData`` has non-empty),
+    by name: the state an environment may read before it steps (Ant's body position), beyond the integration state.
+    The arrays sized by the step's contacts and constraints (empty in a new ``MjData``) are recomputed by each step."""
+    import mujoco
+
+    fresh = mujoco.MjData(model)
+    return [name for name in sorted(dir(fresh)) if not name.startswith("_")
+            and isinstance(value := getattr(fresh, name), np.ndarray) and value.dtype == np.float64 and value.size]
+
+
+def _unsaveable(env_id: str) -> ValueError:
+    """The refusal of an environment whose episodes cannot be saved (:func:`environment_state`)."""
+    return ValueError(f"checkpoint: '{env_id}' is not a Gymnasium MuJoCo or classic-control environment stepped "
+                      "copy by copy, so the episodes batch-end continue runs on cannot be saved; run it without "
+                      "checkpoint-every")
+
+
+def _classic_state(base: Any) -> bool:
+    """Whether ``base`` (an unwrapped environment) is Gymnasium's classic control, whose ``state`` is all it steps
+    from."""
+    return isinstance(getattr(base, "state", None), (np.ndarray, tuple)) and \
+        type(base).__module__.startswith("gymnasium.envs.classic_control")
+
+
+def environment_state(env: gymnasium.Env, env_id: str) -> NDArray[np.float64]:
+    """One environment's state as a float64 vector, from which :func:`set_environment_state` steps an environment
+    made afresh on exactly as this one steps: a MuJoCo environment's integration state (``mj_getState``,
+    ``mjSTATE_INTEGRATION``) followed by the model-sized arrays of its ``MjData`` (:func:`_mujoco_fields`); a
+    classic-control environment's ``state``. The time limit's count of steps is the caller's (the episode's
+    length so far). Any other environment is refused in one line naming it (:func:`_unsaveable`)."""
+    base = env.unwrapped
+    model, data = getattr(base, "model", None), getattr(base, "data", None)
+    if type(model).__name__ == "MjModel" and type(data).__name__ == "MjData":
+        import mujoco
+
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        integration = np.empty(mujoco.mj_stateSize(model, spec))
+        mujoco.mj_getState(model, data, integration, spec)
+        return np.concatenate([integration, *(getattr(data, n).ravel() for n in _mujoco_fields(model))])
+    if _classic_state(base):
+        return np.asarray(base.state, dtype=np.float64).ravel().copy()
+    raise _unsaveable(env_id)
+
+
+def set_environment_state(env: gymnasium.Env, env_id: str, state: NDArray[np.float64], elapsed: int) -> None:
+    """Put :func:`environment_state`'s vector ``state`` into ``env`` (reset once, as a wrapper checking the order of
+    calls asks) with ``elapsed`` steps of its episode behind it (the time limit's count). A ValueError names a
+    vector that is not this environment's."""
+    env.reset(seed=0)
+    base = env.unwrapped
+    state = np.asarray(state, dtype=np.float64)
+    model, data = getattr(base, "model", None), getattr(base, "data", None)
+    if type(model).__name__ == "MjModel" and type(data).__name__ == "MjData":
+        import mujoco
+
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        n, fields = mujoco.mj_stateSize(model, spec), _mujoco_fields(model)
+        if state.size != n + sum(getattr(data, f).size for f in fields):
+            raise ValueError(f"checkpoint: a saved state of {state.size} numbers is not one of '{env_id}''s")
+        at = n
+        for name in fields:
+            target = getattr(data, name)
+            target[...] = state[at:at + target.size].reshape(target.shape)
+            at += target.size
+        mujoco.mj_setState(model, data, state[:n].copy(), spec)
+    else:
+        fresh = getattr(base, "state", None)
+        if not _classic_state(base):
+            raise _unsaveable(env_id)
+        if np.asarray(fresh).size != state.size:
+            raise ValueError(f"checkpoint: a saved state of {state.size} numbers is not one of '{env_id}''s")
+        base.state = state.astype(np.asarray(fresh).dtype).reshape(np.shape(fresh))
+    wrapper: Any = env
+    while wrapper is not base:
+        if hasattr(wrapper, "_elapsed_steps"):
+            wrapper._elapsed_steps = int(elapsed)
+        wrapper = wrapper.env
+
+
 class _Copies:
     """The copies of a sampler's vector env as the rollout uses them: reset and step the copies it names, keeping
     each copy's latest observation (float64) in ``obs``. A ``SyncVectorEnv``'s copies are stepped one by one, only
@@ -487,6 +567,59 @@ class VectorEnvSampler(SamplerBase):
         worker's share of this one's copies for :meth:`sample_continuing` (``first_copy``)."""
         return VectorEnvSampler(self.env_id, self.features, num_envs=num_envs, horizon=self.horizon,
                                 env_kwargs=self.env_kwargs)
+
+
+    def carry_state(self) -> dict[str, NDArray[np.float64]]:
+        """The episodes :meth:`sample_continuing` carries into the next batch, as arrays for a checkpoint (empty
+        before the first batch and after :meth:`close`): each copy's environment state (:func:`environment_state`),
+        latest observation, steps and return so far. A ValueError names an environment whose state cannot be
+        saved (neither MuJoCo nor classic control), or a native vector env's."""
+        if self._carry is None:
+            return {}
+        copies = self._carry.copies
+        if copies.each is None:
+            raise _unsaveable(self.env_id)
+        return {"environments": np.stack([environment_state(env, self.env_id) for env in copies.each]),
+                "observations": copies.obs.copy(), "elapsed": self._carry.elapsed.astype(np.float64),
+                "returns": self._carry.returns.copy()}
+
+    def check_carry_state(self) -> None:
+        """The ValueError :meth:`carry_state` would raise for this environment, before any batch: a run that
+        checkpoints continuing episodes is refused up front, not at its first checkpoint."""
+        envs = self.envs
+        if not isinstance(envs, SyncVectorEnv):
+            raise _unsaveable(self.env_id)
+        env = envs.envs[0]
+        env.reset(seed=0)
+        environment_state(env, self.env_id)
+
+    def restore_carry(self, arrays: dict[str, NDArray[np.float64]]) -> None:
+        """Put :meth:`carry_state`'s episodes into this sampler's copies (made afresh), so that the next
+        :meth:`sample_continuing` steps them on exactly as the sampler that saved them would have. A ValueError
+        names an array that does not fit these copies."""
+        E = self.num_envs
+        expected = {"environments": None, "observations": (E, self.obs_dim), "elapsed": (E,), "returns": (E,)}
+        missing = sorted(set(expected) - set(arrays))
+        if missing:
+            raise ValueError(f"checkpoint: the continuing episodes lack {', '.join(missing)}")
+        for name, shape in expected.items():
+            got = np.shape(arrays[name])
+            if (shape is not None and got != shape) or (shape is None and (len(got) != 2 or got[0] != E)):
+                raise ValueError(f"checkpoint: continuing episodes' {name} has shape {got}, and this run has "
+                                 f"{E} copies" + (f" of {self.obs_dim}-dimensional observations"
+                                                  if name == "observations" else ""))
+        elapsed = np.asarray(arrays["elapsed"], dtype=np.float64)
+        if not (np.all(elapsed == np.round(elapsed)) and np.all((elapsed >= 0) & (elapsed < self.horizon))):
+            raise ValueError(f"checkpoint: continuing episodes' elapsed steps must be whole numbers in [0, "
+                             f"{self.horizon}), got {elapsed.tolist()}")
+        self.close()
+        copies = _Copies(self.env_id, self.envs, self.obs_dim)
+        if copies.each is None:
+            raise _unsaveable(self.env_id)
+        for e, env in enumerate(copies.each):
+            set_environment_state(env, self.env_id, np.asarray(arrays["environments"][e]), int(elapsed[e]))
+        copies.obs = np.array(arrays["observations"], dtype=np.float64)
+        self._carry = _Carry(copies, elapsed.astype(np.int64), np.array(arrays["returns"], dtype=np.float64))
 
 
 @dataclass
