@@ -142,6 +142,14 @@ def test_batch_continue_errors(tmp_path, capsys, extra, message):
     assert not (tmp_path / "x").exists()
 
 
+def test_a_resumed_mujoco_run_steps_the_carried_episodes_on(tmp_path):
+    """The same for a Gaussian network on Swimmer-v5, whose episodes are carried as MuJoCo states."""
+    pytest.importorskip("mujoco")
+    from history_records import assert_resume_matches
+    options = dict(CONTINUE, env="Swimmer-v5", horizon=60, batch_steps=240, iterations=3)
+    assert_resume_matches(options, train(**options), tmp_path / "run")
+
+
 def test_evaluations_do_not_touch_the_carried_episodes():
     """Evaluations play on copies of their own: a continuing run that evaluates after every iteration trains as the
     one that never evaluates, to the bit (played on the batches' copies, they reset the episodes carried on), and
