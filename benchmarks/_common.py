@@ -51,6 +51,22 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def cpu_signature() -> str:
+    """The CPU's family and model numbers and its widest vector extension (``/proc/cpuinfo``), e.g. ``family 26
+    model 2 avx512f``: two machines of one model name (``AMD EPYC``) can differ in the BLAS kernels they run, and
+    so in a run's last bits; empty where the file is not there."""
+    try:
+        info = Path("/proc/cpuinfo").read_text().split("\n\n")[0]
+    except OSError:
+        return ""
+    fields = dict(line.split(":", 1) for line in info.splitlines() if ":" in line)
+    fields = {k.strip(): v.strip() for k, v in fields.items()}
+    flags = fields.get("flags", "").split()
+    widest = next((f for f in ("avx512f", "avx2", "avx", "sse4_2") if f in flags), "")
+    return " ".join(p for p in (f"family {fields['cpu family']}" if "cpu family" in fields else "",
+                                f"model {fields['model']}" if "model" in fields else "", widest) if p)
+
+
 def machine_meta(**extra: Any) -> dict[str, Any]:
     """Date (UTC), CPU model, visible CPUs and library versions (scipy's None where it is not installed, as in the
     peers' venvs), plus ``extra``."""
@@ -61,8 +77,8 @@ def machine_meta(**extra: Any) -> dict[str, Any]:
     except ImportError:
         scipy_version = None
 
-    return {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d"), "cpu": cpu_model(), "cpus_visible": os.cpu_count(),
-            "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy_version,
+    return {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d"), "cpu": cpu_model(), "cpu_signature": cpu_signature(),
+            "cpus_visible": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy_version,
             **provenance(), **extra}
 
 

@@ -99,7 +99,7 @@ from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from _common import ROOT, cpu_model, machine_meta, write_results  # noqa: E402
+from _common import ROOT, cpu_model, cpu_signature, machine_meta, write_results  # noqa: E402
 
 HERE = Path(__file__).resolve().parent
 PEERS = HERE / "peers"
@@ -522,7 +522,7 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
             "explained_variance", "kl", "backtracks", "solver_damping", "settings", "torch_threads", "version",
             "eval_returns", "float32_cg", "reverse_kl", "value_adam_eps", "line_search")
     row = {"task": task, "learner": learner, "seed": seed, "budget": budget, "cpu": cpu_model(),
-           "final_return": final_return(data["curve"], budget), **{k: data[k] for k in keep if k in data}}
+           "cpu_signature": cpu_signature(), "final_return": final_return(data["curve"], budget), **{k: data[k] for k in keep if k in data}}
     if row.get("eval_returns"):
         row["eval_return"] = statistics.fmean(row["eval_returns"])
     return row

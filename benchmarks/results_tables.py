@@ -486,10 +486,11 @@ def render(name: str, results_dir: Path = RESULTS_DIR) -> str:
     meta = data["meta"]
     dirty = " (with uncommitted changes)" if meta.get("dirty") else ""
     walls = meta.get("wall_s")
+    signature = f"{meta['cpu_signature']}, " if meta.get("cpu_signature") else ""
     wall = (" Wall time per run: " + ", ".join(f"{w:.1f} s" for w in walls) + "."
             if isinstance(walls, list) and walls else "")
     lines += ["", f"Generated from `benchmarks/results/{spec.record}`: `{meta['command']}`, {meta['date']}, "
-                  f"{meta['cpu']} ({meta.get('cpus_visible', '?')} CPUs visible), commit "
+                  f"{meta['cpu']} ({signature}{meta.get('cpus_visible', '?')} CPUs visible), commit "
                   f"{meta['commit'][:10]}{dirty}.{wall}"]
     return "\n".join(lines) + "\n"
 
