@@ -67,9 +67,22 @@ def cpu_signature() -> str:
                                 f"model {fields['model']}" if "model" in fields else "", widest) if p)
 
 
+def library_versions(names: tuple[str, ...] = ("torch", "gymnasium", "mujoco", "ray", "numba")) -> dict[str, str]:
+    """The installed versions of the libraries a run's numbers can depend on (package metadata, nothing imported);
+    those not installed are left out."""
+    from importlib.metadata import PackageNotFoundError, version
+    found = {}
+    for name in names:
+        try:
+            found[name] = version(name)
+        except PackageNotFoundError:
+            pass
+    return found
+
+
 def machine_meta(**extra: Any) -> dict[str, Any]:
-    """Date (UTC), CPU model, visible CPUs and library versions (scipy's None where it is not installed, as in the
-    peers' venvs), plus ``extra``."""
+    """Date (UTC), CPU model and signature, visible CPUs and library versions (scipy's None where it is not
+    installed, as in the peers' venvs; :func:`library_versions`), plus ``extra``."""
     import numpy as np
     try:
         import scipy
@@ -77,8 +90,9 @@ def machine_meta(**extra: Any) -> dict[str, Any]:
     except ImportError:
         scipy_version = None
 
-    return {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d"), "cpu": cpu_model(), "cpu_signature": cpu_signature(),
-            "cpus_visible": os.cpu_count(), "python": platform.python_version(), "numpy": np.__version__, "scipy": scipy_version,
+    return {"date": datetime.now(timezone.utc).strftime("%Y-%m-%d"), "cpu": cpu_model(),
+            "cpu_signature": cpu_signature(), "cpus_visible": os.cpu_count(), "python": platform.python_version(),
+            "numpy": np.__version__, "scipy": scipy_version, "libraries": library_versions(),
             **provenance(), **extra}
 
 
