@@ -7,9 +7,10 @@ for ``--steps-per-copy`` steps per batch (``VectorEnvSampler.sample_continuing``
 the batch before. Backends: ``local`` (the sampler in this process), ``ray-1`` and ``ray-2`` (``RaySampler`` with 1
 or 2 workers on a local ``ray.init(num_cpus=2)``, each worker keeping its share of the copies' environments between
 batches). Every backend runs its own episodes from the same keyed streams, batch k on ``StreamKey.for_iteration(seed,
-k)``; ``identical`` says whether every batch of a backend was local's to the bit. A linear policy's and a categorical
-head's draws do not depend on how many copies' rows are computed together; a Gaussian network head's mean does, at
-the last bit, through BLAS (README, "Reproducibility"), so its Ray batches part from the local ones. After one
+k)``; ``identical`` says whether every batch of a backend was local's to the bit, as it must be: no copy's draw
+depends on how many copies' rows are computed together (a network's rows are each its own product,
+``MLP.array_forward``; until 2026-12-25 a Gaussian network's one-row products rounded unlike its two-row ones, and
+its batches on one copy per worker parted from the local ones). After one
 untimed batch (environments made, workers started), each round times one batch of every backend, the order rotated
 from round to round so that the load of a shared machine hits every column alike. Reported per backend: the median
 and best seconds per batch, the env-steps per second of the median, and the range over rounds of local's time over
