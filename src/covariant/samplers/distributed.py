@@ -26,7 +26,9 @@ instead: actor j keeps its own environments for copies [a, b) of the wrapped sam
 merges the shares in copy order (:meth:`~covariant.samplers.gym.ContinuedBatch.merge`): bit-identical to the wrapped
 sampler stepping all its copies, for any number of workers: no copy's draw depends on how many rows are computed
 with it (a network's forward pass takes each row by itself, ``MLP.array_forward``). Those episodes live in the actors'
-processes; one that restarted has lost them, and its next batch is refused rather than begun afresh."""
+processes; one that restarted has lost them, and its next batch is refused rather than begun afresh. A checkpoint
+gathers them from the actors in copy order (:meth:`RaySampler.carry_state`) and a resumed run hands each actor its
+share back (:meth:`RaySampler.restore_carry`)."""
 
 from __future__ import annotations
 
