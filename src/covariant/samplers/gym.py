@@ -472,8 +472,8 @@ class VectorEnvSampler(SamplerBase):
         step. A batch is then a function of the seed, the key and the episodes carried in: the same for the same
         seed and ``num_envs`` (not for another number of copies, whose episodes differ). The carried episodes are
         this sampler's state (its copies' environments, their observations, elapsed steps and returns so far); they
-        are not sent to workers, and checkpoints save them through :meth:`carry_state` and :meth:`restore_carry`. ``steps_per_copy`` must be at least the horizon, so that
-        every copy ends an episode in every batch."""
+        are not sent to workers, and checkpoints save them through :meth:`carry_state` and :meth:`restore_carry`.
+        ``steps_per_copy`` must be at least the horizon, so that every copy ends an episode in every batch."""
         S = check_count(steps_per_copy, "steps_per_copy")
         if S < self.horizon:
             raise ValueError(f"steps_per_copy: {S} is below the horizon ({self.horizon}); every copy must end an "
