@@ -160,7 +160,7 @@ def _unsaveable(env_id: str) -> ValueError:
     """The refusal of an environment whose episodes cannot be saved (:func:`environment_state`)."""
     return ValueError(f"checkpoint: '{env_id}' is not a Gymnasium MuJoCo or classic-control environment stepped "
                       "copy by copy, so the episodes batch-end continue runs on cannot be saved; run it without "
-                      "checkpoint-every")
+                      "checkpoint-every (an Agent: save it after close())")
 
 
 def _classic_state(base: Any) -> bool:
