@@ -13,9 +13,10 @@ the episode-weighted mean of those returns over the points that end after 0.9 ×
 training episodes of the last 10 % of the budget (the stochastic policy's, the same for all learners; no separate
 evaluation). A run whose last 10 % saw no finished episode falls back to its last point with episodes. **Wall time**
 is the training alone, measured inside each learner's process (imports and start-up excluded). With ``--evaluate N``
-(ours and sb3-trpo) each run also plays its final policy's *mean* actions (a categorical head's most probable
-action) for N episodes after training, untimed, episode i from ``reset(seed=EVAL_SEED + i)`` for every learner and
-run (:func:`mean_policy_returns`; TRPO's ``predict(deterministic=True)``): ``eval_returns`` and their mean
+each run also plays its final policy's *mean* actions (a categorical head's most probable action) for N episodes
+after training, untimed, episode i from ``reset(seed=EVAL_SEED + i)`` for every learner and run
+(:func:`mean_policy_returns`; TRPO's ``predict(deterministic=True)``, NPG's ``compute_action`` with deterministic
+evaluation): ``eval_returns`` and their mean
 ``eval_return`` per run, ``eval_median``/``eval_min``/``eval_max`` per row. It separates the gait a policy has learned
 from the cost of its exploration noise, which the final return includes.
 
@@ -504,7 +505,8 @@ def peer_command(learner: str, task: str, seed: int, budget: int, args: argparse
         reset = ["--reset-each-rollout"] if args.trpo_reset_each_rollout else []
         return [args.sb3_python, str(PEERS / "sb3_trpo.py"), *common, *gamma, *evaluate, *reset]
     if learner == "tianshou-npg":
-        return [args.tianshou_python, str(PEERS / "tianshou_npg.py"), *common]
+        evaluate = ["--evaluate", str(args.evaluate), "--eval-seed", str(EVAL_SEED)] if args.evaluate else []
+        return [args.tianshou_python, str(PEERS / "tianshou_npg.py"), *common, *evaluate]
     raise ValueError(f"learner: {learner!r} is not a peer (sb3-trpo or tianshou-npg)")
 
 
@@ -522,7 +524,8 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
             "explained_variance", "kl", "backtracks", "solver_damping", "settings", "torch_threads", "version",
             "eval_returns", "float32_cg", "reverse_kl", "value_adam_eps", "line_search")
     row = {"task": task, "learner": learner, "seed": seed, "budget": budget, "cpu": cpu_model(),
-           "cpu_signature": cpu_signature(), "final_return": final_return(data["curve"], budget), **{k: data[k] for k in keep if k in data}}
+           "cpu_signature": cpu_signature(), "final_return": final_return(data["curve"], budget),
+           **{k: data[k] for k in keep if k in data}}
     if row.get("eval_returns"):
         row["eval_return"] = statistics.fmean(row["eval_returns"])
     return row
@@ -530,12 +533,16 @@ def run_one(learner: str, task: str, seed: int, budget: int, args: argparse.Name
 
 def summarize(runs: list[dict[str, Any]], tasks: list[str], learners: list[str]) -> list[dict[str, Any]]:
     """One row per task and learner: median and range of the final return and of the wall time over seeds, and the
-    median over seeds of the wall time / sb3 TRPO's on the same seed and the same machine (a run's ``cpu``; None,
-    the runs of records older than that field, matches None); None where no seed has such a pair."""
+    median over seeds of the wall time / sb3 TRPO's on the same seed and the same machine (a run's ``cpu`` and
+    ``cpu_signature``; None, the runs of records older than those fields, matches None); None where no seed has such
+    a pair."""
     rows = []
+
+    def machine(r: dict[str, Any]) -> tuple[Any, Any, Any]:
+        return r["seed"], r.get("cpu"), r.get("cpu_signature")
+
     for task in tasks:
-        trpo = {(r["seed"], r.get("cpu")): r["seconds"] for r in runs
-                if r["task"] == task and r["learner"] == "sb3-trpo"}
+        trpo = {machine(r): r["seconds"] for r in runs if r["task"] == task and r["learner"] == "sb3-trpo"}
         for learner in learners:
             mine = [r for r in runs if r["task"] == task and r["learner"] == learner]
             if not mine:
@@ -543,7 +550,7 @@ def summarize(runs: list[dict[str, Any]], tasks: list[str], learners: list[str])
             finals = [r["final_return"] for r in mine if r["final_return"] is not None]
             evals = [r["eval_return"] for r in mine if r.get("eval_return") is not None]
             walls = [r["seconds"] for r in mine]
-            ratios = [r["seconds"] / trpo[r["seed"], r.get("cpu")] for r in mine if (r["seed"], r.get("cpu")) in trpo]
+            ratios = [r["seconds"] / trpo[machine(r)] for r in mine if machine(r) in trpo]
             rows.append({"task": task, "learner": learner, "seeds": len(mine), "budget": mine[0]["budget"],
                          "final_median": statistics.median(finals) if finals else None,
                          "final_min": min(finals) if finals else None, "final_max": max(finals) if finals else None,
@@ -595,16 +602,29 @@ def plot(task: str, runs: list[dict[str, Any]], budget: int, path: Path) -> None
     plt.close(fig)
 
 
-def parse_skip(entries: list[str], sources: list[str]) -> dict[str, set[tuple[str, str]]]:
-    """``--skip RECORD:TASK:LEARNER …`` → {record: {(task, learner)}}; RECORD is one of the ``--from`` paths."""
-    out: dict[str, set[tuple[str, str]]] = {}
+def parse_skip(entries: list[str], sources: list[str]) -> dict[str, set[tuple[str, str, int | None]]]:
+    """``--skip RECORD:TASK:LEARNER[:SEEDS] …`` → {record: {(task, learner, seed or None: every seed)}}; RECORD is one
+    of the ``--from`` paths, SEEDS seeds joined by commas (e.g. ``0,1,2``)."""
+    out: dict[str, set[tuple[str, str, int | None]]] = {}
     for entry in entries:
-        parts = entry.rsplit(":", 2)
+        head, _, tail = entry.rpartition(":")
+        seeds: list[int | None] = [None]
+        if tail.replace(",", "").isdigit() and head.count(":") >= 2:
+            entry_core, seeds = head, [int(x) for x in tail.split(",")]
+        else:
+            entry_core = entry
+        parts = entry_core.rsplit(":", 2)
         record, task, learner = parts if len(parts) == 3 else (entry, "", "")
         if record not in sources or task not in TASKS or learner not in LEARNERS:
-            raise ValueError(f"--skip: expected RECORD:TASK:LEARNER with RECORD one of --from's, got '{entry}'")
-        out.setdefault(record, set()).add((task, learner))
+            raise ValueError(f"--skip: expected RECORD:TASK:LEARNER[:SEEDS] with RECORD one of --from's, got "
+                             f"'{entry}'")
+        out.setdefault(record, set()).update((task, learner, seed) for seed in seeds)
     return out
+
+
+def skipped(run: dict[str, Any], left_out: set[tuple[str, str, int | None]]) -> bool:
+    """Whether ``--skip`` leaves ``run`` out (its task and learner, at every seed or at its own)."""
+    return (run["task"], run["learner"], None) in left_out or (run["task"], run["learner"], run["seed"]) in left_out
 
 
 def current_settings(settings: Any) -> Any:
@@ -653,11 +673,12 @@ def gather(args: argparse.Namespace) -> None:
     for source in args.sources:
         data = json.loads(Path(source).read_text(encoding="utf-8"))
         left_out = skip.get(source, set())
-        metas.append({**data["meta"], **({"left_out": sorted(f"{t}:{ln}" for t, ln in left_out)} if left_out else {})})
+        named = sorted(f"{t}:{ln}" + ("" if seed is None else f":{seed}") for t, ln, seed in left_out)
+        metas.append({**data["meta"], **({"left_out": named} if left_out else {})})
         cpu = source_cpu(data["meta"])
         runs += [{**run, "cpu": run.get("cpu", cpu), **({"settings": current_settings(run["settings"])}
                                                          if "settings" in run else {})}
-                 for row in data["rows"] for run in row["runs"] if (run["task"], run["learner"]) not in left_out]
+                 for row in data["rows"] for run in row["runs"] if not skipped(run, left_out)]
     check_gathered(runs)
     tasks = [t for t in TASKS if any(r["task"] == t for r in runs)]
     learners = [name for name in LEARNERS if any(r["learner"] == name for r in runs)]
@@ -751,9 +772,10 @@ def parser() -> argparse.ArgumentParser:
     ap.add_argument("--figures", default=str(ROOT / "docs" / "deeprl"), help="folder of the figures (TASK.png)")
     ap.add_argument("--from", dest="sources", nargs="+", default=None, metavar="RECORD",
                     help="run nothing: gather the runs of these records (of this script) into one record and figures")
-    ap.add_argument("--skip", nargs="+", default=None, metavar="RECORD:TASK:LEARNER",
-                    help="with --from: leave out that record's runs of that task and learner (superseded by another "
-                         "piece's); the record's meta in the gathered one lists what was left out")
+    ap.add_argument("--skip", nargs="+", default=None, metavar="RECORD:TASK:LEARNER[:SEEDS]",
+                    help="with --from: leave out that record's runs of that task and learner, or of those seeds "
+                         "(joined by commas; superseded by another piece's); the record's meta in the gathered one "
+                         "lists what was left out")
     ap.add_argument("--evaluate", type=int, default=0, metavar="EPISODES",
                     help="ours and sb3-trpo: after training (untimed), play the final policy's mean actions for this "
                          "many episodes from the same start states for every learner and run (default: 0, none)")
@@ -776,8 +798,6 @@ def main(argv: list[str]) -> None:
         raise SystemExit("--trpo-gamma: sb3-trpo is not among --learners (ours' discount is --beta)")
     if args.evaluate < 0:
         raise SystemExit(f"--evaluate: expected a number of episodes >= 0, got {args.evaluate}")
-    if args.evaluate and "tianshou-npg" in args.learners:
-        raise SystemExit("--evaluate: tianshou-npg's runner has no evaluation; leave it out of --learners")
     if args.num_envs is not None and args.num_envs < 1:
         raise SystemExit(f"--num-envs: expected a number of copies >= 1, got {args.num_envs}")
     if args.value_adam_eps is not None and not (math.isfinite(args.value_adam_eps) and args.value_adam_eps > 0):

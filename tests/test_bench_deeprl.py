@@ -38,14 +38,18 @@ def test_summary_ratios_are_per_seed_against_trpo():
 
 
 def test_wall_ratios_pair_runs_of_the_same_machine_only():
-    """A wall ratio pairs ours and TRPO's runs of one seed on one machine (``cpu``); runs of two machines are not
-    paired, and a record's runs take its machine, a gathered record's its sources' when they agree."""
+    """A wall ratio pairs ours and TRPO's runs of one seed on one machine (``cpu`` and ``cpu_signature``); runs of
+    two machines, or of one model name and two signatures, are not paired, and a record's runs take its machine, a gathered record's its sources' when they agree."""
     runs = [{"task": "T", "learner": "sb3-trpo", "seed": s, "budget": 10, "final_return": 1.0, "seconds": 10.0,
              "cpu": "A"} for s in (0, 1)]
     runs += [{"task": "T", "learner": "covariant-mlp", "seed": s, "budget": 10, "final_return": 1.0, "seconds": w,
               "cpu": c} for s, w, c in ((0, 3.0, "A"), (1, 1.0, "B"))]
     assert bench_deeprl.summarize(runs, ["T"], ["covariant-mlp"])[0]["wall_over_trpo"] == pytest.approx(0.3)
     assert bench_deeprl.summarize(runs[1:], ["T"], ["covariant-mlp"])[0]["wall_over_trpo"] is None
+    signed = [{**r, "cpu_signature": "family 26"} if r["learner"] == "covariant-mlp" else r for r in runs]
+    assert bench_deeprl.summarize(signed, ["T"], ["covariant-mlp"])[0]["wall_over_trpo"] is None  # one name, two CPUs
+    both = [{**r, "cpu_signature": "family 26"} for r in runs]
+    assert bench_deeprl.summarize(both, ["T"], ["covariant-mlp"])[0]["wall_over_trpo"] == pytest.approx(0.3)
     assert bench_deeprl.source_cpu({"cpu": "A"}) == "A"
     assert bench_deeprl.source_cpu({"cpu": "G", "sources": [{"cpu": "A"}, {"cpu": "A", "sources": [{"cpu": "A"}]}]}) \
         == "A"
@@ -213,10 +217,28 @@ def test_gathering_pieces_refuses_mixed_settings_unless_the_superseded_runs_are_
         bench_deeprl.check_gathered([runs[1], runs[1]])
     bench_deeprl.check_gathered(runs[1:])
     assert bench_deeprl.parse_skip([f"{old}:CartPole-v1:covariant-rbf"], [old, new]) == {
-        old: {("CartPole-v1", "covariant-rbf")}}
-    for bad in (f"{again}:CartPole-v1:covariant-rbf", f"{old}:Nope-v0:covariant-rbf", "covariant-rbf"):
+        old: {("CartPole-v1", "covariant-rbf", None)}}
+    some = bench_deeprl.parse_skip([f"{old}:CartPole-v1:covariant-rbf:0,3"], [old, new])
+    assert some == {old: {("CartPole-v1", "covariant-rbf", 0), ("CartPole-v1", "covariant-rbf", 3)}}
+    assert [bench_deeprl.skipped({"task": "CartPole-v1", "learner": "covariant-rbf", "seed": s}, some[old])
+            for s in range(4)] == [True, False, False, True]
+    for bad in (f"{again}:CartPole-v1:covariant-rbf", f"{old}:Nope-v0:covariant-rbf", "covariant-rbf",
+                f"{old}:CartPole-v1:covariant-rbf:0,x"):
         with pytest.raises(ValueError, match="--skip"):
             bench_deeprl.parse_skip([bad], [old, new])
+    pieces = []  # a record of seeds 0-2 whose seed 1 another piece's run supersedes: only that seed is left out
+    for name, seeds, value in (("three.json", (0, 1, 2), 1.0), ("again.json", (1,), 2.0)):
+        runs = [{"task": "Swimmer-v5", "learner": "covariant-mlp", "seed": seed, "budget": 10, "final_return": value,
+                 "seconds": 1.0, "curve": [[10, value, 1]], "settings": {}} for seed in seeds]
+        pieces.append(tmp_path / name)
+        pieces[-1].write_text(json.dumps({"meta": {"final_return": "x"}, "rows": [{"runs": runs}]}))
+    out = tmp_path / "gathered.json"
+    bench_deeprl.main(["--from", *map(str, pieces), "--skip", f"{pieces[0]}:Swimmer-v5:covariant-mlp:1",
+                       "--out", str(out), "--figures", str(tmp_path / "fig")])
+    gathered = json.loads(out.read_text())
+    assert sorted((r["seed"], r["final_return"]) for r in gathered["rows"][0]["runs"]) == [(0, 1.0), (1, 2.0),
+                                                                                         (2, 1.0)]
+    assert gathered["meta"]["sources"][0]["left_out"] == ["Swimmer-v5:covariant-mlp:1"]
 
 
 def test_runs_recorded_with_the_old_batch_switches_gather_with_batch_end(tmp_path):
@@ -347,7 +369,7 @@ def test_the_evaluation_plays_the_mean_policy_from_the_same_start_states():
     assert far != bench_deeprl.mean_policy_returns("Pendulum-v1", lambda obs: np.array([1.0]), 2)
 
 
-def test_evaluate_reaches_ours_child_and_trpos_runner_and_is_refused_for_npg():
+def test_evaluate_reaches_ours_child_and_both_peers_runners():
     args = bench_deeprl.parser().parse_args(["--learners", "covariant-linear", "--episodes", "4", "--evaluate", "2"])
     child = bench_deeprl.parser().parse_args(bench_deeprl.ours_child_options(args))
     assert child.evaluate == 2
@@ -356,15 +378,14 @@ def test_evaluate_reaches_ours_child_and_trpos_runner_and_is_refused_for_npg():
     assert all(1 <= r <= 500 for r in row["eval_returns"])  # CartPole's returns are episode lengths
     summary = bench_deeprl.summarize([row], ["CartPole-v1"], ["covariant-linear"])[0]
     assert summary["eval_median"] == row["eval_return"]
-    command = bench_deeprl.peer_command("sb3-trpo", "Hopper-v5", 3, 1000, args)
-    assert command[command.index("--evaluate") + 1] == "2"
-    assert command[command.index("--eval-seed") + 1] == str(bench_deeprl.EVAL_SEED)
     plain = bench_deeprl.parser().parse_args([])
-    assert "--evaluate" not in bench_deeprl.peer_command("sb3-trpo", "Hopper-v5", 3, 1000, plain)
+    for peer in ("sb3-trpo", "tianshou-npg"):
+        command = bench_deeprl.peer_command(peer, "Hopper-v5", 3, 1000, args)
+        assert command[command.index("--evaluate") + 1] == "2"
+        assert command[command.index("--eval-seed") + 1] == str(bench_deeprl.EVAL_SEED)
+        assert "--evaluate" not in bench_deeprl.peer_command(peer, "Hopper-v5", 3, 1000, plain)
     assert "eval_median" not in bench_deeprl.summarize([{**row, "eval_return": None}], ["CartPole-v1"],
                                                        ["covariant-linear"])[0]
-    with pytest.raises(SystemExit, match="--evaluate: tianshou-npg"):
-        bench_deeprl.main(["--learners", "tianshou-npg", "--evaluate", "2"])
     with pytest.raises(SystemExit, match="--evaluate: expected"):
         bench_deeprl.main(["--learners", "covariant-mlp", "--evaluate", "-1"])
 

@@ -14,12 +14,16 @@ categorical over the actor's logits. The trainer runs one epoch of ``--budget`` 
 
 The curve has one point per collection: the env-steps so far, the mean return of the training episodes that
 finished in it (null if none did) and how many finished — recorded by a logger handed to the trainer, the hook
-tianshou offers for that. Prints one JSON object; ``seconds`` is the wall time of the training alone.
+tianshou offers for that. With ``--evaluate N``, ``eval_returns``: the returns of N episodes of the final policy's
+mean actions (a categorical's most probable one), tianshou's own ``compute_action`` with deterministic evaluation,
+mapped to the action bounds as in training, played after training through ``bench_deeprl.mean_policy_returns``.
+Prints one JSON object; ``seconds`` is the wall time of the training alone.
 """
 import argparse
 import json
 import sys
 import time
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -37,6 +41,9 @@ from tianshou.utils.net.continuous import ContinuousActorProbabilistic, Continuo
 from tianshou.utils.net.discrete import DiscreteActor, DiscreteCritic
 from torch import nn
 from torch.distributions import Categorical, Independent, Normal
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+from bench_deeprl import EVAL_SEED, mean_policy_returns  # noqa: E402  (its imports: stdlib, gymnasium, numpy)
 
 
 class CurveLogger(LazyLogger):
@@ -91,6 +98,10 @@ def main(argv=None):
     ap.add_argument("--threads", type=int, default=None, help="pin torch's threads (default: torch's own)")
     ap.add_argument("--collect", type=int, default=2048, help="env-steps per update")
     ap.add_argument("--train-envs", type=int, default=8)
+    ap.add_argument("--evaluate", type=int, default=0, metavar="EPISODES",
+                    help="after training (untimed): play the final policy's mean actions for this many episodes, "
+                         "episode i from reset(seed=EVAL_SEED + i) (default: 0, none)")
+    ap.add_argument("--eval-seed", type=int, default=EVAL_SEED, help="EVAL_SEED of --evaluate")
     args = ap.parse_args(argv)
     if args.threads is not None:
         torch.set_num_threads(args.threads)
@@ -111,12 +122,20 @@ def main(argv=None):
         logger=logger, verbose=False, show_progress=False))
     seconds = time.perf_counter() - t0
     envs.close()
+    evaluation = {}
+    if args.evaluate:  # bench_deeprl's own episodes, played by the policy's mode (deterministic evaluation)
+        policy = algorithm.policy
+        policy.deterministic_eval, policy.is_within_training_step = True, False
+        policy.eval()
+        with torch.no_grad():
+            evaluation = {"eval_returns": mean_policy_returns(args.env, policy.compute_action, args.evaluate,
+                                                              args.eval_seed)}
     steps = logger.curve[-1][0] if logger.curve else 0
     print(json.dumps({"peer": "tianshou", "version": tianshou.__version__, "torch": torch.__version__,
                       "gymnasium": gym.__version__, "algorithm": "NPG", "policy": "64-64 tanh actor and critic",
                       "env": args.env, "seed": args.seed, "train_steps": steps, "seconds": seconds,
                       "curve": logger.curve, "torch_threads": torch.get_num_threads(),
-                      "python": sys.version.split()[0]}))
+                      "python": sys.version.split()[0], **evaluation}))
 
 
 if __name__ == "__main__":
