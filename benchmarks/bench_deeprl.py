@@ -603,8 +603,8 @@ def plot(task: str, runs: list[dict[str, Any]], budget: int, path: Path) -> None
 
 
 def parse_skip(entries: list[str], sources: list[str]) -> dict[str, set[tuple[str, str, int | None]]]:
-    """``--skip RECORD:TASK:LEARNER[:SEEDS] …`` → {record: {(task, learner, seed or None: every seed)}}; RECORD is one
-    of the ``--from`` paths, SEEDS seeds joined by commas (e.g. ``0,1,2``)."""
+    """``--skip RECORD:TASK:LEARNER[:SEEDS] …`` → {record: {(task, learner, seed or None: every seed)}}; RECORD is
+    one of the ``--from`` paths, SEEDS seeds joined by commas (e.g. ``0,1,2``)."""
     out: dict[str, set[tuple[str, str, int | None]]] = {}
     for entry in entries:
         head, _, tail = entry.rpartition(":")

@@ -39,7 +39,8 @@ def test_summary_ratios_are_per_seed_against_trpo():
 
 def test_wall_ratios_pair_runs_of_the_same_machine_only():
     """A wall ratio pairs ours and TRPO's runs of one seed on one machine (``cpu`` and ``cpu_signature``); runs of
-    two machines, or of one model name and two signatures, are not paired, and a record's runs take its machine, a gathered record's its sources' when they agree."""
+    two machines, or of one model name and two signatures, are not paired, and a record's runs take its machine, a
+    gathered record's its sources' when they agree."""
     runs = [{"task": "T", "learner": "sb3-trpo", "seed": s, "budget": 10, "final_return": 1.0, "seconds": 10.0,
              "cpu": "A"} for s in (0, 1)]
     runs += [{"task": "T", "learner": "covariant-mlp", "seed": s, "budget": 10, "final_return": 1.0, "seconds": w,
