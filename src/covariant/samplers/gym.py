@@ -170,6 +170,16 @@ def _classic_state(base: Any) -> bool:
         type(base).__module__.startswith("gymnasium.envs.classic_control")
 
 
+def _mujoco_model(base: Any) -> tuple[Any, Any] | None:
+    """(model, data) of an unwrapped MuJoCo environment; None for any other."""
+    model, data = getattr(base, "model", None), getattr(base, "data", None)
+    return (model, data) if type(model).__name__ == "MjModel" and type(data).__name__ == "MjData" else None
+
+
+def _not_its_state(state: NDArray[np.float64], env_id: str) -> ValueError:
+    return ValueError(f"checkpoint: a saved state of {state.size} numbers is not one of '{env_id}''s")
+
+
 def environment_state(env: gymnasium.Env, env_id: str) -> NDArray[np.float64]:
     """One environment's state as a float64 vector, from which :func:`set_environment_state` steps an environment
     made afresh on exactly as this one steps: a MuJoCo environment's integration state (``mj_getState``,
@@ -177,10 +187,10 @@ def environment_state(env: gymnasium.Env, env_id: str) -> NDArray[np.float64]:
     classic-control environment's ``state``. The time limit's count of steps is the caller's (the episode's
     length so far). Any other environment is refused in one line naming it (:func:`_unsaveable`)."""
     base = env.unwrapped
-    model, data = getattr(base, "model", None), getattr(base, "data", None)
-    if type(model).__name__ == "MjModel" and type(data).__name__ == "MjData":
+    if (mj := _mujoco_model(base)) is not None:
         import mujoco
 
+        model, data = mj
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         integration = np.empty(mujoco.mj_stateSize(model, spec))
         mujoco.mj_getState(model, data, integration, spec)
@@ -197,14 +207,14 @@ def set_environment_state(env: gymnasium.Env, env_id: str, state: NDArray[np.flo
     env.reset(seed=0)
     base = env.unwrapped
     state = np.asarray(state, dtype=np.float64)
-    model, data = getattr(base, "model", None), getattr(base, "data", None)
-    if type(model).__name__ == "MjModel" and type(data).__name__ == "MjData":
+    if (mj := _mujoco_model(base)) is not None:
         import mujoco
 
+        model, data = mj
         spec = mujoco.mjtState.mjSTATE_INTEGRATION
         n, fields = mujoco.mj_stateSize(model, spec), _mujoco_fields(model)
         if state.size != n + sum(getattr(data, f).size for f in fields):
-            raise ValueError(f"checkpoint: a saved state of {state.size} numbers is not one of '{env_id}''s")
+            raise _not_its_state(state, env_id)
         at = n
         for name in fields:
             target = getattr(data, name)
@@ -212,11 +222,11 @@ def set_environment_state(env: gymnasium.Env, env_id: str, state: NDArray[np.flo
             at += target.size
         mujoco.mj_setState(model, data, state[:n].copy(), spec)
     else:
-        fresh = getattr(base, "state", None)
         if not _classic_state(base):
             raise _unsaveable(env_id)
+        fresh = base.state
         if np.asarray(fresh).size != state.size:
-            raise ValueError(f"checkpoint: a saved state of {state.size} numbers is not one of '{env_id}''s")
+            raise _not_its_state(state, env_id)
         base.state = state.astype(np.asarray(fresh).dtype).reshape(np.shape(fresh))
     wrapper: Any = env
     while wrapper is not base:
