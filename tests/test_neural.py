@@ -199,11 +199,14 @@ def test_sampling_kl_and_linearization(head):
 
 @pytest.mark.parametrize("activation,dtype,head", list(itertools.product(["tanh", "relu", "sigmoid", "elu"],
                                                                          ["float64", "float32"],
-                                                                         ["categorical", "gaussian"])))
+                                                                         ["categorical", "gaussian-fixed",
+                                                                          "gaussian"])))
 def test_the_samplers_numpy_forward_is_the_torch_forward(activation, dtype, head):
     """The draws' h(θ, x) (numpy, :meth:`MLP.array_forward`) against torch's forward pass of the same module, to
-    rounding; actions and modes from the bound sampler are those of h; fixed σ enters h as the head says."""
-    head_ = CategoricalHead(3) if head == "categorical" else GaussianHead(2, learn_std=False, init_log_std=-0.7)
+    rounding; actions and modes from the bound sampler are those of h to the bit (a Gaussian head's draw reads μ and
+    σ without assembling h), for batches of every shape it is given in turn; fixed σ enters h as the head says."""
+    head_ = {"categorical": CategoricalHead(3), "gaussian-fixed": GaussianHead(2, learn_std=False, init_log_std=-0.7),
+             "gaussian": GaussianHead(2, init_log_std=-0.4)}[head]
     policy = TorchPolicy(MLP(4, (6, 5), head_.n_outputs, activation), head_, 4, dtype=dtype)
     rng = np.random.default_rng(2)
     theta = policy.initial_theta() + 0.5 * rng.standard_normal(policy.n_params)
@@ -214,8 +217,10 @@ def test_the_samplers_numpy_forward_is_the_torch_forward(activation, dtype, head
     np.testing.assert_allclose(h, expected, rtol=1e-6 if dtype == "float32" else 1e-13, atol=1e-6 if dtype ==
                                "float32" else 1e-14)
     u = rng.random((7, 3, policy.uniforms_per_step))
-    np.testing.assert_array_equal(policy.bind_sampler(theta)(x, u), policy.head.draw(h, u))
-    np.testing.assert_array_equal(policy.bind_sampler(theta, greedy=True)(x, u), policy.head.mode(h))
+    draw, mode = policy.bind_sampler(theta), policy.bind_sampler(theta, greedy=True)
+    for rows in (np.s_[:], np.s_[0], np.s_[2:4, 1], np.s_[:], np.s_[1:6]):  # shapes (7, 3), (3,), (2,), …
+        assert draw(x[rows], u[rows]).tobytes() == policy.head.draw(h[rows], u[rows]).tobytes()
+        assert mode(x[rows], u[rows]).tobytes() == policy.head.mode(h[rows]).tobytes()
     with pytest.raises(ValueError, match="observations: contain non-finite"):
         policy.bind_sampler(theta)(np.full((2, 4), np.nan), u[0, :2])
 
@@ -238,6 +243,24 @@ def test_a_rows_draw_does_not_depend_on_the_rows_drawn_with_it(dtype):
         order = rng.permutation(9)[:n]
         together = draw(x[order], u[order])
         assert together.tobytes() == alone[order].tobytes(), n
+
+
+@pytest.mark.parametrize("dtype,head", list(itertools.product(["float64", "float32"], ["categorical", "gaussian"])))
+def test_kl_and_log_ratio_together_are_kl_and_log_prob_apart(dtype, head):
+    """A step trial's KL and log-ratio from one forward pass per θ are the values :meth:`kl` and :meth:`log_prob`
+    give apart, to the bit (so a run does not change with the joint form), and the log-ratio is 0 at θ' = θ."""
+    head_ = CategoricalHead(3) if head == "categorical" else GaussianHead(2, init_log_std=-0.4)
+    policy = TorchPolicy(MLP(4, (6, 5), head_.n_outputs), head_, 4, dtype=dtype)
+    rng = np.random.default_rng(5)
+    theta = policy.initial_theta() + 0.5 * rng.standard_normal(policy.n_params)
+    new = theta + 0.1 * rng.standard_normal(policy.n_params)
+    x = rng.standard_normal((5, 3, 4))
+    a = policy.actions_from_uniforms(theta, x, rng.random((5, 3, policy.uniforms_per_step)))
+    kl, ratio = policy.kl_and_log_ratio(theta, new, x, a)
+    assert kl.shape == ratio.shape == (5, 3) and np.all(kl > 0)
+    assert kl.tobytes() == policy.kl(theta, new, x).tobytes()
+    assert ratio.tobytes() == (policy.log_prob(new, x, a) - policy.log_prob(theta, x, a)).tobytes()
+    np.testing.assert_array_equal(policy.kl_and_log_ratio(theta, theta, x, a)[1], 0.0)
 
 
 def test_float32_policy_agrees_with_float64():

@@ -490,7 +490,7 @@ class TorchPolicy(FeaturePolicyBase):
     def _finite_rows(self, x: ArrayLike) -> tuple[NDArray[np.float64], tuple[int, ...]]:
         """x's feature rows (M, n_features), checked finite, and x's batch shape."""
         phi = self._features(x)
-        if not np.all(np.isfinite(phi)):
+        if not np.isfinite(phi).all():
             raise ValueError("observations: contain non-finite values (NaN or inf)")
         return phi.reshape(-1, self._k), phi.shape[:-1]
 
@@ -534,7 +534,7 @@ class TorchPolicy(FeaturePolicyBase):
 
         def array_rows(x: ArrayLike) -> tuple[NDArray[np.float64], tuple[int, ...]]:
             rows, batch = self._finite_rows(x)
-            h = self.head.params_array(forward(rows.astype(dtype)), extra_array)
+            h = self.head.params_array(forward(rows.astype(dtype, copy=False)), extra_array)
             return h.astype(np.float64, copy=False).reshape(batch + (self.head.width,)), batch
 
         return array_rows
@@ -575,11 +575,38 @@ class TorchPolicy(FeaturePolicyBase):
         return self.head.mode(self._h(theta, x)[0])
 
     def bind_sampler(self, theta: ArrayLike, greedy: bool = False) -> Draw:
-        head_arrays = self._head_arrays(self._theta(theta))
+        theta_t = self._theta(theta)
+        if isinstance(self.module, MLP) and isinstance(self.head, GaussianHead):
+            return self._gaussian_mlp_draw(theta_t, greedy)
+        head_arrays = self._head_arrays(theta_t)
 
         def draw(x: NDArray[np.float64], uniforms: NDArray[np.float64]) -> NDArray[Any]:
             h = head_arrays(x)[0]
             return self.head.mode(h) if greedy else self.head.draw(h, uniforms)
+
+        return draw
+
+    def _gaussian_mlp_draw(self, theta: Tensor, greedy: bool) -> Draw:
+        """:meth:`bind_sampler`'s draw for an :class:`MLP` with a Gaussian head, a = μ(x) + σ·Φ⁻¹(u), without
+        assembling h = [μ, log σ] each step (a quarter of a two-row draw's time on a 64-64 network): μ is the numpy
+        forward pass's output, and σ = exp(log σ) is computed once per batch shape, in the layout h gives it to
+        :meth:`GaussianHead.draw` (h's log σ columns), so the actions are that draw's to the bit."""
+        params, extra = self._unflatten(theta)
+        forward, extra_array = self.module.array_forward(params), extra.detach().numpy().copy()
+        dtype = np.float64 if self.dtype == "float64" else np.float32
+        head, m = self.head, self.head.n_outputs
+        scales: dict[tuple[int, ...], NDArray[np.float64]] = {}
+
+        def draw(x: NDArray[np.float64], uniforms: NDArray[np.float64]) -> NDArray[np.float64]:
+            rows, batch = self._finite_rows(x)
+            mean = forward(rows.astype(dtype, copy=False)).astype(np.float64).reshape(batch + (m,))
+            if greedy:
+                return mean
+            scale = scales.get(batch)
+            if scale is None:  # h's log σ columns for this batch shape, as _head_arrays lays them out
+                h = head.params_array(np.zeros((rows.shape[0], m), dtype=dtype), extra_array)
+                scale = scales[batch] = np.exp(h.astype(np.float64, copy=False).reshape(batch + (2 * m,))[..., m:])
+            return mean + scale * scipy.special.ndtri(np.asarray(uniforms, dtype=np.float64))
 
         return draw
 
@@ -602,6 +629,17 @@ class TorchPolicy(FeaturePolicyBase):
             h0 = self.head_params(self._theta(theta), rows)
             h1 = self.head_params(self._theta(theta_new), rows)
             return self.head.kl(h0, h1).double().numpy().reshape(batch)
+
+    def kl_and_log_ratio(self, theta: ArrayLike, theta_new: ArrayLike, x: ArrayLike,
+                         a: ArrayLike) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """:meth:`kl` and log π_θ'(a|x) − log π_θ(a|x) together, from one forward pass at each of θ and θ' where the
+        two apart take four (a step trial's: :func:`covariant.estimators.step_trial`); the same values as those."""
+        theta_t, rows, acts, batch = self._steps(theta, x, a)
+        with torch.no_grad():
+            h0, h1 = self.head_params(theta_t, rows), self.head_params(self._theta(theta_new), rows)
+            kl = self.head.kl(h0, h1).double().numpy().reshape(batch)
+            new, old = (self.head.log_prob(h, acts).double().numpy().reshape(batch) for h in (h1, h0))
+        return kl, new - old
 
     def _step_log_prob(self, theta: Tensor, x: Tensor, a: Tensor) -> Tensor:
         return self.head.log_prob(self.head_params(theta, x[None]), a[None])[0]

@@ -258,9 +258,9 @@ class _Copies:
         for e in np.flatnonzero(mask & running):
             self.obs[e] = self.each[e].reset(seed=seeds[e])[0]
 
-    def step(self, actions: NDArray[Any], active: NDArray[np.bool_]) -> tuple[NDArray[np.float64], ...]:
-        """Step the ``active`` copies (a native vector env: all) with their rows of ``actions``: the rewards,
-        terminations and truncations of every copy (0 and False for copies not stepped)."""
+    def step(self, actions: NDArray[Any], active: NDArray[np.bool_] | None) -> tuple[NDArray[np.float64], ...]:
+        """Step the ``active`` copies (None: all; a native vector env: all) with their rows of ``actions``: the
+        rewards, terminations and truncations of every copy (0 and False for copies not stepped)."""
         if self.each is None:
             obs, reward, term, trunc, _ = _step(self.env_id, self.envs, actions)
             self.obs = np.array(obs, dtype=np.float64)
@@ -268,7 +268,7 @@ class _Copies:
                     np.asarray(trunc, dtype=bool))
         E = self.obs.shape[0]
         reward, term, trunc = np.zeros(E), np.zeros(E, dtype=bool), np.zeros(E, dtype=bool)
-        for e in np.flatnonzero(active):
+        for e in range(E) if active is None else np.flatnonzero(active):
             self.obs[e], reward[e], term[e], trunc[e], _ = _step(self.env_id, self.each[e], actions[e])
         return reward, term, trunc
 
@@ -428,28 +428,44 @@ class VectorEnvSampler(SamplerBase):
             started += 1
             return int(u[0] * 2.0**53)
 
-        rows = np.arange(E)
+        rows, everyone = np.arange(E), np.ones(E, dtype=bool)
         copies.reset([start(e) if e < N else 0 for e in range(E)], rows >= 0, rows < N)
         while (episode >= 0).any():
             active = episode >= 0
-            obs = copies.obs
-            _check_observations(self.env_id, obs, active, episode, step)
-            phi = self.features(obs)
-            actions = draw(phi, noise[rows, np.minimum(step, T - 1)])
-            lockstep = bool(active.all()) and episode[-1] - episode[0] == E - 1 and bool((step == step[0]).all())
-            if lockstep:  # every copy runs episode e0 + e at the same step: plain slices, no gathers
-                ep, ts = slice(int(episode[0]), int(episode[0]) + E), int(step[0])
-                feat_buf[ep, ts], act_buf[ep, ts] = phi, actions
+            if bool(active.all()) and episode[-1] - episode[0] == E - 1 and bool((step == step[0]).all()):
+                # lockstep: every copy runs episode e0 + e at the same step t until one ends, so the steps are
+                # plain slices at a scalar t (no gathers, no per-copy masks) up to that end
+                ep, t = slice(int(episode[0]), int(episode[0]) + E), int(step[0])
+                while True:
+                    obs = copies.obs
+                    _check_observations(self.env_id, obs, everyone, episode, step)
+                    phi = self.features(obs)
+                    actions = draw(phi, noise[:, t].copy())
+                    feat_buf[ep, t], act_buf[ep, t] = phi, actions
+                    rew_buf[ep, t], term, trunc = copies.step(
+                        actions if self._clip is None else np.clip(actions, *self._clip), None)
+                    t += 1
+                    step += 1
+                    if t >= stop:
+                        ended = everyone.copy()
+                        break
+                    ended = term | trunc
+                    if ended.any():
+                        break
             else:
+                obs = copies.obs
+                _check_observations(self.env_id, obs, active, episode, step)
+                phi = self.features(obs)
+                actions = draw(phi, noise[rows, np.minimum(step, T - 1)])
                 ep, ts = episode[active], step[active]
                 feat_buf[ep, ts], act_buf[ep, ts] = phi[active], actions[active]
-            reward, term, trunc = copies.step(actions if self._clip is None else np.clip(actions, *self._clip),
-                                              active)
-            rew_buf[ep, ts] = reward if lockstep else reward[active]
-            step[active] += 1
-            ended = term | trunc | (step >= stop)  # an idle copy that is not stepped keeps step 0 and no end
-            if not ended.any():
-                continue
+                reward, term, trunc = copies.step(actions if self._clip is None else np.clip(actions, *self._clip),
+                                                  active)
+                rew_buf[ep, ts] = reward[active]
+                step[active] += 1
+                ended = term | trunc | (step >= stop)  # an idle copy that is not stepped keeps step 0 and no end
+                if not ended.any():
+                    continue
             reset_seeds = [0] * E
             last = self.features(copies.obs)  # before the resets replace the ended copies' observations
             for e in rows[ended]:
