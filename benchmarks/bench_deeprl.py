@@ -67,8 +67,9 @@ task's variant was chosen on the evaluation seeds (HISTORY.md); one recipe on al
 
 Writes the record (``--out``, default benchmarks/results/deeprl.json; rewritten after every run, its meta's ``complete``
 false until the last, so a stopped invocation keeps its finished runs): one row per task and learner with the median
-and range of the final return and the wall time over seeds, the wall time over sb3 TRPO's (median of the per-seed
-ratios), and every run with its curve (on Box actions also ``log_std``, the policy's mean log σ over the action
+and range of the final return and the wall time over seeds (each learner's training alone: ours' clock starts after
+torch's imports, as the peers' runners start theirs after their imports and the learner's construction), the wall
+time over sb3 TRPO's (median of the per-seed ratios), and every run with its curve (on Box actions also ``log_std``, the policy's mean log σ over the action
 dimensions: ours' after each update, TRPO's of the policy that collected each rollout; with a learned V
 ``explained_variance``, 1 − Var(R − V)/Var(R) of the λ-returns R of each batch by the V fitted before it: ours'
 ``value_explained_variance``, TRPO's from its rollout buffer; for ours ``kl``, each accepted step's sampled KL,
@@ -293,6 +294,10 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
     if args.value_adam_eps is not None:
         use_value_adam_eps(args.value_adam_eps)
     callbacks = [stop_at_budget] if dims is None else [stop_at_budget, record_log_std]
+    # The clock starts where TRPO's does (benchmarks/peers/sb3_trpo.py: after its imports and TRPO(...), which
+    # builds its optimizers, whose first construction imports torch._dynamo): ours' network policy and V import
+    # torch, and V's first Adam torch._dynamo, inside train(), 4-5 s that the records until 2026-12-25 timed.
+    import torch._dynamo  # noqa: F401
     t0 = time.perf_counter()
     result = train(seed=seed, callbacks=callbacks, **options)
     seconds = time.perf_counter() - t0
