@@ -296,7 +296,7 @@ def run_ours(learner: str, task: str, seed: int, budget: int, args: argparse.Nam
     callbacks = [stop_at_budget] if dims is None else [stop_at_budget, record_log_std]
     # The clock starts where TRPO's does (benchmarks/peers/sb3_trpo.py: after its imports and TRPO(...), which
     # builds its optimizers, whose first construction imports torch._dynamo): ours' network policy and V import
-    # torch, and V's first Adam torch._dynamo, inside train(), 4-5 s that the records until 2026-12-25 timed.
+    # torch, and V's first Adam torch._dynamo, inside train(): about 3 s that the records until 2026-12-25 timed.
     import torch._dynamo  # noqa: F401
     t0 = time.perf_counter()
     result = train(seed=seed, callbacks=callbacks, **options)
