@@ -7,7 +7,7 @@ CREATED := $(VENV)/.created
 RUN_STAMP := $(VENV)/.installed-run
 TEST_STAMP := $(VENV)/.installed-test
 
-.PHONY: run test bench figures peers clean
+.PHONY: run test lint bench figures peers clean
 
 $(CREATED):
 	$(PYTHON) -m venv $(VENV)
@@ -30,6 +30,11 @@ TEST_WORKERS ?= 2
 
 test: $(TEST_STAMP)
 	$(BIN)/python -m pytest -q $(if $(filter 1,$(TEST_WORKERS)),,-n $(TEST_WORKERS) --dist loadfile)
+
+# ruff (the dev extra) with the rules pyproject.toml names, over the sources, tests and benchmarks.
+lint: $(TEST_STAMP)
+	$(BIN)/python -m pip install --quiet -e '.[test,dev]'
+	$(BIN)/python -m ruff check src tests benchmarks
 
 # Every figure of benchmarks/RESULTS.md, rerun (about an hour on 2 cores) and its tables regenerated from the
 # records the scripts write into benchmarks/results/. MDPTETRIS: a hand-built mdptetris_play_games (docs/tetris.md);

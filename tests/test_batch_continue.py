@@ -2,7 +2,6 @@
 unbroken stream of episodes, replayed here by hand in a Gymnasium environment from the keyed stream's uniforms; J is
 the mean whole return of the episodes that end in a batch; the same seed gives the same run; one-line errors."""
 
-import json
 
 import gymnasium
 import numpy as np

@@ -101,7 +101,9 @@ W, H, FS = 4, 4, "dellacherie"
 def _enumerate():
     """Every board reachable from the empty one; per decision (board, piece with a non-losing placement) its
     placements' features, rows cleared and successor boards (flattened, with a decision id per placement)."""
-    key = lambda b: tuple(int(v) for v in b.rows[:H])
+    def key(b):
+        return tuple(int(v) for v in b.rows[:H])
+
     start = Board(W, H)
     index, boards = {key(start): 0}, [start]
     feats, lines, nxt, owner, state_of = [], [], [], [], []

@@ -42,7 +42,10 @@ def ref_drop(grid, cells, x, W, H):
 def ref_features(grid, W, H, landing, eroded):
     h = ref_heights(grid, W)
     top = max(h + [H])
-    cell = lambda r, c: r < len(grid) and grid[r][c]
+
+    def cell(r, c):
+        return r < len(grid) and grid[r][c]
+
     holes = hole_depth = 0
     hole_rows = set()
     for c in range(W):
