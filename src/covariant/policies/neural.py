@@ -528,9 +528,7 @@ class TorchPolicy(FeaturePolicyBase):
                     h = self.head_params(theta, rows)
                 return h.double().numpy().reshape(batch + (self.head.width,)), batch
             return torch_rows
-        params, extra = self._unflatten(theta)
-        forward, extra_array = self.module.array_forward(params), extra.detach().numpy().copy()
-        dtype = np.float64 if self.dtype == "float64" else np.float32
+        forward, extra_array, dtype = self._array_parts(theta)
 
         def array_rows(x: ArrayLike) -> tuple[NDArray[np.float64], tuple[int, ...]]:
             rows, batch = self._finite_rows(x)
@@ -538,6 +536,13 @@ class TorchPolicy(FeaturePolicyBase):
             return h.astype(np.float64, copy=False).reshape(batch + (self.head.width,)), batch
 
         return array_rows
+
+    def _array_parts(self, theta: Tensor) -> tuple[Callable[[NDArray[Any]], NDArray[Any]], NDArray[Any], type]:
+        """What the numpy draws of an :class:`MLP` read at θ: its forward pass (:meth:`MLP.array_forward`), the head's
+        own parameters (log σ) as an array, and the network's numpy dtype."""
+        params, extra = self._unflatten(theta)
+        dtype = np.float64 if self.dtype == "float64" else np.float32
+        return self.module.array_forward(params), extra.detach().numpy().copy(), dtype
 
     def input_coordinates(self, mean: ArrayLike, std: ArrayLike) -> FirstLayerCoordinates:
         """The coordinates θ̃ of this network on inputs standardised by (``mean``, ``std``), θ = Aθ̃
@@ -591,9 +596,7 @@ class TorchPolicy(FeaturePolicyBase):
         assembling h = [μ, log σ] each step (a quarter of a two-row draw's time on a 64-64 network): μ is the numpy
         forward pass's output, and σ = exp(log σ) is computed once per batch shape, in the layout h gives it to
         :meth:`GaussianHead.draw` (h's log σ columns), so the actions are that draw's to the bit."""
-        params, extra = self._unflatten(theta)
-        forward, extra_array = self.module.array_forward(params), extra.detach().numpy().copy()
-        dtype = np.float64 if self.dtype == "float64" else np.float32
+        forward, extra_array, dtype = self._array_parts(theta)
         head, m = self.head, self.head.n_outputs
         scales: dict[tuple[int, ...], NDArray[np.float64]] = {}
 
